@@ -1,0 +1,1 @@
+"""Terrain estimator service."""

@@ -1,0 +1,1 @@
+"""SBIP / LIP MPC motion planner service."""

@@ -1,0 +1,1 @@
+"""Hierarchical-QP whole-body controller service."""
