@@ -1,0 +1,206 @@
+"""The Zenoh bus: one session per process, peer mode, explicit endpoints, stack namespace.
+
+Multicast scouting is off (it fails in containers and CI): every service listens on its
+own loopback endpoint and connects to the others'. All keys live under one namespace, so
+two stacks on one Zenoh network never see each other's traffic.
+
+Endpoints, namespace and ports come from config ``[bus]``, overridable by the environment
+(``SBIP_NAMESPACE``, ``SBIP_LISTEN``, ``SBIP_CONNECT``, comma-separated endpoints) and by
+CLI flags of the same names.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import zenoh
+
+# Services in a stack, in the order that gives their port offset from bus.base_port.
+SERVICES = ("sim", "estimator", "planner", "wbc", "recorder")
+
+
+@dataclass(frozen=True)
+class QoS:
+    """Zenoh publication settings of one key."""
+
+    priority: zenoh.Priority
+    express: bool
+    congestion: zenoh.CongestionControl
+
+
+# One table for every key's QoS. Control traffic is real-time priority and express (no
+# batching delay); everything blocks rather than drops, because lockstep runs and
+# recordings must lose nothing. Status is droppable background traffic.
+QOS_TABLE: dict[str, QoS] = {
+    "robot/command": QoS(zenoh.Priority.REAL_TIME, True, zenoh.CongestionControl.BLOCK),
+    "robot/state": QoS(zenoh.Priority.REAL_TIME, True, zenoh.CongestionControl.BLOCK),
+    "clock": QoS(zenoh.Priority.REAL_TIME, True, zenoh.CongestionControl.BLOCK),
+    "planner/plan": QoS(zenoh.Priority.INTERACTIVE_HIGH, True, zenoh.CongestionControl.BLOCK),
+    "estimator/terrain": QoS(zenoh.Priority.INTERACTIVE_HIGH, True, zenoh.CongestionControl.BLOCK),
+    "operator/cmd_vel": QoS(zenoh.Priority.INTERACTIVE_HIGH, True, zenoh.CongestionControl.BLOCK),
+    "sim/truth": QoS(zenoh.Priority.DATA, False, zenoh.CongestionControl.BLOCK),
+}
+STATUS_QOS = QoS(zenoh.Priority.BACKGROUND, False, zenoh.CongestionControl.DROP)
+
+
+def qos_for(key: str) -> QoS:
+    """QoS of a key relative to the namespace (status keys share one entry)."""
+    if key.endswith("/status"):
+        return STATUS_QOS
+    return QOS_TABLE.get(key, QoS(zenoh.Priority.DATA, False, zenoh.CongestionControl.BLOCK))
+
+
+def service_endpoint(bus_cfg: dict[str, Any], service: str) -> str:
+    """The loopback endpoint ``service`` listens on by default."""
+    index = SERVICES.index(service)
+    return f"tcp/{bus_cfg['host']}:{int(bus_cfg['base_port']) + index}"
+
+
+def _split(value: str | None) -> list[str] | None:
+    if value is None:
+        return None
+    return [v.strip() for v in value.split(",") if v.strip()]
+
+
+@dataclass(frozen=True)
+class BusSettings:
+    """Where one process listens and connects, and its namespace."""
+
+    namespace: str
+    listen: tuple[str, ...]
+    connect: tuple[str, ...]
+
+
+def bus_settings(
+    bus_cfg: dict[str, Any],
+    service: str | None,
+    namespace: str | None = None,
+    listen: list[str] | None = None,
+    connect: list[str] | None = None,
+) -> BusSettings:
+    """Resolve endpoints: explicit arguments, then environment, then config defaults.
+
+    A service listens on its own endpoint and connects to every other service's; a tool
+    (``service=None``: echo, hz, replay) listens nowhere and connects to all.
+    """
+    ns = namespace or os.environ.get("SBIP_NAMESPACE") or bus_cfg["namespace"]
+    if listen is None:
+        listen = _split(os.environ.get("SBIP_LISTEN"))
+    if listen is None:
+        listen = [service_endpoint(bus_cfg, service)] if service in SERVICES else []
+    if connect is None:
+        connect = _split(os.environ.get("SBIP_CONNECT"))
+    if connect is None:
+        connect = [service_endpoint(bus_cfg, s) for s in SERVICES if s != service]
+    if not ns or ns.startswith("/") or ns.endswith("/") or any(c in ns for c in "*$?#"):
+        raise ValueError(f"bad namespace {ns!r}: use a plain key prefix such as 'sbip/robot1'")
+    return BusSettings(ns, tuple(listen), tuple(connect))
+
+
+def zenoh_config(settings: BusSettings) -> zenoh.Config:
+    """Peer-mode Zenoh config with explicit endpoints and no multicast scouting."""
+    cfg = zenoh.Config()
+    cfg.insert_json5("mode", json.dumps("peer"))
+    cfg.insert_json5("listen/endpoints", json.dumps(list(settings.listen)))
+    cfg.insert_json5("connect/endpoints", json.dumps(list(settings.connect)))
+    # Peers that are not up yet are retried in the background instead of failing.
+    cfg.insert_json5("connect/exit_on_failure", "false")
+    cfg.insert_json5("connect/timeout_ms", "0")
+    cfg.insert_json5("scouting/multicast/enabled", "false")
+    cfg.insert_json5("scouting/gossip/enabled", "true")
+    return cfg
+
+
+class Bus:
+    """One Zenoh session of one process, with keys relative to the stack namespace.
+
+    Example:
+        >>> bus = Bus(BusSettings("test", (), ()), "tool")
+        >>> bus.publish("operator/cmd_vel", payload)       # doctest: +SKIP
+        >>> bus.subscribe("robot/state", lambda key, payload, t_ns: ...)  # doctest: +SKIP
+    """
+
+    def __init__(self, settings: BusSettings, name: str) -> None:
+        self.settings = settings
+        self.name = name
+        self.session = zenoh.open(zenoh_config(settings))
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._subscribers: list[zenoh.Subscriber] = []
+        self._token = None
+        self._lock = threading.Lock()
+        self.published: dict[str, int] = {}
+
+    def announce(self) -> None:
+        """Declare this process's liveliness token (call after its subscriptions exist:
+        peers that see the token can then rely on being heard)."""
+        if self._token is None:
+            self._token = self.session.liveliness().declare_token(self.key(f"alive/{self.name}"))
+
+    def key(self, rel: str) -> str:
+        """Absolute key of ``rel`` in this stack's namespace."""
+        return f"{self.settings.namespace}/{rel}"
+
+    def rel(self, key: str) -> str:
+        """Key relative to the namespace."""
+        prefix = self.settings.namespace + "/"
+        return key[len(prefix):] if key.startswith(prefix) else key
+
+    def publish(self, rel: str, payload: bytes) -> None:
+        """Publish ``payload`` on ``rel`` with the key's QoS from QOS_TABLE."""
+        pub = self._publishers.get(rel)
+        if pub is None:
+            qos = qos_for(rel)
+            pub = self.session.declare_publisher(
+                self.key(rel),
+                priority=qos.priority,
+                express=qos.express,
+                congestion_control=qos.congestion,
+            )
+            self._publishers[rel] = pub
+        pub.put(payload)
+        with self._lock:
+            self.published[rel] = self.published.get(rel, 0) + 1
+
+    def subscribe(self, rel: str, callback: Callable[[str, bytes, int], None]) -> None:
+        """Call ``callback(rel_key, payload, receive_time_ns)`` for each sample on ``rel``.
+
+        ``rel`` may hold wildcards (``**``). Callbacks run on Zenoh threads: keep them short.
+        """
+
+        def _on_sample(sample: zenoh.Sample) -> None:
+            callback(self.rel(str(sample.key_expr)), sample.payload.to_bytes(), time.time_ns())
+
+        self._subscribers.append(self.session.declare_subscriber(self.key(rel), _on_sample))
+
+    def alive_services(self) -> list[str]:
+        """Names of the processes whose liveliness token is up in this namespace."""
+        names = []
+        for reply in self.session.liveliness().get(self.key("alive/*"), timeout=1.0):
+            if reply.ok is not None:
+                names.append(str(reply.ok.key_expr).rsplit("/", 1)[-1])
+        return sorted(names)
+
+    def wait_for_peers(self, names: list[str], timeout: float) -> bool:
+        """Block until the liveliness tokens of ``names`` are visible, or ``timeout`` [s]."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if set(names) <= set(self.alive_services()):
+                return True
+            time.sleep(0.05)
+        return False
+
+    def close(self) -> None:
+        """Undeclare everything and close the session (idempotent)."""
+        if self.session.is_closed():
+            return
+        try:
+            if self._token is not None:
+                self._token.undeclare()
+        finally:
+            self.session.close()

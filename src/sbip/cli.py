@@ -1,0 +1,240 @@
+"""``sbip``: the one command line tool of the stack.
+
+Examples:
+    sbip up --robot anymal_c --kp 2000 --kd 100 --vx 0.15 --duration 10 --record run.mcap
+    sbip service wbc --robot solo12          # one service (what a container runs)
+    sbip topics                              # who is up, which keys carry traffic
+    sbip echo robot/state                    # decoded messages of one key
+    sbip hz planner/plan                     # message rate of one key
+    sbip kpi run.mcap --json                 # KPIs from a recording alone
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import sys
+import time
+from datetime import datetime
+from importlib.metadata import entry_points
+from pathlib import Path
+
+from sbip.args import add_common_args, config_from_args, endpoint_list
+from sbip.config import ConfigError
+
+BUILTIN_SERVICES = {"recorder": "sbip.recorder:main"}
+
+
+def _load(target: str):
+    module, _, func = target.partition(":")
+    return getattr(importlib.import_module(module), func)
+
+
+def service_targets() -> dict[str, str]:
+    """Service name -> ``module:function``, from the ``sbip.services`` entry points."""
+    found = {ep.name: ep.value for ep in entry_points(group="sbip.services")}
+    return {**found, **BUILTIN_SERVICES}
+
+
+def cmd_service(argv: list[str]) -> int:
+    targets = service_targets()
+    if not argv or argv[0] in ("-h", "--help"):
+        print("usage: sbip service NAME [flags]\n\nServices: " + ", ".join(sorted(targets))
+              + "\nRun 'sbip service NAME --help' for a service's flags.")
+        return 0 if argv else 2
+    name, rest = argv[0], argv[1:]
+    if name not in targets:
+        print(f"sbip service: unknown service {name!r}; installed: {', '.join(sorted(targets))}",
+              file=sys.stderr)
+        return 2
+    try:
+        return int(_load(targets[name])(rest) or 0)
+    except ConfigError as exc:
+        print(f"sbip service {name}: {exc}", file=sys.stderr)
+        return 2
+
+
+def _up_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="sbip up",
+        description="Start the whole stack (sim, estimator, planner, wbc, recorder) as "
+                    "separate processes; stop at --duration (sim seconds) or Ctrl-C.",
+        epilog="example: sbip up --robot anymal_c --kp 2000 --kd 100 --planner soft "
+               "--wbc soft --vx 0.15 --duration 10 --record run.mcap",
+    )
+    add_common_args(p)
+    p.add_argument("--record", default=None, help="MCAP output (default runs/<time>-<robot>.mcap)")
+    p.add_argument("--log-dir", default=None, help="write each service's log here")
+    p.add_argument("--no-kpi", action="store_true", help="do not print KPIs at the end")
+    return p
+
+
+def cmd_up(argv: list[str]) -> int:
+    from sbip.launcher import forwarded_flags, run_stack
+
+    parser = _up_parser()
+    args = parser.parse_args(argv)
+    try:
+        cfg = config_from_args(args)
+    except (ConfigError, FileNotFoundError) as exc:
+        print(f"sbip up: {exc}", file=sys.stderr)
+        return 2
+    record = args.record or f"runs/{datetime.now():%Y%m%d-%H%M%S}-{cfg['robot']['name']}.mcap"
+    Path(record).parent.mkdir(parents=True, exist_ok=True)
+    flags = forwarded_flags(parser, args, skip={"record", "log_dir", "no_kpi"})
+    log_dir = Path(args.log_dir) if args.log_dir else Path(record).with_suffix(".logs")
+    print(f"sbip up: {cfg['robot']['name']} on {cfg['terrain']['name']} "
+          f"(kp {cfg['terrain']['kp']:g}, kd {cfg['terrain']['kd']:g}), planner "
+          f"{cfg['planner']['kind']}, wbc {cfg['wbc']['kind']}, {cfg['mode']}, "
+          f"{cfg['duration']:g} s; recording to {record}", flush=True)
+    t0 = time.monotonic()
+    code = run_stack(cfg, flags, record, log_dir=log_dir)
+    print(f"sbip up: finished in {time.monotonic() - t0:.1f} s wall, exit {code}; "
+          f"recording: {record}", flush=True)
+    if code == 0 and not args.no_kpi:
+        try:
+            from sbip.kpi_mcap import kpis_from_mcap, format_kpis
+
+            print(format_kpis(kpis_from_mcap(record)))
+        except ImportError:
+            pass
+    return code
+
+
+def _tool_bus(argv: list[str], prog: str, extra) -> tuple:
+    from sbip.bus import Bus, bus_settings
+    from sbip.config import resolve
+
+    p = argparse.ArgumentParser(prog=prog)
+    p.add_argument("--namespace", default=None)
+    p.add_argument("--connect", default=None, help="comma-separated endpoints")
+    p.add_argument("--base-port", type=int, default=None)
+    extra(p)
+    args = p.parse_args(argv)
+    cfg = resolve("anymal_c", overrides={"bus": {"base_port": args.base_port}}
+                  if args.base_port else None)
+    bus = Bus(bus_settings(cfg["bus"], None, args.namespace, [], endpoint_list(args.connect)),
+              prog.replace(" ", "-"))
+    return bus, args
+
+
+def cmd_topics(argv: list[str]) -> int:
+    bus, args = _tool_bus(argv, "sbip topics", lambda p: p.add_argument(
+        "--seconds", type=float, default=1.0, help="listen this long"))
+    counts: dict[str, int] = {}
+    bus.subscribe("**", lambda k, payload, t: counts.__setitem__(k, counts.get(k, 0) + 1))
+    time.sleep(args.seconds)
+    print("services up: " + (", ".join(bus.alive_services()) or "none"))
+    for key, n in sorted(counts.items()):
+        if not key.startswith("alive/"):
+            print(f"{bus.key(key)}  {n / args.seconds:.1f} Hz")
+    bus.close()
+    return 0
+
+
+def cmd_echo(argv: list[str]) -> int:
+    from sbip.messages import MessageError, decode_any
+
+    def extra(p):
+        p.add_argument("key", help="key relative to the namespace, e.g. robot/state")
+        p.add_argument("-n", type=int, default=0, help="stop after n messages")
+
+    bus, args = _tool_bus(argv, "sbip echo", extra)
+    seen = [0]
+
+    def on(key, payload, t):
+        try:
+            msg = decode_any(key, payload)
+            text = {k: (v.round(4).tolist() if hasattr(v, "round") else v) for k, v in msg.items()}
+            print(json.dumps(text, default=str), flush=True)
+        except MessageError as exc:
+            print(f"# rejected: {exc}", flush=True)
+        seen[0] += 1
+
+    bus.subscribe(args.key, on)
+    try:
+        while not args.n or seen[0] < args.n:
+            time.sleep(0.05)
+    except KeyboardInterrupt:
+        pass
+    bus.close()
+    return 0
+
+
+def cmd_hz(argv: list[str]) -> int:
+    def extra(p):
+        p.add_argument("key")
+        p.add_argument("--window", type=float, default=1.0, help="report every [s]")
+        p.add_argument("--count", type=int, default=0, help="stop after this many reports")
+
+    bus, args = _tool_bus(argv, "sbip hz", extra)
+    stamps: list[float] = []
+    bus.subscribe(args.key, lambda k, p, t: stamps.append(t / 1e9))
+    reports = 0
+    try:
+        while not args.count or reports < args.count:
+            time.sleep(args.window)
+            n = len(stamps)
+            stamps.clear()
+            print(f"{bus.key(args.key)}: {n / args.window:.1f} Hz", flush=True)
+            reports += 1
+    except KeyboardInterrupt:
+        pass
+    bus.close()
+    return 0
+
+
+def _delegate(target: str):
+    def run(argv: list[str]) -> int:
+        try:
+            return int(_load(target)(argv) or 0)
+        except (ConfigError, FileNotFoundError) as exc:
+            print(f"sbip: {exc}", file=sys.stderr)
+            return 2
+
+    return run
+
+
+def cmd_bench(argv: list[str]) -> int:
+    benches = {"wbc": "sbip_wbc.bench:main", "mpc": "sbip_planner.bench:main",
+               "bus": "sbip.bench_bus:main", "sim": "sbip_sim.bench:main"}
+    if not argv or argv[0] not in benches:
+        print("usage: sbip bench {" + ",".join(benches) + "} [--json]", file=sys.stderr)
+        return 2
+    return _delegate(benches[argv[0]])(argv[1:])
+
+
+COMMANDS = {
+    "up": (cmd_up, "start the whole stack"),
+    "service": (cmd_service, "run one service"),
+    "topics": (cmd_topics, "list live services and keys with rates"),
+    "echo": (cmd_echo, "print decoded messages of a key"),
+    "hz": (cmd_hz, "print the rate of a key"),
+    "kpi": (_delegate("sbip.kpi_mcap:main"), "KPIs of a recording"),
+    "bench": (cmd_bench, "benchmarks: wbc, mpc, bus, sim"),
+    "experiment": (_delegate("sbip.experiments:main"), "run a paper experiment"),
+    "replay": (_delegate("sbip.replay:main"), "publish a recording back onto Zenoh"),
+    "regress": (_delegate("sbip.regress:main"), "check a service against a recording"),
+    "compare": (_delegate("sbip.compare:main"), "compare two recordings"),
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        print(__doc__)
+        print("commands:")
+        for name, (_, text) in COMMANDS.items():
+            print(f"  {name:<11} {text}")
+        print("\n'sbip COMMAND --help' for a command's flags.")
+        return 0 if argv else 2
+    name = argv[0]
+    if name not in COMMANDS:
+        print(f"sbip: unknown command {name!r}; commands: {', '.join(COMMANDS)}", file=sys.stderr)
+        return 2
+    return COMMANDS[name][0](argv[1:])
+
+
+if __name__ == "__main__":
+    sys.exit(main())

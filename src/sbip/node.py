@@ -1,0 +1,356 @@
+"""The thin I/O shell every service shares: inputs, lockstep timing, status, shutdown.
+
+A service subclasses nothing: it builds a ``ServiceNode``, declares its inputs, and calls
+``run_ticks`` with a pure ``tick`` function. The node decodes and validates inputs at the
+boundary (a bad message is counted, logged once, and never reaches ``tick``), waits for the
+inputs that lockstep mode makes due, times every tick, publishes ``<service>/status``, and
+on SIGINT or SIGTERM publishes a last status and closes the session.
+
+Lockstep (the sim is the clock): a service ticks on ``robot/state`` stamps that are
+multiples of its period. An input from a producer with period P and configured latency L
+is taken at stamp ``floor((t - L) / P) * P`` exactly: the node waits until that message
+has arrived, so the result does not depend on machine speed. Realtime: the service ticks
+on its own wall-clock timer with the latest inputs.
+
+Example (an estimator-like service)::
+
+    node = ServiceNode("estimator", cfg)
+    node.add_input("planner/plan", period=1 / cfg["rates"]["mpc_hz"],
+                   latency=cfg["latency"]["plan"])
+    def tick(t_ns, state, inputs):
+        out = core.step(state["q"], inputs["planner/plan"])
+        return {"estimator/terrain": ("terrain_estimate", out)}
+    node.run_ticks(period=1 / cfg["rates"]["control_hz"], tick=tick)
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import math
+import queue
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from sbip.bus import Bus, bus_settings
+from sbip.messages import MessageError, decode, encode, make_header, type_for_key
+
+log = logging.getLogger("sbip")
+
+NS_PER_S = 1_000_000_000
+
+
+def seconds_to_ns(seconds: float) -> int:
+    """Exact integer nanoseconds of a period or latency given in seconds."""
+    return int(round(seconds * NS_PER_S))
+
+
+def due_stamp(t_ns: int, period_ns: int, latency_ns: int) -> int | None:
+    """Stamp of the producer output a consumer uses at ``t_ns`` (None before the first)."""
+    ready = t_ns - latency_ns
+    if ready < 0:
+        return None
+    return (ready // period_ns) * period_ns
+
+
+class LockstepTimeout(RuntimeError):
+    """A due input did not arrive within ``timeouts.lockstep_wait`` (producer stuck)."""
+
+
+@dataclass
+class _Input:
+    key: str
+    msg_type: str
+    period_ns: int
+    latency_ns: int
+    history: collections.OrderedDict
+    latest: dict | None = None
+
+
+class TickStats:
+    """Tick-time and latency statistics over a sliding window."""
+
+    def __init__(self, window: int = 4000) -> None:
+        self.ticks = 0
+        self.deadline_misses = 0
+        self._tick_us: collections.deque = collections.deque(maxlen=window)
+        self._lat_us: collections.deque = collections.deque(maxlen=window)
+
+    def add(self, tick_s: float, period_s: float, latency_s: float | None = None) -> None:
+        self.ticks += 1
+        self._tick_us.append(tick_s * 1e6)
+        if latency_s is not None:
+            self._lat_us.append(latency_s * 1e6)
+        if tick_s > period_s:
+            self.deadline_misses += 1
+
+    @staticmethod
+    def _pct(values: collections.deque, q: float) -> float:
+        return float(np.percentile(np.fromiter(values, float), q)) if values else 0.0
+
+    def summary(self) -> dict[str, float]:
+        return {
+            "tick_p50_us": self._pct(self._tick_us, 50),
+            "tick_p99_us": self._pct(self._tick_us, 99),
+            "tick_max_us": max(self._tick_us, default=0.0),
+            "latency_p50_us": self._pct(self._lat_us, 50),
+            "latency_p99_us": self._pct(self._lat_us, 99),
+        }
+
+
+class ServiceNode:
+    """Bus session, validated inputs, status and shutdown of one service process.
+
+    Args:
+        name: service name (``sim``, ``estimator``, ``planner``, ``wbc`` or a tool name).
+        cfg: resolved configuration (``sbip.config.resolve``).
+        namespace, listen, connect: bus overrides (else environment, else config).
+    """
+
+    def __init__(
+        self,
+        name: str,
+        cfg: dict[str, Any],
+        namespace: str | None = None,
+        listen: list[str] | None = None,
+        connect: list[str] | None = None,
+    ) -> None:
+        self.name = name
+        self.cfg = cfg
+        self.mode = cfg["mode"]
+        self.bus = Bus(bus_settings(cfg["bus"], name, namespace, listen, connect), name)
+        self.stats = TickStats()
+        self.rejected: dict[str, int] = {}
+        self.state_note = "running"
+        self.note = ""
+        self.seq: dict[str, int] = {}
+        self.stop_event = threading.Event()
+        self._inputs: dict[str, _Input] = {}
+        self._cond = threading.Condition()
+        self._states: queue.Queue = queue.Queue()
+        self._latest_state: dict | None = None
+        self._wait_s = float(cfg.get("timeouts", {}).get("lockstep_wait", 30.0))
+        self._status_period = 0.5
+        self._status_thread = threading.Thread(target=self._status_loop, daemon=True)
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, self._on_signal)
+
+    # ---- inputs -------------------------------------------------------------------
+    def reject(self, key: str, reason: str) -> None:
+        """Count a rejected message on ``key`` and log it (first few, then every 100th)."""
+        count = self.rejected.get(key, 0) + 1
+        self.rejected[key] = count
+        if count <= 3 or count % 100 == 0:
+            log.warning("%s: rejected message on %s (#%d): %s", self.name, key, count, reason)
+
+    def _decode(self, key: str, msg_type: str, payload: bytes) -> dict | None:
+        try:
+            return decode(msg_type, payload)
+        except MessageError as exc:
+            self.reject(key, str(exc))
+            return None
+
+    def add_input(self, key: str, period: float, latency: float) -> None:
+        """Subscribe to ``key`` produced every ``period`` [s], used ``latency`` [s] late."""
+        entry = _Input(key, type_for_key(key), seconds_to_ns(period), seconds_to_ns(latency),
+                       collections.OrderedDict())
+        self._inputs[key] = entry
+
+        def _on(rel: str, payload: bytes, t_recv: int) -> None:
+            msg = self._decode(rel, entry.msg_type, payload)
+            if msg is None:
+                return
+            with self._cond:
+                entry.history[msg["header"]["stamp"]] = msg
+                while len(entry.history) > 256:
+                    entry.history.popitem(last=False)
+                entry.latest = msg
+                self._cond.notify_all()
+
+        self.bus.subscribe(key, _on)
+
+    def subscribe_state(self) -> None:
+        """Queue every valid ``robot/state`` (lockstep ticks on them in order)."""
+
+        def _on(rel: str, payload: bytes, t_recv: int) -> None:
+            msg = self._decode(rel, "robot_state", payload)
+            if msg is None:
+                return
+            msg["_recv_ns"] = t_recv
+            self._latest_state = msg
+            self._states.put(msg)
+
+        self.bus.subscribe("robot/state", _on)
+
+    def input_at(self, key: str, t_ns: int) -> dict | None:
+        """The input on ``key`` that is due at ``t_ns`` (lockstep: waits for it)."""
+        entry = self._inputs[key]
+        if self.mode == "realtime":
+            return entry.latest
+        stamp = due_stamp(t_ns, entry.period_ns, entry.latency_ns)
+        if stamp is None:
+            return None
+        deadline = time.monotonic() + self._wait_s
+        with self._cond:
+            while stamp not in entry.history:
+                if self.stop_event.is_set():
+                    return None
+                newer = [s for s in entry.history if s > stamp]
+                if newer:
+                    # The exact stamp was skipped by its producer: use the newest older one.
+                    older = [s for s in entry.history if s < stamp]
+                    return entry.history[older[-1]] if older else None
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise LockstepTimeout(
+                        f"{self.name}: {key} at stamp {stamp} ns did not arrive within "
+                        f"{self._wait_s} s (is its producer running?)"
+                    )
+                self._cond.wait(min(left, 0.1))
+            return entry.history[stamp]
+
+    # ---- outputs ------------------------------------------------------------------
+    def publish(self, key: str, fields: dict[str, Any], stamp: int,
+                input_stamp: int | None = None) -> None:
+        """Validate, encode and publish a message on ``key`` (type from the key)."""
+        msg_type = type_for_key(key)
+        seq = self.seq.get(key, 0)
+        self.seq[key] = seq + 1
+        msg = {"header": make_header(msg_type, stamp, seq, input_stamp), **fields}
+        self.bus.publish(key, encode(msg_type, msg))
+
+    # ---- status and lifecycle -----------------------------------------------------
+    def status_fields(self, alive: bool = True) -> dict[str, Any]:
+        return {
+            "service": self.name,
+            "alive": alive,
+            "mode": self.mode,
+            "state": self.state_note,
+            "ticks": self.stats.ticks,
+            "deadline_misses": self.stats.deadline_misses,
+            "rejected": dict(self.rejected),
+            "published": dict(self.bus.published),
+            "note": self.note,
+            **self.stats.summary(),
+        }
+
+    def publish_status(self, alive: bool = True) -> None:
+        key = f"{self.name}/status"
+        seq = self.seq.get(key, 0)
+        self.seq[key] = seq + 1
+        msg = {"header": make_header("status", time.time_ns(), seq), **self.status_fields(alive)}
+        # Counted before sending so the last status reports itself too.
+        published = dict(self.bus.published)
+        published[key] = published.get(key, 0) + 1
+        msg["published"] = published
+        self.bus.publish(key, encode("status", msg))
+
+    def _status_loop(self) -> None:
+        while not self.stop_event.wait(self._status_period):
+            try:
+                self.publish_status()
+            except Exception as exc:  # status must never take the service down
+                log.warning("%s: status publish failed: %s", self.name, exc)
+
+    def _on_signal(self, signum: int, frame: Any) -> None:
+        self.stop_event.set()
+
+    def start(self) -> None:
+        """Announce liveliness and start the status heartbeat (call once the node's
+        inputs are declared, so that a peer that sees it alive can rely on being heard)."""
+        self.bus.announce()
+        self._status_thread.start()
+
+    def close(self) -> None:
+        """Publish the final status (alive = False) and close the bus session."""
+        self.stop_event.set()
+        try:
+            self.publish_status(alive=False)
+            time.sleep(0.05)  # let the last status leave before the session closes
+        finally:
+            self.bus.close()
+
+    def run_ticks(
+        self,
+        period: float,
+        tick: Callable[[int, dict, dict[str, dict | None]], dict[str, tuple[dict, int | None]]],
+    ) -> int:
+        """Run a controller-like service until stopped; return its exit code.
+
+        ``tick(t_ns, state, inputs)`` returns ``{key: fields}``; each is published with
+        stamp ``t_ns`` and input_stamp the state's stamp. Lockstep: ticks on each state
+        whose stamp is a multiple of ``period``. Realtime: wall-clock timer, latest state.
+        """
+        period_ns = seconds_to_ns(period)
+        self.subscribe_state()
+        self.start()
+        try:
+            if self.mode == "lockstep":
+                self._run_lockstep(period, period_ns, tick)
+            else:
+                self._run_realtime(period, tick)
+        except LockstepTimeout as exc:
+            log.error("%s", exc)
+            return 3
+        finally:
+            self.close()
+        return 0
+
+    def _do_tick(self, period: float, t_ns: int, state: dict, tick: Callable) -> None:
+        t0 = time.perf_counter()
+        inputs = {key: self.input_at(key, t_ns) for key in self._inputs}
+        if self.stop_event.is_set():
+            return
+        outputs = tick(t_ns, state, inputs)
+        for key, fields in outputs.items():
+            self.publish(key, fields, t_ns, input_stamp=state["header"]["stamp"])
+        t1 = time.perf_counter()
+        latency = (time.time_ns() - state["_recv_ns"]) / 1e9
+        self.stats.add(t1 - t0, period, latency)
+
+    def _run_lockstep(self, period: float, period_ns: int, tick: Callable) -> None:
+        while not self.stop_event.is_set():
+            try:
+                state = self._states.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            t_ns = state["header"]["stamp"]
+            if t_ns % period_ns:
+                continue
+            self._do_tick(period, t_ns, state, tick)
+
+    def _run_realtime(self, period: float, tick: Callable) -> None:
+        next_t = time.monotonic()
+        last_stamp = None
+        while not self.stop_event.is_set():
+            next_t += period
+            state = self._latest_state
+            if state is not None and state["header"]["stamp"] != last_stamp:
+                last_stamp = state["header"]["stamp"]
+                self._do_tick(period, last_stamp, state, tick)
+            sleep = next_t - time.monotonic()
+            if sleep > 0:
+                time.sleep(sleep)
+            elif sleep < -period:
+                next_t = time.monotonic()  # fell behind by more than a period: resync
+
+
+def setup_logging(verbose: bool = False) -> None:
+    """One log format for every process: time, level, message, on stderr."""
+    logging.basicConfig(
+        level=logging.DEBUG if verbose else logging.INFO,
+        format="%(asctime)s %(levelname)s %(message)s",
+        stream=sys.stderr,
+    )
+
+
+def finite_or_none(x: float) -> float | None:
+    """``x`` if finite, else None (for optional numeric fields)."""
+    return x if math.isfinite(x) else None

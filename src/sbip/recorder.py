@@ -1,0 +1,180 @@
+"""The recorder: every message on every key of the stack namespace into one MCAP file.
+
+One channel per key, the key's JSON schema in the schema record, ``msgpack`` as the
+message encoding, log time = receive time [ns wall], publish time = header stamp [ns sim].
+Chunks are zstd-compressed and flushed every ``flush_period`` seconds, so a file cut off by
+SIGKILL is readable up to its last flushed chunk; SIGINT/SIGTERM write the summary and
+indexes. The resolved configuration goes in as metadata, so a run can be reproduced from
+its file alone. At the end the per-key counts are compared with what each publisher says
+it published (its last status): a gap is reported and makes the exit code non-zero.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import queue
+import signal
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import msgpack
+from mcap.writer import CompressionType, Writer
+
+from sbip.bus import Bus, bus_settings
+from sbip.messages import MessageError, load_schema, type_for_key
+
+log = logging.getLogger("sbip.recorder")
+
+
+class McapSink:
+    """Writes (key, payload, receive time) records to an MCAP file."""
+
+    def __init__(self, path: str | Path, metadata: dict[str, dict[str, str]] | None = None,
+                 chunk_size: int = 512 * 1024) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._file = self.path.open("wb", buffering=0)
+        self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self._writer.start(profile="", library="sbip-recorder")
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, int] = {}
+        self.counts: dict[str, int] = {}
+        self.rejected = 0
+        for name, data in (metadata or {}).items():
+            self._writer.add_metadata(name, data)
+
+    def _channel(self, key: str, msg_type: str) -> int:
+        channel = self._channels.get(key)
+        if channel is None:
+            schema_id = self._schemas.get(msg_type)
+            if schema_id is None:
+                schema = load_schema(msg_type)
+                schema_id = self._writer.register_schema(
+                    name=f"sbip/{msg_type}", encoding="jsonschema", data=schema.text.encode()
+                )
+                self._schemas[msg_type] = schema_id
+            channel = self._writer.register_channel(
+                topic=key, message_encoding="msgpack", schema_id=schema_id,
+                metadata={"type": msg_type},
+            )
+            self._channels[key] = channel
+        return channel
+
+    def write(self, key: str, payload: bytes, recv_ns: int) -> bool:
+        """Record one message; False (and counted) if it has no readable header."""
+        try:
+            msg_type = type_for_key(key)
+            head = msgpack.unpackb(payload, raw=False)["header"]
+            stamp, seq = int(head["stamp"]), int(head["seq"])
+        except (MessageError, KeyError, TypeError, ValueError, msgpack.UnpackException,
+                msgpack.ExtraData):
+            self.rejected += 1
+            return False
+        self._writer.add_message(self._channel(key, msg_type), log_time=recv_ns, data=payload,
+                                 publish_time=max(stamp, 0), sequence=seq & 0xFFFFFFFF)
+        self.counts[key] = self.counts.get(key, 0) + 1
+        return True
+
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        self._writer.add_metadata(name, data)
+
+    def flush(self) -> None:
+        """Close the open chunk and push it to the file (survives a later SIGKILL)."""
+        self._writer.flush()
+
+    def close(self) -> None:
+        """Write summary and indexes and close the file."""
+        self._writer.finish()
+        self._file.close()
+
+
+def check_counts(counts: dict[str, int], statuses: dict[str, dict]) -> list[str]:
+    """Compare recorded per-key counts with publishers' own counters; return the gaps."""
+    expected: dict[str, int] = {}
+    for status in statuses.values():
+        for key, n in (status.get("published") or {}).items():
+            expected[key] = expected.get(key, 0) + int(n)
+    gaps = []
+    for key, n in sorted(expected.items()):
+        if key.endswith("/status"):
+            continue  # status is best-effort (droppable QoS)
+        got = counts.get(key, 0)
+        if got != n:
+            gaps.append(f"{key}: recorded {got}, publishers counted {n}")
+    return gaps
+
+
+def run(cfg: dict[str, Any], path: str, namespace: str | None = None,
+        listen: list[str] | None = None, connect: list[str] | None = None,
+        flush_period: float = 0.25, expect: list[str] | None = None) -> int:
+    """Record until SIGINT/SIGTERM. Returns 0, or 4 if a lockstep gap was found."""
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    bus = Bus(bus_settings(cfg["bus"], "recorder", namespace, listen, connect), "recorder")
+    sink = McapSink(path, metadata={"config": {"json": json.dumps(cfg, sort_keys=True)}})
+    inbox: queue.Queue = queue.Queue()
+    statuses: dict[str, dict] = {}
+    bus.subscribe("**", lambda key, payload, t: inbox.put((key, payload, t)))
+    bus.announce()
+    log.info("recording %s/** to %s", bus.settings.namespace, path)
+    last_flush = time.monotonic()
+    code = 0
+    try:
+        while True:
+            try:
+                key, payload, t = inbox.get(timeout=0.05)
+            except queue.Empty:
+                if stop.is_set():
+                    break
+                key = None
+            if key is not None and not key.startswith("alive/"):
+                if sink.write(key, payload, t) and key.endswith("/status"):
+                    try:
+                        st = msgpack.unpackb(payload, raw=False)
+                        statuses[st["service"]] = st
+                    except (KeyError, TypeError, ValueError, msgpack.UnpackException):
+                        pass
+            if time.monotonic() - last_flush > flush_period:
+                sink.flush()
+                last_flush = time.monotonic()
+        gaps = check_counts(sink.counts, {k: v for k, v in statuses.items() if not v.get("alive")})
+        if cfg["mode"] == "lockstep" and gaps:
+            for gap in gaps:
+                log.error("recorder: lockstep gap: %s", gap)
+            code = 4
+        missing = sorted(set(expect or []) - {k for k, v in statuses.items() if not v.get("alive")})
+        sink.add_metadata("recording", {
+            "counts": json.dumps(sink.counts, sort_keys=True),
+            "rejected": str(sink.rejected),
+            "gaps": json.dumps(gaps),
+            "final_status_missing": json.dumps(missing),
+        })
+    finally:
+        sink.close()
+        bus.close()
+    log.info("recorder: wrote %d messages on %d keys to %s", sum(sink.counts.values()),
+             len(sink.counts), path)
+    return code
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``sbip service recorder --record FILE [flags]``."""
+    from sbip.args import add_common_args, config_from_args, endpoint_list
+    from sbip.node import setup_logging
+
+    parser = argparse.ArgumentParser(prog="sbip service recorder",
+                                     description="Record every key of the stack to MCAP.")
+    add_common_args(parser)
+    parser.add_argument("--record", required=True, help="output MCAP file")
+    parser.add_argument("--expect", default="", help="comma-separated services whose final "
+                                                    "status must be seen")
+    args = parser.parse_args(argv)
+    setup_logging(args.verbose)
+    cfg = config_from_args(args)
+    return run(cfg, args.record, args.namespace, endpoint_list(args.listen),
+               endpoint_list(args.connect), expect=endpoint_list(args.expect))
