@@ -111,7 +111,6 @@ def zenoh_config(settings: BusSettings) -> zenoh.Config:
     cfg.insert_json5("connect/endpoints", json.dumps(list(settings.connect)))
     # Peers that are not up yet are retried in the background instead of failing.
     cfg.insert_json5("connect/exit_on_failure", "false")
-    cfg.insert_json5("connect/timeout_ms", "0")
     cfg.insert_json5("scouting/multicast/enabled", "false")
     cfg.insert_json5("scouting/gossip/enabled", "true")
     return cfg

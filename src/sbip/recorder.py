@@ -34,16 +34,17 @@ class McapSink:
     """Writes (key, payload, receive time) records to an MCAP file."""
 
     def __init__(self, path: str | Path, metadata: dict[str, dict[str, str]] | None = None,
-                 chunk_size: int = 512 * 1024) -> None:
+                 chunk_size: int = 512 * 1024, namespace: str = "") -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._file = self.path.open("wb", buffering=0)
+        self._file = self.path.open("wb")  # writer.flush() flushes it
         self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         self._writer.start(profile="", library="sbip-recorder")
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self.counts: dict[str, int] = {}
         self.rejected = 0
+        self.namespace = namespace
         for name, data in (metadata or {}).items():
             self._writer.add_metadata(name, data)
 
@@ -59,7 +60,7 @@ class McapSink:
                 self._schemas[msg_type] = schema_id
             channel = self._writer.register_channel(
                 topic=key, message_encoding="msgpack", schema_id=schema_id,
-                metadata={"type": msg_type},
+                metadata={"type": msg_type, "namespace": self.namespace},
             )
             self._channels[key] = channel
         return channel
@@ -116,7 +117,9 @@ def run(cfg: dict[str, Any], path: str, namespace: str | None = None,
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     bus = Bus(bus_settings(cfg["bus"], "recorder", namespace, listen, connect), "recorder")
-    sink = McapSink(path, metadata={"config": {"json": json.dumps(cfg, sort_keys=True)}})
+    # Topics are keys relative to the namespace, so a recording replays into any stack.
+    sink = McapSink(path, metadata={"config": {"json": json.dumps(cfg, sort_keys=True)}},
+                    namespace=bus.settings.namespace)
     inbox: queue.Queue = queue.Queue()
     statuses: dict[str, dict] = {}
     bus.subscribe("**", lambda key, payload, t: inbox.put((key, payload, t)))

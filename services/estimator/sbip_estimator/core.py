@@ -14,13 +14,17 @@ Per control tick:
    filtering x and y with z keeps a moving foothold on an incline consistent); swing feet
    keep their last filtered point.
 4. The least-squares plane (22) through the four filtered points, and its unit normal.
-5. Each stance foot's penetration ``n . (p_touchdown - p)`` (>= 0; 0 in swing) and their
+5. Each stance foot's penetration ``n . (p_touchdown - p)`` (>= 0; 0 in swing; computed on
+   the sphere centres, which gives the same number for a translating foot and does not
+   jump when the estimated normal turns) and their
    average over the stance feet, ``delta_avg``, smoothed by the same filter (23) so that
    the commanded step height does not follow the terrain's oscillation.
 6. Beyond the paper (its future work): an online estimate of the terrain's kp and kd by
    recursive least squares with exponential forgetting and a prior, from the total
-   normal force ``m n . (R f_imu)`` (IMU specific force; the stack's command carries only
-   torques) against ``sum(delta)`` and ``sum(delta_dot)`` over the stance feet.
+   normal force ``m n . (a_com - g)`` against ``sum(delta)`` and ``sum(delta_dot)`` over
+   the stance feet. ``a_com`` is the IMU's base acceleration ``R f_imu + g`` plus the
+   legs' share, the backward difference of ``v_com - v_base`` from the kinematics (the
+   stack's command carries only torques, so no commanded contact forces are at hand).
 
 The filter gain beta is chosen from the terrain's second-order response: beta gives the
 first-order filter (23) a stated amplitude gain (``filter_attenuation``) at the damped
@@ -136,8 +140,15 @@ def fit_plane(points: np.ndarray) -> np.ndarray:
     points = np.asarray(points, dtype=float)
     mean = points.mean(axis=0)
     d = points - mean
-    slope, *_ = np.linalg.lstsq(d[:, :2], d[:, 2], rcond=None)
-    a, b = slope
+    # Normal equations of the centred problem, 2 x 2, by Cramer's rule (cheap per tick).
+    sxx, syy, sxy = d[:, 0] @ d[:, 0], d[:, 1] @ d[:, 1], d[:, 0] @ d[:, 1]
+    sxz, syz = d[:, 0] @ d[:, 2], d[:, 1] @ d[:, 2]
+    det = sxx * syy - sxy * sxy
+    if det > 1e-12 * max(sxx * syy, 1e-300):
+        a = (syy * sxz - sxy * syz) / det
+        b = (sxx * syz - sxy * sxz) / det
+    else:
+        (a, b), *_ = np.linalg.lstsq(d[:, :2], d[:, 2], rcond=None)
     return np.array([a, b, mean[2] - a * mean[0] - b * mean[1]])
 
 
@@ -150,6 +161,12 @@ def plane_normal(plane: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------------------
 # Online kp, kd: recursive least squares with forgetting and a prior
 # --------------------------------------------------------------------------------------
+
+
+def _solve2(m: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """Solve a 2 x 2 positive definite system (the RLS information matrix)."""
+    det = m[0, 0] * m[1, 1] - m[0, 1] * m[1, 0]
+    return np.array([m[1, 1] * r[0] - m[0, 1] * r[1], m[0, 0] * r[1] - m[1, 0] * r[0]]) / det
 
 
 class TerrainRLS:
@@ -200,7 +217,7 @@ class TerrainRLS:
         self.info += np.outer(phi, phi) / self.noise_var + (1.0 - lam) * self._r0
         self.info_vec *= lam
         self.info_vec += phi * (y / self.noise_var) + (1.0 - lam) * self._r0_theta0
-        self.theta = np.linalg.solve(self.info, self.info_vec)
+        self.theta = _solve2(self.info, self.info_vec)
         # Exponentially weighted residual variance, over the same memory as the estimate.
         w = max(1.0 - lam, 1e-3)
         self.residual_var = (1.0 - w) * self.residual_var + w * residual * residual
@@ -209,7 +226,9 @@ class TerrainRLS:
     def covariance(self) -> np.ndarray:
         """Covariance of the estimate, inflated when residuals exceed the assumed noise."""
         scale = max(1.0, self.residual_var / self.noise_var)
-        return np.linalg.inv(self.info) * scale
+        (r00, r01), (r10, r11) = self.info
+        det = r00 * r11 - r01 * r10
+        return np.array([[r11, -r01], [-r10, r00]]) * (scale / det)
 
     def std(self) -> np.ndarray:
         """Standard deviations of the estimates (kp, kd)."""
@@ -238,6 +257,11 @@ class EstimatorParams:
         min_penetration: no RLS update while the stance penetrations sum to less [m].
         excitation_std_ratio: report an estimate once its std is below this fraction of
             the prior std; until then report the prior and the prior std.
+        force_com_correction: add the legs' part of the centre-of-mass acceleration to the
+            IMU's base acceleration (see :meth:`TerrainEstimator.total_force`).
+        start_settled: the first state is a robot already resting on the prior terrain
+            (e.g. after the emulator's settle phase): the first touchdown points are put
+            the static sink ``m g / (n_stance kp_prior)`` above the feet, instead of at them.
     """
 
     dt: float
@@ -253,6 +277,8 @@ class EstimatorParams:
     force_noise_std: float
     min_penetration: float
     excitation_std_ratio: float
+    force_com_correction: bool = True
+    start_settled: bool = False
 
     @classmethod
     def from_config(cls, cfg: dict[str, Any], mass: float) -> EstimatorParams:
@@ -303,6 +329,8 @@ class EstimatorParams:
             force_noise_std=number("force_noise_ratio", 0.05, 1e-9) * mass * GRAVITY,
             min_penetration=number("min_penetration", 0.002),
             excitation_std_ratio=number("excitation_std_ratio", 0.5, 1e-9, 1.0),
+            force_com_correction=bool(est.get("force_com_correction", True)),
+            start_settled=bool(est.get("start_settled", False)),
         )
 
 
@@ -356,10 +384,25 @@ class FootKinematics:
         self._q = np.zeros(self.model.nq)
         self.positions = np.zeros((self.n_feet, 3))
         self.velocities = np.zeros((self.n_feet, 3))
+        self.com_velocity = np.zeros(3)
 
-    def compute(self, q: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Return (centres [4,3], velocities [4,3]) in the world frame (views, reused)."""
+    def compute(
+        self, q: np.ndarray, v: np.ndarray, with_com: bool = False
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Return (centres [4,3], velocities [4,3]) in the world frame (views, reused);
+        with ``with_com`` also update ``com_velocity`` (world).
+
+        Raises:
+            ValueError: ``q`` or ``v`` has the wrong size, or a zero quaternion.
+        """
         pin = self._pin
+        if np.shape(q) != (self.model.nq,) or np.shape(v) != (self.model.nv,):
+            raise ValueError(
+                f"state sizes q {np.shape(q)}, v {np.shape(v)}; the model needs "
+                f"q ({self.model.nq},), v ({self.model.nv},)"
+            )
+        if not np.linalg.norm(q[3:7]) > 0.0:
+            raise ValueError("base quaternion is zero")
         self._q[:] = q
         quat = self._q[3:7]
         quat /= np.linalg.norm(quat)  # tolerate slightly non-unit quaternions
@@ -369,6 +412,9 @@ class FootKinematics:
             self.velocities[i] = pin.getFrameVelocity(
                 self.model, self.data, fid, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
             ).linear
+        if with_com:
+            pin.centerOfMass(self.model, self.data, self._q, v)
+            self.com_velocity[:] = self.data.vcom[0]
         return self.positions, self.velocities
 
 
@@ -417,6 +463,7 @@ class TerrainEstimator:
         self.penetration = np.zeros(n)
         self.penetration_rate = np.zeros(n)
         self.normal_force = 0.0
+        self._com_offset_velocity: np.ndarray | None = None
         self._phi = np.zeros(2)
         self._all = np.ones(n, dtype=bool)
 
@@ -442,12 +489,18 @@ class TerrainEstimator:
         """
         p = self.params
         contact = np.asarray(contact, dtype=bool)
-        centres, velocities = self.kin.compute(q, v)
+        centres, velocities = self.kin.compute(q, v, with_com=p.force_com_correction)
         # Lowest point of each sphere along the last known normal.
         np.subtract(centres, p.foot_radius * self.normal, out=self.contact_points)
 
+        # Touchdown stores the sphere centre: the sink along the current normal is the
+        # same for the centre as for the lowest point (both shift by r n), and it does not
+        # jump when the estimated normal turns.
         touched = contact & ~self.prev_contact
-        self.touchdown[touched] = self.contact_points[touched]
+        self.touchdown[touched] = centres[touched]
+        if p.start_settled and not self.filter.initialised.any() and contact.any():
+            sink = p.mass * GRAVITY / (contact.sum() * p.kp_prior)
+            self.touchdown[touched] += sink * self.normal
         self.prev_contact[:] = contact
 
         # Every foot gets a first point, so the plane exists from the first tick.
@@ -456,7 +509,7 @@ class TerrainEstimator:
         self.plane = fit_plane(filtered)
         self.normal = plane_normal(self.plane)
 
-        sink = (self.touchdown - self.contact_points) @ self.normal
+        sink = (self.touchdown - centres) @ self.normal
         self.penetration[:] = np.where(contact, np.maximum(sink, 0.0), 0.0)
         rate = -(velocities @ self.normal)
         self.penetration_rate[:] = np.where(self.penetration > 0.0, rate, 0.0)
@@ -465,9 +518,7 @@ class TerrainEstimator:
             self._delta_filter.update(mean_sink, np.ones(1, dtype=bool))
         delta_avg = float(self._delta_filter.state[0, 0])
 
-        # Total normal force from the IMU: sum f_c = m (a - g) = m R f_imu.
-        rot = quaternion_to_matrix(q[3:7])
-        self.normal_force = p.mass * float(self.normal @ (rot @ imu_linear_acceleration))
+        self.normal_force = float(self.normal @ self.total_force(q, v, imu_linear_acceleration))
         self._phi[0] = self.penetration.sum()
         self._phi[1] = self.penetration_rate.sum()
         if self._phi[0] >= p.min_penetration:
@@ -486,6 +537,24 @@ class TerrainEstimator:
             "kp_std": kp_std,
             "kd_std": kd_std,
         }
+
+    def total_force(self, q: np.ndarray, v: np.ndarray, imu: np.ndarray) -> np.ndarray:
+        """Sum of the contact forces [3] (world): ``m (a_com - g)``.
+
+        The IMU (at the base origin) gives ``a_base - g = R f_imu``. With
+        ``force_com_correction`` the legs' share is added: ``a_com = a_base +
+        d/dt (v_com - v_base)``, the derivative by a backward difference of the
+        kinematic velocities (zero on the first tick). Call after ``kin.compute``.
+        """
+        p = self.params
+        rot = quaternion_to_matrix(q[3:7])
+        accel = rot @ imu
+        if p.force_com_correction:
+            offset = self.kin.com_velocity - rot @ v[:3]
+            if self._com_offset_velocity is not None:
+                accel = accel + (offset - self._com_offset_velocity) / p.dt
+            self._com_offset_velocity = offset
+        return p.mass * accel
 
     def terrain_parameters(self) -> tuple[float, float, float, float]:
         """(kp, kd, kp_std, kd_std): the RLS estimate where it is excited, else the prior."""

@@ -64,9 +64,7 @@ def _joint_axis(joint: Any) -> np.ndarray:
         return np.array(fixed_axes[kind], dtype=float)
     if kind == "JointModelRevoluteUnaligned":
         return np.array(joint.extract().axis, dtype=float)
-    raise ValueError(
-        f"joint type {kind} is not supported by the emulator (revolute joints only)"
-    )
+    raise ValueError(f"joint type {kind} is not supported by the emulator (revolute joints only)")
 
 
 def _set_inertia(body: Any, inertia: Any) -> None:
@@ -185,7 +183,25 @@ def build_sim_model(cfg: dict[str, Any], robot: RobotModel | None = None) -> Sim
     floor.quat = incline_quat_wxyz(incline)
     floor.contype = 1
     floor.conaffinity = 0
-    floor.rgba = np.array([0.45, 0.4, 0.3, 1.0])
+    # Checker texture: only for rendering (it makes motion over the plane visible).
+    texture = spec.add_texture()
+    texture.name = "floor_checker"
+    texture.type = mujoco.mjtTexture.mjTEXTURE_2D
+    texture.builtin = mujoco.mjtBuiltin.mjBUILTIN_CHECKER
+    texture.width = texture.height = 256
+    texture.rgb1 = np.array([0.75, 0.7, 0.6])
+    texture.rgb2 = np.array([0.6, 0.55, 0.45])
+    material = spec.add_material()
+    material.name = "floor_material"
+    material.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = "floor_checker"
+    material.texrepeat = np.array([4.0, 4.0])
+    material.texuniform = True
+    floor.material = "floor_material"
+
+    light = spec.worldbody.add_light()
+    light.pos = np.array([0.0, 0.0, 5.0])
+    light.dir = np.array([0.3, 0.3, -1.0])
+    light.diffuse = np.array([0.8, 0.8, 0.8])
 
     bodies: dict[int, Any] = {}
     base = spec.worldbody.add_body()
@@ -238,6 +254,18 @@ def build_sim_model(cfg: dict[str, Any], robot: RobotModel | None = None) -> Sim
             end = np.array(model.jointPlacements[children[jid][0]].translation, dtype=float)
         else:
             end = None
+        if jid in foot_of_joint and shank_fraction < 1.0:
+            # Visual-only rest of the shank (no collision, no mass: inertia is explicit).
+            foot = np.array(foot_of_joint[jid].placement.translation, dtype=float)
+            visual = body.add_geom()
+            visual.name = f"{model.names[jid]}_shank_visual"
+            visual.type = mujoco.mjtGeom.mjGEOM_CAPSULE
+            visual.fromto = np.concatenate([foot * shank_fraction, foot])
+            visual.size = np.array([0.6 * leg_radius, 0.0, 0.0])
+            visual.contype = 0
+            visual.conaffinity = 0
+            visual.group = 1
+            visual.rgba = np.array([0.5, 0.5, 0.5, 1.0])
         if end is not None and np.linalg.norm(end) > 1e-6:
             capsule = body.add_geom()
             capsule.name = f"{model.names[jid]}_leg"

@@ -1,0 +1,178 @@
+"""Motion planner node: ``robot/state`` + ``estimator/terrain`` + ``operator/cmd_vel`` ->
+``planner/plan``.
+
+Ticks at ``rates.mpc_hz`` on the robot state (lockstep: every state whose stamp is a
+multiple of the MPC period). The soft planner takes the terrain estimate due by
+``latency.terrain`` (lockstep waits for it); the rigid planner does not read the terrain
+at all. The velocity reference is the ``[command]`` profile of sim time until the first
+valid ``operator/cmd_vel`` message arrives; from then on the latest such message is used
+(operator input is asynchronous, so it is not waited for). Each plan carries the
+``cmd_vel`` it used. The algorithm is :class:`sbip_planner.planner.MotionPlanner`.
+
+Run: ``sbip service planner --robot anymal_c --planner soft`` (``--help`` for the flags).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from typing import Any
+
+import numpy as np
+
+from sbip.args import config_from_args, endpoint_list, service_args
+from sbip.messages import MessageError, decode
+from sbip.node import NS_PER_S, ServiceNode, setup_logging
+from sbip.robot_model import build_robot_model
+from sbip_planner.command import command_profile
+from sbip_planner.planner import MotionPlanner
+
+log = logging.getLogger("sbip")
+
+
+class PlannerTick:
+    """The node's per-tick function: command selection, core step, fallbacks.
+
+    A state the core cannot use (wrong robot, wrong sizes, a numerical failure) is counted
+    on the node and a plan is still published for this stamp (the last good one, or a
+    standing plan at the measured pose before any), so that consumers waiting in lockstep
+    are never left without a message.
+    """
+
+    def __init__(self, node: ServiceNode | None, cfg: dict[str, Any]) -> None:
+        self.node = node
+        self.cfg = cfg
+        self.robot = cfg["robot"]["name"]
+        self.robot_model = build_robot_model(cfg["robot"])
+        self.core = MotionPlanner(cfg, cfg["planner"]["kind"], self.robot_model)
+        self.kind = self.core.kind
+        self._cmd_lock = threading.Lock()
+        self._operator_cmd: np.ndarray | None = None
+        self.last: dict[str, Any] | None = None
+        self.failures = 0
+
+    def on_cmd_vel(self, rel: str, payload: bytes, t_recv: int) -> None:
+        """Bus callback for ``operator/cmd_vel``: validate and keep the latest."""
+        try:
+            msg = decode("cmd_vel", payload)
+        except MessageError as exc:
+            self._fail(rel, str(exc))
+            return
+        cmd = np.array([msg["vx"], msg["vy"], msg["yaw_rate"]], dtype=float)
+        with self._cmd_lock:
+            if self._operator_cmd is None:
+                log.info("planner: operator/cmd_vel overrides the command profile from now on")
+            self._operator_cmd = cmd
+
+    def command(self, t_s: float) -> np.ndarray:
+        """The velocity reference at ``t_s``: the operator's if any, else the profile."""
+        with self._cmd_lock:
+            if self._operator_cmd is not None:
+                return self._operator_cmd.copy()
+        return command_profile(self.cfg["command"], t_s)
+
+    def _fail(self, key: str, reason: str) -> None:
+        self.failures += 1
+        if self.node is not None:
+            self.node.reject(key, reason)
+            self.node.note = f"{self.failures} inputs or ticks rejected"
+        else:
+            log.warning("planner: %s: %s", key, reason)
+
+    def __call__(self, t_ns: int, state: dict, inputs: dict[str, dict | None]) -> dict:
+        t_s = t_ns / NS_PER_S
+        cmd = self.command(t_s)
+        if state["robot"] != self.robot:
+            self._fail("robot/state", f"state of robot {state['robot']!r}, expected {self.robot!r}")
+            return self._fallback(t_s, state, cmd)
+        terrain = inputs.get("estimator/terrain") if self.kind == "soft" else None
+        try:
+            out = self.core.step(
+                t_s, state["q"], state["v"], state["imu_linear_acceleration"], terrain, cmd
+            )
+        except (ValueError, np.linalg.LinAlgError) as exc:
+            self._fail("robot/state", f"planner step failed: {exc}")
+            return self._fallback(t_s, state, cmd)
+        finite = all(np.all(np.isfinite(v)) for k, v in out.items() if k not in ("kind", "contact"))
+        if not finite:
+            self._fail("robot/state", "plan not finite")
+            return self._fallback(t_s, state, cmd)
+        if self.node is not None and self.core.info.mpc_failures:
+            self.node.note = f"MPC failures: {self.core.info.mpc_failures}"
+        self.last = out
+        return {"planner/plan": out}
+
+    def _fallback(self, t_s: float, state: dict, cmd: np.ndarray) -> dict:
+        if self.last is None:
+            self.last = standing_plan(self.core, t_s, state["q"], cmd)
+        return {"planner/plan": self.last}
+
+
+def standing_plan(planner: MotionPlanner, t_s: float, q: np.ndarray, cmd: np.ndarray) -> dict:
+    """Hold the measured pose: every foot in contact where it is, base still."""
+    import pinocchio as pin
+
+    model, data = planner.model, planner.data
+    q = np.asarray(q, dtype=float)
+    if q.shape != (model.nq,) or not np.all(np.isfinite(q)):
+        q = planner.robot.q_standing
+    pin.framesForwardKinematics(model, data, q)
+    feet = np.array([data.oMf[f].translation for f in planner.foot_ids])
+    p = planner.p
+    n, nf = p.n_samples, planner.n_feet
+    quat = q[3:7] / np.linalg.norm(q[3:7])
+    return {
+        "t": t_s + p.control_dt * np.arange(n),
+        "base_position": np.tile(q[:3], (n, 1)),
+        "base_velocity": np.zeros((n, 3)),
+        "base_acceleration": np.zeros((n, 3)),
+        "base_orientation": np.tile(quat, (n, 1)),
+        "base_angular_velocity": np.zeros((n, 3)),
+        "foot_positions": np.tile(feet, (n, 1, 1)),
+        "foot_velocities": np.zeros((n, nf, 3)),
+        "foot_accelerations": np.zeros((n, nf, 3)),
+        "contact": np.ones((n, nf), dtype=bool),
+        "phase": np.zeros(n),
+        "footholds": feet.copy(),
+        "zmp": np.tile(q[:2], (p.horizon + 1, 1)),
+        "step_height": p.step_height,
+        "base_height": p.base_height,
+        "cmd_vel": np.asarray(cmd, dtype=float).copy(),
+        "kind": planner.kind,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the motion planner service until stopped; return the exit code."""
+    args = service_args("planner", argv, __doc__.splitlines()[0])
+    setup_logging(args.verbose)
+    cfg = config_from_args(args)
+    node = ServiceNode(
+        "planner",
+        cfg,
+        namespace=args.namespace,
+        listen=endpoint_list(args.listen),
+        connect=endpoint_list(args.connect),
+    )
+    tick = PlannerTick(node, cfg)
+    p = tick.core.p
+    log.info(
+        "planner: %s, %s (%s), T_s %.3f s, N %d, %.0f Hz, %d samples at %.0f Hz, %s dynamics",
+        cfg["robot"]["name"],
+        tick.kind,
+        p.vertical_model if tick.kind == "soft" else "LIP",
+        p.swing_duration,
+        p.horizon,
+        cfg["rates"]["mpc_hz"],
+        p.n_samples,
+        cfg["rates"]["control_hz"],
+        cfg["planner"].get("mpc_dynamics", "hard"),
+    )
+    if tick.kind == "soft":
+        node.add_input(
+            "estimator/terrain",
+            period=1.0 / cfg["rates"]["control_hz"],
+            latency=cfg["latency"]["terrain"],
+        )
+    node.bus.subscribe("operator/cmd_vel", tick.on_cmd_vel)
+    return node.run_ticks(period=1.0 / cfg["rates"]["mpc_hz"], tick=tick)

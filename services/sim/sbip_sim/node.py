@@ -1,0 +1,325 @@
+"""Emulator node: ``robot/command`` in; ``robot/state``, ``sim/truth``, ``clock`` out.
+
+The sim is the hardware: it speaks the hardware contract (``robot/state`` and
+``robot/command``), and in lockstep mode it is the clock of the whole stack.
+
+Lockstep (default): at every control tick t_k the node publishes ``clock``,
+``robot/state`` and ``sim/truth`` stamped t_k, waits for the ``robot/command`` whose
+``header.input_stamp`` is t_k, and plays one control period with it. A command that is
+rejected at decoding (NaN, wrong shape, wrong version) still answers its tick, in safe
+mode. No command within ``timeouts.lockstep_wait`` seconds (wall) ends the run with exit
+code 3. The run stops after the state at ``duration`` has been published.
+
+Realtime: physics paced by the wall clock, one physics step at a time; the latest
+command is held (zero-order hold). A command older than ``timeouts.command`` (sim time
+since the state it was computed from) or none at all sends the drives to safe mode
+(joint damping), reported on ``sim/status`` (state ``safe_mode`` and the reason).
+
+Run: ``sbip service sim --robot anymal_c --terrain soft_anymal`` (``--help`` for flags).
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import logging
+import threading
+import time
+from typing import Any
+
+import msgpack
+
+from sbip.args import add_common_args, config_from_args, endpoint_list
+from sbip.messages import MessageError, decode
+from sbip.node import NS_PER_S, LockstepTimeout, ServiceNode, seconds_to_ns, setup_logging
+from sbip_sim.emulator import Emulator, SimulationDivergedError
+
+log = logging.getLogger("sbip")
+
+EXIT_LOCKSTEP_TIMEOUT = 3
+EXIT_DIVERGED = 5
+
+
+def _peek_input_stamp(payload: bytes) -> int | None:
+    """The header's input_stamp (or stamp) of a payload that failed validation, if any."""
+    try:
+        raw = msgpack.unpackb(payload, raw=False)
+        header = raw["header"]
+        stamp = header.get("input_stamp")
+        stamp = header.get("stamp") if stamp is None else stamp
+    except Exception:  # any malformed payload: no stamp to answer
+        return None
+    return stamp if isinstance(stamp, int) and not isinstance(stamp, bool) else None
+
+
+class CommandBox:
+    """Received commands, by the stamp of the state they answer, and the latest one.
+
+    Decoding runs on Zenoh's thread; the node loop waits on the condition.
+    """
+
+    def __init__(self, node: ServiceNode | None, n_joints: int, history: int = 256) -> None:
+        self.node = node
+        self.dims = {"nj": n_joints}
+        self.history = history
+        self.cond = threading.Condition()
+        self.by_stamp: collections.OrderedDict[int, tuple[dict | None, str | None]] = (
+            collections.OrderedDict()
+        )
+        self.latest: dict | None = None
+        self.latest_stamp: int | None = None
+        self.received = 0
+
+    def on_payload(self, rel: str, payload: bytes, t_recv: int) -> None:
+        """Zenoh callback for ``robot/command``."""
+        try:
+            msg = decode("robot_command", payload, self.dims)
+        except MessageError as exc:
+            if self.node is not None:
+                self.node.reject(rel, str(exc))
+            stamp = _peek_input_stamp(payload)
+            if stamp is not None:
+                self._store(stamp, None, f"rejected command: {exc}")
+            return
+        header = msg["header"]
+        stamp = header["input_stamp"] if header.get("input_stamp") is not None else header["stamp"]
+        self._store(stamp, msg, None)
+
+    def _store(self, stamp: int, msg: dict | None, reason: str | None) -> None:
+        with self.cond:
+            if stamp in self.by_stamp and self.by_stamp[stamp][0] is not None and msg is None:
+                return  # a valid answer to this tick already arrived
+            self.by_stamp[stamp] = (msg, reason)
+            while len(self.by_stamp) > self.history:
+                self.by_stamp.popitem(last=False)
+            if msg is not None:
+                self.received += 1
+                if self.latest_stamp is None or stamp >= self.latest_stamp:
+                    self.latest, self.latest_stamp = msg, stamp
+            self.cond.notify_all()
+
+    def wait(
+        self, stamp: int, timeout: float, stop: threading.Event
+    ) -> tuple[dict | None, str | None]:
+        """The command answering ``stamp`` (lockstep); LockstepTimeout after ``timeout``."""
+        deadline = time.monotonic() + timeout
+        with self.cond:
+            while stamp not in self.by_stamp:
+                if stop.is_set():
+                    return None, "stopping"
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise LockstepTimeout(
+                        f"sim: no robot/command for the state at {stamp} ns within {timeout} s "
+                        "(is the wbc running?)"
+                    )
+                self.cond.wait(min(left, 0.1))
+            msg, reason = self.by_stamp.pop(stamp)
+            for old in [s for s in self.by_stamp if s < stamp]:
+                del self.by_stamp[old]
+            return msg, reason
+
+
+def command_fields(msg: dict | None) -> dict[str, Any] | None:
+    """The drive fields of a decoded ``robot_command`` (None stays None)."""
+    if msg is None:
+        return None
+    return {key: msg.get(key) for key in ("tau", "q_des", "v_des", "kp", "kd")}
+
+
+class SimNode:
+    """The emulator behind the bus: publishing, command timing and status.
+
+    Args:
+        node: the service node (bus, status, stop event).
+        cfg: resolved configuration.
+        emulator: the emulator core (built from ``cfg`` if None).
+        render: optional renderer with ``capture(emulator)`` and ``close()``.
+    """
+
+    def __init__(
+        self,
+        node: ServiceNode,
+        cfg: dict[str, Any],
+        emulator: Emulator | None = None,
+        render: Any = None,
+    ) -> None:
+        self.node = node
+        self.cfg = cfg
+        self.em = emulator if emulator is not None else Emulator(cfg)
+        self.render = render
+        self.period_ns = seconds_to_ns(1.0 / float(cfg["rates"]["control_hz"]))
+        self.duration_ns = seconds_to_ns(float(cfg["duration"]))
+        self.timeout_ns = seconds_to_ns(float(cfg["timeouts"]["command"]))
+        self.wait_s = float(cfg["timeouts"].get("lockstep_wait", 30.0))
+        self.commands = CommandBox(node, self.em.n_joints)
+        self.safe_ticks = 0
+        node.bus.subscribe("robot/command", self.commands.on_payload)
+
+    # ---- outputs --------------------------------------------------------------------
+    def publish_tick(self, t_ns: int) -> None:
+        """Publish clock, state and truth stamped ``t_ns``."""
+        node = self.node
+        node.publish("clock", {"dt": self.period_ns / NS_PER_S}, t_ns)
+        node.publish("robot/state", self.em.state(), t_ns)
+        node.publish("sim/truth", self.em.truth(), t_ns)
+        if self.render is not None:
+            self.render.capture(self.em)
+
+    def _report(self, safe: bool, reason: str | None) -> None:
+        node = self.node
+        if safe:
+            self.safe_ticks += 1
+            node.state_note = "safe_mode"
+            node.note = f"safe mode ({self.safe_ticks} ticks): {reason}"
+        else:
+            node.state_note = "running"
+
+    # ---- loops ----------------------------------------------------------------------
+    def run(self) -> int:
+        """Run until ``duration`` or a stop signal; return the exit code."""
+        try:
+            if self.node.mode == "lockstep":
+                self.run_lockstep()
+            else:
+                self.run_realtime()
+        except LockstepTimeout as exc:
+            log.error("%s", exc)
+            self.node.note = str(exc)
+            return EXIT_LOCKSTEP_TIMEOUT
+        except SimulationDivergedError as exc:
+            log.error("sim: %s", exc)
+            self.node.note = str(exc)
+            return EXIT_DIVERGED
+        self.node.state_note = "done"
+        return 0
+
+    def run_lockstep(self) -> None:
+        em, node = self.em, self.node
+        period_s = self.period_ns / NS_PER_S
+        while not node.stop_event.is_set():
+            t_ns = em.time_ns
+            published = time.perf_counter()
+            self.publish_tick(t_ns)
+            if t_ns >= self.duration_ns:
+                break
+            msg, reason = self.commands.wait(t_ns, self.wait_s, node.stop_event)
+            if node.stop_event.is_set():
+                break
+            answered = time.perf_counter()
+            info = em.step_control(command_fields(msg))
+            node.stats.add(time.perf_counter() - answered, period_s, answered - published)
+            self._report(info["safe_mode"], reason or info["reason"])
+
+    def run_realtime(self) -> None:
+        em, node = self.em, self.node
+        period_s = self.period_ns / NS_PER_S
+        start = time.monotonic()
+        start_ns = em.time_ns
+        tick_started = time.perf_counter()
+        while not node.stop_event.is_set():
+            t_ns = em.time_ns
+            at_tick = (t_ns % self.period_ns) == 0
+            if at_tick:
+                if t_ns > start_ns:
+                    node.stats.add(time.perf_counter() - tick_started, period_s)
+                tick_started = time.perf_counter()
+                self.publish_tick(t_ns)
+                if t_ns >= self.duration_ns:
+                    break
+            msg, reason = self._fresh_command(t_ns)
+            info = em.step_control(command_fields(msg), em.dt, clear_flags=at_tick)
+            if at_tick:
+                self._report(info["safe_mode"], reason or info["reason"])
+            # Pace: physics step k ends at start + k dt (wall). Far behind: resync.
+            target = start + (em.time_ns - start_ns) / NS_PER_S
+            ahead = target - time.monotonic()
+            if ahead > 0:
+                time.sleep(ahead)
+            elif ahead < -period_s:
+                start = time.monotonic() - (em.time_ns - start_ns) / NS_PER_S
+
+    def _fresh_command(self, t_ns: int) -> tuple[dict | None, str | None]:
+        with self.commands.cond:
+            msg, stamp = self.commands.latest, self.commands.latest_stamp
+        if msg is None:
+            return None, "no command received yet"
+        age = t_ns - stamp
+        if age > self.timeout_ns:
+            return None, f"latest command is {age / 1e6:.0f} ms old (> {self.timeout_ns / 1e6:.0f})"
+        return msg, None
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Flags of ``sbip service sim``."""
+    parser = argparse.ArgumentParser(
+        prog="sbip service sim",
+        description="MuJoCo hardware emulator: publishes robot/state, sim/truth and clock, "
+        "applies robot/command (lockstep: the sim is the clock).",
+    )
+    add_common_args(parser)
+    parser.add_argument(
+        "--wait-for",
+        default="",
+        help="comma-separated services to wait for (liveliness) before the first state",
+    )
+    parser.add_argument("--wait-timeout", type=float, default=60.0, help="[s wall] for --wait-for")
+    parser.add_argument(
+        "--render", default=None, help="write an offscreen video of the run (.gif or .mp4)"
+    )
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the emulator service until ``duration`` or a signal; return the exit code."""
+    args = build_parser().parse_args(argv)
+    setup_logging(args.verbose)
+    cfg = config_from_args(args)
+    node = ServiceNode(
+        "sim",
+        cfg,
+        namespace=args.namespace,
+        listen=endpoint_list(args.listen),
+        connect=endpoint_list(args.connect),
+    )
+    render = None
+    try:
+        emulator = Emulator(cfg)
+        if args.render:
+            from sbip_sim.render import Recorder
+
+            render = Recorder(args.render, emulator, fps=float(cfg["sim"].get("render_fps", 30)))
+        sim = SimNode(node, cfg, emulator, render)
+        node.start()
+        wait_for = endpoint_list(args.wait_for) or []
+        if wait_for and not node.bus.wait_for_peers(wait_for, args.wait_timeout):
+            missing = sorted(set(wait_for) - set(node.bus.alive_services()))
+            log.error("sim: services not up after %.0f s: %s", args.wait_timeout, missing)
+            node.note = f"services not up: {missing}"
+            return EXIT_LOCKSTEP_TIMEOUT
+        log.info(
+            "sim: %s on %s (kp %.0f N/m, kd %.1f N s/m, mu %.2f, incline %.1f deg), "
+            "physics %.0f Hz, control %.0f Hz, %s, %.1f s",
+            cfg["robot"]["name"],
+            cfg["terrain"]["name"],
+            emulator.params.kp,
+            emulator.params.kd,
+            emulator.params.mu,
+            emulator.params.incline_deg,
+            emulator.physics_hz,
+            emulator.control_hz,
+            cfg["mode"],
+            cfg["duration"],
+        )
+        code = sim.run()
+        log.info(
+            "sim: stopped at t = %.3f s (%d safe-mode ticks), exit %d",
+            emulator.time,
+            sim.safe_ticks,
+            code,
+        )
+        return code
+    finally:
+        if render is not None:
+            render.close()
+        node.close()

@@ -1,0 +1,497 @@
+"""Whole-body controller, paper Section V-C/D: eqs. (37)-(59), priorities of Table II.
+
+Pure core: arrays in, arrays out; no I/O. One call of :meth:`WholeBodyController.step` is
+one control tick: Pinocchio terms, the five priority levels, the hierarchical QP
+(:mod:`sbip_wbc.hqp`) and the torques (39).
+
+Optimisation vector (40): ``x = [v_dot (nv), f_c (3 nc), delta_d (nc)]``, with f_c the
+contact forces of the stance feet in the world frame (Jacobians LOCAL_WORLD_ALIGNED at
+the foot frames) and delta_d their desired penetrations; the rigid baseline (RC) has no
+delta_d.
+
+Levels (Table II):
+
+1. physical consistency (41): ``M_u v_dot - J_cu' f = -h_u``;
+2. torque limits (43), friction pyramid (45)-(49), force modulation (50);
+3. soft contact (55) with the desired-penetration history (56)-(57) (RC: rigid contact (3));
+4. base linear (51), base angular (52) and swing-foot (53) tracking;
+5. energy (58) and contact-force (59) minimisation.
+
+Frames: v is Pinocchio's free-flyer velocity (base linear and angular velocity in the BASE
+frame). The base tasks are written on the world-frame quantities: with R the base
+rotation, ``p_dot = R v_B`` so ``p_ddot = R v_dot_B + R (w_B x v_B)``, and ``w = R w_B`` so
+``w_dot = R w_dot_B``; i.e. J_b,lin = [R 0 0], J_b,ang = [0 R 0] (the root joint's
+LOCAL_WORLD_ALIGNED Jacobian) with the bias terms above.
+
+Two deliberate readings of the paper's printed equations (both say what (51)-(53) say
+for the other tasks):
+
+- (51) and (53) print the feed-forward term as a velocity; it is the desired acceleration.
+- (52) prints ``K_d w_des + K_p (q_des - q)``; we use the PD law of (51) and (53):
+  ``w_dot_des + K_d (w_des - w) + K_p log(R_des R')`` (world frame).
+
+Sign of (55): the text says ``delta_d <= 0`` but C_4 = [0 0 -I], d_4 = 0 means
+``delta_d >= 0`` (compression only), which is what we impose.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import pinocchio as pin
+
+from sbip.robot_model import RobotModel, build_robot_model
+from sbip_wbc.hqp import HierarchicalQP, Level, LevelSolution
+
+LEVEL_NAMES = ("consistency", "limits", "contact", "tracking", "minimisation")
+
+
+def quat_xyzw_to_matrix(q: np.ndarray) -> np.ndarray:
+    """Rotation matrix of a quaternion given as [x, y, z, w] (normalised here)."""
+    x, y, z, w = q / math.sqrt(float(q @ q))
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    # np.cross costs ~10 us on 3-vectors; this is ~1 us.
+    return np.array(
+        [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+    )
+
+
+@dataclass
+class Reference:
+    """Desired motion at this tick, world frame.
+
+    Attributes:
+        base_position: [3] m.
+        base_velocity: [3] m/s.
+        base_acceleration: [3] m/s^2.
+        base_orientation: [4] quaternion x y z w.
+        base_angular_velocity: [3] rad/s (world).
+        base_angular_acceleration: [3] rad/s^2 (world).
+        foot_positions: [4, 3] m, foot frames in the config's foot order (only swing feet
+            are tracked).
+        foot_velocities: [4, 3] m/s.
+        foot_accelerations: [4, 3] m/s^2.
+    """
+
+    base_position: np.ndarray
+    base_velocity: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    base_acceleration: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    base_orientation: np.ndarray = field(default_factory=lambda: np.array([0.0, 0, 0, 1]))
+    base_angular_velocity: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    base_angular_acceleration: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    foot_positions: np.ndarray = field(default_factory=lambda: np.zeros((4, 3)))
+    foot_velocities: np.ndarray = field(default_factory=lambda: np.zeros((4, 3)))
+    foot_accelerations: np.ndarray = field(default_factory=lambda: np.zeros((4, 3)))
+
+
+@dataclass
+class WbcOutput:
+    """Result of one tick.
+
+    Attributes:
+        tau: [12] joint torques (39) [N m], Pinocchio joint order; on failure the last
+            safe torques (never NaN).
+        v_dot: [nv] generalised accelerations (zeros on failure).
+        f_c: [4, 3] contact forces in the world frame [N] (zero rows for swing feet).
+        delta_d: [4] desired penetrations [m] (zeros for swing feet and for RC).
+        found: the hierarchical QP solved every level.
+        level_residuals: [5, 2] per level [||A x - b||, ||inequality violation||].
+        levels: the HQP's per-level diagnostics.
+        solve_time: HQP wall time [s].
+        torque_saturated: tau had to be clipped to the limits (only if level 2 was
+            infeasible).
+    """
+
+    tau: np.ndarray
+    v_dot: np.ndarray
+    f_c: np.ndarray
+    delta_d: np.ndarray
+    found: bool
+    level_residuals: np.ndarray
+    levels: list[LevelSolution]
+    solve_time: float
+    torque_saturated: bool = False
+
+
+class _Workspace:
+    """Preallocated level matrices for one number of stance feet nc.
+
+    The block layout depends on nc only (the k-th stance foot owns columns nv + 3k ... of
+    f_c and row block k of every contact task), so the zero blocks are written once and
+    each tick only overwrites the non-zero blocks.
+    """
+
+    def __init__(self, nv: int, nj: int, nc: int, sides: int, soft: bool) -> None:
+        self.nc = nc
+        nd = nc if soft else 0
+        n = nv + 3 * nc + nd
+        self.n = n
+        self.f0 = nv  # first force column
+        self.d0 = nv + 3 * nc  # first delta column
+        nsw = 4 - nc
+        # 1: physical consistency (41)
+        self.A1 = np.zeros((6, n))
+        self.b1 = np.zeros(6)
+        # 2: torque limits (43), friction pyramid (45), force modulation (50)
+        m2 = nj + sides * nc + nc
+        self.C2 = np.zeros((m2, n))
+        self.lo2 = np.full(m2, -np.inf)
+        self.hi2 = np.zeros(m2)
+        # 3: soft contact (55) or rigid contact (3)
+        m3 = 4 * nc if soft else 3 * nc
+        self.A3 = np.zeros((m3, n))
+        self.b3 = np.zeros(m3)
+        self.C3 = np.zeros((nd, n))
+        self.lo3 = np.zeros(nd)
+        self.hi3 = np.full(nd, np.inf)
+        if soft:
+            self.C3[:, self.d0 :] = np.eye(nd)  # delta_d >= 0
+        # 4: base linear (51), base angular (52), swing feet (53)
+        self.A4 = np.zeros((6 + 3 * nsw, n))
+        self.b4 = np.zeros(6 + 3 * nsw)
+        # 5: energy (58), contact forces (59)
+        self.A5 = np.zeros((nj + 3 * nc, n))
+        self.b5 = np.zeros(nj + 3 * nc)
+        empty_C, empty = np.zeros((0, n)), np.zeros(0)
+        self.levels = [
+            Level(self.A1, self.b1, empty_C, empty, empty, LEVEL_NAMES[0]),
+            Level(np.zeros((0, n)), empty, self.C2, self.hi2, self.lo2, LEVEL_NAMES[1]),
+            Level(self.A3, self.b3, self.C3, self.hi3, self.lo3, LEVEL_NAMES[2]),
+            Level(self.A4, self.b4, empty_C, empty, empty, LEVEL_NAMES[3]),
+            Level(self.A5, self.b5, empty_C, empty, empty, LEVEL_NAMES[4]),
+        ]
+        self.Jc = np.zeros((3 * nc, nv))  # stacked stance-foot Jacobians
+        self.Jcdv = np.zeros(3 * nc)  # stacked J_c_dot v
+
+
+class WholeBodyController:
+    """The hierarchical whole-body controller (SC soft or RC rigid).
+
+    Args:
+        cfg: the resolved configuration (sections ``robot`` and ``wbc`` are used).
+        kind: "soft" (SC, soft contact (55)) or "rigid" (RC, rigid contact (3)); default
+            ``cfg["wbc"]["kind"]``.
+        robot: a prebuilt RobotModel (default: built from ``cfg["robot"]``).
+    """
+
+    def __init__(
+        self, cfg: dict[str, Any], kind: str | None = None, robot: RobotModel | None = None
+    ) -> None:
+        wcfg = cfg["wbc"]
+        kind = kind or wcfg.get("kind", "soft")
+        if kind not in ("soft", "rigid"):
+            raise ValueError(f"kind must be 'soft' or 'rigid', got {kind!r}")
+        self.kind = kind
+        self.soft = kind == "soft"
+        self.robot = robot or build_robot_model(cfg["robot"])
+        self.model = self.robot.model
+        self.data = self.model.createData()
+        self.nv = self.model.nv
+        self.nj = self.nv - 6
+        self.foot_ids = self.robot.foot_frame_ids
+        self.n_feet = len(self.foot_ids)
+        if self.n_feet != 4:
+            raise ValueError(f"the WBC expects four feet, got {self.n_feet}")
+
+        limit = np.asarray(cfg["robot"]["torque_limit"], dtype=float)
+        self.tau_max = np.broadcast_to(limit, (self.nj,)).copy()  # [N m]
+        self.kp_lin = np.broadcast_to(np.asarray(wcfg["base_linear_kp"], float), (3,)).copy()
+        self.kd_lin = np.broadcast_to(np.asarray(wcfg["base_linear_kd"], float), (3,)).copy()
+        self.kp_ang = np.broadcast_to(np.asarray(wcfg["base_angular_kp"], float), (3,)).copy()
+        self.kd_ang = np.broadcast_to(np.asarray(wcfg["base_angular_kd"], float), (3,)).copy()
+        self.kp_sw = np.broadcast_to(np.asarray(wcfg["swing_kp"], float), (3,)).copy()
+        self.kd_sw = np.broadcast_to(np.asarray(wcfg["swing_kd"], float), (3,)).copy()
+        self.mu = float(wcfg["mu"])
+        self.sides = int(wcfg["friction_sides"])
+        if self.sides < 3:
+            raise ValueError(f"wbc.friction_sides must be >= 3, got {self.sides}")
+        self.f_min = float(wcfg["normal_force_min"])  # [N]
+        self.f_max = float(wcfg["normal_force_max"])  # [N]
+        if not 0.0 <= self.f_min <= self.f_max:
+            raise ValueError("need 0 <= wbc.normal_force_min <= wbc.normal_force_max")
+        self.fade_max = bool(wcfg.get("force_fade_max", False))
+        self.w_energy = float(wcfg.get("energy_weight", 1.0))
+        self.w_force = float(wcfg.get("force_weight", 1.0))
+        theta = 2.0 * np.pi * np.arange(self.sides) / self.sides
+        self._cos, self._sin = np.cos(theta), np.sin(theta)
+        self.hqp = HierarchicalQP(
+            sigma=float(wcfg["sigma"]),
+            max_iter=int(wcfg.get("qp_max_iter", 200)),
+        )
+
+        self._ws: dict[int, _Workspace] = {}
+        # Desired-penetration history (56)-(57): delta_{d,k-1}, delta_{d,k-2} per foot.
+        self.delta_prev1 = np.zeros(4)
+        self.delta_prev2 = np.zeros(4)
+        self._prev_contact = np.zeros(4, dtype=bool)
+        self.last_tau = np.zeros(self.nj)
+        self._J = np.zeros((4, 3, self.nv))
+        self._Jdv = np.zeros((4, 3))
+        self._p = np.zeros((4, 3))
+
+    def reset(self) -> None:
+        """Forget the penetration history and the last torques."""
+        self.delta_prev1[:] = 0.0
+        self.delta_prev2[:] = 0.0
+        self._prev_contact[:] = False
+        self.last_tau[:] = 0.0
+
+    def workspace(self, nc: int) -> _Workspace:
+        ws = self._ws.get(nc)
+        if ws is None:
+            ws = self._ws[nc] = _Workspace(self.nv, self.nj, nc, self.sides, self.soft)
+        return ws
+
+    def standing_reference(self, q: np.ndarray) -> Reference:
+        """Hold the base pose of ``q`` and the feet where they are (start-up)."""
+        pin.framesForwardKinematics(self.model, self.data, q)
+        feet = np.array([self.data.oMf[f].translation for f in self.foot_ids])
+        return Reference(
+            base_position=np.array(q[:3], dtype=float),
+            base_orientation=np.array(q[3:7], dtype=float),
+            foot_positions=feet,
+        )
+
+    def foot_positions(self, q: np.ndarray) -> np.ndarray:
+        """World positions of the foot frames [4, 3] at ``q``."""
+        pin.framesForwardKinematics(self.model, self.data, q)
+        return np.array([self.data.oMf[f].translation for f in self.foot_ids])
+
+    # ---------------------------------------------------------------------------------
+
+    def step(
+        self,
+        q: np.ndarray,
+        v: np.ndarray,
+        reference: Reference,
+        contact: np.ndarray,
+        terrain_normal: np.ndarray,
+        kp: float | np.ndarray,
+        kd: float | np.ndarray,
+        dt: float,
+        normal_force_scale: np.ndarray | None = None,
+    ) -> WbcOutput:
+        """One control tick.
+
+        Args:
+            q: [nq] configuration (Pinocchio order, quaternion x y z w).
+            v: [nv] velocity (base linear/angular in the BASE frame).
+            reference: desired motion (world frame).
+            contact: [4] bool, planned stance feet.
+            terrain_normal: [3] unit normal of the terrain plane, or [4, 3] per foot.
+            kp: terrain stiffness [N/m], scalar or [4].
+            kd: terrain damping [N s/m], scalar or [4].
+            dt: control period [s] for the backward differences (56)-(57).
+            normal_force_scale: optional [4] in [0, 1] fading the force-modulation bounds
+                (50) at lift-off/touchdown: F_min = scale * normal_force_min (and F_max =
+                max(scale * normal_force_max, F_min) when wbc.force_fade_max).
+
+        Returns:
+            WbcOutput (never NaN; ``found`` False means: keep the last safe command).
+        """
+        model, data = self.model, self.data
+        nv, nj = self.nv, self.nj
+        contact = np.asarray(contact, dtype=bool)
+        stance = np.flatnonzero(contact)
+        swing = np.flatnonzero(~contact)
+        nc = stance.size
+        ws = self.workspace(nc)
+        f0, d0 = ws.f0, ws.d0
+
+        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(v))):
+            return self._failure(nc)
+
+        # Touchdown resets the history (paper: the penetration starts from zero).
+        touchdown = contact & ~self._prev_contact
+        self.delta_prev1[touchdown | ~contact] = 0.0
+        self.delta_prev2[touchdown | ~contact] = 0.0
+        self._prev_contact[:] = contact
+
+        # -- model terms: M, h, foot Jacobians and J_dot v (one computeAllTerms) --------
+        pin.computeAllTerms(model, data, q, v)
+        M, h = data.M, data.nle
+        J, Jdv, p = self._J, self._Jdv, self._p
+        LWA = pin.LOCAL_WORLD_ALIGNED
+        for i, fid in enumerate(self.foot_ids):
+            J[i] = pin.getFrameJacobian(model, data, fid, LWA)[:3]
+            # computeAllTerms leaves the zero-acceleration (bias) accelerations in data.a,
+            # so the classical acceleration of the frame is J_dot v (checked in the tests).
+            Jdv[i] = pin.getFrameClassicalAcceleration(model, data, fid, LWA).linear
+            p[i] = data.oMf[fid].translation
+        R = data.oMi[1].rotation
+        vB, wB = v[:3], v[3:6]
+
+        # Terrain frames at each stance foot: normal n, heading h (base x projected on the
+        # terrain plane) and lateral l = n x h, for (45)-(49) and (55).
+        normals = np.asarray(terrain_normal, dtype=float)
+        if normals.ndim == 1:
+            normals = np.broadcast_to(normals / np.linalg.norm(normals), (4, 3))
+        else:
+            normals = normals / np.linalg.norm(normals, axis=1, keepdims=True)
+        kp_f = np.broadcast_to(np.asarray(kp, dtype=float), (4,))
+        kd_f = np.broadcast_to(np.asarray(kd, dtype=float), (4,))
+        scale = (
+            np.ones(4)
+            if normal_force_scale is None
+            else np.clip(np.asarray(normal_force_scale, dtype=float), 0.0, 1.0)
+        )
+
+        Jc, Jcdv = ws.Jc, ws.Jcdv
+        if nc:
+            Jc[:] = J[stance].reshape(3 * nc, nv)
+            Jcdv[:] = Jdv[stance].reshape(3 * nc)
+
+        # -- level 1: physical consistency (41) -------------------------------------------
+        ws.A1[:, :nv] = M[:6]
+        ws.A1[:, f0:d0] = -Jc[:, :6].T
+        ws.b1[:] = -h[:6]
+
+        # -- level 2: torque limits (43), friction pyramid (45), force modulation (50) -----
+        C2, lo2, hi2 = ws.C2, ws.lo2, ws.hi2
+        C2[:nj, :nv] = M[6:]
+        C2[:nj, f0:d0] = -Jc[:, 6:].T
+        lo2[:nj] = -self.tau_max - h[6:]
+        hi2[:nj] = self.tau_max - h[6:]
+        s = self.sides
+        r_fm = nj + s * nc  # first force-modulation row
+        tangents = np.empty((nc, 2, 3))
+        for k, i in enumerate(stance):
+            n_i = normals[i]
+            h_i = R[:, 0] - (R[:, 0] @ n_i) * n_i
+            norm = math.sqrt(float(h_i @ h_i))
+            if norm < 1e-6:  # base x along the normal: any tangent will do
+                h_i = np.array([1.0, 0.0, 0.0]) - n_i[0] * n_i
+                norm = math.sqrt(float(h_i @ h_i))
+            h_i = h_i / norm
+            l_i = _cross(n_i, h_i)
+            tangents[k, 0], tangents[k, 1] = h_i, l_i
+            cols = slice(f0 + 3 * k, f0 + 3 * k + 3)
+            rows = slice(nj + s * k, nj + s * (k + 1))
+            C2[rows, cols] = self._cos[:, None] * h_i + self._sin[:, None] * l_i - self.mu * n_i
+            C2[r_fm + k, cols] = n_i
+        # friction rows: lo = -inf, hi = 0 (set at allocation, never changed)
+        f_lo = scale[stance] * self.f_min
+        f_hi = np.full(nc, self.f_max)
+        if self.fade_max:
+            f_hi = np.maximum(scale[stance] * self.f_max, f_lo)
+        lo2[r_fm:] = f_lo
+        hi2[r_fm:] = f_hi
+
+        # -- level 3: soft contact (55) / rigid contact (3) ------------------------------
+        A3, b3 = ws.A3, ws.b3
+        if self.soft and nc:
+            d1, d2 = self.delta_prev1[stance], self.delta_prev2[stance]
+            kp_s, kd_s = kp_f[stance], kd_f[stance]
+            inv_dt, inv_dt2 = 1.0 / dt, 1.0 / (dt * dt)
+            for k, i in enumerate(stance):
+                n_i = normals[i]
+                cols = slice(f0 + 3 * k, f0 + 3 * k + 3)
+                # force row: n'f - (kp + kd/dt) delta = -kd/dt delta_{k-1}
+                A3[k, cols] = n_i
+                A3[k, d0 + k] = -(kp_s[k] + kd_s[k] * inv_dt)
+                # normal kinematics: n'J v_dot + delta/dt^2 = -n'J_dot v + (2 d1 - d2)/dt^2
+                A3[nc + k, :nv] = n_i @ J[i]
+                A3[nc + k, d0 + k] = inv_dt2
+                # tangential: [h; l]' (J v_dot + J_dot v) = 0
+                A3[2 * nc + 2 * k : 2 * nc + 2 * k + 2, :nv] = tangents[k] @ J[i]
+                b3[nc + k] = -(n_i @ Jdv[i]) + (2.0 * d1[k] - d2[k]) * inv_dt2
+                b3[2 * nc + 2 * k : 2 * nc + 2 * k + 2] = -(tangents[k] @ Jdv[i])
+            b3[:nc] = -kd_s * inv_dt * d1
+        elif nc:
+            A3[:, :nv] = Jc
+            b3[:] = -Jcdv
+
+        # -- level 4: base linear (51), base angular (52), swing feet (53) ---------------
+        A4, b4 = ws.A4, ws.b4
+        ref = reference
+        A4[0:3, 0:3] = R
+        vel_w = R @ vB
+        b4[0:3] = (
+            ref.base_acceleration
+            + self.kd_lin * (ref.base_velocity - vel_w)
+            + self.kp_lin * (ref.base_position - q[:3])
+            - R @ _cross(wB, vB)
+        )
+        A4[3:6, 3:6] = R
+        R_des = quat_xyzw_to_matrix(np.asarray(ref.base_orientation, dtype=float))
+        b4[3:6] = (
+            ref.base_angular_acceleration
+            + self.kd_ang * (ref.base_angular_velocity - R @ wB)
+            + self.kp_ang * pin.log3(R_des @ R.T)
+        )
+        for k, i in enumerate(swing):
+            rows = slice(6 + 3 * k, 9 + 3 * k)
+            A4[rows, :nv] = J[i]
+            b4[rows] = (
+                ref.foot_accelerations[i]
+                + self.kd_sw * (ref.foot_velocities[i] - J[i] @ v)
+                + self.kp_sw * (ref.foot_positions[i] - p[i])
+                - Jdv[i]
+            )
+
+        # -- level 5: energy (58) and contact forces (59) -------------------------------
+        A5, b5 = ws.A5, ws.b5
+        we, wf = self.w_energy, self.w_force
+        A5[:nj, :nv] = we * M[6:]
+        A5[:nj, f0:d0] = -we * Jc[:, 6:].T
+        b5[:nj] = -we * h[6:]
+        if nc:
+            A5[nj:, f0:d0] = wf * np.eye(3 * nc)
+
+        # -- solve ----------------------------------------------------------------------
+        sol = self.hqp.solve(ws.levels, ws.n)
+        if not sol.found:
+            out = self._failure(nc)
+            out.levels = sol.levels
+            out.solve_time = sol.solve_time
+            return out
+        x = sol.x
+        v_dot = x[:nv]
+        f_stance = x[f0:d0]
+        tau = M[6:] @ v_dot + h[6:] - Jc[:, 6:].T @ f_stance  # (39)
+        saturated = bool(np.any(np.abs(tau) > self.tau_max + 1e-6))
+        tau = np.clip(tau, -self.tau_max, self.tau_max)
+        f_c = np.zeros((4, 3))
+        f_c[stance] = f_stance.reshape(nc, 3)
+        delta = np.zeros(4)
+        if self.soft and nc:
+            delta[stance] = x[d0:]
+            # Shift the history (56)-(57) with the optimised delta_d.
+            self.delta_prev2[:] = self.delta_prev1
+            self.delta_prev1[:] = delta
+        self.last_tau[:] = tau
+        return WbcOutput(
+            tau=tau,
+            v_dot=v_dot.copy(),
+            f_c=f_c,
+            delta_d=delta,
+            found=True,
+            level_residuals=sol.residuals,
+            levels=sol.levels,
+            solve_time=sol.solve_time,
+            torque_saturated=saturated,
+        )
+
+    def _failure(self, nc: int) -> WbcOutput:
+        return WbcOutput(
+            tau=self.last_tau.copy(),
+            v_dot=np.zeros(self.nv),
+            f_c=np.zeros((4, 3)),
+            delta_d=np.zeros(4),
+            found=False,
+            level_residuals=np.full((len(LEVEL_NAMES), 2), -1.0),  # no solution
+            levels=[],
+            solve_time=0.0,
+        )

@@ -1,0 +1,539 @@
+"""Hierarchical quadratic programming, paper Section V-A/B, eqs. (25)-(36).
+
+A problem is a list of priority levels. Level p is the task pair (28)
+
+    A_p x - b_p = s_e,p        (equalities, least squares)
+    l_p <= C_p x <= u_p        (inequalities, violation absorbed by slacks s_i,p)
+
+The paper writes one-sided rows ``C x - d <= s``; a double-sided row ``l <= C x <= u`` with
+one slack is the same thing as the two rows ``[C; -C] x <= [u; -l]`` (at most one side can
+be violated when l <= u, so the optimal slack is the same), with half the slack variables.
+
+Levels are solved in order. Level p + 1 only moves x inside the null space of the stacked
+equality matrices of levels 1..p (29)-(30), and keeps every higher inequality with its
+optimal slack (35), so no lower level can degrade a higher one. sigma (32) regularises the
+step.
+
+Two equivalent parametrisations of the null space are implemented:
+
+- ``method="nullspace"`` (default): an orthonormal basis Z of the null space from an SVD
+  of ``A_p Z_{p-1}``; level p solves for z in R^r, r = dim null space, so the QPs shrink
+  level by level;
+- ``method="projector"``: the paper's recursive projector N_p = N_{p-1} Null(A_p N_{p-1})
+  (30) with n variables at every level (kept as the reference for the test that both
+  agree).
+
+Per level (exact shortcuts first, piqp only when needed):
+
+1. the unconstrained minimiser (closed form from the SVD); if it satisfies the level's
+   own and the carried inequalities it is the optimum of the convex level problem;
+2. a level with inequalities only: the hard QP (no slacks) min sigma/2 ||z||^2; its
+   optimum has zero slack, i.e. is the sigma -> 0 limit of (31) (the slack formulation
+   would trade an O(sigma) violation for a smaller ||z||). If it is infeasible, go to 3;
+3. the slack QP (31)-(35) over [z, s].
+
+Failures are data: a level whose QP does not solve returns ``found=False``, the solve
+stops and ``Solution.x`` holds the (finite) solution of the levels above it.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import piqp
+
+_SOLVED = piqp.PIQP_SOLVED
+_INFEASIBLE = piqp.PIQP_PRIMAL_INFEASIBLE
+
+
+@dataclass
+class Level:
+    """One priority level (28): equalities ``A x = b`` and inequalities ``lower <= C x <=
+    upper`` (``lower`` defaults to -inf, as in the paper's ``C x <= d``).
+
+    Attributes:
+        A: (me, n) equality matrix (me may be 0).
+        b: (me,) equality target.
+        C: (mi, n) inequality matrix (mi may be 0).
+        upper: (mi,) upper bounds d (+inf for none).
+        lower: (mi,) lower bounds (-inf for none).
+        name: label for diagnostics.
+
+    Every inequality row needs lower <= upper and at least one finite bound; a level that
+    breaks this (or holds NaN) is reported as invalid, not solved.
+    """
+
+    A: np.ndarray
+    b: np.ndarray
+    C: np.ndarray
+    upper: np.ndarray
+    lower: np.ndarray
+    name: str = ""
+
+    @classmethod
+    def make(
+        cls,
+        n: int,
+        A: np.ndarray | None = None,
+        b: np.ndarray | None = None,
+        C: np.ndarray | None = None,
+        d: np.ndarray | None = None,
+        d_lower: np.ndarray | None = None,
+        name: str = "",
+    ) -> Level:
+        """Build a level from the paper's form; missing parts become empty arrays.
+
+        Args:
+            n: number of variables.
+            A, b: equality task (or None).
+            C, d: inequality task ``C x <= d`` (or None).
+            d_lower: optional lower bounds, making the rows ``d_lower <= C x <= d``.
+            name: label.
+        """
+        if A is None:
+            A, b = np.zeros((0, n)), np.zeros(0)
+        if C is None:
+            C, d = np.zeros((0, n)), np.zeros(0)
+        if d is None:
+            d = np.full(C.shape[0], np.inf)
+        if d_lower is None:
+            d_lower = np.full(C.shape[0], -np.inf)
+        return cls(A=A, b=b, C=C, upper=d, lower=d_lower, name=name)
+
+
+@dataclass
+class LevelSolution:
+    """Outcome of one level.
+
+    Attributes:
+        found: the level was solved (always True for closed-form solves).
+        mode: "unconstrained", "hard_qp", "slack_qp" (suffix "_inexact": piqp's last
+            iterate, verified feasible), "no_freedom", "failed" or "invalid".
+        eq_residual: ||A x - b|| right after this level.
+        ineq_violation: ||max(C x - u, 0) + max(l - C x, 0)|| right after this level
+            (the optimal slack norm).
+        null_dim: dimension of the free space this level solved in.
+        solve_time: wall time of the level [s].
+        iterations: piqp iterations (0 for closed-form solves).
+    """
+
+    found: bool
+    mode: str
+    eq_residual: float = 0.0
+    ineq_violation: float = 0.0
+    null_dim: int = 0
+    solve_time: float = 0.0
+    iterations: int = 0
+
+
+@dataclass
+class Solution:
+    """Outcome of a hierarchical solve.
+
+    Attributes:
+        x: the solution (always finite; on failure, the solution of the levels above the
+            failed one).
+        found: every level was solved.
+        levels: one LevelSolution per level solved or attempted.
+        solve_time: total wall time [s].
+    """
+
+    x: np.ndarray
+    found: bool
+    levels: list[LevelSolution] = field(default_factory=list)
+    solve_time: float = 0.0
+
+    @property
+    def residuals(self) -> np.ndarray:
+        """(levels, 2) array of [eq_residual, ineq_violation] at each level's solve."""
+        return np.array([[lv.eq_residual, lv.ineq_violation] for lv in self.levels])
+
+
+def level_residuals(level: Level, x: np.ndarray) -> tuple[float, float]:
+    """Return (||A x - b||, ||inequality violation||) of ``level`` at ``x``."""
+    eq = float(np.linalg.norm(level.A @ x - level.b)) if level.A.shape[0] else 0.0
+    if level.C.shape[0] == 0:
+        return eq, 0.0
+    cx = level.C @ x
+    viol = np.maximum(cx - level.upper, 0.0) + np.maximum(level.lower - cx, 0.0)
+    return eq, float(np.linalg.norm(viol))
+
+
+class HierarchicalQP:
+    """Strict-priority solver of a list of Levels with piqp's dense interface.
+
+    One ``piqp.DenseSolver`` is set up per QP shape (variables, rows) and then only updated,
+    so the steady state of a controller whose contact set repeats allocates no solvers.
+
+    Args:
+        sigma: regularisation of (32).
+        method: "nullspace" (reduced basis) or "projector" (paper's (29)-(30)).
+        regularization: "full" adds sigma I to the whole reduced Hessian, as (32) is
+            printed; this also biases the task directions by sigma / s^2 (s a singular
+            value of A_p Z), 4e-4 relative on SOLO12's dynamics with sigma = 1e-6, so
+            that the highest-priority equalities are not met exactly. "null" (default)
+            adds sigma only on the null space of A_p Z, where (32) would be singular: Q
+            is positive definite as (32) wants, the tasks are solved exactly (the
+            sigma -> 0 limit), and the leftover freedom still gets the minimum norm.
+        rank_tol: singular values below rank_tol * max singular value count as zero when
+            computing null spaces.
+        feas_tol: absolute tolerance added to carried inequality bounds (35) so that the
+            higher levels' optimum stays strictly feasible for the QP solver.
+        eps_abs, eps_rel, eps_gap_abs, eps_gap_rel, max_iter: piqp settings (primal/dual
+            residual and duality-gap tolerances; piqp's defaults).
+        hard_first: solve inequality-only levels as hard QPs first (see module doc).
+        active_tol: an inequality row violated by more than this at its level's optimum
+            is fixed at its value for the lower levels (see ``_carry``).
+        accept_tol: largest row violation of an unconverged piqp iterate accepted as an
+            inexact level solution (see ``_qp``).
+    """
+
+    def __init__(
+        self,
+        sigma: float = 1e-6,
+        method: str = "nullspace",
+        regularization: str = "null",
+        rank_tol: float = 1e-10,
+        feas_tol: float = 1e-9,
+        eps_abs: float = 1e-8,
+        eps_rel: float = 1e-9,
+        eps_gap_abs: float = 1e-8,
+        eps_gap_rel: float = 1e-9,
+        max_iter: int = 200,
+        hard_first: bool = True,
+        active_tol: float = 1e-6,
+        accept_tol: float = 1e-7,
+    ) -> None:
+        if method not in ("nullspace", "projector"):
+            raise ValueError(f"method must be 'nullspace' or 'projector', got {method!r}")
+        if regularization not in ("null", "full"):
+            raise ValueError(f"regularization must be 'null' or 'full', got {regularization!r}")
+        self.regularization = regularization
+        if sigma <= 0:
+            raise ValueError(f"sigma must be > 0 (it makes (32) positive definite), got {sigma}")
+        self.sigma = float(sigma)
+        self.method = method
+        self.rank_tol = float(rank_tol)
+        self.feas_tol = float(feas_tol)
+        self.eps_abs = float(eps_abs)
+        self.eps_rel = float(eps_rel)
+        self.eps_gap_abs = float(eps_gap_abs)
+        self.eps_gap_rel = float(eps_gap_rel)
+        self.max_iter = int(max_iter)
+        self.hard_first = bool(hard_first)
+        self.active_tol = float(active_tol)
+        self.accept_tol = float(accept_tol)
+        self._solvers: dict[tuple[int, int], piqp.DenseSolver] = {}
+        self._eye: dict[int, np.ndarray] = {}
+
+    # -- helpers -------------------------------------------------------------------------
+
+    def _identity(self, n: int) -> np.ndarray:
+        eye = self._eye.get(n)
+        if eye is None:
+            eye = self._eye[n] = np.eye(n)
+        return eye
+
+    def _qp(
+        self, P: np.ndarray, c: np.ndarray, G: np.ndarray, lo: np.ndarray, hi: np.ndarray
+    ) -> tuple[np.ndarray | None, bool, int]:
+        """Solve min 1/2 x'Px + c'x s.t. lo <= Gx <= hi.
+
+        Returns:
+            (x or None, exact, iterations). When piqp stops without converging (typically
+            a free direction pinned by higher-level rows to an interval of width ~1e-9,
+            where the interior point crawls), its last iterate is accepted as inexact if
+            it is finite and satisfies every row within ``accept_tol``: it then keeps the
+            higher levels intact, which is what the hierarchy needs.
+        """
+        key = (P.shape[0], G.shape[0])
+        solver = self._solvers.get(key)
+        P = np.asfortranarray(P)
+        G = np.asfortranarray(G)
+        if solver is None:
+            solver = piqp.DenseSolver()
+            s = solver.settings
+            s.verbose = False
+            s.compute_timings = False
+            s.eps_abs = self.eps_abs
+            s.eps_rel = self.eps_rel
+            s.eps_duality_gap_abs = self.eps_gap_abs
+            s.eps_duality_gap_rel = self.eps_gap_rel
+            s.max_iter = self.max_iter
+            solver.setup(P, c, None, None, G, lo, hi)
+            self._solvers[key] = solver
+        else:
+            solver.update(P=P, c=c, G=G, h_l=lo, h_u=hi)
+        status = solver.solve()
+        res = solver.result
+        iters = int(res.info.iter)
+        if status == _INFEASIBLE:
+            return None, False, iters
+        x = np.array(res.x)
+        if not np.all(np.isfinite(x)):
+            return None, False, iters
+        if status == _SOLVED:
+            return x, True, iters
+        g = G @ x
+        tol = self.accept_tol
+        if np.all(g <= hi + tol) and np.all(g >= lo - tol):
+            return x, False, iters
+        return None, False, iters
+
+    # -- main ----------------------------------------------------------------------------
+
+    def solve(self, levels: Sequence[Level], n: int | None = None) -> Solution:
+        """Solve ``levels`` (highest priority first).
+
+        Args:
+            levels: the priority levels; all share the variable dimension n.
+            n: number of variables (default: from the first level).
+
+        Returns:
+            A Solution; never raises on infeasibility or solver failure.
+        """
+        t_start = time.perf_counter()
+        if n is None:
+            n = levels[0].A.shape[1] if levels else 0
+        x = np.zeros(n)
+        out: list[LevelSolution] = []
+        for lv in levels:
+            if not _finite_level(lv, n):
+                out.append(LevelSolution(found=False, mode="invalid"))
+                return Solution(x, False, out, time.perf_counter() - t_start)
+
+        projector = self.method == "projector"
+        full_reg = self.regularization == "full"
+        B = self._identity(n).copy()  # Z (n x r) or N (n x n)
+        r = n
+        # Higher-level inequalities with their optimal slacks (35): Cc, lo_c <= Cc x <= hi_c.
+        carried = [np.zeros((0, n)), np.zeros(0), np.zeros(0)]
+        sigma = self.sigma
+
+        for lv in levels:
+            t0 = time.perf_counter()
+            me, mi = lv.A.shape[0], lv.C.shape[0]
+            if r == 0:
+                # No freedom left: the level is evaluated, not solved.
+                eq, viol = level_residuals(lv, x)
+                out.append(LevelSolution(True, "no_freedom", eq, viol, 0, time.perf_counter() - t0))
+                self._carry(lv, x, carried)  # r = 0: nothing left to fix
+                continue
+
+            # Reduced equality task: min ||AB z - res||^2 + sigma ||z||^2 (full) or
+            # + sigma ||z_null||^2 (null: only where the task leaves z undetermined).
+            if me:
+                AB = lv.A @ B
+                res = lv.b - lv.A @ x
+                U, sv, Vt = np.linalg.svd(AB, full_matrices=True)
+                smax = sv[0] if sv.size else 0.0
+                rank = int(np.count_nonzero(sv > self.rank_tol * max(smax, 1e-300)))
+                if full_reg:
+                    k = sv.size
+                    z_unc = Vt[:k].T @ ((sv / (sv * sv + sigma)) * (U[:, :k].T @ res))
+                else:
+                    z_unc = Vt[:rank].T @ ((U[:, :rank].T @ res) / sv[:rank])
+            else:
+                AB = None
+                res = None
+                rank = 0
+                z_unc = np.zeros(r)
+
+            # Inequalities in the reduced coordinates: own rows, then carried rows.
+            if mi:
+                CB = lv.C @ B
+                cx = lv.C @ x
+                own_lo, own_hi = lv.lower - cx, lv.upper - cx
+            Cc = carried[0]
+            if Cc.shape[0]:
+                CcB = Cc @ B
+                ccx = Cc @ x
+                car_lo = carried[1] - ccx
+                car_hi = carried[2] - ccx
+            else:
+                CcB = car_lo = car_hi = None
+
+            mode = "unconstrained"
+            iters = 0
+            z = z_unc
+            feasible = True
+            if mi:
+                g = CB @ z_unc
+                feasible = bool(np.all(g <= own_hi) and np.all(g >= own_lo))
+            if feasible and CcB is not None:
+                g = CcB @ z_unc
+                feasible = bool(np.all(g <= car_hi) and np.all(g >= car_lo))
+
+            if not feasible:
+                H = AB.T @ AB if me else np.zeros((r, r))
+                if full_reg or not me:
+                    H[np.diag_indices(r)] += sigma
+                else:
+                    Vn = Vt[rank:].T
+                    H += sigma * (Vn @ Vn.T)
+                cz = -(AB.T @ res) if me else np.zeros(r)
+                z = None
+                if me == 0 and self.hard_first:
+                    blocks = [CB] + ([CcB] if CcB is not None else [])
+                    los = [own_lo] + ([car_lo] if CcB is not None else [])
+                    his = [own_hi] + ([car_hi] if CcB is not None else [])
+                    # The cost is sigma/2 ||z||^2 alone: scale it by 1/sigma so that the
+                    # solver's absolute tolerances see a well-scaled problem.
+                    sol, exact, iters = self._qp(
+                        self._identity(r),
+                        np.zeros(r),
+                        np.vstack(blocks),
+                        np.concatenate(los),
+                        np.concatenate(his),
+                    )
+                    if sol is not None:
+                        z, mode = sol, "hard_qp" if exact else "hard_qp_inexact"
+                if z is None and mi:
+                    sol, exact, it2 = self._slack_qp(H, cz, CB, own_lo, own_hi, CcB, car_lo, car_hi)
+                    iters += it2
+                    if sol is not None:
+                        z, mode = sol[:r], "slack_qp" if exact else "slack_qp_inexact"
+                elif z is None:
+                    # Only carried rows and the unconstrained step violates them: a plain QP
+                    # (z = 0 is feasible by construction, so this is never infeasible).
+                    sol, exact, it2 = self._qp(H, cz, CcB, car_lo, car_hi)
+                    iters += it2
+                    if sol is not None:
+                        z, mode = sol, "hard_qp" if exact else "hard_qp_inexact"
+                if z is None:
+                    out.append(
+                        LevelSolution(
+                            False,
+                            "failed",
+                            null_dim=r,
+                            solve_time=time.perf_counter() - t0,
+                            iterations=iters,
+                        )
+                    )
+                    return Solution(x, False, out, time.perf_counter() - t_start)
+
+            x = x + B @ z
+            eq, viol = level_residuals(lv, x)
+            out.append(LevelSolution(True, mode, eq, viol, r, time.perf_counter() - t0, iters))
+            fixed = self._carry(lv, x, carried)
+
+            # Shrink the free space by the null space of this level's equalities (29)-(30),
+            # and of its violated inequality rows (their value is fixed, see _carry).
+            if fixed.shape[0]:
+                E = np.vstack([lv.A, fixed]) @ B
+                _, sv, Vt = np.linalg.svd(E, full_matrices=True)
+                smax = sv[0] if sv.size else 0.0
+                rank = int(np.count_nonzero(sv > self.rank_tol * max(smax, 1e-300)))
+            if rank:
+                if projector:
+                    # Null(E N) = I - (E N)^+ (E N), from the SVD.
+                    Vr = Vt[:rank].T
+                    B = B @ (self._identity(n) - Vr @ Vr.T)
+                    if _projector_rank(B) == 0:
+                        r = 0
+                else:
+                    B = B @ Vt[rank:].T
+                    r = B.shape[1]
+
+        return Solution(x, True, out, time.perf_counter() - t_start)
+
+    def _slack_qp(
+        self,
+        H: np.ndarray,
+        cz: np.ndarray,
+        CB: np.ndarray,
+        own_lo: np.ndarray,
+        own_hi: np.ndarray,
+        CcB: np.ndarray | None,
+        car_lo: np.ndarray | None,
+        car_hi: np.ndarray | None,
+    ) -> tuple[np.ndarray | None, bool, int]:
+        """The slack QP (31)-(35): variables [z, s], one slack per own inequality row."""
+        r = H.shape[0]
+        mi = CB.shape[0]
+        nv = r + mi
+        P = np.zeros((nv, nv))
+        P[:r, :r] = H
+        P[r:, r:] = self._identity(mi)
+        c = np.zeros(nv)
+        c[:r] = cz
+        up = np.flatnonzero(np.isfinite(own_hi))
+        dn = np.flatnonzero(np.isfinite(own_lo))
+        ncar = 0 if CcB is None else CcB.shape[0]
+        G = np.zeros((up.size + dn.size + ncar, nv))
+        lo = np.empty(G.shape[0])
+        hi = np.empty(G.shape[0])
+        # C z - s <= u  and  C z + s >= l
+        G[: up.size, :r] = CB[up]
+        G[np.arange(up.size), r + up] = -1.0
+        lo[: up.size] = -np.inf
+        hi[: up.size] = own_hi[up]
+        j = up.size
+        G[j : j + dn.size, :r] = CB[dn]
+        G[j + np.arange(dn.size), r + dn] = 1.0
+        lo[j : j + dn.size] = own_lo[dn]
+        hi[j : j + dn.size] = np.inf
+        j += dn.size
+        if ncar:
+            G[j:, :r] = CcB
+            lo[j:] = car_lo
+            hi[j:] = car_hi
+        return self._qp(P, c, G, lo, hi)
+
+    def _carry(self, lv: Level, x: np.ndarray, carried: list[np.ndarray]) -> np.ndarray:
+        """Carry this level's inequalities down with their optimal slacks (35).
+
+        A row violated at the optimum (slack > active_tol) has the same value c x = u + s*
+        in every optimal solution of its level (were c x smaller, a smaller slack would be
+        feasible, contradicting the uniqueness of the optimal slack), so the carried
+        inequality of (35) is in fact an equality: it is returned, to be added to the
+        null-space basis, instead of being carried. This is the same feasible set as (35),
+        without the zero-width inequality pairs an interior-point solver stalls on.
+
+        The bounds already carried are widened to contain the new x (by at most the QP
+        solver's tolerance), so that z = 0 stays feasible for every lower level.
+
+        Returns:
+            The violated rows of ``lv.C`` (k, n), k >= 0.
+        """
+        tol = self.feas_tol
+        Cc, lo_c, hi_c = carried
+        if Cc.shape[0]:
+            ccx = Cc @ x
+            np.minimum(lo_c, ccx - tol, out=lo_c)
+            np.maximum(hi_c, ccx + tol, out=hi_c)
+        if lv.C.shape[0] == 0:
+            return lv.C
+        cx = lv.C @ x
+        s_up = np.maximum(cx - lv.upper, 0.0)
+        s_dn = np.maximum(lv.lower - cx, 0.0)
+        violated = (s_up > self.active_tol) | (s_dn > self.active_tol)
+        keep = ~violated
+        carried[0] = np.vstack([Cc, lv.C[keep]])
+        carried[1] = np.concatenate([lo_c, (lv.lower - s_dn - tol)[keep]])
+        carried[2] = np.concatenate([hi_c, (lv.upper + s_up + tol)[keep]])
+        return lv.C[violated]
+
+
+def _finite_level(lv: Level, n: int) -> bool:
+    """Shapes agree and nothing is NaN (infinite bounds are allowed)."""
+    if lv.A.ndim != 2 or lv.C.ndim != 2 or lv.A.shape[1] != n or lv.C.shape[1] != n:
+        return False
+    if lv.b.shape != (lv.A.shape[0],) or lv.upper.shape != (lv.C.shape[0],):
+        return False
+    if lv.lower.shape != (lv.C.shape[0],):
+        return False
+    if not (np.all(np.isfinite(lv.A)) and np.all(np.isfinite(lv.b)) and np.all(np.isfinite(lv.C))):
+        return False
+    if np.any(np.isnan(lv.upper)) or np.any(np.isnan(lv.lower)):
+        return False
+    if np.any(lv.lower > lv.upper):
+        return False
+    return not np.any(np.isinf(lv.lower) & np.isinf(lv.upper))
+
+
+def _projector_rank(N: np.ndarray) -> int:
+    return int(np.linalg.matrix_rank(N, tol=1e-8))

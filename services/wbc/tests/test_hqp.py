@@ -1,0 +1,238 @@
+"""Hierarchical QP (paper (25)-(36)) against an independent lexicographic reference."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from sbip_wbc.hqp import HierarchicalQP, Level, level_residuals
+from scipy.optimize import minimize
+
+# derandomize: the same examples on every run (no flaky seeds in CI).
+SETTINGS = settings(
+    max_examples=25,
+    deadline=None,
+    derandomize=True,
+    suppress_health_check=[HealthCheck.too_slow],
+)
+
+
+def random_levels(seed: int, n: int, n_levels: int) -> list[Level]:
+    """Random well-scaled levels; some rows conflict, some bounds are infinite."""
+    rng = np.random.default_rng(seed)
+    levels = []
+    for _ in range(n_levels):
+        me = int(rng.integers(0, 5))
+        mi = int(rng.integers(0, 5))
+        A = rng.standard_normal((me, n))
+        b = rng.standard_normal(me)
+        C = rng.standard_normal((mi, n))
+        centre = rng.standard_normal(mi)
+        width = rng.uniform(-0.5, 2.0, mi)  # negative: the row pair is infeasible
+        lower = centre - np.abs(width)
+        upper = centre + np.abs(width)
+        kind = rng.integers(0, 3, mi)  # 0 upper only, 1 lower only, 2 both
+        lower[kind == 0] = -np.inf
+        upper[kind == 1] = np.inf
+        if mi >= 2 and rng.uniform() < 0.5:
+            # A contradictory pair: c x <= -1 and c x >= 1.
+            C[1] = C[0]
+            upper[0], lower[0] = -1.0, -np.inf
+            upper[1], lower[1] = np.inf, 1.0
+        levels.append(Level.make(n, A, b, C, upper, lower))
+    return levels
+
+
+def _signed_violation(C: np.ndarray, lo: np.ndarray, hi: np.ndarray, x: np.ndarray) -> np.ndarray:
+    cx = C @ x
+    return np.maximum(cx - hi, 0.0) - np.maximum(lo - cx, 0.0)
+
+
+def lexicographic_reference(levels: list[Level], n: int, tol: float = 1e-9) -> list[tuple]:
+    """Level by level: min ||A_p x - b_p||^2 + ||viol_p(x)||^2 (no slack variables: the
+    violation enters as a C1 piecewise quadratic) subject to every higher level fixed at its
+    optimum: A_j x = A_j x_j* (as an orthonormal row basis) and the higher inequalities
+    with their optimal violations. Solved with scipy's SLSQP."""
+    x_prev = np.zeros(n)
+    Q = np.zeros((n, 0))
+    car_C, car_lo, car_hi = np.zeros((0, n)), np.zeros(0), np.zeros(0)
+    out = []
+    for lv in levels:
+        A, b, C, lo, hi = lv.A, lv.b, lv.C, lv.lower, lv.upper
+
+        def fun(x, A=A, b=b, C=C, lo=lo, hi=hi):
+            r = A @ x - b
+            v = _signed_violation(C, lo, hi, x)
+            return r @ r + v @ v, 2 * A.T @ r + 2 * C.T @ v
+
+        cons = []
+        if Q.shape[1]:
+            q0 = Q.T @ x_prev
+            Qt = Q.T.copy()
+            cons.append(
+                {
+                    "type": "eq",
+                    "fun": lambda x, Qt=Qt, q0=q0: Qt @ x - q0,
+                    "jac": lambda x, Qt=Qt: Qt,
+                }
+            )
+        up = np.isfinite(car_hi)
+        dn = np.isfinite(car_lo)
+        if up.any():
+            Cu, hu = car_C[up], car_hi[up]
+            cons.append(
+                {
+                    "type": "ineq",
+                    "fun": lambda x, Cu=Cu, hu=hu: hu - Cu @ x,
+                    "jac": lambda x, Cu=Cu: -Cu,
+                }
+            )
+        if dn.any():
+            Cd, ld = car_C[dn], car_lo[dn]
+            cons.append(
+                {
+                    "type": "ineq",
+                    "fun": lambda x, Cd=Cd, ld=ld: Cd @ x - ld,
+                    "jac": lambda x, Cd=Cd: Cd,
+                }
+            )
+        res = minimize(
+            fun,
+            x_prev,
+            jac=True,
+            method="SLSQP",
+            constraints=cons,
+            options={"ftol": 1e-16, "maxiter": 2000},
+        )
+        x = res.x
+        eq, viol = level_residuals(lv, x)
+        out.append((eq, viol))
+        cx = C @ x
+        car_C = np.vstack([car_C, C])
+        car_lo = np.concatenate([car_lo, lo - np.maximum(lo - cx, 0.0) - tol])
+        car_hi = np.concatenate([car_hi, hi + np.maximum(cx - hi, 0.0) + tol])
+        if A.shape[0]:
+            stacked = np.hstack([Q, A.T])
+            U, sv, _ = np.linalg.svd(stacked, full_matrices=False)
+            Q = U[:, sv > 1e-10 * sv.max()]
+        x_prev = x
+    return out
+
+
+problem = st.tuples(st.integers(0, 2**31 - 1), st.integers(3, 8), st.integers(1, 4))
+
+
+@SETTINGS
+@given(problem)
+def test_matches_lexicographic_reference(p):
+    seed, n, n_levels = p
+    levels = random_levels(seed, n, n_levels)
+    sol = HierarchicalQP(sigma=1e-8).solve(levels, n)
+    assert sol.found
+    assert np.all(np.isfinite(sol.x))
+    ref = lexicographic_reference(levels, n)
+    for lv_sol, (eq_ref, viol_ref) in zip(sol.levels, ref, strict=True):
+        # The squared objective of each level is what both minimise.
+        got = lv_sol.eq_residual**2 + lv_sol.ineq_violation**2
+        want = eq_ref**2 + viol_ref**2
+        assert got == pytest.approx(want, rel=1e-4, abs=1e-6)
+        assert lv_sol.eq_residual == pytest.approx(eq_ref, rel=1e-3, abs=1e-4)
+        assert lv_sol.ineq_violation == pytest.approx(viol_ref, rel=1e-3, abs=1e-4)
+
+
+@SETTINGS
+@given(problem)
+def test_lower_levels_never_change_higher_residuals(p):
+    seed, n, n_levels = p
+    levels = random_levels(seed, n, n_levels)
+    hqp = HierarchicalQP()
+    full = hqp.solve(levels, n)
+    assert full.found
+    for k in range(1, n_levels + 1):
+        part = hqp.solve(levels[:k], n)
+        for j in range(k):
+            assert full.levels[j].eq_residual == pytest.approx(
+                part.levels[j].eq_residual, rel=1e-5, abs=1e-6
+            )
+            assert full.levels[j].ineq_violation == pytest.approx(
+                part.levels[j].ineq_violation, rel=1e-5, abs=1e-6
+            )
+    # And the final x keeps each level's residuals from the moment it was solved.
+    for lv, lv_sol in zip(levels, full.levels, strict=True):
+        eq, viol = level_residuals(lv, full.x)
+        assert eq == pytest.approx(lv_sol.eq_residual, rel=1e-6, abs=1e-7)
+        assert viol <= lv_sol.ineq_violation + 1e-6
+
+
+@SETTINGS
+@given(problem)
+def test_nullspace_basis_equals_projector_form(p):
+    seed, n, n_levels = p
+    levels = random_levels(seed, n, n_levels)
+    # Tight solver tolerances: directions whose only curvature is sigma are determined to
+    # about eps_abs / sigma, in both forms alike.
+    tight = {
+        "sigma": 1e-4,
+        "eps_abs": 1e-10,
+        "eps_rel": 1e-10,
+        "eps_gap_abs": 1e-10,
+        "eps_gap_rel": 1e-10,
+    }
+    a = HierarchicalQP(method="nullspace", **tight).solve(levels, n)
+    b = HierarchicalQP(method="projector", **tight).solve(levels, n)
+    assert a.found and b.found
+    np.testing.assert_allclose(a.x, b.x, atol=1e-5)
+    np.testing.assert_allclose(a.residuals, b.residuals, atol=1e-6)
+
+
+def test_infeasible_inequalities_are_absorbed_by_finite_slacks():
+    # x0 <= -1 and x0 >= 1 cannot both hold: the optimum splits the violation, x0 = 0.
+    n = 2
+    C = np.array([[1.0, 0.0], [1.0, 0.0]])
+    lv1 = Level.make(n, C=C, d=np.array([-1.0, np.inf]), d_lower=np.array([-np.inf, 1.0]))
+    # A lower level asks x0 = 5: it must not move x0 (the slacks are carried down).
+    lv2 = Level.make(n, A=np.array([[1.0, 0.0], [0.0, 1.0]]), b=np.array([5.0, 3.0]))
+    sol = HierarchicalQP(sigma=1e-10).solve([lv1, lv2], n)
+    assert sol.found
+    assert np.all(np.isfinite(sol.x))
+    assert sol.levels[0].ineq_violation == pytest.approx(np.sqrt(2.0), abs=1e-6)
+    assert sol.x[0] == pytest.approx(0.0, abs=1e-6)
+    assert sol.x[1] == pytest.approx(3.0, abs=1e-6)  # the free direction is still used
+
+
+def test_equality_levels_match_sequential_kkt():
+    # Equality-only hierarchy: level 2 solved by an explicit KKT system with level 1 fixed.
+    rng = np.random.default_rng(3)
+    n = 6
+    A1, b1 = rng.standard_normal((2, n)), rng.standard_normal(2)
+    A2, b2 = rng.standard_normal((7, n)), rng.standard_normal(7)  # over-determined
+    x1 = np.linalg.lstsq(A1, b1, rcond=None)[0]
+    K = np.block([[A2.T @ A2, A1.T], [A1, np.zeros((2, 2))]])
+    rhs = np.concatenate([A2.T @ b2, A1 @ x1])
+    x2 = np.linalg.solve(K, rhs)[:n]
+    sol = HierarchicalQP(sigma=1e-12).solve(
+        [Level.make(n, A=A1, b=b1), Level.make(n, A=A2, b=b2)], n
+    )
+    assert sol.found
+    np.testing.assert_allclose(sol.x, x2, atol=1e-8)
+    assert sol.levels[1].eq_residual == pytest.approx(np.linalg.norm(A2 @ x2 - b2), rel=1e-9)
+
+
+def test_nan_input_reports_failure_without_nan():
+    n = 3
+    A = np.eye(n)
+    A[0, 0] = np.nan
+    sol = HierarchicalQP().solve([Level.make(n, A=A, b=np.zeros(n))], n)
+    assert not sol.found
+    assert np.all(np.isfinite(sol.x))
+
+
+def test_qp_solvers_are_reused_across_solves():
+    levels = random_levels(7, 6, 3)
+    hqp = HierarchicalQP()
+    first = hqp.solve(levels, 6)
+    n_solvers = len(hqp._solvers)
+    second = hqp.solve(levels, 6)
+    assert len(hqp._solvers) == n_solvers
+    np.testing.assert_allclose(first.x, second.x, atol=1e-9)

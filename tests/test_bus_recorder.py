@@ -1,0 +1,129 @@
+"""Real Zenoh sessions between real processes; real MCAP files read back with mcap."""
+
+import json
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from sbip.testing import sbip_cmd
+from mcap.reader import NonSeekingReader, make_reader
+
+from sbip.bus import Bus, BusSettings
+from sbip.config import resolve
+from sbip.messages import encode, make_header
+
+
+def cmd_vel(seq, vx=0.1):
+    return encode("cmd_vel", {"header": make_header("cmd_vel", seq * 1000, seq),
+                              "vx": vx, "vy": 0.0, "yaw_rate": 0.0})
+
+
+def wait_alive(bus, name, timeout=15.0):
+    assert bus.wait_for_peers([name], timeout), f"{name} never came up"
+
+
+def start_recorder(tmp_path, base_port, ns="sbip"):
+    path = tmp_path / "rec.mcap"
+    proc = subprocess.Popen(sbip_cmd("service", "recorder", "--record", str(path),
+                                     "--base-port", str(base_port), "--namespace", ns),
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    return proc, path
+
+
+def test_namespaces_do_not_see_each_other(base_port):
+    # Both stacks' publishers are peers of one Zenoh network (the echo tool connects to
+    # both); only the namespace keeps them apart.
+    ep_b, ep_a = f"tcp/127.0.0.1:{base_port}", f"tcp/127.0.0.1:{base_port + 1}"
+    pub = Bus(BusSettings("stack_b", (ep_b,), (ep_a,)), "pub")
+    pub_a = Bus(BusSettings("stack_a", (ep_a,), (ep_b,)), "pub_a")
+    echo = subprocess.Popen(sbip_cmd("echo", "operator/cmd_vel", "--namespace", "stack_a",
+                                     "--connect", f"{ep_a},{ep_b}", "-n", "1"),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        time.sleep(2.0)  # echo process connects and subscribes
+        for i in range(20):
+            pub.publish("operator/cmd_vel", cmd_vel(i, vx=9.0))  # other stack: never seen
+        time.sleep(0.3)
+        deadline = time.time() + 10
+        while echo.poll() is None and time.time() < deadline:
+            pub_a.publish("operator/cmd_vel", cmd_vel(0, vx=0.5))
+            time.sleep(0.1)
+        out, err = echo.communicate(timeout=10)
+    finally:
+        echo.kill()
+        pub.close()
+        pub_a.close()
+    lines = [json.loads(line) for line in out.splitlines() if line.startswith("{")]
+    assert lines, err
+    assert all(line["vx"] == 0.5 for line in lines)
+
+
+def test_recorder_clean_shutdown_writes_summary(tmp_path, base_port):
+    proc, path = start_recorder(tmp_path, base_port)
+    cfg = resolve("anymal_c", overrides={"bus": {"base_port": base_port}})
+    bus = Bus(BusSettings("sbip", (), (f"tcp/127.0.0.1:{base_port + 4}",)), "tester")
+    try:
+        wait_alive(bus, "recorder")
+        for i in range(500):
+            bus.publish("operator/cmd_vel", cmd_vel(i))
+        bus.publish("operator/cmd_vel", b"garbage that is not msgpack")
+        bus.publish("robot/state", encode("robot_state", {
+            "header": make_header("robot_state", 7, 0), "robot": "anymal_c",
+            "q": np.zeros(19), "v": np.zeros(18), "imu_angular_velocity": np.zeros(3),
+            "imu_linear_acceleration": np.zeros(3), "imu_orientation": np.array([0, 0, 0, 1.0]),
+            "tau_measured": np.zeros(12)}))
+        time.sleep(1.0)
+        proc.send_signal(signal.SIGINT)
+        proc.wait(timeout=20)
+    finally:
+        bus.close()
+        proc.kill()
+    assert proc.returncode == 0, proc.stdout.read()
+    with path.open("rb") as f:
+        reader = make_reader(f, validate_crcs=True)
+        summary = reader.get_summary()
+        assert summary is not None and summary.statistics.message_count == 501
+        topics = {c.topic: c for c in summary.channels.values()}
+        assert set(topics) == {"operator/cmd_vel", "robot/state"}
+        for channel in topics.values():
+            schema = summary.schemas[channel.schema_id]
+            assert schema.encoding == "jsonschema" and json.loads(schema.data)["title"]
+            assert channel.message_encoding == "msgpack"
+        stamps = [m.publish_time for _, c, m in reader.iter_messages(topics=["operator/cmd_vel"])]
+        assert stamps == [i * 1000 for i in range(500)]
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}
+        assert json.loads(meta["recording"]["counts"])["operator/cmd_vel"] == 500
+        assert meta["recording"]["rejected"] == "1"
+        assert json.loads(meta["config"]["json"])["robot"]["name"] == "anymal_c"
+    del cfg
+
+
+def test_recorder_sigkill_leaves_readable_file(tmp_path, base_port):
+    proc, path = start_recorder(tmp_path, base_port)
+    bus = Bus(BusSettings("sbip", (), (f"tcp/127.0.0.1:{base_port + 4}",)), "tester")
+    try:
+        wait_alive(bus, "recorder")
+        for i in range(300):
+            bus.publish("operator/cmd_vel", cmd_vel(i))
+        time.sleep(1.5)  # longer than the recorder's flush period
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=10)
+    finally:
+        bus.close()
+    with path.open("rb") as f:
+        stamps = [rec.publish_time for rec in NonSeekingReader(f).iter_messages()
+                  for rec in [rec[2]]]
+    assert stamps == [i * 1000 for i in range(300)]
+
+
+def test_bad_flags_fail_before_start():
+    out = subprocess.run(sbip_cmd("up", "--robot", "nope"), capture_output=True, text=True)
+    assert out.returncode == 2 and "known robots" in out.stderr
+    out = subprocess.run(sbip_cmd("up", "--incline-deg", "80"), capture_output=True, text=True)
+    assert out.returncode == 2 and "incline" in out.stderr
+    out = subprocess.run(sbip_cmd("service", "nope"), capture_output=True, text=True)
+    assert out.returncode == 2 and "installed" in out.stderr
+    del sys
