@@ -3,22 +3,24 @@
 import json
 import signal
 import subprocess
-import sys
 import time
 
 import numpy as np
 import pytest
-from sbip.testing import sbip_cmd
+from mcap.exceptions import EndOfFile
 from mcap.reader import NonSeekingReader, make_reader
 
 from sbip.bus import Bus, BusSettings
-from sbip.config import resolve
+from sbip.mcap_io import read_messages
 from sbip.messages import encode, make_header
+from sbip.testing import sbip_cmd
 
 
 def cmd_vel(seq, vx=0.1):
-    return encode("cmd_vel", {"header": make_header("cmd_vel", seq * 1000, seq),
-                              "vx": vx, "vy": 0.0, "yaw_rate": 0.0})
+    return encode(
+        "cmd_vel",
+        {"header": make_header("cmd_vel", seq * 1000, seq), "vx": vx, "vy": 0.0, "yaw_rate": 0.0},
+    )
 
 
 def wait_alive(bus, name, timeout=15.0):
@@ -27,9 +29,21 @@ def wait_alive(bus, name, timeout=15.0):
 
 def start_recorder(tmp_path, base_port, ns="sbip"):
     path = tmp_path / "rec.mcap"
-    proc = subprocess.Popen(sbip_cmd("service", "recorder", "--record", str(path),
-                                     "--base-port", str(base_port), "--namespace", ns),
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    proc = subprocess.Popen(
+        sbip_cmd(
+            "service",
+            "recorder",
+            "--record",
+            str(path),
+            "--base-port",
+            str(base_port),
+            "--namespace",
+            ns,
+        ),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     return proc, path
 
 
@@ -39,9 +53,21 @@ def test_namespaces_do_not_see_each_other(base_port):
     ep_b, ep_a = f"tcp/127.0.0.1:{base_port}", f"tcp/127.0.0.1:{base_port + 1}"
     pub = Bus(BusSettings("stack_b", (ep_b,), (ep_a,)), "pub")
     pub_a = Bus(BusSettings("stack_a", (ep_a,), (ep_b,)), "pub_a")
-    echo = subprocess.Popen(sbip_cmd("echo", "operator/cmd_vel", "--namespace", "stack_a",
-                                     "--connect", f"{ep_a},{ep_b}", "-n", "1"),
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    echo = subprocess.Popen(
+        sbip_cmd(
+            "echo",
+            "operator/cmd_vel",
+            "--namespace",
+            "stack_a",
+            "--connect",
+            f"{ep_a},{ep_b}",
+            "-n",
+            "1",
+        ),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         time.sleep(2.0)  # echo process connects and subscribes
         for i in range(20):
@@ -63,18 +89,29 @@ def test_namespaces_do_not_see_each_other(base_port):
 
 def test_recorder_clean_shutdown_writes_summary(tmp_path, base_port):
     proc, path = start_recorder(tmp_path, base_port)
-    cfg = resolve("anymal_c", overrides={"bus": {"base_port": base_port}})
+
     bus = Bus(BusSettings("sbip", (), (f"tcp/127.0.0.1:{base_port + 4}",)), "tester")
     try:
         wait_alive(bus, "recorder")
         for i in range(500):
             bus.publish("operator/cmd_vel", cmd_vel(i))
         bus.publish("operator/cmd_vel", b"garbage that is not msgpack")
-        bus.publish("robot/state", encode("robot_state", {
-            "header": make_header("robot_state", 7, 0), "robot": "anymal_c",
-            "q": np.zeros(19), "v": np.zeros(18), "imu_angular_velocity": np.zeros(3),
-            "imu_linear_acceleration": np.zeros(3), "imu_orientation": np.array([0, 0, 0, 1.0]),
-            "tau_measured": np.zeros(12)}))
+        bus.publish(
+            "robot/state",
+            encode(
+                "robot_state",
+                {
+                    "header": make_header("robot_state", 7, 0),
+                    "robot": "anymal_c",
+                    "q": np.zeros(19),
+                    "v": np.zeros(18),
+                    "imu_angular_velocity": np.zeros(3),
+                    "imu_linear_acceleration": np.zeros(3),
+                    "imu_orientation": np.array([0, 0, 0, 1.0]),
+                    "tau_measured": np.zeros(12),
+                },
+            ),
+        )
         time.sleep(1.0)
         proc.send_signal(signal.SIGINT)
         proc.wait(timeout=20)
@@ -98,7 +135,6 @@ def test_recorder_clean_shutdown_writes_summary(tmp_path, base_port):
         assert json.loads(meta["recording"]["counts"])["operator/cmd_vel"] == 500
         assert meta["recording"]["rejected"] == "1"
         assert json.loads(meta["config"]["json"])["robot"]["name"] == "anymal_c"
-    del cfg
 
 
 def test_recorder_sigkill_leaves_readable_file(tmp_path, base_port):
@@ -113,10 +149,16 @@ def test_recorder_sigkill_leaves_readable_file(tmp_path, base_port):
         proc.wait(timeout=10)
     finally:
         bus.close()
+    # The file has no summary or footer: the streaming reader yields every flushed chunk
+    # and then reports the cut-off end.
+    stamps = []
     with path.open("rb") as f:
-        stamps = [rec.publish_time for rec in NonSeekingReader(f).iter_messages()
-                  for rec in [rec[2]]]
+        with pytest.raises(EndOfFile):
+            for _, _, message in NonSeekingReader(f).iter_messages(log_time_order=False):
+                stamps.append(message.publish_time)
     assert stamps == [i * 1000 for i in range(300)]
+    # Our own reader (used by kpi, replay, regress) reads it without the caller catching.
+    assert [m.stamp for m in read_messages(path)] == stamps
 
 
 def test_bad_flags_fail_before_start():
@@ -126,4 +168,3 @@ def test_bad_flags_fail_before_start():
     assert out.returncode == 2 and "incline" in out.stderr
     out = subprocess.run(sbip_cmd("service", "nope"), capture_output=True, text=True)
     assert out.returncode == 2 and "installed" in out.stderr
-    del sys

@@ -73,10 +73,19 @@ def test_decode_rejects_with_reason(payload, reason):
 
 def test_named_dimensions_must_agree():
     # nf = 4 in foot_positions but 3 in contact: inconsistent within one message.
-    truth = {"header": make_header("terrain_estimate", 0, 0), "plane": np.zeros(3),
-             "normal": np.array([0, 0, 1.0]), "filtered_points": np.zeros((4, 3)),
-             "penetration": np.zeros(3), "delta_avg": 0.0, "contact": np.ones(4, bool),
-             "kp_est": 1.0, "kd_est": 1.0, "kp_std": 1.0, "kd_std": 1.0}
+    truth = {
+        "header": make_header("terrain_estimate", 0, 0),
+        "plane": np.zeros(3),
+        "normal": np.array([0, 0, 1.0]),
+        "filtered_points": np.zeros((4, 3)),
+        "penetration": np.zeros(3),
+        "delta_avg": 0.0,
+        "contact": np.ones(4, bool),
+        "kp_est": 1.0,
+        "kd_est": 1.0,
+        "kp_std": 1.0,
+        "kd_std": 1.0,
+    }
     with pytest.raises(MessageError, match="dimension 'nf'"):
         encode("terrain_estimate", truth)
 
@@ -91,8 +100,10 @@ def test_truncated_array_bytes_rejected():
 
 def test_encode_refuses_nan_so_nothing_bad_is_sent():
     with pytest.raises(MessageError, match="NaN"):
-        encode("robot_command", {"header": make_header("robot_command", 0, 0),
-                                 "tau": np.array([np.nan] * 12)})
+        encode(
+            "robot_command",
+            {"header": make_header("robot_command", 0, 0), "tau": np.array([np.nan] * 12)},
+        )
 
 
 def test_unknown_type_lists_known():

@@ -12,25 +12,41 @@ def add_common_args(parser: argparse.ArgumentParser) -> None:
     """Flags that select and override the configuration of a run."""
     g = parser.add_argument_group("scenario")
     g.add_argument("--robot", default="anymal_c", help="robot config name (anymal_c, solo12)")
-    g.add_argument("--terrain", default=None,
-                   help="terrain preset (rigid, soft_anymal, soft_solo, fig8_t1, ...); "
-                        "default: the paper's soft preset for the robot")
+    g.add_argument(
+        "--terrain",
+        default=None,
+        help="terrain preset (rigid, soft_anymal, soft_solo, fig8_t1, ...); "
+        "default: the paper's soft preset for the robot",
+    )
     g.add_argument("--kp", type=float, default=None, help="terrain stiffness [N/m]")
     g.add_argument("--kd", type=float, default=None, help="terrain damping [N s/m]")
     g.add_argument("--mu", type=float, default=None, help="terrain friction coefficient")
     g.add_argument("--incline-deg", type=float, default=None, help="terrain pitch [deg]")
-    g.add_argument("--planner", choices=("soft", "rigid"), default=None,
-                   help="soft = SBIP planner (SP), rigid = LIP planner (RP)")
-    g.add_argument("--wbc", choices=("soft", "rigid"), default=None,
-                   help="soft = soft contact WBC (SC), rigid = rigid contact WBC (RC)")
+    g.add_argument(
+        "--planner",
+        choices=("soft", "rigid"),
+        default=None,
+        help="soft = SBIP planner (SP), rigid = LIP planner (RP)",
+    )
+    g.add_argument(
+        "--wbc",
+        choices=("soft", "rigid"),
+        default=None,
+        help="soft = soft contact WBC (SC), rigid = rigid contact WBC (RC)",
+    )
     g.add_argument("--vx", type=float, default=None, help="heading velocity command [m/s]")
     g.add_argument("--vy", type=float, default=None, help="lateral velocity command [m/s]")
     g.add_argument("--yaw-rate", type=float, default=None, help="yaw rate command [rad/s]")
-    g.add_argument("--ramp-step", type=float, default=None,
-                   help="add this to vx every --ramp-period seconds (Table IV)")
+    g.add_argument(
+        "--ramp-step",
+        type=float,
+        default=None,
+        help="add this to vx every --ramp-period seconds (Table IV)",
+    )
     g.add_argument("--ramp-period", type=float, default=None, help="[s]")
-    g.add_argument("--start-time", type=float, default=None,
-                   help="[s] stand still before the command starts")
+    g.add_argument(
+        "--start-time", type=float, default=None, help="[s] stand still before the command starts"
+    )
     g.add_argument("--mode", choices=("lockstep", "realtime"), default=None)
     g.add_argument("--duration", type=float, default=None, help="run length [s] (sim time)")
     g.add_argument("--control-hz", type=float, default=None, help="f_WBC [Hz]")
@@ -40,27 +56,41 @@ def add_common_args(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--noise", action="store_true", default=None, help="enable sensor noise")
     g.add_argument("--config", default=None, help="TOML file merged over the defaults")
     b = parser.add_argument_group("bus")
-    b.add_argument("--namespace", default=None, help="key prefix of this stack (env SBIP_NAMESPACE)")
+    b.add_argument(
+        "--namespace", default=None, help="key prefix of this stack (env SBIP_NAMESPACE)"
+    )
     b.add_argument("--listen", default=None, help="comma-separated endpoints (env SBIP_LISTEN)")
     b.add_argument("--connect", default=None, help="comma-separated endpoints (env SBIP_CONNECT)")
-    b.add_argument("--base-port", type=int, default=None, help="first port of the stack's endpoints")
+    b.add_argument(
+        "--base-port", type=int, default=None, help="first port of the stack's endpoints"
+    )
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
 
 
 def overrides_from_args(args: argparse.Namespace) -> dict[str, Any]:
     """The nested config overrides that the given flags ask for (unset flags omitted)."""
     table = {
-        "kp": ("terrain", "kp"), "kd": ("terrain", "kd"), "mu": ("terrain", "mu"),
+        "kp": ("terrain", "kp"),
+        "kd": ("terrain", "kd"),
+        "mu": ("terrain", "mu"),
         "incline_deg": ("terrain", "incline_deg"),
-        "planner": ("planner", "kind"), "wbc": ("wbc", "kind"),
-        "vx": ("command", "vx"), "vy": ("command", "vy"), "yaw_rate": ("command", "yaw_rate"),
-        "ramp_step": ("command", "ramp_step"), "ramp_period": ("command", "ramp_period"),
+        "planner": ("planner", "kind"),
+        "wbc": ("wbc", "kind"),
+        "vx": ("command", "vx"),
+        "vy": ("command", "vy"),
+        "yaw_rate": ("command", "yaw_rate"),
+        "ramp_step": ("command", "ramp_step"),
+        "ramp_period": ("command", "ramp_period"),
         "start_time": ("command", "start_time"),
-        "mode": (None, "mode"), "duration": (None, "duration"),
-        "control_hz": ("rates", "control_hz"), "mpc_hz": ("rates", "mpc_hz"),
+        "mode": (None, "mode"),
+        "duration": (None, "duration"),
+        "control_hz": ("rates", "control_hz"),
+        "mpc_hz": ("rates", "mpc_hz"),
         "physics_hz": ("rates", "physics_hz"),
-        "seed": ("sim", "seed"), "noise": ("sim", "noise"),
-        "namespace": ("bus", "namespace"), "base_port": ("bus", "base_port"),
+        "seed": ("sim", "seed"),
+        "noise": ("sim", "noise"),
+        "namespace": ("bus", "namespace"),
+        "base_port": ("bus", "base_port"),
     }
     out: dict[str, Any] = {}
     for attr, (section, key) in table.items():

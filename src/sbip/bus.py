@@ -148,7 +148,7 @@ class Bus:
     def rel(self, key: str) -> str:
         """Key relative to the namespace."""
         prefix = self.settings.namespace + "/"
-        return key[len(prefix):] if key.startswith(prefix) else key
+        return key[len(prefix) :] if key.startswith(prefix) else key
 
     def publish(self, rel: str, payload: bytes) -> None:
         """Publish ``payload`` on ``rel`` with the key's QoS from QOS_TABLE."""

@@ -40,13 +40,18 @@ def service_targets() -> dict[str, str]:
 def cmd_service(argv: list[str]) -> int:
     targets = service_targets()
     if not argv or argv[0] in ("-h", "--help"):
-        print("usage: sbip service NAME [flags]\n\nServices: " + ", ".join(sorted(targets))
-              + "\nRun 'sbip service NAME --help' for a service's flags.")
+        print(
+            "usage: sbip service NAME [flags]\n\nServices: "
+            + ", ".join(sorted(targets))
+            + "\nRun 'sbip service NAME --help' for a service's flags."
+        )
         return 0 if argv else 2
     name, rest = argv[0], argv[1:]
     if name not in targets:
-        print(f"sbip service: unknown service {name!r}; installed: {', '.join(sorted(targets))}",
-              file=sys.stderr)
+        print(
+            f"sbip service: unknown service {name!r}; installed: {', '.join(sorted(targets))}",
+            file=sys.stderr,
+        )
         return 2
     try:
         return int(_load(targets[name])(rest) or 0)
@@ -59,9 +64,9 @@ def _up_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="sbip up",
         description="Start the whole stack (sim, estimator, planner, wbc, recorder) as "
-                    "separate processes; stop at --duration (sim seconds) or Ctrl-C.",
+        "separate processes; stop at --duration (sim seconds) or Ctrl-C.",
         epilog="example: sbip up --robot anymal_c --kp 2000 --kd 100 --planner soft "
-               "--wbc soft --vx 0.15 --duration 10 --record run.mcap",
+        "--wbc soft --vx 0.15 --duration 10 --record run.mcap",
     )
     add_common_args(p)
     p.add_argument("--record", default=None, help="MCAP output (default runs/<time>-<robot>.mcap)")
@@ -84,17 +89,23 @@ def cmd_up(argv: list[str]) -> int:
     Path(record).parent.mkdir(parents=True, exist_ok=True)
     flags = forwarded_flags(parser, args, skip={"record", "log_dir", "no_kpi"})
     log_dir = Path(args.log_dir) if args.log_dir else Path(record).with_suffix(".logs")
-    print(f"sbip up: {cfg['robot']['name']} on {cfg['terrain']['name']} "
-          f"(kp {cfg['terrain']['kp']:g}, kd {cfg['terrain']['kd']:g}), planner "
-          f"{cfg['planner']['kind']}, wbc {cfg['wbc']['kind']}, {cfg['mode']}, "
-          f"{cfg['duration']:g} s; recording to {record}", flush=True)
+    print(
+        f"sbip up: {cfg['robot']['name']} on {cfg['terrain']['name']} "
+        f"(kp {cfg['terrain']['kp']:g}, kd {cfg['terrain']['kd']:g}), planner "
+        f"{cfg['planner']['kind']}, wbc {cfg['wbc']['kind']}, {cfg['mode']}, "
+        f"{cfg['duration']:g} s; recording to {record}",
+        flush=True,
+    )
     t0 = time.monotonic()
     code = run_stack(cfg, flags, record, log_dir=log_dir)
-    print(f"sbip up: finished in {time.monotonic() - t0:.1f} s wall, exit {code}; "
-          f"recording: {record}", flush=True)
+    print(
+        f"sbip up: finished in {time.monotonic() - t0:.1f} s wall, exit {code}; "
+        f"recording: {record}",
+        flush=True,
+    )
     if code == 0 and not args.no_kpi:
         try:
-            from sbip.kpi_mcap import kpis_from_mcap, format_kpis
+            from sbip.kpi_mcap import format_kpis, kpis_from_mcap
 
             print(format_kpis(kpis_from_mcap(record)))
         except ImportError:
@@ -112,16 +123,22 @@ def _tool_bus(argv: list[str], prog: str, extra) -> tuple:
     p.add_argument("--base-port", type=int, default=None)
     extra(p)
     args = p.parse_args(argv)
-    cfg = resolve("anymal_c", overrides={"bus": {"base_port": args.base_port}}
-                  if args.base_port else None)
-    bus = Bus(bus_settings(cfg["bus"], None, args.namespace, [], endpoint_list(args.connect)),
-              prog.replace(" ", "-"))
+    cfg = resolve(
+        "anymal_c", overrides={"bus": {"base_port": args.base_port}} if args.base_port else None
+    )
+    bus = Bus(
+        bus_settings(cfg["bus"], None, args.namespace, [], endpoint_list(args.connect)),
+        prog.replace(" ", "-"),
+    )
     return bus, args
 
 
 def cmd_topics(argv: list[str]) -> int:
-    bus, args = _tool_bus(argv, "sbip topics", lambda p: p.add_argument(
-        "--seconds", type=float, default=1.0, help="listen this long"))
+    bus, args = _tool_bus(
+        argv,
+        "sbip topics",
+        lambda p: p.add_argument("--seconds", type=float, default=1.0, help="listen this long"),
+    )
     counts: dict[str, int] = {}
     bus.subscribe("**", lambda k, payload, t: counts.__setitem__(k, counts.get(k, 0) + 1))
     time.sleep(args.seconds)
@@ -197,8 +214,12 @@ def _delegate(target: str):
 
 
 def cmd_bench(argv: list[str]) -> int:
-    benches = {"wbc": "sbip_wbc.bench:main", "mpc": "sbip_planner.bench:main",
-               "bus": "sbip.bench_bus:main", "sim": "sbip_sim.bench:main"}
+    benches = {
+        "wbc": "sbip_wbc.bench:main",
+        "mpc": "sbip_planner.bench:main",
+        "bus": "sbip.bench_bus:main",
+        "sim": "sbip_sim.bench:main",
+    }
     if not argv or argv[0] not in benches:
         print("usage: sbip bench {" + ",".join(benches) + "} [--json]", file=sys.stderr)
         return 2

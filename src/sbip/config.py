@@ -134,7 +134,9 @@ def validate(cfg: dict[str, Any]) -> None:
     _positive(cfg, "latency", "plan", allow_zero=True)
     _positive(cfg, "latency", "terrain", allow_zero=True)
     if cfg["planner"].get("kind") not in ("soft", "rigid"):
-        raise ConfigError(f"planner.kind must be 'soft' or 'rigid', got {cfg['planner'].get('kind')!r}")
+        raise ConfigError(
+            f"planner.kind must be 'soft' or 'rigid', got {cfg['planner'].get('kind')!r}"
+        )
     if cfg["wbc"].get("kind") not in ("soft", "rigid"):
         raise ConfigError(f"wbc.kind must be 'soft' or 'rigid', got {cfg['wbc'].get('kind')!r}")
     duration = cfg.get("duration")

@@ -28,8 +28,9 @@ class Proc:
     popen: subprocess.Popen
 
 
-def forwarded_flags(parser: argparse.ArgumentParser, args: argparse.Namespace,
-                    skip: set[str]) -> list[str]:
+def forwarded_flags(
+    parser: argparse.ArgumentParser, args: argparse.Namespace, skip: set[str]
+) -> list[str]:
     """Re-create the command-line flags that were set, for the child processes."""
     out: list[str] = []
     for action in parser._actions:  # argparse keeps no public list of actions
@@ -38,8 +39,11 @@ def forwarded_flags(parser: argparse.ArgumentParser, args: argparse.Namespace,
         value = getattr(args, action.dest, None)
         if value is None or value is False:
             continue
-        flag = action.option_strings[-1] if action.option_strings[-1].startswith("--") \
+        flag = (
+            action.option_strings[-1]
+            if action.option_strings[-1].startswith("--")
             else action.option_strings[0]
+        )
         if value is True:
             out.append(flag)
         else:
@@ -55,11 +59,14 @@ def service_command(name: str, flags: list[str]) -> list[str]:
 def stack_commands(cfg: dict[str, Any], flags: list[str], record: str) -> dict[str, list[str]]:
     """Every service of the stack and its command line, in start order."""
     expect = ",".join((*CONTROLLERS, "sim"))
-    cmds = {"recorder": service_command("recorder", [*flags, "--record", record,
-                                                     "--expect", expect])}
+    cmds = {
+        "recorder": service_command("recorder", [*flags, "--record", record, "--expect", expect])
+    }
     for name in CONTROLLERS:
         cmds[name] = service_command(name, flags)
-    cmds["sim"] = service_command("sim", [*flags, "--wait-for", "recorder," + ",".join(CONTROLLERS)])
+    cmds["sim"] = service_command(
+        "sim", [*flags, "--wait-for", "recorder," + ",".join(CONTROLLERS)]
+    )
     return cmds
 
 
@@ -77,8 +84,13 @@ def _stop(procs: list[Proc], sig: int, timeout: float) -> None:
             p.popen.wait()
 
 
-def run_stack(cfg: dict[str, Any], flags: list[str], record: str,
-              log_dir: Path | None = None, quiet: bool = False) -> int:
+def run_stack(
+    cfg: dict[str, Any],
+    flags: list[str],
+    record: str,
+    log_dir: Path | None = None,
+    quiet: bool = False,
+) -> int:
     """Run the stack until the backend exits; return 0 if every service ended cleanly."""
     cmds = stack_commands(cfg, flags, record)
     env = dict(os.environ, PYTHONUNBUFFERED="1")
@@ -98,9 +110,18 @@ def run_stack(cfg: dict[str, Any], flags: list[str], record: str,
                 log_dir.mkdir(parents=True, exist_ok=True)
                 out = (log_dir / f"{name}.log").open("w")
                 logs.append(out)
-            procs.append(Proc(name, subprocess.Popen(
-                cmd, env=env, stdout=out, stderr=subprocess.STDOUT if out else None,
-                start_new_session=True)))
+            procs.append(
+                Proc(
+                    name,
+                    subprocess.Popen(
+                        cmd,
+                        env=env,
+                        stdout=out,
+                        stderr=subprocess.STDOUT if out else None,
+                        start_new_session=True,
+                    ),
+                )
+            )
         by_name = {p.name: p for p in procs}
         failed: list[str] = []
         while not interrupted:

@@ -37,8 +37,13 @@ KEY_TYPES: dict[str, str] = {
     "operator/cmd_vel": "cmd_vel",
 }
 
-_DTYPES = {"float64": np.dtype("<f8"), "float32": np.dtype("<f4"), "bool": np.dtype("bool"),
-           "int64": np.dtype("<i8"), "int32": np.dtype("<i4")}
+_DTYPES = {
+    "float64": np.dtype("<f8"),
+    "float32": np.dtype("<f4"),
+    "bool": np.dtype("bool"),
+    "int64": np.dtype("<i8"),
+    "int32": np.dtype("<i4"),
+}
 
 
 class MessageError(ValueError):
@@ -133,7 +138,9 @@ def _check_array(name: str, spec: dict[str, Any], value: np.ndarray, dims: dict[
     for axis, (size, dim) in enumerate(zip(value.shape, shape, strict=True)):
         if isinstance(dim, int):
             if size != dim:
-                raise MessageError(f"field {name!r}: axis {axis} has size {size}, schema says {dim}")
+                raise MessageError(
+                    f"field {name!r}: axis {axis} has size {size}, schema says {dim}"
+                )
         elif dims.setdefault(dim, size) != size:
             raise MessageError(
                 f"field {name!r}: axis {axis} has size {size} but dimension {dim!r} is "
@@ -224,8 +231,10 @@ def _unpack_array(name: str, raw: Any) -> np.ndarray:
         raise MessageError(f"field {name!r}: bad dtype or shape ({exc})") from None
     data = raw["data"]
     if not isinstance(data, bytes) or len(data) != dtype.itemsize * math.prod(shape):
-        raise MessageError(f"field {name!r}: {len(data) if isinstance(data, bytes) else '?'} bytes "
-                           f"do not fill shape {shape} of {dtype}")
+        raise MessageError(
+            f"field {name!r}: {len(data) if isinstance(data, bytes) else '?'} bytes "
+            f"do not fill shape {shape} of {dtype}"
+        )
     return np.frombuffer(data, dtype=dtype).reshape(shape)
 
 
@@ -234,7 +243,9 @@ def decode(msg_type: str, payload: bytes, dims: dict[str, int] | None = None) ->
     try:
         raw = msgpack.unpackb(payload, raw=False, strict_map_key=True)
     except Exception as exc:  # msgpack raises several unrelated types
-        raise MessageError(f"{msg_type}: payload is not valid msgpack ({type(exc).__name__})") from None
+        raise MessageError(
+            f"{msg_type}: payload is not valid msgpack ({type(exc).__name__})"
+        ) from None
     if not isinstance(raw, dict):
         raise MessageError(f"{msg_type}: payload is not a map")
     schema = load_schema(msg_type)

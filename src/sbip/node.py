@@ -60,7 +60,7 @@ def due_stamp(t_ns: int, period_ns: int, latency_ns: int) -> int | None:
     return (ready // period_ns) * period_ns
 
 
-class LockstepTimeout(RuntimeError):
+class LockstepTimeoutError(RuntimeError):
     """A due input did not arrive within ``timeouts.lockstep_wait`` (producer stuck)."""
 
 
@@ -159,8 +159,13 @@ class ServiceNode:
 
     def add_input(self, key: str, period: float, latency: float) -> None:
         """Subscribe to ``key`` produced every ``period`` [s], used ``latency`` [s] late."""
-        entry = _Input(key, type_for_key(key), seconds_to_ns(period), seconds_to_ns(latency),
-                       collections.OrderedDict())
+        entry = _Input(
+            key,
+            type_for_key(key),
+            seconds_to_ns(period),
+            seconds_to_ns(latency),
+            collections.OrderedDict(),
+        )
         self._inputs[key] = entry
 
         def _on(rel: str, payload: bytes, t_recv: int) -> None:
@@ -209,7 +214,7 @@ class ServiceNode:
                     return entry.history[older[-1]] if older else None
                 left = deadline - time.monotonic()
                 if left <= 0:
-                    raise LockstepTimeout(
+                    raise LockstepTimeoutError(
                         f"{self.name}: {key} at stamp {stamp} ns did not arrive within "
                         f"{self._wait_s} s (is its producer running?)"
                     )
@@ -217,8 +222,9 @@ class ServiceNode:
             return entry.history[stamp]
 
     # ---- outputs ------------------------------------------------------------------
-    def publish(self, key: str, fields: dict[str, Any], stamp: int,
-                input_stamp: int | None = None) -> None:
+    def publish(
+        self, key: str, fields: dict[str, Any], stamp: int, input_stamp: int | None = None
+    ) -> None:
         """Validate, encode and publish a message on ``key`` (type from the key)."""
         msg_type = type_for_key(key)
         seq = self.seq.get(key, 0)
@@ -296,7 +302,7 @@ class ServiceNode:
                 self._run_lockstep(period, period_ns, tick)
             else:
                 self._run_realtime(period, tick)
-        except LockstepTimeout as exc:
+        except LockstepTimeoutError as exc:
             log.error("%s", exc)
             return 3
         finally:

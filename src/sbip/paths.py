@@ -35,12 +35,16 @@ def robots_share_dir() -> Path:
     for prefix in [Path(sys.prefix), *(Path(p) for p in sys.path if p)]:
         for candidate in (
             prefix / "cmeel.prefix" / "share" / "example-robot-data" / "robots",
-            prefix / "lib" / f"python{sys.version_info.major}.{sys.version_info.minor}"
-            / "site-packages" / "cmeel.prefix" / "share" / "example-robot-data" / "robots",
+            prefix
+            / "lib"
+            / f"python{sys.version_info.major}.{sys.version_info.minor}"
+            / "site-packages"
+            / "cmeel.prefix"
+            / "share"
+            / "example-robot-data"
+            / "robots",
             prefix / "share" / "example-robot-data" / "robots",
         ):
             if candidate.is_dir():
                 return candidate
-    raise FileNotFoundError(
-        "example-robot-data is not installed: pip install example-robot-data"
-    )
+    raise FileNotFoundError("example-robot-data is not installed: pip install example-robot-data")

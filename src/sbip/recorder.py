@@ -33,8 +33,13 @@ log = logging.getLogger("sbip.recorder")
 class McapSink:
     """Writes (key, payload, receive time) records to an MCAP file."""
 
-    def __init__(self, path: str | Path, metadata: dict[str, dict[str, str]] | None = None,
-                 chunk_size: int = 512 * 1024, namespace: str = "") -> None:
+    def __init__(
+        self,
+        path: str | Path,
+        metadata: dict[str, dict[str, str]] | None = None,
+        chunk_size: int = 512 * 1024,
+        namespace: str = "",
+    ) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._file = self.path.open("wb")  # writer.flush() flushes it
@@ -59,7 +64,9 @@ class McapSink:
                 )
                 self._schemas[msg_type] = schema_id
             channel = self._writer.register_channel(
-                topic=key, message_encoding="msgpack", schema_id=schema_id,
+                topic=key,
+                message_encoding="msgpack",
+                schema_id=schema_id,
                 metadata={"type": msg_type, "namespace": self.namespace},
             )
             self._channels[key] = channel
@@ -71,12 +78,23 @@ class McapSink:
             msg_type = type_for_key(key)
             head = msgpack.unpackb(payload, raw=False)["header"]
             stamp, seq = int(head["stamp"]), int(head["seq"])
-        except (MessageError, KeyError, TypeError, ValueError, msgpack.UnpackException,
-                msgpack.ExtraData):
+        except (
+            MessageError,
+            KeyError,
+            TypeError,
+            ValueError,
+            msgpack.UnpackException,
+            msgpack.ExtraData,
+        ):
             self.rejected += 1
             return False
-        self._writer.add_message(self._channel(key, msg_type), log_time=recv_ns, data=payload,
-                                 publish_time=max(stamp, 0), sequence=seq & 0xFFFFFFFF)
+        self._writer.add_message(
+            self._channel(key, msg_type),
+            log_time=recv_ns,
+            data=payload,
+            publish_time=max(stamp, 0),
+            sequence=seq & 0xFFFFFFFF,
+        )
         self.counts[key] = self.counts.get(key, 0) + 1
         return True
 
@@ -109,17 +127,26 @@ def check_counts(counts: dict[str, int], statuses: dict[str, dict]) -> list[str]
     return gaps
 
 
-def run(cfg: dict[str, Any], path: str, namespace: str | None = None,
-        listen: list[str] | None = None, connect: list[str] | None = None,
-        flush_period: float = 0.25, expect: list[str] | None = None) -> int:
+def run(
+    cfg: dict[str, Any],
+    path: str,
+    namespace: str | None = None,
+    listen: list[str] | None = None,
+    connect: list[str] | None = None,
+    flush_period: float = 0.25,
+    expect: list[str] | None = None,
+) -> int:
     """Record until SIGINT/SIGTERM. Returns 0, or 4 if a lockstep gap was found."""
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     bus = Bus(bus_settings(cfg["bus"], "recorder", namespace, listen, connect), "recorder")
     # Topics are keys relative to the namespace, so a recording replays into any stack.
-    sink = McapSink(path, metadata={"config": {"json": json.dumps(cfg, sort_keys=True)}},
-                    namespace=bus.settings.namespace)
+    sink = McapSink(
+        path,
+        metadata={"config": {"json": json.dumps(cfg, sort_keys=True)}},
+        namespace=bus.settings.namespace,
+    )
     inbox: queue.Queue = queue.Queue()
     statuses: dict[str, dict] = {}
     bus.subscribe("**", lambda key, payload, t: inbox.put((key, payload, t)))
@@ -151,17 +178,24 @@ def run(cfg: dict[str, Any], path: str, namespace: str | None = None,
                 log.error("recorder: lockstep gap: %s", gap)
             code = 4
         missing = sorted(set(expect or []) - {k for k, v in statuses.items() if not v.get("alive")})
-        sink.add_metadata("recording", {
-            "counts": json.dumps(sink.counts, sort_keys=True),
-            "rejected": str(sink.rejected),
-            "gaps": json.dumps(gaps),
-            "final_status_missing": json.dumps(missing),
-        })
+        sink.add_metadata(
+            "recording",
+            {
+                "counts": json.dumps(sink.counts, sort_keys=True),
+                "rejected": str(sink.rejected),
+                "gaps": json.dumps(gaps),
+                "final_status_missing": json.dumps(missing),
+            },
+        )
     finally:
         sink.close()
         bus.close()
-    log.info("recorder: wrote %d messages on %d keys to %s", sum(sink.counts.values()),
-             len(sink.counts), path)
+    log.info(
+        "recorder: wrote %d messages on %d keys to %s",
+        sum(sink.counts.values()),
+        len(sink.counts),
+        path,
+    )
     return code
 
 
@@ -170,14 +204,22 @@ def main(argv: list[str] | None = None) -> int:
     from sbip.args import add_common_args, config_from_args, endpoint_list
     from sbip.node import setup_logging
 
-    parser = argparse.ArgumentParser(prog="sbip service recorder",
-                                     description="Record every key of the stack to MCAP.")
+    parser = argparse.ArgumentParser(
+        prog="sbip service recorder", description="Record every key of the stack to MCAP."
+    )
     add_common_args(parser)
     parser.add_argument("--record", required=True, help="output MCAP file")
-    parser.add_argument("--expect", default="", help="comma-separated services whose final "
-                                                    "status must be seen")
+    parser.add_argument(
+        "--expect", default="", help="comma-separated services whose final status must be seen"
+    )
     args = parser.parse_args(argv)
     setup_logging(args.verbose)
     cfg = config_from_args(args)
-    return run(cfg, args.record, args.namespace, endpoint_list(args.listen),
-               endpoint_list(args.connect), expect=endpoint_list(args.expect))
+    return run(
+        cfg,
+        args.record,
+        args.namespace,
+        endpoint_list(args.listen),
+        endpoint_list(args.connect),
+        expect=endpoint_list(args.expect),
+    )

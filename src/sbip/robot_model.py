@@ -39,7 +39,11 @@ class RobotModel:
 
 def _standing_from_srdf(srdf_path: str, state: str, model: Any) -> np.ndarray:
     root = ET.parse(srdf_path).getroot()
-    q = np.array(model.referenceConfigurations["neutral"]) if "neutral" in model.referenceConfigurations else None
+    q = (
+        np.array(model.referenceConfigurations["neutral"])
+        if "neutral" in model.referenceConfigurations
+        else None
+    )
     if q is None:
         import pinocchio as pin
 
@@ -75,7 +79,9 @@ def build_robot_model(robot_cfg: dict[str, Any]) -> RobotModel:
             frames = [f.name for f in model.frames if "FOOT" in f.name.upper()]
             raise ValueError(f"foot frame {name!r} not in {urdf.name}; foot-like frames: {frames}")
         foot_ids.append(model.getFrameId(name))
-    q_standing = _standing_from_srdf(str(share / robot_cfg["srdf"]), robot_cfg["standing_state"], model)
+    q_standing = _standing_from_srdf(
+        str(share / robot_cfg["srdf"]), robot_cfg["standing_state"], model
+    )
     return RobotModel(
         model=model,
         foot_frame_ids=tuple(foot_ids),

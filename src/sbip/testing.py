@@ -33,8 +33,11 @@ def sbip_cmd(*args: str) -> list[str]:
     return [sys.executable, "-m", "sbip", *args]
 
 
-def run_sbip(*args: str, timeout: float = 600, cwd: str | None = None) -> subprocess.CompletedProcess:
+def run_sbip(
+    *args: str, timeout: float = 600, cwd: str | None = None
+) -> subprocess.CompletedProcess:
     """Run ``sbip`` to completion, capturing its output."""
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    return subprocess.run(sbip_cmd(*args), capture_output=True, text=True, timeout=timeout,
-                          env=env, cwd=cwd)
+    return subprocess.run(
+        sbip_cmd(*args), capture_output=True, text=True, timeout=timeout, env=env, cwd=cwd
+    )

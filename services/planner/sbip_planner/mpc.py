@@ -209,6 +209,7 @@ class AxisMpc:
         current_step: StepModel,
         future_steps: list[StepModel],
         v_des: np.ndarray,
+        zmp1_fixed: float | None = None,
     ) -> AxisSolution:
         """Solve the QP for one axis.
 
@@ -218,6 +219,8 @@ class AxisMpc:
             current_step: model of the rest of the current step (duration t_rem).
             future_steps: models of footsteps 1..N.
             v_des: desired velocity [m/s] per footstep (N,).
+            zmp1_fixed: if given, ``u_1`` is pinned to it (the first footstep from standing
+                is walked on feet that are already down), within the step limit.
 
         Returns:
             The solution (ZMPs and states including the known ``u_0``, ``s_0``).
@@ -260,6 +263,9 @@ class AxisMpc:
         self._hu[:] = d
         self._hl[0] += zmp_now
         self._hu[0] += zmp_now
+        if zmp1_fixed is not None:
+            pinned = min(max(zmp1_fixed, self._hl[0]), self._hu[0])
+            self._hl[0] = self._hu[0] = pinned
 
         hard = s.dynamics == "hard"
         if not self._is_setup:
@@ -342,6 +348,7 @@ class FootstepMpc:
         current_step: StepModel,
         future_steps: list[StepModel],
         v_des_xy: np.ndarray,
+        zmp1_fixed_xy: np.ndarray | None = None,
     ) -> MpcSolution:
         """Solve both axes.
 
@@ -350,12 +357,15 @@ class FootstepMpc:
             zmp_now_xy: current ZMP (2,).
             current_step, future_steps: step models (shared by both axes).
             v_des_xy: (N, 2) desired world velocity per footstep.
+            zmp1_fixed_xy: optional pinned ``u_1`` (2,).
         """
         t0 = time.perf_counter()
+        fx = None if zmp1_fixed_xy is None else float(zmp1_fixed_xy[0])
+        fy = None if zmp1_fixed_xy is None else float(zmp1_fixed_xy[1])
         sx = self.x.solve(
-            state_now_xy[0], float(zmp_now_xy[0]), current_step, future_steps, v_des_xy[:, 0]
+            state_now_xy[0], float(zmp_now_xy[0]), current_step, future_steps, v_des_xy[:, 0], fx
         )
         sy = self.y.solve(
-            state_now_xy[1], float(zmp_now_xy[1]), current_step, future_steps, v_des_xy[:, 1]
+            state_now_xy[1], float(zmp_now_xy[1]), current_step, future_steps, v_des_xy[:, 1], fy
         )
         return MpcSolution(sx, sy, time.perf_counter() - t0)

@@ -383,7 +383,15 @@ class MotionPlanner:
         if not moving:
             v_des[:] = 0.0
         state_now = np.array([[base_pos[0], base_vel[0]], [base_pos[1], base_vel[1]]])
-        sol = self.mpc.solve(state_now, zmp0, current, futures, v_des)
+        # First footstep from standing: its stance pair is already down, so its ZMP is
+        # their midpoint rather than a free variable.
+        zmp1_fixed = None
+        t0 = self.gait.step_start(t)
+        first_pair = self.gait.swing_pair_at(t0 + 1.5 * p.swing_duration)
+        if not self.gait.stepping_at(t) and first_pair is not None:
+            support = [f for f in range(self.n_feet) if f not in first_pair]
+            zmp1_fixed = feet[support, :2].mean(axis=0)
+        sol = self.mpc.solve(state_now, zmp0, current, futures, v_des, zmp1_fixed)
         if sol.found:
             zmp = sol.zmp
             self._last_zmp = zmp.copy()
@@ -401,7 +409,6 @@ class MotionPlanner:
 
         # Footholds (20): each foot lands at the end of the footstep in which it next
         # swings, around the ZMP of the footstep after it.
-        t0 = self.gait.step_start(t)
         next_swing = np.full(self.n_feet, -1)
         for j in range(p.horizon + 1):
             pair = self.gait.swing_pair_at(t0 + (j + 0.5) * p.swing_duration)

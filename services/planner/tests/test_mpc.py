@@ -190,3 +190,20 @@ def test_weights_must_be_ordered() -> None:
         settings(q_dyn=10.0, q_des=100.0)
     with pytest.raises(ValueError, match="mpc_dynamics"):
         settings(dynamics="medium")
+
+
+def test_orbit_velocity_ratio_gives_a_periodic_gait_on_a_time_varying_step() -> None:
+    from sbip_planner.mpc import orbit_velocity_ratio
+
+    step = StepModel.time_varying(TS, H, 4000.0, 200.0, 52.1, 0.02, 0.1, 40)
+    kappa = orbit_velocity_ratio(step)
+    v = 0.25
+    length = v * TS
+    # start state of the periodic gait with end-of-step velocity kappa v: find x0 - u by
+    # the first row of the flow (velocity row must then repeat by itself)
+    phi = step.flow(TS)
+    x0 = (length - phi[0, 1] * kappa * v) / (phi[0, 0] - 1.0)
+    e_end = phi @ np.array([x0, kappa * v])
+    np.testing.assert_allclose(e_end, [x0 + length, kappa * v], atol=1e-12)
+    lin = StepModel.linear(TS, H)
+    assert orbit_velocity_ratio(lin) == pytest.approx((W * TS / 2) / np.tanh(W * TS / 2))

@@ -413,3 +413,22 @@ def test_stance_feet_zmp_source_is_the_support_midpoint(anymal) -> None:
     stance = out["contact"][0]
     assert stance.sum() == 2
     np.testing.assert_allclose(out["zmp"][0], feet[stance, :2].mean(axis=0), atol=1e-12)
+
+
+def test_first_footstep_from_standing_walks_on_the_feet_already_down(anymal) -> None:
+    cfg, robot = anymal
+    planner = MotionPlanner(cfg, "rigid", robot)
+    q = robot.q_standing.copy()
+    q[7:] += 0.04  # feet not symmetric about the base
+    imu = np.array([0.0, 0.0, GRAVITY])
+    out = planner.step(0.05, q, np.zeros(18), imu, None, np.array([0.3, 0.0, 0.0]))
+    assert out["contact"][0].all() and not out["contact"][-1].all()  # steps from 0.2 s
+    data = robot.model.createData()
+    pin.framesForwardKinematics(robot.model, data, q)
+    feet = np.array([data.oMf[f].translation[:2] for f in robot.foot_frame_ids])
+    first_swing = {robot.foot_names.index(n) for n in cfg["robot"]["diagonal_pairs"][0]}
+    support = [i for i in range(4) if i not in first_swing]
+    assert planner.info.mpc.found
+    np.testing.assert_allclose(out["zmp"][1], feet[support].mean(axis=0), atol=1e-6)
+    # the later footsteps are free: the MPC starts accelerating from the second one
+    assert out["zmp"][2, 0] != pytest.approx(out["zmp"][1, 0], abs=1e-3)

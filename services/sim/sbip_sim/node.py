@@ -216,14 +216,15 @@ class SimNode:
         period_s = self.period_ns / NS_PER_S
         start = time.monotonic()
         start_ns = em.time_ns
-        tick_started = time.perf_counter()
+        busy = 0.0  # compute time of the current control period (sleeps excluded) [s]
         while not node.stop_event.is_set():
             t_ns = em.time_ns
             at_tick = (t_ns % self.period_ns) == 0
+            t0 = time.perf_counter()
             if at_tick:
                 if t_ns > start_ns:
-                    node.stats.add(time.perf_counter() - tick_started, period_s)
-                tick_started = time.perf_counter()
+                    node.stats.add(busy, period_s)
+                busy = 0.0
                 self.publish_tick(t_ns)
                 if t_ns >= self.duration_ns:
                     break
@@ -231,12 +232,15 @@ class SimNode:
             info = em.step_control(command_fields(msg), em.dt, clear_flags=at_tick)
             if at_tick:
                 self._report(info["safe_mode"], reason or info["reason"])
-            # Pace: physics step k ends at start + k dt (wall). Far behind: resync.
+            busy += time.perf_counter() - t0
+            # Pace: physics step k ends at start + k dt (wall). More than a control period
+            # behind: count a deadline miss and resync instead of running in a burst.
             target = start + (em.time_ns - start_ns) / NS_PER_S
             ahead = target - time.monotonic()
             if ahead > 0:
                 time.sleep(ahead)
             elif ahead < -period_s:
+                node.stats.deadline_misses += 1
                 start = time.monotonic() - (em.time_ns - start_ns) / NS_PER_S
 
     def _fresh_command(self, t_ns: int) -> tuple[dict | None, str | None]:
@@ -288,7 +292,14 @@ def main(argv: list[str] | None = None) -> int:
         if args.render:
             from sbip_sim.render import Recorder
 
-            render = Recorder(args.render, emulator, fps=float(cfg["sim"].get("render_fps", 30)))
+            sim_cfg = cfg["sim"]
+            render = Recorder(
+                args.render,
+                emulator,
+                fps=float(sim_cfg.get("render_fps", 25.0)),
+                width=int(sim_cfg.get("render_width", 480)),
+                height=int(sim_cfg.get("render_height", 360)),
+            )
         sim = SimNode(node, cfg, emulator, render)
         node.start()
         wait_for = endpoint_list(args.wait_for) or []

@@ -275,3 +275,15 @@ def test_drop_onto_rigid_ground_is_stable(robot):
     assert max(depth) < 2e-3
     assert max(heights[40:]) < q[2] - 0.04  # no bounce back up to the drop height
     assert np.linalg.norm(em.truth()["base_velocity"]) < 0.01
+
+
+def test_settle_time_starts_the_run_settled_at_t0():
+    cfg = resolve("solo12", "soft_solo", overrides={"sim": {"settle_time": 1.0}})
+    em = Emulator(cfg)
+    assert em.time_ns == 0
+    truth = em.truth()
+    mass = em.sim_model.robot.mass
+    kp = cfg["terrain"]["kp"]
+    # Settled on soft ground: each foot carries about m g / 4 and sinks m g / (4 kp).
+    np.testing.assert_allclose(truth["penetration"], mass * G / (4 * kp), rtol=0.1)
+    assert np.linalg.norm(truth["base_velocity"]) < 0.02

@@ -196,7 +196,7 @@ class HierarchicalQP:
         sigma: float = 1e-6,
         method: str = "nullspace",
         regularization: str = "null",
-        rank_tol: float = 1e-10,
+        rank_tol: float = 1e-12,
         feas_tol: float = 1e-9,
         eps_abs: float = 1e-8,
         eps_rel: float = 1e-9,
