@@ -421,7 +421,7 @@ def test_first_footstep_from_standing_walks_on_the_feet_already_down(anymal) -> 
     q = robot.q_standing.copy()
     q[7:] += 0.04  # feet not symmetric about the base
     imu = np.array([0.0, 0.0, GRAVITY])
-    out = planner.step(0.05, q, np.zeros(18), imu, None, np.array([0.3, 0.0, 0.0]))
+    out = planner.step(0.15, q, np.zeros(18), imu, None, np.array([0.3, 0.0, 0.0]))
     assert out["contact"][0].all() and not out["contact"][-1].all()  # steps from 0.2 s
     data = robot.model.createData()
     pin.framesForwardKinematics(robot.model, data, q)

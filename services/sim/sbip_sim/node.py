@@ -31,7 +31,7 @@ import msgpack
 
 from sbip.args import add_common_args, config_from_args, endpoint_list
 from sbip.messages import MessageError, decode
-from sbip.node import NS_PER_S, LockstepTimeout, ServiceNode, seconds_to_ns, setup_logging
+from sbip.node import NS_PER_S, LockstepTimeoutError, ServiceNode, seconds_to_ns, setup_logging
 from sbip_sim.emulator import Emulator, SimulationDivergedError
 
 log = logging.getLogger("sbip")
@@ -101,7 +101,7 @@ class CommandBox:
     def wait(
         self, stamp: int, timeout: float, stop: threading.Event
     ) -> tuple[dict | None, str | None]:
-        """The command answering ``stamp`` (lockstep); LockstepTimeout after ``timeout``."""
+        """The command answering ``stamp`` (lockstep); LockstepTimeoutError after ``timeout``."""
         deadline = time.monotonic() + timeout
         with self.cond:
             while stamp not in self.by_stamp:
@@ -109,7 +109,7 @@ class CommandBox:
                     return None, "stopping"
                 left = deadline - time.monotonic()
                 if left <= 0:
-                    raise LockstepTimeout(
+                    raise LockstepTimeoutError(
                         f"sim: no robot/command for the state at {stamp} ns within {timeout} s "
                         "(is the wbc running?)"
                     )
@@ -183,7 +183,7 @@ class SimNode:
                 self.run_lockstep()
             else:
                 self.run_realtime()
-        except LockstepTimeout as exc:
+        except LockstepTimeoutError as exc:
             log.error("%s", exc)
             self.node.note = str(exc)
             return EXIT_LOCKSTEP_TIMEOUT

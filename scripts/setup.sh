@@ -1,0 +1,29 @@
+#!/usr/bin/env bash
+# Create .venv at the repository root if missing and install the stack into it (editable).
+# Idempotent: a second run only checks that everything is installed.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=${PYTHON:-}
+if [ -z "$PY" ]; then
+  for c in python3.11 python3; do
+    if command -v "$c" >/dev/null 2>&1; then PY=$c; break; fi
+  done
+fi
+[ -n "$PY" ] || { echo "setup: no python3.11 or python3 found" >&2; exit 1; }
+"$PY" -c 'import sys; assert sys.version_info >= (3, 11), "Python >= 3.11 required"'
+if [ ! -x .venv/bin/python ]; then
+  echo "setup: creating .venv with $("$PY" --version)"
+  "$PY" -m venv .venv
+fi
+stamp=.venv/.sbip-installed
+want=$(cat pyproject.toml services/*/pyproject.toml | sha1sum | cut -d' ' -f1)
+if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
+  echo "setup: installing the stack into .venv"
+  .venv/bin/python -m pip install -q --upgrade pip 2>&1 | grep -v "^WARNING: Location" || true
+  .venv/bin/python -m pip install -q -e ".[model,plots,dev]" \
+    -e services/sim -e services/estimator -e services/planner -e services/wbc \
+    2>&1 | grep -v "^WARNING: Location" || true
+  .venv/bin/python -c "import sbip, sbip_sim, sbip_wbc, sbip_planner, sbip_estimator" \
+    || { echo "setup: install failed" >&2; exit 1; }
+  echo "$want" > "$stamp"
+fi
