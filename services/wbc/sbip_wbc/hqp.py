@@ -376,30 +376,36 @@ class HierarchicalQP:
                     H += sigma * (Vn @ Vn.T)
                 cz = -(AB.T @ res) if me else np.zeros(r)
                 z = None
+                # Rows scaled to unit norm in z, rows that z cannot move dropped: a row of
+                # norm 1e-7 (a delta_d bound seen through the null-space basis) otherwise
+                # lets piqp certify a feasible problem as infeasible.
+                if CcB is not None:
+                    car = _condition_rows(CcB, car_lo, car_hi, carried[0])
+                else:
+                    car = (np.zeros((0, r)), np.zeros(0), np.zeros(0), True)
                 if me == 0 and self.hard_first:
-                    blocks = [CB] + ([CcB] if CcB is not None else [])
-                    los = [own_lo] + ([car_lo] if CcB is not None else [])
-                    his = [own_hi] + ([car_hi] if CcB is not None else [])
-                    # The cost is sigma/2 ||z||^2 alone: scale it by 1/sigma so that the
-                    # solver's absolute tolerances see a well-scaled problem.
-                    sol, exact, iters = self._qp(
-                        self._identity(r),
-                        np.zeros(r),
-                        np.vstack(blocks),
-                        np.concatenate(los),
-                        np.concatenate(his),
-                    )
-                    if sol is not None:
-                        z, mode = sol, "hard_qp" if exact else "hard_qp_inexact"
+                    own = _condition_rows(CB, own_lo, own_hi, lv.C, tol=self.feas_tol)
+                    if own[3]:  # dropped own rows are satisfied: the hard QP may be feasible
+                        # The cost is sigma/2 ||z||^2 alone: scale it by 1/sigma so that
+                        # the solver's absolute tolerances see a well-scaled problem.
+                        sol, exact, iters = self._qp(
+                            self._identity(r),
+                            np.zeros(r),
+                            np.vstack([own[0], car[0]]),
+                            np.concatenate([own[1], car[1]]),
+                            np.concatenate([own[2], car[2]]),
+                        )
+                        if sol is not None:
+                            z, mode = sol, "hard_qp" if exact else "hard_qp_inexact"
                 if z is None and mi:
-                    sol, exact, it2 = self._slack_qp(H, cz, CB, own_lo, own_hi, CcB, car_lo, car_hi)
+                    sol, exact, it2 = self._slack_qp(H, cz, CB, own_lo, own_hi, *car[:3])
                     iters += it2
                     if sol is not None:
                         z, mode = sol[:r], "slack_qp" if exact else "slack_qp_inexact"
                 elif z is None:
                     # Only carried rows and the unconstrained step violates them: a plain QP
                     # (z = 0 is feasible by construction, so this is never infeasible).
-                    sol, exact, it2 = self._qp(H, cz, CcB, car_lo, car_hi)
+                    sol, exact, it2 = self._qp(H, cz, *car[:3])
                     iters += it2
                     if sol is not None:
                         z, mode = sol, "hard_qp" if exact else "hard_qp_inexact"
@@ -460,6 +466,11 @@ class HierarchicalQP:
         P[r:, r:] = self._identity(mi)
         c = np.zeros(nv)
         c[:r] = cz
+        # Own rows scaled to unit norm in z (rows z cannot move keep scale 1: their slack
+        # column keeps them well posed).
+        nrm = np.linalg.norm(CB, axis=1)
+        scale = 1.0 / np.where(nrm > 1e-12, nrm, 1.0)
+        CBs, lo_s, hi_s = CB * scale[:, None], own_lo * scale, own_hi * scale
         up = np.flatnonzero(np.isfinite(own_hi))
         dn = np.flatnonzero(np.isfinite(own_lo))
         ncar = 0 if CcB is None else CcB.shape[0]
@@ -467,14 +478,14 @@ class HierarchicalQP:
         lo = np.empty(G.shape[0])
         hi = np.empty(G.shape[0])
         # C z - s <= u  and  C z + s >= l
-        G[: up.size, :r] = CB[up]
-        G[np.arange(up.size), r + up] = -1.0
+        G[: up.size, :r] = CBs[up]
+        G[np.arange(up.size), r + up] = -scale[up]
         lo[: up.size] = -np.inf
-        hi[: up.size] = own_hi[up]
+        hi[: up.size] = hi_s[up]
         j = up.size
-        G[j : j + dn.size, :r] = CB[dn]
-        G[j + np.arange(dn.size), r + dn] = 1.0
-        lo[j : j + dn.size] = own_lo[dn]
+        G[j : j + dn.size, :r] = CBs[dn]
+        G[j + np.arange(dn.size), r + dn] = scale[dn]
+        lo[j : j + dn.size] = lo_s[dn]
         hi[j : j + dn.size] = np.inf
         j += dn.size
         if ncar:
@@ -533,6 +544,27 @@ def _finite_level(lv: Level, n: int) -> bool:
     if np.any(lv.lower > lv.upper):
         return False
     return not np.any(np.isinf(lv.lower) & np.isinf(lv.upper))
+
+
+def _condition_rows(
+    GB: np.ndarray, lo: np.ndarray, hi: np.ndarray, G: np.ndarray, tol: float = 0.0
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
+    """Scale the reduced rows ``lo <= GB z <= hi`` to unit norm and drop the rows that z
+    cannot move (reduced norm below 1e-9 of the row's norm in x).
+
+    Returns:
+        (rows, lo, hi, dropped_ok): dropped_ok is False when a dropped row is violated at
+        z = 0 by more than ``tol`` (the hard problem is then infeasible).
+    """
+    nrm = np.linalg.norm(GB, axis=1)
+    keep = nrm > 1e-9 * np.maximum(np.linalg.norm(G, axis=1), 1e-300)
+    ok = True
+    if not np.all(keep):
+        gone = ~keep
+        ok = bool(np.all(lo[gone] <= tol) and np.all(hi[gone] >= -tol))
+        GB, lo, hi, nrm = GB[keep], lo[keep], hi[keep], nrm[keep]
+    inv = 1.0 / nrm
+    return GB * inv[:, None], lo * inv, hi * inv, ok
 
 
 def _projector_rank(N: np.ndarray) -> int:

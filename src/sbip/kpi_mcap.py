@@ -1,0 +1,164 @@
+"""``sbip kpi FILE``: KPIs of a recording alone (sim or hardware).
+
+Streams used, aligned on the robot/state stamps:
+- measured base velocity and orientation: ``sim/truth`` if recorded (emulator ground
+  truth), else ``robot/state`` (motion capture on hardware);
+- foot velocities and contact flags (slip): ``sim/truth`` (on hardware slip is NaN unless
+  an adapter publishes a truth-like key);
+- torques: ``sim/truth.tau_applied``, else ``robot/state.tau_measured``;
+- joint velocities: ``robot/state.v[6:]``;
+- command: the ``cmd_vel`` the planner used (``planner/plan``), held between plans.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sbip.kpi import compute_kpis
+from sbip.mcap_io import read_messages, recorded_config
+from sbip.messages import MessageError
+
+KEYS = {"robot/state", "sim/truth", "planner/plan", "operator/cmd_vel"}
+
+
+def _quat_rotate(q_xyzw: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Rotate vectors v [N,3] by unit quaternions [N,4] (x y z w)."""
+    u, w = q_xyzw[:, :3], q_xyzw[:, 3:4]
+    t = 2.0 * np.cross(u, v)
+    return v + w * t + np.cross(u, t)
+
+
+def load_streams(path: str | Path) -> dict[str, Any]:
+    """Decoded arrays of the streams the KPIs need, keyed by stream and field."""
+    states, truths, cmds = [], [], []
+    rejected = 0
+    for rec in read_messages(path, KEYS):
+        try:
+            msg = rec.decode()
+        except MessageError:
+            rejected += 1
+            continue
+        if rec.key == "robot/state":
+            states.append(msg)
+        elif rec.key == "sim/truth":
+            truths.append(msg)
+        elif rec.key == "planner/plan":
+            cmds.append((msg["header"]["stamp"], msg["cmd_vel"]))
+    if not states:
+        raise ValueError(f"{path}: no robot/state messages: not a stack recording?")
+    return {"states": states, "truths": truths, "cmds": sorted(cmds, key=lambda c: c[0]),
+            "rejected": rejected}
+
+
+def _robot_mass(cfg: dict[str, Any] | None) -> float:
+    if cfg is None:
+        raise ValueError("recording has no config metadata: pass --mass")
+    if "mass" in cfg["robot"]:
+        return float(cfg["robot"]["mass"])
+    from sbip.robot_model import build_robot_model
+
+    return build_robot_model(cfg["robot"]).mass
+
+
+def kpis_from_mcap(path: str | Path, mass: float | None = None, **window: Any) -> dict[str, float]:
+    """All KPIs of a recording (see ``sbip.kpi.compute_kpis`` for definitions)."""
+    streams = load_streams(path)
+    states = streams["states"]
+    t_ns = np.array([s["header"]["stamp"] for s in states])
+    truth_by_stamp = {m["header"]["stamp"]: m for m in streams["truths"]}
+    use_truth = bool(truth_by_stamp) and all(s in truth_by_stamp for s in t_ns)
+    q = np.array([s["q"] for s in states])
+    v = np.array([s["v"] for s in states])
+    if use_truth:
+        truths = [truth_by_stamp[s] for s in t_ns]
+        base_vel = np.array([m["base_velocity"] for m in truths])
+        quat = np.array([m["base_quaternion"] for m in truths])
+        foot_v = np.array([m["foot_velocities"] for m in truths])
+        contact = np.array([m["contact"] for m in truths])
+        tau = np.array([m["tau_applied"] for m in truths])
+        base_contact = np.array([m["base_contact"] for m in truths])
+        leg_contact = np.array([m["leg_contact"] for m in truths])
+    else:
+        quat = q[:, 3:7]
+        base_vel = _quat_rotate(quat, v[:, :3])  # v is in the base frame (Pinocchio)
+        foot_v = np.zeros((len(states), 4, 3))
+        contact = np.zeros((len(states), 4), bool)
+        tau = np.array([s["tau_measured"] for s in states])
+        base_contact = leg_contact = None
+    cmd = np.zeros((len(states), 3))
+    cmds = streams["cmds"]
+    if cmds:
+        stamps = np.array([c[0] for c in cmds])
+        idx = np.searchsorted(stamps, t_ns, side="right") - 1
+        values = np.array([c[1] for c in cmds])
+        cmd[idx >= 0] = values[idx[idx >= 0]]
+    cfg = recorded_config(path)
+    result = compute_kpis(
+        t_ns / 1e9, base_vel, cmd[:, 0], cmd[:, 1], foot_v, contact, tau, v[:, 6:],
+        mass if mass is not None else _robot_mass(cfg),
+        base_quaternion=quat, base_contact=base_contact, leg_contact=leg_contact, **window,
+    )
+    if not use_truth:
+        result["slip"] = result["slip_per_m"] = math.nan
+    result["source"] = "sim/truth" if use_truth else "robot/state"
+    result["rejected_messages"] = float(streams["rejected"])
+    if cfg is not None:
+        result["robot"] = cfg["robot"]["name"]
+        result["planner"] = cfg["planner"]["kind"]
+        result["wbc"] = cfg["wbc"]["kind"]
+        result["terrain_kp"] = cfg["terrain"]["kp"]
+        result["terrain_kd"] = cfg["terrain"]["kd"]
+    return result
+
+
+LABELS = [
+    ("h_rmse", "heading velocity RMSE (60) [m/s]"),
+    ("l_rmse", "lateral velocity RMSE (61) [m/s]"),
+    ("slip", "slip (62) [m]"),
+    ("slip_per_m", "slip per metre travelled [m/m]"),
+    ("cot_paper", "CoT as printed in (63): progress / sum tau^2, higher is better"),
+    ("cot_mech", "cost of transport, conventional: sum|tau qdot| dt / (m g d), lower is better"),
+    ("distance", "distance travelled [m]"),
+    ("mean_speed", "mean speed [m/s]"),
+    ("fell", "fell (1 = base or leg touched the terrain)"),
+    ("fall_time", "time of the fall [s]"),
+]
+
+
+def format_kpis(k: dict[str, Any]) -> str:
+    """Human-readable KPI table."""
+    lines = [f"KPIs ({k.get('source')}, window {k['t_start']:.2f}-{k['t_end']:.2f} s):"]
+    for key, label in LABELS:
+        value = k.get(key, math.nan)
+        lines.append(f"  {label:<78} {value:.6g}")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(
+        prog="sbip kpi", description="KPIs of a recording (paper eqs. (60)-(63)).",
+        epilog="example: sbip kpi runs/walk.mcap --json")
+    p.add_argument("file", help="MCAP recording")
+    p.add_argument("--json", action="store_true", help="print JSON")
+    p.add_argument("--mass", type=float, default=None, help="robot mass [kg] if not recorded")
+    p.add_argument("--start", type=float, default=None, help="window start [s]")
+    p.add_argument("--end", type=float, default=None, help="window end [s]")
+    args = p.parse_args(argv)
+    try:
+        k = kpis_from_mcap(args.file, args.mass, t_start=args.start, t_end=args.end)
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"sbip kpi: {exc}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps({key: (None if isinstance(v, float) and math.isnan(v) else v)
+                          for key, v in k.items()}, sort_keys=True))
+    else:
+        print(format_kpis(k))
+    return 0
