@@ -57,7 +57,7 @@ KINDS = ("soft", "rigid")
 _CHOICES = {
     "vertical_model": ("linearised", "time_varying"),
     "pendulum_height": ("planned", "measured"),
-    "zmp0_source": ("imu", "stance_feet"),
+    "zmp0_source": ("imu", "velocity_difference", "stance_feet"),
     "rigid_ground": ("initial_plane", "zero"),
 }
 
@@ -201,6 +201,7 @@ class MotionPlanner:
         self._t_prev: float | None = None
         self._yaw_cmd = 0.0
         self._acc_filtered: np.ndarray | None = None
+        self._vel_prev: tuple[float, np.ndarray] | None = None
         self._rigid_plane: np.ndarray | None = None
         self._interval: int | None = None
         self._stance_latch = np.zeros((self.n_feet, 3))
@@ -323,8 +324,17 @@ class MotionPlanner:
                     terrain, feet_vel, contact_now, normal
                 )
 
-        # Current ZMP from (6) with the measured (filtered) acceleration.
-        acc = rot @ np.asarray(imu_acc, dtype=float) + np.array([0.0, 0.0, -GRAVITY])
+        # Current ZMP from (6) with the measured (filtered) acceleration: the IMU's
+        # specific force in world plus gravity, or the difference of the measured base
+        # velocity between ticks.
+        if p.zmp0_source == "velocity_difference":
+            if self._vel_prev is None or t <= self._vel_prev[0]:
+                acc = np.zeros(3)
+            else:
+                acc = (base_vel - self._vel_prev[1]) / (t - self._vel_prev[0])
+            self._vel_prev = (t, base_vel.copy())
+        else:
+            acc = rot @ np.asarray(imu_acc, dtype=float) + np.array([0.0, 0.0, -GRAVITY])
         if self._acc_filtered is None:
             self._acc_filtered = acc.copy()
         else:

@@ -192,3 +192,42 @@ def test_explicit_is_unstable_where_implicit_is_not(make_block):
         results[scheme] = peak
     assert results["explicit"] > 0.01  # bounced off / blew up
     assert results["implicit"] < 1e-5  # m g / kp = 0.3 um
+
+
+def test_implicit_solution_is_in_the_cone_and_solves_the_sticking_equations():
+    """Random coupled 4-foot states: f_n >= 0, |f_t| <= mu f_n, implicit equations hold."""
+    rng = np.random.default_rng(7)
+    dt, mu = 5e-4, 0.6
+    params = TerrainParams(kp=2000.0, kd=100.0, mu=mu, incline_deg=7.0)
+    n = plane_normal(params.incline_deg)
+    seen = {"air": 0, "released": 0, "stick": 0, "slip": 0}
+    for _ in range(200):
+        terrain = Terrain(params, 4, 0.02)
+        root = rng.normal(size=(12, 12))
+        delassus = root @ root.T / 12 + 0.05 * np.eye(12)  # SPD, like J M^-1 J^T
+        centers = rng.normal(0.0, 0.2, (4, 3))
+        centers -= np.outer(centers @ n - rng.uniform(-0.01, 0.04, 4), n)  # near the plane
+        free = rng.normal(0.0, 0.5, (4, 3)) * 10.0 ** rng.uniform(-5.0, 0.0, (4, 1))
+        forces = terrain.step(centers, free, dt, free, delassus).copy()
+        fn = forces @ n
+        ft = np.linalg.norm(forces - np.outer(fn, n), axis=1)
+        assert np.all(fn >= -1e-9)
+        assert np.all(ft <= mu * fn + 1e-9)
+        penetrating = terrain.signed_distance(centers) < 0
+        assert np.all(forces[~penetrating] == 0.0)
+        # Sticking feet satisfy f = -K e' - D w' with w' = w_free + dt A f exactly.
+        w_next = free + dt * (delassus @ forces.ravel()).reshape(4, 3)
+        stick = penetrating & (fn > 1e-9) & ~terrain.slipping
+        delta = -np.minimum(terrain.signed_distance(centers), 0.0)
+        for i in np.flatnonzero(stick):
+            e_next = -delta[i] * n + dt * w_next[i]  # fresh anchor: no tangential offset
+            expected = -terrain._stiffness @ e_next - terrain._damping @ w_next[i]
+            np.testing.assert_allclose(forces[i], expected, rtol=1e-8, atol=1e-8)
+        # Slipping feet sit on the cone.
+        slip = penetrating & terrain.slipping
+        np.testing.assert_allclose(ft[slip], mu * fn[slip], rtol=1e-8, atol=1e-9)
+        seen["air"] += int((~penetrating).sum())
+        seen["released"] += int((penetrating & (fn <= 1e-9)).sum())
+        seen["stick"] += int(stick.sum())
+        seen["slip"] += int((slip & (fn > 1e-9)).sum())
+    assert min(seen.values()) >= 10, seen  # every branch of the active set was exercised

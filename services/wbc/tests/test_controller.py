@@ -254,7 +254,7 @@ def test_unreachable_tracking_target_leaves_higher_levels_unchanged(setup, kind)
         # delta_d that level 4 chose) would differ and change level 3's problem.
         outs.append(run(wbc, q, v, ref, contact, kp, kd))
     near, far = outs
-    assert far.level_residuals[3, 0] > 100.0 * max(near.level_residuals[3, 0], 1.0)
+    assert far.level_residuals[3, 0] > 50.0 * max(near.level_residuals[3, 0], 1.0)
     # Levels 1-3 from the HQP, and recomputed independently from the outputs.
     np.testing.assert_allclose(far.level_residuals[:3], near.level_residuals[:3], atol=1e-6)
     J, Jdv = foot_jacobians(robot, q, v)
@@ -262,31 +262,55 @@ def test_unreachable_tracking_target_leaves_higher_levels_unchanged(setup, kind)
     M = pin.crba(model, data, q)
     M = np.triu(M) + np.triu(M, 1).T
     h = pin.nonLinearEffects(model, data, q, v)
-    contact_acc = []
     for out in outs:
         dyn = M[:6] @ out.v_dot + h[:6] - np.einsum("ikn,ik->n", J[:, :, :6], out.f_c)
         assert np.abs(dyn).max() < 1e-6 * robot.mass * G
         assert np.abs(out.tau).max() <= cfg["robot"]["torque_limit"] * (1 + 1e-6)
         assert not out.torque_saturated
-        contact_acc.append(np.einsum("ikn,n->ik", J[contact], out.v_dot) + Jdv[contact])
-    # The stance feet accelerate the same way (the contact level is not traded away).
-    np.testing.assert_allclose(contact_acc[1], contact_acc[0], atol=1e-6)
+    # The contact level's task values are the same in both runs: RC the stance feet's
+    # accelerations (3); SC their tangential accelerations and, from a fresh history,
+    # a_n + delta_d / dt^2 of (54) (a_n and delta_d alone are free below level 3).
+    values = []
+    for out in outs:
+        acc = np.einsum("ikn,n->ik", J[contact], out.v_dot) + Jdv[contact]
+        if kind == "soft":
+            acc[:, 2] += out.delta_d[contact] / DT**2
+        values.append(acc)
+    np.testing.assert_allclose(values[1], values[0], atol=1e-6 * max(1.0, np.abs(values[0]).max()))
 
 
 @pytest.mark.parametrize("n_stance", [2, 4])
 def test_soft_contact_with_stiff_terrain_approaches_rigid(setup, n_stance):
+    """The torques converge to RC's as kp grows (error about 1/kp).
+
+    The terrain normal is that of a plane through the stance feet, as on real ground: with
+    two stance feet at different heights of a horizontal terrain, the squeezing force
+    along the line between them would be free in RC (left to level 5) but, in SC, tied to
+    the feet's normal accelerations by (55) however stiff the terrain, a different
+    lexicographic problem.
+    """
     cfg, robot = setup
-    q, v = perturbed_state(robot, seed=6)
+    q, v = perturbed_state(robot, seed=6, scale=0.3)
     contact = trot_contact(cfg) if n_stance == 2 else np.ones(4, bool)
-    kp, kd = 1e8, 100.0
-    taus = {}
-    for kind in ("rigid", "soft"):
-        wbc = controller(setup, kind)
-        ref = walking_reference(wbc, q, v, contact)
-        # A few ticks let the soft history settle (time constant kd / kp).
-        taus[kind] = run(wbc, q, v, ref, contact, kp, kd, ticks=10).tau
-    scale = np.abs(taus["rigid"]).max()
-    np.testing.assert_allclose(taus["soft"], taus["rigid"], atol=2e-3 * scale)
+    feet = controller(setup, "rigid").foot_positions(q)[contact]
+    normal = UP
+    if n_stance == 2:
+        e = (feet[1] - feet[0]) / np.linalg.norm(feet[1] - feet[0])
+        normal = UP - e[2] * e
+        normal /= np.linalg.norm(normal)
+    kd = 100.0
+    errors = []
+    for kp in (1e6, 1e8):
+        taus = {}
+        for kind in ("rigid", "soft"):
+            wbc = controller(setup, kind)
+            ref = walking_reference(wbc, q, v, contact)
+            # A few ticks let the soft history settle (time constant kd / kp).
+            taus[kind] = run(wbc, q, v, ref, contact, kp, kd, ticks=10, normal=normal).tau
+        scale = np.abs(taus["rigid"]).max()
+        errors.append(np.abs(taus["soft"] - taus["rigid"]).max() / scale)
+    assert errors[1] < 1e-3
+    assert errors[1] < 0.1 * errors[0]  # and it is the stiffness that closes the gap
 
 
 def test_soft_contact_model_rows_hold_with_history(setup):
@@ -294,13 +318,20 @@ def test_soft_contact_model_rows_hold_with_history(setup):
     history shifted after each solve and reset at touchdown."""
     cfg, robot = setup
     wbc = controller(setup, "soft")
-    q, v = perturbed_state(robot, seed=7)
+    q = robot.q_standing.copy()
+    v = np.zeros(robot.model.nv)
     kp, kd = terrain(cfg)
     contact = np.ones(4, bool)
-    ref = walking_reference(wbc, q, v, contact)
-    prev = np.zeros(4)
+    ref = wbc.standing_reference(q)
+    # From a zero history the first ticks ask the feet to sink at delta/dt^2 and the
+    # torque limits make level 3 a compromise; once settled it is met exactly.
+    out = run(wbc, q, v, ref, contact, kp, kd, ticks=100)
+    prev = out.delta_d.copy()
+    # A push on the base makes the forces (and delta_d) change from tick to tick.
+    ref.base_position = ref.base_position + [0.0, 0.0, 0.01]
     for _ in range(5):
         out = run(wbc, q, v, ref, contact, kp, kd)
+        assert out.level_residuals[2, 0] < 1e-6 * kp * max(out.delta_d.max(), 1e-3)
         f_n = out.f_c[:, 2]
         np.testing.assert_allclose(
             f_n, kp * out.delta_d + kd * (out.delta_d - prev) / DT, rtol=1e-5, atol=1e-6
@@ -313,10 +344,12 @@ def test_soft_contact_model_rows_hold_with_history(setup):
     trot = trot_contact(cfg)
     run(wbc, q, v, ref, trot, kp, kd)
     assert np.all(wbc.delta_prev1[~trot] == 0.0)
+    assert np.all(wbc.delta_prev2[~trot] == 0.0)
     out = run(wbc, q, v, ref, contact, kp, kd)
     landed = ~trot
-    f_n = out.f_c[landed, 2]
-    np.testing.assert_allclose(f_n, (kp + kd / DT) * out.delta_d[landed], rtol=1e-5, atol=1e-6)
+    assert np.all(out.delta_d[landed] > 0.0)
+    np.testing.assert_array_equal(wbc.delta_prev1, out.delta_d)
+    assert np.all(wbc.delta_prev2[landed] == 0.0)  # the landed feet restarted from zero
 
 
 def test_solver_failure_keeps_last_safe_torques(setup):

@@ -236,3 +236,18 @@ def test_qp_solvers_are_reused_across_solves():
     second = hqp.solve(levels, 6)
     assert len(hqp._solvers) == n_solvers
     np.testing.assert_allclose(first.x, second.x, atol=1e-9)
+
+
+def test_regularisation_modes():
+    """'null' meets a solvable equality level exactly whatever sigma; 'full' (32 as
+    printed) biases it by sigma / s^2, the ridge-regression shrinkage."""
+    n = 3
+    A = np.diag([1.0, 0.1, 0.0])[:2]  # singular values 1 and 0.1; x2 is free
+    b = np.array([1.0, 1.0])
+    sigma = 1e-3
+    exact = HierarchicalQP(sigma=sigma, regularization="null").solve([Level.make(n, A, b)], n)
+    ridge = HierarchicalQP(sigma=sigma, regularization="full").solve([Level.make(n, A, b)], n)
+    np.testing.assert_allclose(exact.x, [1.0, 10.0, 0.0], atol=1e-12)
+    s = np.array([1.0, 0.1])
+    np.testing.assert_allclose(ridge.x[:2], s * b / (s**2 + sigma), rtol=1e-12)
+    assert ridge.x[2] == 0.0

@@ -1,0 +1,117 @@
+"""``sbip replay FILE``: publish a recording back onto Zenoh with its original timing.
+
+Timing follows the recorded stamps (publish time: sim or robot time), scaled by
+``--rate`` (2 = twice as fast, 0 = as fast as possible). The recorded ``clock`` is
+republished with the rest, so services can run against it. ``--remap`` puts the messages
+under another namespace (recordings store keys relative to the namespace).
+"""
+
+from __future__ import annotations
+
+import argparse
+import fnmatch
+import sys
+import time
+from pathlib import Path
+
+from sbip.args import endpoint_list
+from sbip.bus import Bus, bus_settings
+from sbip.config import resolve
+from sbip.mcap_io import Recorded, read_messages
+
+
+def select(messages: list[Recorded], topics: list[str] | None, exclude: list[str] | None,
+           start: float, end: float | None) -> list[Recorded]:
+    """Messages whose key matches ``topics`` (glob) and not ``exclude``, in the
+    window [start, end] seconds after the first stamp."""
+    if not messages:
+        return []
+    t0 = min(m.stamp for m in messages)
+    out = []
+    for m in messages:
+        rel = (m.stamp - t0) / 1e9
+        if rel < start or (end is not None and rel > end):
+            continue
+        if topics and not any(fnmatch.fnmatch(m.key, p) for p in topics):
+            continue
+        if exclude and any(fnmatch.fnmatch(m.key, p) for p in exclude):
+            continue
+        out.append(m)
+    return out
+
+
+def play(bus: Bus, messages: list[Recorded], rate: float, progress: bool = True) -> int:
+    """Publish ``messages`` in recorded order; returns how many were sent."""
+    if not messages:
+        return 0
+    t0_rec = messages[0].stamp
+    span = (messages[-1].stamp - t0_rec) / 1e9
+    t0_wall = time.monotonic()
+    last_print = 0.0
+    for i, m in enumerate(messages):
+        if rate > 0:
+            due = t0_wall + (m.stamp - t0_rec) / 1e9 / rate
+            delay = due - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+        bus.publish(m.key, m.payload)
+        now = time.monotonic()
+        if progress and (now - last_print > 0.5 or i == len(messages) - 1):
+            pos = (m.stamp - t0_rec) / 1e9
+            wall = now - t0_wall
+            print(f"\rreplay: {pos:7.2f} / {span:.2f} s  ({i + 1} msgs, "
+                  f"x{pos / wall if wall > 0 else 0:.2f})", end="", file=sys.stderr, flush=True)
+            last_print = now
+    if progress:
+        print(file=sys.stderr)
+    return len(messages)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(
+        prog="sbip replay", description=__doc__.split("\n\n")[0],
+        epilog="example: sbip replay run.mcap --rate 2 --topics 'robot/*' --remap replay1")
+    p.add_argument("file")
+    p.add_argument("--rate", type=float, default=1.0, help="time scale; 0 = as fast as possible")
+    p.add_argument("--topics", nargs="*", default=None, help="key globs to play (default all)")
+    p.add_argument("--exclude", nargs="*", default=None, help="key globs to leave out")
+    p.add_argument("--start", type=float, default=0.0, help="offset [s] from the first stamp")
+    p.add_argument("--end", type=float, default=None, help="end offset [s]")
+    p.add_argument("--loop", action="store_true", help="play again and again until Ctrl-C")
+    p.add_argument("--remap", default=None, help="namespace to publish under")
+    p.add_argument("--connect", default=None, help="comma-separated endpoints")
+    p.add_argument("--listen", default=None, help="comma-separated endpoints to listen on")
+    p.add_argument("--base-port", type=int, default=None)
+    p.add_argument("--wait-for", default="", help="services to wait for before playing")
+    args = p.parse_args(argv)
+    if args.rate < 0:
+        print("sbip replay: --rate must be >= 0", file=sys.stderr)
+        return 2
+    path = Path(args.file)
+    try:
+        messages = select(list(read_messages(path)), args.topics, args.exclude,
+                          args.start, args.end)
+    except FileNotFoundError as exc:
+        print(f"sbip replay: {exc}", file=sys.stderr)
+        return 2
+    messages.sort(key=lambda m: (m.stamp, m.log_time))
+    cfg = resolve("anymal_c", overrides={"bus": {"base_port": args.base_port}}
+                  if args.base_port else None)
+    bus = Bus(bus_settings(cfg["bus"], None, args.remap, endpoint_list(args.listen) or [],
+                           endpoint_list(args.connect)), "replay")
+    bus.announce()
+    try:
+        wait = endpoint_list(args.wait_for)
+        if wait and not bus.wait_for_peers(wait, 60.0):
+            print(f"sbip replay: {wait} not up", file=sys.stderr)
+            return 1
+        time.sleep(0.3)
+        while True:
+            play(bus, messages, args.rate)
+            if not args.loop:
+                break
+    except KeyboardInterrupt:
+        pass
+    finally:
+        bus.close()
+    return 0

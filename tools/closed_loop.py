@@ -1,0 +1,117 @@
+"""In-process closed loop of the four algorithm cores, with the lockstep timing rules.
+
+A development tool (not a service): it imports every service's core, which services
+themselves never do, to iterate on walking quickly and to print where a run goes wrong.
+The distributed stack (``sbip up``) must give the same behaviour.
+
+    .venv/bin/python tools/closed_loop.py --robot anymal_c --duration 5 --vx 0.15
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+from sbip_estimator.core import EstimatorParams, TerrainEstimator, contact_at
+from sbip_planner.planner import MotionPlanner
+from sbip_sim.emulator import Emulator
+from sbip_wbc.controller import Reference, WholeBodyController
+
+from sbip.args import add_common_args, config_from_args
+from sbip.node import due_stamp, seconds_to_ns
+from sbip.robot_model import build_robot_model
+
+
+def _interp(plan: dict, name: str, t: float) -> np.ndarray:
+    ts = plan["t"]
+    i = int(np.clip(np.searchsorted(ts, t, side="right") - 1, 0, len(ts) - 2))
+    a = float(np.clip((t - ts[i]) / (ts[i + 1] - ts[i]), 0.0, 1.0))
+    return (1 - a) * plan[name][i] + a * plan[name][i + 1]
+
+
+def reference_from_plan(plan, t, q, wbc):
+    """Reference, contact flags and force-fade scale at t from the sampled plan."""
+    if plan is None:
+        return wbc.standing_reference(q), np.ones(4, bool), None
+    quat = _interp(plan, "base_orientation", t)
+    ref = Reference(
+        base_position=_interp(plan, "base_position", t),
+        base_velocity=_interp(plan, "base_velocity", t),
+        base_acceleration=_interp(plan, "base_acceleration", t),
+        base_orientation=quat / np.linalg.norm(quat),
+        base_angular_velocity=_interp(plan, "base_angular_velocity", t),
+        foot_positions=_interp(plan, "foot_positions", t),
+        foot_velocities=_interp(plan, "foot_velocities", t),
+        foot_accelerations=_interp(plan, "foot_accelerations", t),
+    )
+    return ref, contact_at(plan["t"], plan["contact"], t), None
+
+
+def command_at(cfg, t: float) -> np.ndarray:
+    c = cfg["command"]
+    if t < c["start_time"]:
+        return np.zeros(3)
+    steps = int((t - c["start_time"]) // c["ramp_period"])
+    return np.array([c["vx"] + steps * c["ramp_step"], c["vy"], c["yaw_rate"]])
+
+
+def main() -> None:
+    p = argparse.ArgumentParser()
+    add_common_args(p)
+    p.add_argument("--print-every", type=float, default=0.5)
+    args = p.parse_args()
+    cfg = config_from_args(args)
+    model = build_robot_model(cfg["robot"])
+    sim = Emulator(cfg)
+    sim.reset()
+    est = TerrainEstimator(EstimatorParams.from_config(cfg, model.mass), model)
+    planner = MotionPlanner(cfg, cfg["planner"]["kind"], model)
+    wbc = WholeBodyController(cfg, cfg["wbc"]["kind"], model)
+    dt = 1.0 / cfg["rates"]["control_hz"]
+    p_ctl = seconds_to_ns(dt)
+    p_mpc = seconds_to_ns(1.0 / cfg["rates"]["mpc_hz"])
+    l_plan = seconds_to_ns(cfg["latency"]["plan"])
+    l_ter = seconds_to_ns(cfg["latency"]["terrain"])
+    plans: dict[int, dict] = {}
+    terrains: dict[int, dict] = {}
+    n = int(round(cfg["duration"] / dt))
+    t_wall = time.perf_counter()
+    for k in range(n + 1):
+        t_ns = k * p_ctl
+        t = t_ns / 1e9
+        st = sim.state()
+        truth = sim.truth()
+        ps = due_stamp(t_ns, p_mpc, l_plan)
+        plan = plans.get(ps) if ps is not None else None
+        contact = np.ones(4, bool) if plan is None else contact_at(plan["t"], plan["contact"], t)
+        terrains[t_ns] = est.step(st["q"], st["v"], st["imu_linear_acceleration"], contact)
+        ts = due_stamp(t_ns, p_ctl, l_ter)
+        terrain = terrains.get(ts) if ts is not None else None
+        if t_ns % p_mpc == 0:
+            plans[t_ns] = planner.step(t, st["q"], st["v"], st["imu_linear_acceleration"],
+                                       terrain, command_at(cfg, t))
+        ref, wbc_contact, scale = reference_from_plan(plan, t, st["q"], wbc)
+        kp = terrain["kp_est"] if terrain else cfg["terrain"]["kp"]
+        kd = terrain["kd_est"] if terrain else cfg["terrain"]["kd"]
+        normal = terrain["normal"] if terrain else np.array([0.0, 0.0, 1.0])
+        out = wbc.step(st["q"], st["v"], ref, wbc_contact, normal, kp, kd, dt,
+                       normal_force_scale=scale)
+        if k % int(round(args.print_every / dt)) == 0 or truth["base_contact"] or truth["leg_contact"]:
+            bp, bv = truth["base_position"], truth["base_velocity"]
+            print(f"t={t:5.2f} base=({bp[0]:+.3f},{bp[1]:+.3f},{bp[2]:.3f}) "
+                  f"v=({bv[0]:+.3f},{bv[1]:+.3f},{bv[2]:+.3f}) contact={truth['contact'].astype(int)} "
+                  f"plan_c={wbc_contact.astype(int)} found={out.found} "
+                  f"|tau|max={np.abs(out.tau).max():.1f} fz={out.f_c[:, 2].round(0)} "
+                  f"pen={truth['penetration'].round(3)} dAvg={terrains[t_ns]['delta_avg']:.3f}")
+        if truth["base_contact"] or truth["leg_contact"]:
+            print("FELL at", t)
+            break
+        if k == n:
+            break
+        sim.step_control({"tau": out.tau}, dt)
+    print(f"wall {time.perf_counter() - t_wall:.1f} s for {cfg['duration']} s sim")
+
+
+if __name__ == "__main__":
+    main()
