@@ -103,14 +103,23 @@ def main() -> None:
                   f"v=({bv[0]:+.3f},{bv[1]:+.3f},{bv[2]:+.3f}) contact={truth['contact'].astype(int)} "
                   f"plan_c={wbc_contact.astype(int)} found={out.found} "
                   f"|tau|max={np.abs(out.tau).max():.1f} fz={out.f_c[:, 2].round(0)} "
-                  f"pen={truth['penetration'].round(3)} dAvg={terrains[t_ns]['delta_avg']:.3f}")
+                  f"pen={truth['penetration'].round(3)} footz={truth['foot_positions'][:, 2].round(3)} refz={ref.foot_positions[:, 2].round(3)} rpy={_rpy(truth['base_quaternion'])}")
         if truth["base_contact"] or truth["leg_contact"]:
-            print("FELL at", t)
+            print("FELL at", t, "base" if truth["base_contact"] else "", "leg" if truth["leg_contact"] else "")
             break
         if k == n:
             break
         sim.step_control({"tau": out.tau}, dt)
     print(f"wall {time.perf_counter() - t_wall:.1f} s for {cfg['duration']} s sim")
+
+
+
+def _rpy(q):
+    x, y, z, w = q
+    roll = np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+    pitch = np.arcsin(np.clip(2 * (w * y - z * x), -1, 1))
+    yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    return np.round(np.degrees([roll, pitch, yaw]), 1)
 
 
 if __name__ == "__main__":

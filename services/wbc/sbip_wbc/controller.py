@@ -229,6 +229,7 @@ class WholeBodyController:
         self.hqp = HierarchicalQP(
             sigma=float(wcfg["sigma"]),
             max_iter=int(wcfg.get("qp_max_iter", 200)),
+            regularization=str(wcfg.get("regularization", "null")),
         )
 
         self._ws: dict[int, _Workspace] = {}
