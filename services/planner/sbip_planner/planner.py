@@ -57,7 +57,7 @@ KINDS = ("soft", "rigid")
 _CHOICES = {
     "vertical_model": ("linearised", "time_varying"),
     "pendulum_height": ("planned", "measured"),
-    "zmp0_source": ("imu", "velocity_difference", "stance_feet"),
+    "zmp0_source": ("stance_feet", "imu", "velocity_difference"),
     "rigid_ground": ("initial_plane", "zero"),
 }
 
@@ -138,7 +138,7 @@ class PlannerParams:
             vertical_model=p.get("vertical_model", "linearised"),
             vertical_substeps=int(p.get("vertical_substeps", 20)),
             pendulum_height=p.get("pendulum_height", "planned"),
-            zmp0_source=p.get("zmp0_source", "imu"),
+            zmp0_source=p.get("zmp0_source", "stance_feet"),
             acc_filter_beta=beta,
             rigid_ground=p.get("rigid_ground", "initial_plane"),
             orient_to_terrain=bool(p.get("orient_to_terrain", False)),

@@ -19,7 +19,7 @@ MPC_DT = 0.01
 
 @pytest.fixture(scope="module")
 def anymal():
-    cfg = resolve("anymal_c", overrides={"planner": {"acc_filter_beta": 0.0}})
+    cfg = resolve("anymal_c", overrides={"planner": {"acc_filter_beta": 0.0, "zmp0_source": "imu"}})
     return cfg, build_robot_model(cfg["robot"])
 
 
@@ -330,9 +330,17 @@ def test_gait_start_and_stop_in_the_planner(anymal) -> None:
 def test_time_varying_planner_equals_linearised_at_equilibrium_and_differs_in_a_transient() -> None:
     cfg_tv = resolve(
         "anymal_c",
-        overrides={"planner": {"acc_filter_beta": 0.0, "vertical_model": "time_varying"}},
+        overrides={
+            "planner": {
+                "acc_filter_beta": 0.0,
+                "vertical_model": "time_varying",
+                "zmp0_source": "imu",
+            }
+        },
     )
-    cfg_lin = resolve("anymal_c", overrides={"planner": {"acc_filter_beta": 0.0}})
+    cfg_lin = resolve(
+        "anymal_c", overrides={"planner": {"acc_filter_beta": 0.0, "zmp0_source": "imu"}}
+    )
     robot = build_robot_model(cfg_tv["robot"])
     terrain = rigid_terrain(robot, cfg_tv)
     kp = 2000.0

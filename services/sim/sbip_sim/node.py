@@ -194,6 +194,13 @@ class SimNode:
         self.node.state_note = "done"
         return 0
 
+    def _fell(self) -> bool:
+        """True when ``sim.stop_on_fall`` is set and the base touched the terrain."""
+        if self.em.cfg["sim"].get("stop_on_fall") and self.em.base_contact:
+            self.node.state_note = "fell"
+            return True
+        return False
+
     def run_lockstep(self) -> None:
         em, node = self.em, self.node
         period_s = self.period_ns / NS_PER_S
@@ -201,7 +208,7 @@ class SimNode:
             t_ns = em.time_ns
             published = time.perf_counter()
             self.publish_tick(t_ns)
-            if t_ns >= self.duration_ns:
+            if t_ns >= self.duration_ns or self._fell():
                 break
             msg, reason = self.commands.wait(t_ns, self.wait_s, node.stop_event)
             if node.stop_event.is_set():
@@ -226,7 +233,7 @@ class SimNode:
                     node.stats.add(busy, period_s)
                 busy = 0.0
                 self.publish_tick(t_ns)
-                if t_ns >= self.duration_ns:
+                if t_ns >= self.duration_ns or self._fell():
                     break
             msg, reason = self._fresh_command(t_ns)
             info = em.step_control(command_fields(msg), em.dt, clear_flags=at_tick)

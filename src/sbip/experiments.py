@@ -1,0 +1,349 @@
+"""``sbip experiment NAME``: the paper's experiments, run on the distributed stack.
+
+Every run is a real ``sbip up`` (separate processes over Zenoh, lockstep, recorded); the
+KPIs come from its MCAP alone. Runs of one configuration differ only by their seed, which
+seeds the emulator's sensor noise (joint encoders, IMU, motion capture; ``sim.noise``).
+
+Definitions (``../shared/paper/parameters.md``):
+- ``table3``: ANYmal C and SOLO12, rigid and soft terrain, SC+SP vs RC+RP, 0.15 m/s, 10 s.
+- ``fig8``: ANYmal C, terrains (1750, 75) and (1750, 150), the four combinations, 0.2 m/s.
+- ``table4``: ANYmal C, (2000, 100) and (1500, 75), SC+SP vs RC+RP, the command rises by
+  0.1 m/s every 10 s from 0 until the base touches the terrain.
+- ``table5``: SOLO12 on foam (1000 N/m) inclined 0, 5, 10 deg, SC+SP vs RC+RP, 0.1 m/s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor, as_completed
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sbip.testing import free_port_block
+
+COMBOS = {
+    "RC+RP": ("rigid", "rigid"),
+    "SC+RP": ("soft", "rigid"),
+    "RC+SP": ("rigid", "soft"),
+    "SC+SP": ("soft", "soft"),
+}
+KPIS = (
+    "h_rmse",
+    "l_rmse",
+    "slip",
+    "slip_per_m",
+    "cot_paper",
+    "cot_mech",
+    "distance",
+    "mean_speed",
+    "fell",
+    "fall_time",
+    "cmd_speed_at_fall",
+)
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One run: the scenario, the controller combination and the seed."""
+
+    experiment: str
+    robot: str
+    terrain: str
+    combo: str
+    seed: int
+    vx: float
+    duration: float
+    incline_deg: float = 0.0
+    ramp_step: float = 0.0
+    ramp_period: float = 10.0
+    extra: tuple[str, ...] = field(default=())
+
+    @property
+    def name(self) -> str:
+        inc = f"-inc{self.incline_deg:g}" if self.incline_deg else ""
+        return f"{self.robot}-{self.terrain}{inc}-{self.combo.replace('+', '')}-s{self.seed}"
+
+    def flags(self) -> list[str]:
+        wbc, planner = COMBOS[self.combo]
+        out = [
+            "--robot",
+            self.robot,
+            "--terrain",
+            self.terrain,
+            "--wbc",
+            wbc,
+            "--planner",
+            planner,
+            "--vx",
+            str(self.vx),
+            "--duration",
+            str(self.duration),
+            "--seed",
+            str(self.seed),
+            "--noise",
+            "--incline-deg",
+            str(self.incline_deg),
+        ]
+        if self.ramp_step:
+            out += [
+                "--ramp-step",
+                str(self.ramp_step),
+                "--ramp-period",
+                str(self.ramp_period),
+                "--stop-on-fall",
+            ]
+        return out + list(self.extra)
+
+
+def plan_runs(name: str, runs: int, duration: float | None = None) -> list[RunSpec]:
+    """Every run of experiment ``name``."""
+    seeds = range(runs)
+    specs: list[RunSpec] = []
+    if name == "table3":
+        for robot, terrains in (
+            ("anymal_c", ("rigid", "soft_anymal")),
+            ("solo12", ("rigid", "soft_solo")),
+        ):
+            for terrain in terrains:
+                for combo in ("RC+RP", "SC+SP"):
+                    specs += [
+                        RunSpec(name, robot, terrain, combo, s, 0.15, duration or 10.0)
+                        for s in seeds
+                    ]
+    elif name == "fig8":
+        for terrain in ("fig8_t1", "fig8_t2"):
+            for combo in COMBOS:
+                specs += [
+                    RunSpec(name, "anymal_c", terrain, combo, s, 0.2, duration or 10.0)
+                    for s in seeds
+                ]
+    elif name == "table4":
+        for terrain in ("soft_anymal", "table4_t2"):
+            for combo in ("RC+RP", "SC+SP"):
+                # Command 0 for the first 10 s, then +0.1 m/s every 10 s (up to 1.2 m/s).
+                specs += [
+                    RunSpec(
+                        name,
+                        "anymal_c",
+                        terrain,
+                        combo,
+                        s,
+                        0.0,
+                        duration or 130.0,
+                        ramp_step=0.1,
+                        ramp_period=10.0,
+                        extra=("--start-time", "0.0"),
+                    )
+                    for s in seeds
+                ]
+    elif name == "table5":
+        for incline in (0.0, 5.0, 10.0):
+            for combo in ("RC+RP", "SC+SP"):
+                specs += [
+                    RunSpec(
+                        name, "solo12", "foam", combo, s, 0.1, duration or 10.0, incline_deg=incline
+                    )
+                    for s in seeds
+                ]
+    else:
+        raise ValueError(f"unknown experiment {name!r}; known: table3, fig8, table4, table5")
+    return specs
+
+
+def run_one(spec: RunSpec, out_dir: Path, timeout: float) -> dict[str, Any]:
+    """Run one configuration with ``sbip up`` and score its recording."""
+    from sbip.kpi_mcap import kpis_from_mcap
+
+    mcap = out_dir / "runs" / f"{spec.name}.mcap"
+    mcap.parent.mkdir(parents=True, exist_ok=True)
+    port = free_port_block()
+    cmd = [
+        sys.executable,
+        "-m",
+        "sbip",
+        "up",
+        *spec.flags(),
+        "--record",
+        str(mcap),
+        "--base-port",
+        str(port),
+        "--namespace",
+        f"exp/{spec.name}",
+        "--no-kpi",
+        "--log-dir",
+        str(out_dir / "logs" / spec.name),
+    ]
+    t0 = time.monotonic()
+    proc = subprocess.run(
+        cmd,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=dict(os.environ, PYTHONUNBUFFERED="1"),
+    )
+    row: dict[str, Any] = {
+        **asdict(spec),
+        "name": spec.name,
+        "mcap": str(mcap),
+        "exit": proc.returncode,
+        "wall_s": time.monotonic() - t0,
+    }
+    row.pop("extra")
+    try:
+        row.update({k: v for k, v in kpis_from_mcap(mcap).items() if k in KPIS})
+    except (ValueError, FileNotFoundError) as exc:
+        row["error"] = str(exc)
+    if proc.returncode != 0:
+        row["error"] = (row.get("error", "") + " " + proc.stderr[-500:]).strip()
+    return row
+
+
+def _mean_std(values: list[float]) -> tuple[float, float]:
+    arr = np.array([v for v in values if v is not None and not math.isnan(v)], float)
+    if arr.size == 0:
+        return math.nan, math.nan
+    return float(arr.mean()), float(arr.std(ddof=0))
+
+
+def summarise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Mean and std of each KPI per (robot, terrain, incline, combo), with the relative
+    change against RC+RP of the same scenario: (KPI - KPI_RCRP) / KPI_RCRP."""
+    groups: dict[tuple, list[dict]] = {}
+    for r in rows:
+        groups.setdefault((r["robot"], r["terrain"], r["incline_deg"], r["combo"]), []).append(r)
+    out = []
+    for (robot, terrain, incline, combo), rs in sorted(groups.items()):
+        entry: dict[str, Any] = {
+            "robot": robot,
+            "terrain": terrain,
+            "incline_deg": incline,
+            "combo": combo,
+            "runs": len(rs),
+        }
+        for k in KPIS:
+            entry[f"{k}_mean"], entry[f"{k}_std"] = _mean_std([r.get(k) for r in rs])
+        out.append(entry)
+    base = {(e["robot"], e["terrain"], e["incline_deg"]): e for e in out if e["combo"] == "RC+RP"}
+    for e in out:
+        b = base.get((e["robot"], e["terrain"], e["incline_deg"]))
+        for k in KPIS:
+            rel = math.nan
+            if b is not None and b[f"{k}_mean"] not in (0.0,) and not math.isnan(b[f"{k}_mean"]):
+                rel = (e[f"{k}_mean"] - b[f"{k}_mean"]) / abs(b[f"{k}_mean"])
+            e[f"{k}_rel"] = rel
+    return out
+
+
+def _fmt(x: float, digits: int = 4) -> str:
+    return "n/a" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{digits}g}"
+
+
+def markdown_table(summary: list[dict[str, Any]], kpis: tuple[str, ...]) -> str:
+    head = "| robot | terrain | incline | combo | runs | " + " | ".join(kpis) + " |"
+    lines = [head, "|" + "---|" * (5 + len(kpis))]
+    for e in summary:
+        cells = []
+        for k in kpis:
+            cell = f"{_fmt(e[f'{k}_mean'])} ± {_fmt(e[f'{k}_std'], 2)}"
+            if e["combo"] != "RC+RP" and not math.isnan(e[f"{k}_rel"]):
+                cell += f" ({e[f'{k}_rel'] * 100:+.0f} %)"
+            cells.append(cell)
+        lines.append(
+            f"| {e['robot']} | {e['terrain']} | {e['incline_deg']:g} | {e['combo']} "
+            f"| {e['runs']} | " + " | ".join(cells) + " |"
+        )
+    return "\n".join(lines)
+
+
+def write_outputs(name: str, rows: list[dict], out_dir: Path) -> list[dict]:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    keys = sorted({k for r in rows for k in r})
+    with (out_dir / "runs.csv").open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=keys)
+        w.writeheader()
+        w.writerows(rows)
+    summary = summarise(rows)
+    with (out_dir / "summary.csv").open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(summary[0]))
+        w.writeheader()
+        w.writerows(summary)
+    kpis = (
+        ("cmd_speed_at_fall", "fall_time")
+        if name == "table4"
+        else ("h_rmse", "l_rmse", "slip", "slip_per_m", "cot_paper", "cot_mech", "fell")
+    )
+    md = (
+        f"# {name}\n\nMean ± std over runs; (relative change vs RC+RP).\n\n"
+        + markdown_table(summary, kpis)
+        + "\n"
+    )
+    (out_dir / "summary.md").write_text(md)
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
+    try:
+        from sbip.plots import experiment_plots
+
+        experiment_plots(name, rows, summary, out_dir)
+    except ImportError as exc:
+        print(f"sbip experiment: no plots ({exc}); pip install matplotlib", file=sys.stderr)
+    return summary
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(
+        prog="sbip experiment",
+        description=__doc__.split("\n\n")[0],
+        epilog="example: sbip experiment table3 --runs 3 --out results/table3",
+    )
+    p.add_argument("name", choices=("table3", "fig8", "table4", "table5"))
+    p.add_argument("--runs", type=int, default=3, help="runs per configuration (seeds 0..)")
+    p.add_argument("--out", default=None, help="output folder (default results/NAME)")
+    p.add_argument(
+        "--jobs",
+        type=int,
+        default=max(1, (os.cpu_count() or 2) // 2),
+        help="runs in parallel (each stack uses about 1.5 cores)",
+    )
+    p.add_argument("--duration", type=float, default=None, help="override run length [s]")
+    p.add_argument("--timeout", type=float, default=1800.0, help="per run [s wall]")
+    args = p.parse_args(argv)
+    if args.runs < 1 or args.jobs < 1:
+        print("sbip experiment: --runs and --jobs must be >= 1", file=sys.stderr)
+        return 2
+    out_dir = Path(args.out or f"results/{args.name}")
+    specs = plan_runs(args.name, args.runs, args.duration)
+    rows: list[dict] = []
+    t0 = time.monotonic()
+    with ThreadPoolExecutor(max_workers=args.jobs) as pool:
+        futures = {pool.submit(run_one, s, out_dir, args.timeout): s for s in specs}
+        for i, fut in enumerate(as_completed(futures), 1):
+            row = fut.result()
+            rows.append(row)
+            bar = "#" * int(30 * i / len(specs))
+            print(
+                f"\r[{bar:<30}] {i}/{len(specs)} runs, {time.monotonic() - t0:.0f} s "
+                f"(last: {row['name']}, exit {row['exit']})",
+                end="",
+                file=sys.stderr,
+                flush=True,
+            )
+    print(file=sys.stderr)
+    rows.sort(key=lambda r: r["name"])
+    write_outputs(args.name, rows, out_dir)
+    print((out_dir / "summary.md").read_text())
+    print(
+        f"sbip experiment: {len(rows)} runs in {time.monotonic() - t0:.0f} s; outputs in {out_dir}"
+    )
+    failed = [r["name"] for r in rows if r["exit"] != 0]
+    if failed:
+        print(f"sbip experiment: runs that did not exit cleanly: {failed}", file=sys.stderr)
+    return 0
