@@ -23,7 +23,8 @@ from pathlib import Path
 from sbip.args import add_common_args, config_from_args, endpoint_list
 from sbip.config import ConfigError
 
-BUILTIN_SERVICES = {"recorder": "sbip.recorder:main"}
+# "robot" runs the backend that config [backend] selects (sbip.launcher.run_backend).
+BUILTIN_SERVICES = {"recorder": "sbip.recorder:main", "robot": "sbip.launcher:run_backend"}
 
 
 def _load(target: str):
@@ -32,9 +33,11 @@ def _load(target: str):
 
 
 def service_targets() -> dict[str, str]:
-    """Service name -> ``module:function``, from the ``sbip.services`` entry points."""
+    """Service name -> ``module:function``: the ``sbip.services`` entry points, robot
+    backends by their ``sbip.backends`` name (e.g. ``mujoco``), and the built-ins."""
+    backends = {ep.name: ep.value for ep in entry_points(group="sbip.backends")}
     found = {ep.name: ep.value for ep in entry_points(group="sbip.services")}
-    return {**found, **BUILTIN_SERVICES}
+    return {**backends, **found, **BUILTIN_SERVICES}
 
 
 def cmd_service(argv: list[str]) -> int:

@@ -1,25 +1,69 @@
 """``sbip up``: start the whole stack as separate OS processes and stop it cleanly.
 
-Order: recorder, estimator, planner, wbc, then the robot backend (the sim), which in
+Order: recorder, estimator, planner, wbc, then the robot backend, which in
 lockstep waits for every other service's liveliness before its first state. The run ends
 when the backend reaches ``--duration`` (or on Ctrl-C); then the controllers get SIGINT
 (each publishes a last status), and the recorder stops last, after a drain delay. If any
 service dies first, everything is stopped and the exit code is non-zero, naming it.
+
+The backend is ``sbip service robot``: config ``backend.entry`` names an entry point of
+the ``sbip.backends`` group (``mujoco`` is the emulator, a hardware adapter is another),
+and ``backend.service`` is the name it announces (see docs/hardware.md).
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import os
 import signal
 import subprocess
 import sys
 import time
 from dataclasses import dataclass
+from importlib.metadata import entry_points
 from pathlib import Path
 from typing import Any
 
+from sbip.config import ConfigError
+
 CONTROLLERS = ("estimator", "planner", "wbc")
+
+
+def backend_targets() -> dict[str, str]:
+    """Installed robot backends: name -> ``module:function`` (``sbip.backends`` group)."""
+    return {ep.name: ep.value for ep in entry_points(group="sbip.backends")}
+
+
+def backend_target(cfg: dict[str, Any]) -> str:
+    """The ``module:function`` of the backend that ``backend.entry`` selects."""
+    name = cfg.get("backend", {}).get("entry", "mujoco")
+    targets = backend_targets()
+    if name not in targets:
+        raise ConfigError(
+            f"backend.entry = {name!r} is not installed; installed backends: "
+            f"{', '.join(sorted(targets)) or 'none'} (a backend package declares an "
+            "entry point in the 'sbip.backends' group)"
+        )
+    return targets[name]
+
+
+def backend_service(cfg: dict[str, Any]) -> str:
+    """The service name the configured backend announces (liveliness, status key)."""
+    return str(cfg.get("backend", {}).get("service", "sim"))
+
+
+def run_backend(argv: list[str]) -> int:
+    """``sbip service robot``: run the configured backend's ``main`` with ``argv``."""
+    from sbip.args import add_common_args, config_from_args
+
+    # Only the flags that select the config are read here; the backend parses them all
+    # (and its own, such as --wait-for and --help).
+    parser = argparse.ArgumentParser(add_help=False)
+    add_common_args(parser)
+    args, _ = parser.parse_known_args(argv)
+    module, _, func = backend_target(config_from_args(args)).partition(":")
+    return int(getattr(importlib.import_module(module), func)(argv) or 0)
 
 
 @dataclass
@@ -58,14 +102,15 @@ def service_command(name: str, flags: list[str]) -> list[str]:
 
 def stack_commands(cfg: dict[str, Any], flags: list[str], record: str) -> dict[str, list[str]]:
     """Every service of the stack and its command line, in start order."""
-    expect = ",".join((*CONTROLLERS, "sim"))
+    expect = ",".join((*CONTROLLERS, backend_service(cfg)))
     cmds = {
         "recorder": service_command("recorder", [*flags, "--record", record, "--expect", expect])
     }
     for name in CONTROLLERS:
         cmds[name] = service_command(name, flags)
+    # The "sim" slot runs whichever backend the config selects.
     cmds["sim"] = service_command(
-        "sim", [*flags, "--wait-for", "recorder," + ",".join(CONTROLLERS)]
+        "robot", [*flags, "--wait-for", "recorder," + ",".join(CONTROLLERS)]
     )
     return cmds
 

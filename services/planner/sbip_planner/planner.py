@@ -59,6 +59,7 @@ _CHOICES = {
     "pendulum_height": ("planned", "measured"),
     "zmp0_source": ("stance_feet", "imu", "velocity_difference"),
     "rigid_ground": ("initial_plane", "zero"),
+    "vertical_state": ("force", "penetration"),
 }
 
 
@@ -86,6 +87,7 @@ class PlannerParams:
     foot_radius: float
     vertical_model: str
     vertical_substeps: int
+    vertical_state: str
     pendulum_height: str
     zmp0_source: str
     acc_filter_beta: float
@@ -137,6 +139,7 @@ class PlannerParams:
             foot_radius=float(cfg["robot"]["foot_radius"]),
             vertical_model=p.get("vertical_model", "linearised"),
             vertical_substeps=int(p.get("vertical_substeps", 20)),
+            vertical_state=p.get("vertical_state", "force"),
             pendulum_height=p.get("pendulum_height", "planned"),
             zmp0_source=p.get("zmp0_source", "stance_feet"),
             acc_filter_beta=beta,
@@ -310,20 +313,6 @@ class MotionPlanner:
         else:
             h_pend = h_com
 
-        # Footstep bookkeeping at each new grid interval: latch stance feet, lift-offs.
-        contact_now = self.gait.contact_at(t)
-        k = self.gait.grid_index(t)
-        if k != self._interval:
-            self._interval = k
-            self._stance_latch[contact_now] = feet[contact_now]
-            self._swing.clear()
-            self._frozen_footholds.clear()
-            self._lift_off = feet.copy()
-            if self.gait.stepping_at(t) and self.kind == "soft" and terrain is not None:
-                self._touchdown_vertical = self._vertical_state(
-                    terrain, feet_vel, contact_now, normal
-                )
-
         # Current ZMP from (6) with the measured (filtered) acceleration: the IMU's
         # specific force in world plus gravity, or the difference of the measured base
         # velocity between ticks.
@@ -347,6 +336,21 @@ class MotionPlanner:
             and terrain is not None
             and float(terrain.get("kp_est", 0.0)) > p.min_terrain_stiffness
         )
+
+        # Footstep bookkeeping at each new grid interval: latch stance feet, lift-offs.
+        contact_now = self.gait.contact_at(t)
+        k = self.gait.grid_index(t)
+        if k != self._interval:
+            self._interval = k
+            self._stance_latch[contact_now] = feet[contact_now]
+            self._swing.clear()
+            self._frozen_footholds.clear()
+            self._lift_off = feet.copy()
+            if time_varying and self.gait.stepping_at(t):
+                self._touchdown_vertical = self._vertical_state(
+                    terrain, feet_vel, contact_now, normal
+                )
+
         if p.zmp0_source == "stance_feet":
             zmp0 = feet[contact_now, :2].mean(axis=0)
         else:
@@ -489,13 +493,26 @@ class MotionPlanner:
     def _vertical_state(
         self, terrain: dict[str, Any], feet_vel: np.ndarray, contact: np.ndarray, normal: np.ndarray
     ) -> tuple[float, float]:
-        """Mean penetration and penetration rate of the stance feet (SBIP delta, deltadot)."""
-        pen = np.asarray(terrain.get("penetration", np.zeros(self.n_feet)), dtype=float)
+        """SBIP vertical state (delta, deltadot) of the stance feet.
+
+        The rate is ``-n . v_foot`` (forward kinematics) averaged over the stance feet. The
+        penetration is, with ``vertical_state = "penetration"``, the estimator's mean
+        stance penetration (measured from each foot's scheduled touchdown, so it starts at
+        0 even for a foot that landed early); with ``"force"`` (default) the one that makes
+        the model's force ``k delta + d deltadot`` equal the measured total normal force
+        ``m n . (a + g)`` (filtered IMU), which is what enters (6).
+        """
         if not contact.any():
             return 0.0, 0.0
-        d = float(pen[contact].mean())
         dd = float(-(feet_vel[contact] @ normal).mean())
-        return d, dd
+        if self.p.vertical_state == "force" and self._acc_filtered is not None:
+            n = int(contact.sum())
+            kp = float(terrain["kp_est"])
+            kd = max(float(terrain.get("kd_est", 0.0)), 0.0)
+            force = self.mass * float(normal @ (self._acc_filtered + np.array([0.0, 0.0, GRAVITY])))
+            return max((force - n * kd * dd) / (n * kp), 0.0), dd
+        pen = np.asarray(terrain.get("penetration", np.zeros(self.n_feet)), dtype=float)
+        return float(pen[contact].mean()), dd
 
     def _make_swing(
         self,

@@ -27,10 +27,14 @@ Per level (exact shortcuts first, piqp only when needed):
 
 1. the unconstrained minimiser (closed form from the SVD); if it satisfies the level's
    own and the carried inequalities it is the optimum of the convex level problem;
-2. a level with inequalities only: the hard QP (no slacks) min sigma/2 ||z||^2; its
-   optimum has zero slack, i.e. is the sigma -> 0 limit of (31) (the slack formulation
-   would trade an O(sigma) violation for a smaller ||z||). If it is infeasible, go to 3;
-3. the slack QP (31)-(35) over [z, s].
+2. otherwise keep the level's unconstrained optimum and move only in the null space of
+   its equalities, min ||w||^2 subject to the rows at z_unc + N w (a hard QP, no slacks;
+   for a level with inequalities only N = I). If feasible, its optimum has the smallest
+   possible equality residual and zero slack: the sigma -> 0 limit of (31) (the slack
+   formulation would trade an O(sigma) violation for a smaller sigma ||z||^2). If it is
+   infeasible (or the equalities leave no null space), go to 3;
+3. the slack QP (31)-(35) over [z, s] (or, when the level has no inequalities of its
+   own, the plain QP with the carried rows).
 
 Failures are data: a level whose QP does not solve returns ``found=False``, the solve
 stops and ``Solution.x`` holds the (finite) solution of the levels above it.
@@ -285,12 +289,15 @@ class HierarchicalQP:
 
     # -- main ----------------------------------------------------------------------------
 
-    def solve(self, levels: Sequence[Level], n: int | None = None) -> Solution:
+    def solve(self, levels: Sequence[Level], n: int | None = None, check: bool = True) -> Solution:
         """Solve ``levels`` (highest priority first).
 
         Args:
             levels: the priority levels; all share the variable dimension n.
             n: number of variables (default: from the first level).
+            check: validate shapes and finiteness of every level first (a caller that
+                builds the levels from checked inputs may skip it; a non-finite result is
+                still reported as a failure).
 
         Returns:
             A Solution; never raises on infeasibility or solver failure.
@@ -300,34 +307,43 @@ class HierarchicalQP:
             n = levels[0].A.shape[1] if levels else 0
         x = np.zeros(n)
         out: list[LevelSolution] = []
-        for lv in levels:
-            if not _finite_level(lv, n):
-                out.append(LevelSolution(found=False, mode="invalid"))
-                return Solution(x, False, out, time.perf_counter() - t_start)
+        if check:
+            for lv in levels:
+                if not _finite_level(lv, n):
+                    out.append(LevelSolution(found=False, mode="invalid"))
+                    return Solution(x, False, out, time.perf_counter() - t_start)
 
         projector = self.method == "projector"
         full_reg = self.regularization == "full"
+        sigma = self.sigma
+        tol = self.feas_tol
         B = self._identity(n).copy()  # Z (n x r) or N (n x n)
         r = n
-        # Higher-level inequalities with their optimal slacks (35): Cc, lo_c <= Cc x <= hi_c.
-        carried = [np.zeros((0, n)), np.zeros(0), np.zeros(0)]
-        sigma = self.sigma
+        # Higher-level inequalities with their optimal slacks (35), as bounds relative to
+        # the current x: rel_lo <= Cc (x' - x) <= rel_hi. Updated incrementally.
+        Cc = np.zeros((0, n))
+        c_norm = np.zeros(0)  # row norms of Cc (in x)
+        rel_lo = np.zeros(0)
+        rel_hi = np.zeros(0)
 
         for lv in levels:
             t0 = time.perf_counter()
-            me, mi = lv.A.shape[0], lv.C.shape[0]
+            A, C = lv.A, lv.C
+            me, mi = A.shape[0], C.shape[0]
             if r == 0:
                 # No freedom left: the level is evaluated, not solved.
                 eq, viol = level_residuals(lv, x)
                 out.append(LevelSolution(True, "no_freedom", eq, viol, 0, time.perf_counter() - t0))
-                self._carry(lv, x, carried)  # r = 0: nothing left to fix
                 continue
+            ncar = Cc.shape[0]
+            CcB = Cc @ B if ncar else None
 
             # Reduced equality task: min ||AB z - res||^2 + sigma ||z||^2 (full) or
             # + sigma ||z_null||^2 (null: only where the task leaves z undetermined).
+            rank = 0
             if me:
-                AB = lv.A @ B
-                res = lv.b - lv.A @ x
+                AB = A @ B
+                res = lv.b - A @ x
                 U, sv, Vt = np.linalg.svd(AB, full_matrices=True)
                 smax = sv[0] if sv.size else 0.0
                 rank = int(np.count_nonzero(sv > self.rank_tol * max(smax, 1e-300)))
@@ -337,79 +353,71 @@ class HierarchicalQP:
                 else:
                     z_unc = Vt[:rank].T @ ((U[:, :rank].T @ res) / sv[:rank])
             else:
-                AB = None
-                res = None
-                rank = 0
                 z_unc = np.zeros(r)
 
-            # Inequalities in the reduced coordinates: own rows, then carried rows.
             if mi:
-                CB = lv.C @ B
-                cx = lv.C @ x
+                CB = C @ B
+                cx = C @ x
                 own_lo, own_hi = lv.lower - cx, lv.upper - cx
-            Cc = carried[0]
-            if Cc.shape[0]:
-                CcB = Cc @ B
-                ccx = Cc @ x
-                car_lo = carried[1] - ccx
-                car_hi = carried[2] - ccx
+                g_own = CB @ z_unc
+                feasible = not ((g_own > own_hi).any() or (g_own < own_lo).any())
             else:
-                CcB = car_lo = car_hi = None
+                feasible = True
+            if feasible and ncar:
+                g_car = CcB @ z_unc
+                feasible = not ((g_car > rel_hi).any() or (g_car < rel_lo).any())
 
             mode = "unconstrained"
             iters = 0
             z = z_unc
-            feasible = True
-            if mi:
-                g = CB @ z_unc
-                feasible = bool(np.all(g <= own_hi) and np.all(g >= own_lo))
-            if feasible and CcB is not None:
-                g = CcB @ z_unc
-                feasible = bool(np.all(g <= car_hi) and np.all(g >= car_lo))
-
             if not feasible:
-                H = AB.T @ AB if me else np.zeros((r, r))
-                if full_reg or not me:
-                    H[np.diag_indices(r)] += sigma
-                else:
-                    Vn = Vt[rank:].T
-                    H += sigma * (Vn @ Vn.T)
-                cz = -(AB.T @ res) if me else np.zeros(r)
                 z = None
-                # Rows scaled to unit norm in z, rows that z cannot move dropped: a row of
-                # norm 1e-7 (a delta_d bound seen through the null-space basis) otherwise
-                # lets piqp certify a feasible problem as infeasible.
-                if CcB is not None:
-                    car = _condition_rows(CcB, car_lo, car_hi, carried[0])
-                else:
-                    car = (np.zeros((0, r)), np.zeros(0), np.zeros(0), True)
-                if me == 0 and self.hard_first:
-                    own = _condition_rows(CB, own_lo, own_hi, lv.C, tol=self.feas_tol)
-                    if own[3]:  # dropped own rows are satisfied: the hard QP may be feasible
-                        # The cost is sigma/2 ||z||^2 alone: scale it by 1/sigma so that
-                        # the solver's absolute tolerances see a well-scaled problem.
-                        sol, exact, iters = self._qp(
-                            self._identity(r),
-                            np.zeros(r),
-                            np.vstack([own[0], car[0]]),
-                            np.concatenate([own[1], car[1]]),
-                            np.concatenate([own[2], car[2]]),
-                        )
-                        if sol is not None:
-                            z, mode = sol, "hard_qp" if exact else "hard_qp_inexact"
-                if z is None and mi:
-                    sol, exact, it2 = self._slack_qp(H, cz, CB, own_lo, own_hi, *car[:3])
-                    iters += it2
+                car = (
+                    _condition_rows(CcB, rel_lo, rel_hi, c_norm)
+                    if ncar
+                    else (np.zeros((0, r)), np.zeros(0), np.zeros(0), True)
+                )
+                own = _condition_rows(CB, own_lo, own_hi, None, tol) if mi else None
+                # 1) Keep the level's unconstrained optimum and move only along the null
+                #    space of its equalities: min ||w||^2 s.t. the rows at z_unc + N w. If
+                #    feasible, this is the optimum (zero slack, sigma as tie-breaker).
+                if rank < r and self.hard_first and (own is None or own[3]):
+                    N = Vt[rank:].T if me else None
+                    rows = [car[0]] if own is None else [own[0], car[0]]
+                    Gz = np.vstack(rows) if len(rows) > 1 else rows[0]
+                    lo_z = car[1] if own is None else np.concatenate([own[1], car[1]])
+                    hi_z = car[2] if own is None else np.concatenate([own[2], car[2]])
+                    shift = Gz @ z_unc
+                    Gw = Gz @ N if N is not None else Gz
+                    k = Gw.shape[1]
+                    sol, exact, iters = self._qp(
+                        self._identity(k), np.zeros(k), Gw, lo_z - shift, hi_z - shift
+                    )
                     if sol is not None:
-                        z, mode = sol[:r], "slack_qp" if exact else "slack_qp_inexact"
-                elif z is None:
-                    # Only carried rows and the unconstrained step violates them: a plain QP
-                    # (z = 0 is feasible by construction, so this is never infeasible).
-                    sol, exact, it2 = self._qp(H, cz, *car[:3])
-                    iters += it2
-                    if sol is not None:
-                        z, mode = sol, "hard_qp" if exact else "hard_qp_inexact"
+                        z = z_unc + (N @ sol if N is not None else sol)
+                        mode = "hard_qp" if exact else "hard_qp_inexact"
+                # 2) Otherwise the level trades its equalities against the rows: the
+                #    slack QP (31)-(35), or a plain QP when only carried rows bind.
                 if z is None:
+                    H = AB.T @ AB if me else np.zeros((r, r))
+                    if full_reg or not me:
+                        H[np.diag_indices(r)] += sigma
+                    else:
+                        Vn = Vt[rank:].T
+                        H += sigma * (Vn @ Vn.T)
+                    cz = -(AB.T @ res) if me else np.zeros(r)
+                    if mi:
+                        sol, exact, it2 = self._slack_qp(H, cz, CB, own_lo, own_hi, *car[:3])
+                        label = "slack_qp"
+                    else:
+                        # z = 0 is feasible by construction: never infeasible.
+                        sol, exact, it2 = self._qp(H, cz, *car[:3])
+                        label = "qp"
+                    iters += it2
+                    if sol is not None:
+                        z = sol[:r]
+                        mode = label if exact else label + "_inexact"
+                if z is None or not np.all(np.isfinite(z)):
                     out.append(
                         LevelSolution(
                             False,
@@ -422,14 +430,35 @@ class HierarchicalQP:
                     return Solution(x, False, out, time.perf_counter() - t_start)
 
             x = x + B @ z
-            eq, viol = level_residuals(lv, x)
+            eq = float(np.linalg.norm(res - AB @ z)) if me else 0.0
+            viol = 0.0
+            fixed = None
+            if ncar:
+                # Carried bounds relative to the new x, widened so z = 0 stays feasible.
+                g_car = CcB @ z
+                rel_lo = np.minimum(rel_lo - g_car, -tol)
+                rel_hi = np.maximum(rel_hi - g_car, tol)
+            if mi:
+                cx = cx + CB @ z
+                s_up = np.maximum(cx - lv.upper, 0.0)
+                s_dn = np.maximum(lv.lower - cx, 0.0)
+                viol = float(np.linalg.norm(s_up + s_dn))
+                # Carry the rows down (35); rows violated at the optimum are fixed instead
+                # (see _carry_rule).
+                violated = (s_up > self.active_tol) | (s_dn > self.active_tol)
+                keep = ~violated
+                Cc = np.vstack([Cc, C[keep]])
+                c_norm = np.concatenate([c_norm, np.linalg.norm(C[keep], axis=1)])
+                rel_lo = np.concatenate([rel_lo, (lv.lower - s_dn - cx)[keep] - tol])
+                rel_hi = np.concatenate([rel_hi, (lv.upper + s_up - cx)[keep] + tol])
+                if violated.any():
+                    fixed = C[violated]
             out.append(LevelSolution(True, mode, eq, viol, r, time.perf_counter() - t0, iters))
-            fixed = self._carry(lv, x, carried)
 
             # Shrink the free space by the null space of this level's equalities (29)-(30),
-            # and of its violated inequality rows (their value is fixed, see _carry).
-            if fixed.shape[0]:
-                E = np.vstack([lv.A, fixed]) @ B
+            # and of its violated inequality rows (their value is fixed, see _carry_rule).
+            if fixed is not None:
+                E = np.vstack([A, fixed]) @ B
                 _, sv, Vt = np.linalg.svd(E, full_matrices=True)
                 smax = sv[0] if sv.size else 0.0
                 rank = int(np.count_nonzero(sv > self.rank_tol * max(smax, 1e-300)))
@@ -494,39 +523,21 @@ class HierarchicalQP:
             hi[j:] = car_hi
         return self._qp(P, c, G, lo, hi)
 
-    def _carry(self, lv: Level, x: np.ndarray, carried: list[np.ndarray]) -> np.ndarray:
-        """Carry this level's inequalities down with their optimal slacks (35).
+    @staticmethod
+    def _carry_rule() -> None:
+        """How inequalities are carried down (35), implemented inline in ``solve``.
 
-        A row violated at the optimum (slack > active_tol) has the same value c x = u + s*
-        in every optimal solution of its level (were c x smaller, a smaller slack would be
-        feasible, contradicting the uniqueness of the optimal slack), so the carried
-        inequality of (35) is in fact an equality: it is returned, to be added to the
-        null-space basis, instead of being carried. This is the same feasible set as (35),
-        without the zero-width inequality pairs an interior-point solver stalls on.
+        A row violated at its level's optimum (slack > active_tol) has the same value
+        c x = u + s* in every optimal solution of that level (were c x smaller, a smaller
+        slack would be feasible, contradicting the uniqueness of the optimal slack), so
+        the carried inequality of (35) is in fact an equality: it is added to the
+        null-space basis instead of being carried. Same feasible set as (35), without
+        the zero-width inequality pairs an interior-point solver stalls on.
 
-        The bounds already carried are widened to contain the new x (by at most the QP
+        The other rows are carried with bounds widened by their slack and feas_tol; after
+        each level the bounds are widened to contain the new x (by at most the QP
         solver's tolerance), so that z = 0 stays feasible for every lower level.
-
-        Returns:
-            The violated rows of ``lv.C`` (k, n), k >= 0.
         """
-        tol = self.feas_tol
-        Cc, lo_c, hi_c = carried
-        if Cc.shape[0]:
-            ccx = Cc @ x
-            np.minimum(lo_c, ccx - tol, out=lo_c)
-            np.maximum(hi_c, ccx + tol, out=hi_c)
-        if lv.C.shape[0] == 0:
-            return lv.C
-        cx = lv.C @ x
-        s_up = np.maximum(cx - lv.upper, 0.0)
-        s_dn = np.maximum(lv.lower - cx, 0.0)
-        violated = (s_up > self.active_tol) | (s_dn > self.active_tol)
-        keep = ~violated
-        carried[0] = np.vstack([Cc, lv.C[keep]])
-        carried[1] = np.concatenate([lo_c, (lv.lower - s_dn - tol)[keep]])
-        carried[2] = np.concatenate([hi_c, (lv.upper + s_up + tol)[keep]])
-        return lv.C[violated]
 
 
 def _finite_level(lv: Level, n: int) -> bool:
@@ -547,21 +558,30 @@ def _finite_level(lv: Level, n: int) -> bool:
 
 
 def _condition_rows(
-    GB: np.ndarray, lo: np.ndarray, hi: np.ndarray, G: np.ndarray, tol: float = 0.0
+    GB: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    g_norm: np.ndarray | None,
+    tol: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
     """Scale the reduced rows ``lo <= GB z <= hi`` to unit norm and drop the rows that z
-    cannot move (reduced norm below 1e-9 of the row's norm in x).
+    cannot move (reduced norm below 1e-9 of the row's norm in x, ``g_norm``; None: only
+    rows of exactly zero reduced norm are dropped).
+
+    A row of norm 1e-7 (a delta_d bound seen through the null-space basis) otherwise lets
+    piqp certify a feasible problem as infeasible.
 
     Returns:
         (rows, lo, hi, dropped_ok): dropped_ok is False when a dropped row is violated at
         z = 0 by more than ``tol`` (the hard problem is then infeasible).
     """
-    nrm = np.linalg.norm(GB, axis=1)
-    keep = nrm > 1e-9 * np.maximum(np.linalg.norm(G, axis=1), 1e-300)
+    nrm = np.sqrt(np.einsum("ij,ij->i", GB, GB))
+    floor = 1e-300 if g_norm is None else np.maximum(1e-9 * g_norm, 1e-300)
+    keep = nrm > floor
     ok = True
-    if not np.all(keep):
+    if not keep.all():
         gone = ~keep
-        ok = bool(np.all(lo[gone] <= tol) and np.all(hi[gone] >= -tol))
+        ok = bool((lo[gone] <= tol).all() and (hi[gone] >= -tol).all())
         GB, lo, hi, nrm = GB[keep], lo[keep], hi[keep], nrm[keep]
     inv = 1.0 / nrm
     return GB * inv[:, None], lo * inv, hi * inv, ok
