@@ -165,6 +165,7 @@ class _Workspace:
         self.A5 = np.zeros((nj + 3 * nc, n))
         self.b5 = np.zeros(nj + 3 * nc)
         empty_C, empty = np.zeros((0, n)), np.zeros(0)
+        self.force_weight = None  # weight written into A5's force block
         self.levels = [
             Level(self.A1, self.b1, empty_C, empty, empty, LEVEL_NAMES[0]),
             Level(np.zeros((0, n)), empty, self.C2, self.hi2, self.lo2, LEVEL_NAMES[1]),
@@ -174,6 +175,23 @@ class _Workspace:
         ]
         self.Jc = np.zeros((3 * nc, nv))  # stacked stance-foot Jacobians
         self.Jcdv = np.zeros(3 * nc)  # stacked J_c_dot v
+        # Index patterns of the per-foot blocks, for one fancy-indexed write per block.
+        k = np.arange(nc)
+        c3 = np.arange(3)
+        self.force_cols = (self.f0 + 3 * k[:, None] + c3).ravel()  # (3 nc,) foot k, axis c
+        # friction rows (45): row nj + sides k + j, column f0 + 3 k + c
+        j = np.arange(sides)
+        self.fr_rows = np.broadcast_to(
+            (nj + sides * k[:, None] + j)[:, :, None], (nc, sides, 3)
+        ).ravel()
+        self.fr_cols = np.broadcast_to(
+            (self.f0 + 3 * k[:, None] + c3)[:, None, :], (nc, sides, 3)
+        ).ravel()
+        # force modulation rows (50): row nj + sides nc + k, columns of foot k
+        self.fm_rows = np.repeat(nj + sides * nc + k, 3)
+        # soft contact (55): force rows k, kinematic rows nc + k, delta columns d0 + k
+        self.row_k = np.repeat(k, 3)
+        self.delta_cols = self.d0 + k
 
 
 class WholeBodyController:
@@ -311,13 +329,20 @@ class WholeBodyController:
         ws = self.workspace(nc)
         f0, d0 = ws.f0, ws.d0
 
-        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(v))):
+        if not (
+            np.isfinite(q).all()
+            and np.isfinite(v).all()
+            and np.isfinite(kp).all()
+            and np.isfinite(kd).all()
+            and np.isfinite(terrain_normal).all()
+        ):
             return self._failure(nc)
 
         # Touchdown resets the history (paper: the penetration starts from zero).
         touchdown = contact & ~self._prev_contact
-        self.delta_prev1[touchdown | ~contact] = 0.0
-        self.delta_prev2[touchdown | ~contact] = 0.0
+        reset = touchdown | ~contact
+        self.delta_prev1[reset] = 0.0
+        self.delta_prev2[reset] = 0.0
         self._prev_contact[:] = contact
 
         # -- model terms: M, h, foot Jacobians and J_dot v (one computeAllTerms) --------
@@ -333,83 +358,86 @@ class WholeBodyController:
             p[i] = data.oMf[fid].translation
         R = data.oMi[1].rotation
         vB, wB = v[:3], v[3:6]
+        Jv = (J.reshape(12, nv) @ v).reshape(4, 3)  # foot velocities (world)
 
-        # Terrain frames at each stance foot: normal n, heading h (base x projected on the
+        # Terrain frames at every foot: normal n, heading h (base x projected on the
         # terrain plane) and lateral l = n x h, for (45)-(49) and (55).
-        normals = np.asarray(terrain_normal, dtype=float)
-        if normals.ndim == 1:
-            normals = np.broadcast_to(normals / np.linalg.norm(normals), (4, 3))
+        N = np.asarray(terrain_normal, dtype=float)
+        if N.ndim == 1:
+            N = np.broadcast_to(N / math.sqrt(float(N @ N)), (4, 3))
         else:
-            normals = normals / np.linalg.norm(normals, axis=1, keepdims=True)
+            N = N / np.sqrt(np.einsum("ij,ij->i", N, N))[:, None]
+        x_axis = R[:, 0]
+        Hd = x_axis - (N @ x_axis)[:, None] * N
+        hn = np.sqrt(np.einsum("ij,ij->i", Hd, Hd))
+        if (hn < 1e-6).any():  # base x along the normal: any tangent will do
+            alt = np.array([1.0, 0.0, 0.0]) - N[:, :1] * N
+            Hd = np.where((hn < 1e-6)[:, None], alt, Hd)
+            hn = np.sqrt(np.einsum("ij,ij->i", Hd, Hd))
+        Hd = Hd / hn[:, None]
+        Ld = N[:, [1, 2, 0]] * Hd[:, [2, 0, 1]] - N[:, [2, 0, 1]] * Hd[:, [1, 2, 0]]
         kp_f = np.broadcast_to(np.asarray(kp, dtype=float), (4,))
         kd_f = np.broadcast_to(np.asarray(kd, dtype=float), (4,))
-        scale = (
-            np.ones(4)
-            if normal_force_scale is None
-            else np.clip(np.asarray(normal_force_scale, dtype=float), 0.0, 1.0)
-        )
 
         Jc, Jcdv = ws.Jc, ws.Jcdv
+        Ns = N[stance]
         if nc:
             Jc[:] = J[stance].reshape(3 * nc, nv)
             Jcdv[:] = Jdv[stance].reshape(3 * nc)
+        JcT = Jc.T
 
         # -- level 1: physical consistency (41) -------------------------------------------
         ws.A1[:, :nv] = M[:6]
-        ws.A1[:, f0:d0] = -Jc[:, :6].T
+        ws.A1[:, f0:d0] = -JcT[:6]
         ws.b1[:] = -h[:6]
 
         # -- level 2: torque limits (43), friction pyramid (45), force modulation (50) -----
         C2, lo2, hi2 = ws.C2, ws.lo2, ws.hi2
         C2[:nj, :nv] = M[6:]
-        C2[:nj, f0:d0] = -Jc[:, 6:].T
+        C2[:nj, f0:d0] = -JcT[6:]
         lo2[:nj] = -self.tau_max - h[6:]
         hi2[:nj] = self.tau_max - h[6:]
-        s = self.sides
-        r_fm = nj + s * nc  # first force-modulation row
-        tangents = np.empty((nc, 2, 3))
-        for k, i in enumerate(stance):
-            n_i = normals[i]
-            h_i = R[:, 0] - (R[:, 0] @ n_i) * n_i
-            norm = math.sqrt(float(h_i @ h_i))
-            if norm < 1e-6:  # base x along the normal: any tangent will do
-                h_i = np.array([1.0, 0.0, 0.0]) - n_i[0] * n_i
-                norm = math.sqrt(float(h_i @ h_i))
-            h_i = h_i / norm
-            l_i = _cross(n_i, h_i)
-            tangents[k, 0], tangents[k, 1] = h_i, l_i
-            cols = slice(f0 + 3 * k, f0 + 3 * k + 3)
-            rows = slice(nj + s * k, nj + s * (k + 1))
-            C2[rows, cols] = self._cos[:, None] * h_i + self._sin[:, None] * l_i - self.mu * n_i
-            C2[r_fm + k, cols] = n_i
-        # friction rows: lo = -inf, hi = 0 (set at allocation, never changed)
-        f_lo = scale[stance] * self.f_min
-        f_hi = np.full(nc, self.f_max)
-        if self.fade_max:
-            f_hi = np.maximum(scale[stance] * self.f_max, f_lo)
-        lo2[r_fm:] = f_lo
-        hi2[r_fm:] = f_hi
+        if nc:
+            # side j of foot k: (cos t_j h_k + sin t_j l_k - mu n_k)' f_k <= 0
+            D = (
+                self._cos[None, :, None] * Hd[stance, None, :]
+                + self._sin[None, :, None] * Ld[stance, None, :]
+                - self.mu * Ns[:, None, :]
+            )
+            C2[ws.fr_rows, ws.fr_cols] = D.ravel()
+            C2[ws.fm_rows, ws.force_cols] = Ns.ravel()
+            scale = (
+                np.ones(nc)
+                if normal_force_scale is None
+                else np.clip(np.asarray(normal_force_scale, dtype=float)[stance], 0.0, 1.0)
+            )
+            r_fm = nj + self.sides * nc
+            lo2[r_fm:] = scale * self.f_min
+            hi2[r_fm:] = (
+                np.maximum(scale * self.f_max, scale * self.f_min) if self.fade_max else self.f_max
+            )
+            # friction rows keep lo = -inf, hi = 0 from the allocation
 
         # -- level 3: soft contact (55) / rigid contact (3) ------------------------------
         A3, b3 = ws.A3, ws.b3
         if self.soft and nc:
             d1, d2 = self.delta_prev1[stance], self.delta_prev2[stance]
-            kp_s, kd_s = kp_f[stance], kd_f[stance]
             inv_dt, inv_dt2 = 1.0 / dt, 1.0 / (dt * dt)
-            for k, i in enumerate(stance):
-                n_i = normals[i]
-                cols = slice(f0 + 3 * k, f0 + 3 * k + 3)
-                # force row: n'f - (kp + kd/dt) delta = -kd/dt delta_{k-1}
-                A3[k, cols] = n_i
-                A3[k, d0 + k] = -(kp_s[k] + kd_s[k] * inv_dt)
-                # normal kinematics: n'J v_dot + delta/dt^2 = -n'J_dot v + (2 d1 - d2)/dt^2
-                A3[nc + k, :nv] = n_i @ J[i]
-                A3[nc + k, d0 + k] = inv_dt2
-                # tangential: [h; l]' (J v_dot + J_dot v) = 0
-                A3[2 * nc + 2 * k : 2 * nc + 2 * k + 2, :nv] = tangents[k] @ J[i]
-                b3[nc + k] = -(n_i @ Jdv[i]) + (2.0 * d1[k] - d2[k]) * inv_dt2
-                b3[2 * nc + 2 * k : 2 * nc + 2 * k + 2] = -(tangents[k] @ Jdv[i])
-            b3[:nc] = -kd_s * inv_dt * d1
+            kds = kd_f[stance] * inv_dt
+            k = np.arange(nc)
+            # force rows: n'f - (kp + kd/dt) delta = -kd/dt delta_{k-1}
+            A3[ws.row_k, ws.force_cols] = Ns.ravel()
+            A3[k, ws.delta_cols] = -(kp_f[stance] + kds)
+            b3[:nc] = -kds * d1
+            # normal kinematics: n'J v_dot + delta/dt^2 = -n'J_dot v + (2 d1 - d2)/dt^2
+            Js = J[stance]
+            A3[nc : 2 * nc, :nv] = np.einsum("kc,kcn->kn", Ns, Js)
+            A3[nc + k, ws.delta_cols] = inv_dt2
+            b3[nc : 2 * nc] = (2.0 * d1 - d2) * inv_dt2 - np.einsum("kc,kc->k", Ns, Jdv[stance])
+            # tangential: [h; l]' (J v_dot + J_dot v) = 0
+            T = np.stack([Hd[stance], Ld[stance]], axis=1)  # (nc, 2, 3)
+            A3[2 * nc :, :nv] = np.einsum("kjc,kcn->kjn", T, Js).reshape(2 * nc, nv)
+            b3[2 * nc :] = -np.einsum("kjc,kc->kj", T, Jdv[stance]).ravel()
         elif nc:
             A3[:, :nv] = Jc
             b3[:] = -Jcdv
@@ -418,10 +446,9 @@ class WholeBodyController:
         A4, b4 = ws.A4, ws.b4
         ref = reference
         A4[0:3, 0:3] = R
-        vel_w = R @ vB
         b4[0:3] = (
             ref.base_acceleration
-            + self.kd_lin * (ref.base_velocity - vel_w)
+            + self.kd_lin * (ref.base_velocity - R @ vB)
             + self.kp_lin * (ref.base_position - q[:3])
             - R @ _cross(wB, vB)
         )
@@ -432,27 +459,34 @@ class WholeBodyController:
             + self.kd_ang * (ref.base_angular_velocity - R @ wB)
             + self.kp_ang * pin.log3(R_des @ R.T)
         )
-        for k, i in enumerate(swing):
-            rows = slice(6 + 3 * k, 9 + 3 * k)
-            A4[rows, :nv] = J[i]
-            b4[rows] = (
-                ref.foot_accelerations[i]
-                + self.kd_sw * (ref.foot_velocities[i] - J[i] @ v)
-                + self.kp_sw * (ref.foot_positions[i] - p[i])
-                - Jdv[i]
-            )
+        if swing.size:
+            A4[6:, :nv] = J[swing].reshape(3 * swing.size, nv)
+            b4[6:] = (
+                ref.foot_accelerations[swing]
+                + self.kd_sw * (ref.foot_velocities[swing] - Jv[swing])
+                + self.kp_sw * (ref.foot_positions[swing] - p[swing])
+                - Jdv[swing]
+            ).ravel()
 
         # -- level 5: energy (58) and contact forces (59) -------------------------------
         A5, b5 = ws.A5, ws.b5
         we, wf = self.w_energy, self.w_force
         A5[:nj, :nv] = we * M[6:]
-        A5[:nj, f0:d0] = -we * Jc[:, 6:].T
+        A5[:nj, f0:d0] = -we * JcT[6:]
         b5[:nj] = -we * h[6:]
-        if nc:
+        if nc and ws.force_weight != wf:
             A5[nj:, f0:d0] = wf * np.eye(3 * nc)
+            ws.force_weight = wf
 
         # -- solve ----------------------------------------------------------------------
-        sol = self.hqp.solve(ws.levels, ws.n)
+        try:
+            # Inputs were checked above; a non-finite reference or terrain value still
+            # fails the solve (or its result) below, never the control loop.
+            sol = self.hqp.solve(ws.levels, ws.n, check=False)
+        except np.linalg.LinAlgError:
+            return self._failure(nc)
+        if sol.found and not np.isfinite(sol.x).all():
+            sol.found = False
         if not sol.found:
             out = self._failure(nc)
             out.levels = sol.levels

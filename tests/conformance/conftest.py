@@ -1,0 +1,31 @@
+"""Fixtures of the robot-backend conformance suite (see conformance_harness.py)."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+
+# The harness is a plain module beside the tests (import mode importlib: no package).
+sys.path.insert(0, str(Path(__file__).parent))
+
+from conformance_harness import Setup, connect, hold_policy, load_setup, stop  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def setup() -> Setup:
+    return load_setup()
+
+
+@pytest.fixture(scope="module")
+def realtime(setup: Setup):
+    """A backend in realtime mode, answered by a joint PD on its first joint positions."""
+    peer = connect(setup, "realtime", "--duration", "300")
+    first = peer.wait_states(1, timeout=60.0)[0].msg
+    peer.hold_target = first["q"][7:].copy()
+    peer.policy = hold_policy(setup, peer.hold_target)
+    peer.wait_states(20)
+    yield peer
+    if peer.proc.poll() is None:
+        stop(peer)

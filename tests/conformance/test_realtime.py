@@ -1,0 +1,309 @@
+"""A robot backend in realtime mode, checked through the bus alone (docs/hardware.md).
+
+One backend process serves the whole module; the tests run in file order and each
+leaves the peer holding the joints with a valid PD command.
+"""
+
+from __future__ import annotations
+
+import math
+
+import msgpack
+import numpy as np
+import pytest
+
+from sbip.messages import make_header
+
+from conformance_harness import Peer, Received, Setup, drive_law, hold_policy, nan_policy, stop
+
+pytestmark = pytest.mark.timeout(120)
+
+# Tolerances of a backend running on a shared machine (or a real robot's clock).
+RATE_TOLERANCE = 0.15  # wall-clock state rate within 15 % of rates.control_hz
+STAMP_TOLERANCE = 0.02  # robot-time step between states within 2 % of the period
+QUAT_TOLERANCE = 1e-6
+GRAVITY = 9.81
+
+
+def _steady(peer: Peer, state: Received, ticks: int = 3) -> dict | None:
+    """The command fields that answered every state of the ``ticks`` periods before
+    ``state`` if they were one and the same valid command, else None."""
+    period = peer.setup.period_ns
+    lo = state.stamp - ticks * period
+    with peer.cond:
+        recent = [s for s in peer.sent if lo <= s.input_stamp < state.stamp]
+        # The zero-order hold runs on the newest command, so states answered
+        # just before the window count too.
+        before = [s for s in peer.sent if s.input_stamp < lo][-1:]
+    window = before + recent
+    if len(recent) < ticks - 1 or not window:
+        return None
+    first = window[0].fields
+    if first is None or any(s.fields is not first for s in window):
+        return None
+    return first
+
+
+def _law_residual(peer: Peer, states: list[Received]) -> np.ndarray:
+    """Per state (with a steady command): max |tau_measured - drive law| [N m]."""
+    out = []
+    for st in states:
+        fields = _steady(peer, st)
+        if fields is None:
+            continue
+        m = st.msg
+        law = drive_law(fields, m["q"][7:], m["v"][6:], peer.setup.torque_limit)
+        out.append(np.max(np.abs(m["tau_measured"] - law)))
+    return np.asarray(out)
+
+
+def _rotation_xyzw(quat: np.ndarray) -> np.ndarray:
+    x, y, z, w = quat
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def _ensure_running(peer: Peer) -> None:
+    """Hold where the robot is and wait until the backend reports it is running."""
+    peer.hold_target = peer.latest_state()["q"][7:].copy()
+    peer.policy = hold_policy(peer.setup, peer.hold_target)
+    peer.wait_status(lambda s: s["state"] == "running", timeout=5.0)
+
+
+def test_state_stream_rate_stamps_and_fields(realtime: Peer, setup: Setup) -> None:
+    n = int(2.0 * setup.cfg["rates"]["control_hz"])  # 2 s of states
+    states = realtime.wait_states(n)
+    assert not realtime.bad_states, realtime.bad_states[:3]
+    stamps = np.array([s.stamp for s in states])
+    recv = np.array([s.t_recv for s in states], dtype=float)
+    period = setup.period_ns
+    # Rate: wall clock, and the robot clock that stamps the data.
+    wall_rate = (n - 1) / ((recv[-1] - recv[0]) * 1e-9)
+    hz = float(setup.cfg["rates"]["control_hz"])
+    assert abs(wall_rate / hz - 1.0) < RATE_TOLERANCE, f"{wall_rate:.1f} Hz for {hz:g} Hz"
+    steps = np.diff(stamps)
+    assert np.all(steps > 0), "stamps not strictly increasing"
+    assert abs(np.median(steps) / period - 1.0) < STAMP_TOLERANCE, np.median(steps)
+    robot_span, wall_span = stamps[-1] - stamps[0], recv[-1] - recv[0]
+    assert abs(robot_span / wall_span - 1.0) < RATE_TOLERANCE, "robot clock vs wall clock"
+    seqs = [s.msg["header"]["seq"] for s in states]
+    assert np.all(np.diff(seqs) > 0), "seq not increasing"
+    for st in states:
+        m = st.msg
+        assert m["robot"] == setup.cfg["robot"]["name"]
+        assert m["header"]["input_stamp"] is None  # a measurement, not a computed output
+        assert m["q"].shape == (setup.nq,) and m["v"].shape == (setup.nv,)
+        assert m["tau_measured"].shape == (setup.nj,)
+        assert abs(np.linalg.norm(m["q"][3:7]) - 1.0) < QUAT_TOLERANCE
+        assert abs(np.linalg.norm(m["imu_orientation"]) - 1.0) < QUAT_TOLERANCE
+        joints = m["q"][7:]
+        assert np.all(joints >= setup.lower - 0.05) and np.all(joints <= setup.upper + 0.05)
+        assert np.all(np.abs(m["tau_measured"]) <= setup.torque_limit * (1 + 1e-9))
+
+
+def test_imu_reads_gravity_in_the_base_frame_at_rest(realtime: Peer, setup: Setup) -> None:
+    # Held still: the specific force is R^T (0, 0, +g) with R from the x y z w quaternion.
+    states = realtime.wait_states(int(0.5 * setup.cfg["rates"]["control_hz"]))
+    force = np.mean([s.msg["imu_linear_acceleration"] for s in states], axis=0)
+    for key in ("imu_orientation",):
+        expected = _rotation_xyzw(states[-1].msg[key]).T @ np.array([0.0, 0.0, GRAVITY])
+        angle = math.degrees(
+            math.acos(np.clip(force @ expected / np.linalg.norm(force) / GRAVITY, -1, 1))
+        )
+        assert angle < 3.0, (force, expected)
+    assert abs(np.linalg.norm(force) / GRAVITY - 1.0) < 0.05, force
+    gyro = np.mean([s.msg["imu_angular_velocity"] for s in states], axis=0)
+    assert np.linalg.norm(gyro) < 0.05, gyro
+
+
+def test_commands_follow_the_drive_law(realtime: Peer, setup: Setup) -> None:
+    _ensure_running(realtime)
+    states = realtime.wait_states(100)
+    residual = _law_residual(realtime, states)
+    assert len(residual) > 50, "too few states answered by one steady command"
+    # tau_measured is measured a little before or after q and v: a small slack.
+    assert np.median(residual) < 0.01 * setup.torque_limit, residual
+    assert np.percentile(residual, 90) < 0.05 * setup.torque_limit, residual
+
+
+def test_a_torque_moves_its_joint_in_its_direction(realtime: Peer, setup: Setup) -> None:
+    _ensure_running(realtime)
+    j, target = setup.j, realtime.hold_target
+    dtau = 0.1 * setup.torque_limit
+    window = int(0.25 * setup.cfg["rates"]["control_hz"])
+    first = max(3, window // 12)  # ~20 ms: the initial acceleration
+    response = {}
+    for sign in (0.0, 1.0, 0.0, -1.0):
+        tau = np.zeros(setup.nj)
+        tau[j] = sign * dtau
+        realtime.policy = hold_policy(setup, target, tau)
+        got = realtime.wait_states(window)
+        v = np.array([s.msg["v"][6 + j] for s in got])
+        q = np.array([s.msg["q"][7 + j] for s in got])
+        tau_j = np.array([s.msg["tau_measured"][j] for s in got])
+        response.setdefault(sign, []).append((v[:first].mean(), q[window // 2 :].mean(), tau_j))
+    realtime.policy = hold_policy(setup, target)
+    base_v = np.mean([r[0] for r in response[0.0]])
+    base_q = np.mean([r[1] for r in response[0.0]])
+    scale = dtau / setup.kp  # the static deflection a PD alone would give [rad]
+    for sign in (1.0, -1.0):
+        v0, q_mean, tau_j = response[sign][0]
+        assert sign * (v0 - base_v) > 0, f"{setup.joint}: {sign * dtau:+g} N m, v {v0 - base_v}"
+        assert sign * (q_mean - base_q) > 0.1 * scale, (
+            f"{setup.joint}: {sign * dtau:+g} N m moved it {q_mean - base_q:+.4f} rad "
+            f"(PD alone: {sign * scale:+.4f})"
+        )
+
+
+def test_torque_is_clamped_to_the_limit(realtime: Peer, setup: Setup) -> None:
+    _ensure_running(realtime)
+    j, target = setup.j, realtime.hold_target
+    tau = np.zeros(setup.nj)
+    tau[j] = 3.0 * setup.torque_limit
+    pulse = hold_policy(setup, target, tau)
+    start = len(realtime.states)
+    for _ in range(2):  # two control periods at the limit, then hold again
+        state = realtime.wait_states(1)[0].msg
+        realtime.policy = None
+        realtime.answer(state, pulse)
+    realtime.policy = hold_policy(setup, target)
+    realtime.wait_states(40)
+    with realtime.cond:
+        after = realtime.states[start:]
+    peak = max(s.msg["tau_measured"][j] for s in after)
+    assert peak == pytest.approx(setup.torque_limit, rel=0.01), peak
+    worst = max(np.max(np.abs(s.msg["tau_measured"])) for s in after)
+    assert worst <= setup.torque_limit * (1 + 1e-9)
+
+
+def _safe_mode_onset(peer: Peer, states: list[Received], last_valid: dict) -> Received:
+    """The first state whose torques no longer follow the last valid command."""
+    limit = peer.setup.torque_limit
+    for st in states:
+        m = st.msg
+        law = drive_law(last_valid, m["q"][7:], m["v"][6:], limit)
+        if np.max(np.abs(m["tau_measured"] - law)) > 0.05 * limit:
+            return st
+    pytest.fail("the torques kept following the last valid command")
+
+
+def _dissipative(states: list[Received], setup: Setup) -> None:
+    """Safe mode is joint damping: measured torques never push the joints."""
+    for st in states:
+        power = st.msg["tau_measured"] @ st.msg["v"][6:]
+        assert power <= 0.01 * setup.torque_limit, (st.stamp, power)
+
+
+def _check_safe_mode(peer: Peer, setup: Setup, start: int, last_valid: dict) -> None:
+    status = peer.wait_status(lambda s: s["state"] == "safe_mode", timeout=5.0)
+    assert status["service"] == peer.service
+    assert peer.proc.poll() is None, peer.exit_info()
+    peer.wait_states(20)  # it keeps publishing
+    with peer.cond:
+        states = peer.states[start:]
+        last_stamp = max(s.input_stamp for s in peer.sent if s.fields is last_valid)
+    onset = _safe_mode_onset(peer, [s for s in states if s.stamp > last_stamp], last_valid)
+    age = onset.stamp - last_stamp
+    # The held command goes stale after timeouts.command (robot time since the state it
+    # answered); the first damped state is at most a few periods later.
+    assert setup.timeout_ns <= age <= setup.timeout_ns + 4 * setup.period_ns, age / 1e6
+    _dissipative([s for s in states if s.stamp > onset.stamp], setup)
+
+
+def test_nan_commands_are_never_applied_and_end_in_safe_mode(
+    realtime: Peer, setup: Setup
+) -> None:
+    _ensure_running(realtime)
+    last_valid = realtime.policy(None)[1]
+    realtime.wait_states(5)
+    start = len(realtime.states)
+    realtime.policy = nan_policy(setup)
+    _check_safe_mode(realtime, setup, start, last_valid)
+    with realtime.cond:
+        n_nan = sum(1 for s in realtime.sent if s.label == "nan")
+    status = realtime.wait_status(lambda s: True)
+    assert status["rejected"].get("robot/command", 0) >= min(n_nan, 1), status["rejected"]
+    # Valid commands again: running, and the drive law holds.
+    _ensure_running(realtime)
+    residual = _law_residual(realtime, realtime.wait_states(40))
+    assert len(residual) > 20 and np.median(residual) < 0.01 * setup.torque_limit
+
+
+def test_a_stale_command_ends_in_safe_mode_and_recovers(realtime: Peer, setup: Setup) -> None:
+    _ensure_running(realtime)
+    last_valid = realtime.policy(None)[1]
+    realtime.wait_states(5)
+    start = len(realtime.states)
+    realtime.policy = None  # stop sending
+    _check_safe_mode(realtime, setup, start, last_valid)
+    status = realtime.wait_status(lambda s: s["state"] == "safe_mode")
+    assert status["note"], "safe mode without a reason on the status"
+    _ensure_running(realtime)
+    residual = _law_residual(realtime, realtime.wait_states(40))
+    assert len(residual) > 20 and np.median(residual) < 0.01 * setup.torque_limit
+
+
+def _garbage(setup: Setup, stamp: int) -> list[bytes]:
+    """Payloads a robot/command subscriber must reject, one reason each."""
+    header = make_header("robot_command", stamp, 0, stamp)
+
+    def packed(msg: dict) -> bytes:
+        return msgpack.packb(msg, use_bin_type=True)
+
+    def arr(n: int) -> dict:
+        return {"dtype": "<f8", "shape": [n], "data": np.zeros(n).tobytes()}
+
+    return [
+        b"\xc1 not msgpack",
+        packed([1, 2, 3]),
+        packed({"tau": arr(setup.nj)}),  # no header
+        packed({"header": {**header, "type": "robot_state"}, "tau": arr(setup.nj)}),
+        packed({"header": {**header, "version": 999}, "tau": arr(setup.nj)}),
+        packed({"header": header, "tau": arr(setup.nj - 1)}),  # wrong shape
+        packed({"header": header, "tau": arr(setup.nj), "kp": arr(setup.nj + 1)}),
+        packed({"header": header, "tau": {"dtype": "<f8", "shape": [setup.nj], "data": b"x"}}),
+        packed({"header": header, "tau": arr(setup.nj), "torque": 1.0}),  # unknown field
+        packed({"header": header}),  # no tau
+    ]
+
+
+def test_garbage_commands_are_counted_and_change_nothing(realtime: Peer, setup: Setup) -> None:
+    _ensure_running(realtime)
+    # Two heartbeats, so the count covers everything sent before.
+    first = realtime.wait_status(lambda s: True)
+    before = realtime.wait_status(lambda s: s["header"]["seq"] > first["header"]["seq"])
+    count = before["rejected"].get("robot/command", 0)
+    payloads = _garbage(setup, realtime.latest_state()["header"]["stamp"])
+    start = len(realtime.states)
+    for payload in payloads:
+        realtime.send_raw(payload)
+    want = count + len(payloads)
+    after = realtime.wait_status(lambda s: s["rejected"].get("robot/command", 0) >= want)
+    assert after["rejected"]["robot/command"] == want
+    assert after["state"] == "running"  # the valid command stream was not disturbed
+    realtime.wait_states(20)
+    with realtime.cond:
+        states = realtime.states[start:]
+    residual = _law_residual(realtime, states)
+    assert np.median(residual) < 0.01 * setup.torque_limit
+
+
+def test_status_and_clean_shutdown(realtime: Peer, setup: Setup) -> None:
+    status = realtime.wait_status(lambda s: True)
+    assert status["service"] == realtime.service
+    assert status["_key"] == f"{realtime.service}/status"
+    assert status["mode"] == "realtime" and status["alive"]
+    assert isinstance(status["deadline_misses"], int)
+    code, out = stop(realtime)
+    assert code == 0, out
+    with realtime.cond:
+        finals = [s for s in realtime.statuses if not s["alive"]]
+        n_states = len(realtime.states)
+    assert finals, "no final status (alive = false) before exit"
+    # Every state it counted reached the peer (reliable delivery, nothing lost).
+    assert finals[-1]["published"]["robot/state"] == n_states
