@@ -191,6 +191,7 @@ class HierarchicalQP:
         hard_first: solve inequality-only levels as hard QPs first (see module doc).
         active_tol: an inequality row violated by more than this at its level's optimum
             is fixed at its value for the lower levels (see ``_carry``).
+        defer: defer inequality-only levels to the next level (see ``_defer_rule``).
         accept_tol: largest row violation of an unconverged piqp iterate accepted as an
             inexact level solution (see ``_qp``).
     """
@@ -210,6 +211,7 @@ class HierarchicalQP:
         hard_first: bool = True,
         active_tol: float = 1e-6,
         accept_tol: float = 1e-7,
+        defer: bool = True,
     ) -> None:
         if method not in ("nullspace", "projector"):
             raise ValueError(f"method must be 'nullspace' or 'projector', got {method!r}")
@@ -230,6 +232,7 @@ class HierarchicalQP:
         self.hard_first = bool(hard_first)
         self.active_tol = float(active_tol)
         self.accept_tol = float(accept_tol)
+        self.defer = bool(defer)
         self._solvers: dict[tuple[int, int], piqp.DenseSolver] = {}
         self._eye: dict[int, np.ndarray] = {}
 
@@ -306,12 +309,11 @@ class HierarchicalQP:
         if n is None:
             n = levels[0].A.shape[1] if levels else 0
         x = np.zeros(n)
-        out: list[LevelSolution] = []
         if check:
             for lv in levels:
                 if not _finite_level(lv, n):
-                    out.append(LevelSolution(found=False, mode="invalid"))
-                    return Solution(x, False, out, time.perf_counter() - t_start)
+                    bad = LevelSolution(found=False, mode="invalid")
+                    return Solution(x, False, [bad], time.perf_counter() - t_start)
 
         projector = self.method == "projector"
         full_reg = self.regularization == "full"
@@ -320,22 +322,33 @@ class HierarchicalQP:
         B = self._identity(n).copy()  # Z (n x r) or N (n x n)
         r = n
         # Higher-level inequalities with their optimal slacks (35), as bounds relative to
-        # the current x: rel_lo <= Cc (x' - x) <= rel_hi. Updated incrementally.
-        Cc = np.zeros((0, n))
-        c_norm = np.zeros(0)  # row norms of Cc (in x)
-        rel_lo = np.zeros(0)
-        rel_hi = np.zeros(0)
+        # the current x: rel_lo <= Cc (x' - x) <= rel_hi, in preallocated buffers.
+        m_all = sum(lv.C.shape[0] for lv in levels)
+        Cc_buf = np.empty((m_all, n))
+        norm_buf = np.empty(m_all)  # row norms of Cc (in x)
+        lo_buf = np.empty(m_all)
+        hi_buf = np.empty(m_all)
+        ncar = 0
+        # A deferred level (see _defer_rule): its index, its rows carried hard.
+        deferred = -1
+        no_defer: set[int] = set()
+        out: list[LevelSolution | None] = [None] * len(levels)
+        state = None  # saved (x, ncar, bounds) to redo a deferred level
 
-        for lv in levels:
+        i = 0
+        while i < len(levels):
+            lv = levels[i]
             t0 = time.perf_counter()
             A, C = lv.A, lv.C
             me, mi = A.shape[0], C.shape[0]
             if r == 0:
                 # No freedom left: the level is evaluated, not solved.
                 eq, viol = level_residuals(lv, x)
-                out.append(LevelSolution(True, "no_freedom", eq, viol, 0, time.perf_counter() - t0))
+                out[i] = LevelSolution(True, "no_freedom", eq, viol, 0, time.perf_counter() - t0)
+                i += 1
                 continue
-            ncar = Cc.shape[0]
+            Cc = Cc_buf[:ncar]
+            rel_lo, rel_hi = lo_buf[:ncar], hi_buf[:ncar]
             CcB = Cc @ B if ncar else None
 
             # Reduced equality task: min ||AB z - res||^2 + sigma ||z||^2 (full) or
@@ -367,13 +380,34 @@ class HierarchicalQP:
                 g_car = CcB @ z_unc
                 feasible = not ((g_car > rel_hi).any() or (g_car < rel_lo).any())
 
+            if (
+                not feasible
+                and me == 0
+                and self.defer
+                and i not in no_defer
+                and deferred < 0
+                and i + 1 < len(levels)
+                and levels[i + 1].A.shape[0]
+            ):
+                # Defer this inequality-only level: carry its rows hard to the next level.
+                state = (x, ncar, rel_lo.copy(), rel_hi.copy())
+                Cc_buf[ncar : ncar + mi] = C
+                norm_buf[ncar : ncar + mi] = np.sqrt(np.einsum("ij,ij->i", C, C))
+                lo_buf[ncar : ncar + mi] = own_lo - tol
+                hi_buf[ncar : ncar + mi] = own_hi + tol
+                ncar += mi
+                deferred = i
+                out[i] = LevelSolution(True, "deferred", null_dim=r)
+                i += 1
+                continue
+
             mode = "unconstrained"
             iters = 0
             z = z_unc
             if not feasible:
                 z = None
                 car = (
-                    _condition_rows(CcB, rel_lo, rel_hi, c_norm)
+                    _condition_rows(CcB, rel_lo, rel_hi, norm_buf[:ncar])
                     if ncar
                     else (np.zeros((0, r)), np.zeros(0), np.zeros(0), True)
                 )
@@ -381,7 +415,7 @@ class HierarchicalQP:
                 # 1) Keep the level's unconstrained optimum and move only along the null
                 #    space of its equalities: min ||w||^2 s.t. the rows at z_unc + N w. If
                 #    feasible, this is the optimum (zero slack, sigma as tie-breaker).
-                if rank < r and self.hard_first and (own is None or own[3]):
+                if rank < r and self.hard_first and (own is None or own[3]) and car[3]:
                     N = Vt[rank:].T if me else None
                     rows = [car[0]] if own is None else [own[0], car[0]]
                     Gz = np.vstack(rows) if len(rows) > 1 else rows[0]
@@ -398,7 +432,7 @@ class HierarchicalQP:
                         mode = "hard_qp" if exact else "hard_qp_inexact"
                 # 2) Otherwise the level trades its equalities against the rows: the
                 #    slack QP (31)-(35), or a plain QP when only carried rows bind.
-                if z is None:
+                if z is None and car[3]:
                     H = AB.T @ AB if me else np.zeros((r, r))
                     if full_reg or not me:
                         H[np.diag_indices(r)] += sigma
@@ -410,50 +444,72 @@ class HierarchicalQP:
                         sol, exact, it2 = self._slack_qp(H, cz, CB, own_lo, own_hi, *car[:3])
                         label = "slack_qp"
                     else:
-                        # z = 0 is feasible by construction: never infeasible.
+                        # z = 0 is feasible by construction (unless a deferred level's
+                        # rows are carried): never infeasible.
                         sol, exact, it2 = self._qp(H, cz, *car[:3])
                         label = "qp"
                     iters += it2
                     if sol is not None:
                         z = sol[:r]
                         mode = label if exact else label + "_inexact"
-                if z is None or not np.all(np.isfinite(z)):
-                    out.append(
-                        LevelSolution(
-                            False,
-                            "failed",
-                            null_dim=r,
-                            solve_time=time.perf_counter() - t0,
-                            iterations=iters,
-                        )
+                if z is None and deferred >= 0:
+                    # The deferred level's rows cannot hold here: it may be infeasible
+                    # itself. Solve it properly (with its slacks) and redo this level.
+                    x, ncar, lo_saved, hi_saved = state
+                    lo_buf[:ncar], hi_buf[:ncar] = lo_saved, hi_saved
+                    no_defer.add(deferred)
+                    i, deferred = deferred, -1
+                    continue
+                if z is None or not np.isfinite(z).all():
+                    out[i] = LevelSolution(
+                        False,
+                        "failed",
+                        null_dim=r,
+                        solve_time=time.perf_counter() - t0,
+                        iterations=iters,
                     )
-                    return Solution(x, False, out, time.perf_counter() - t_start)
+                    done = [lvs for lvs in out if lvs is not None]
+                    return Solution(x, False, done, time.perf_counter() - t_start)
 
             x = x + B @ z
             eq = float(np.linalg.norm(res - AB @ z)) if me else 0.0
             viol = 0.0
             fixed = None
             if ncar:
-                # Carried bounds relative to the new x, widened so z = 0 stays feasible.
+                # Carried bounds relative to the new x, widened so z = 0 stays feasible
+                # (a deferred level's rows hold now: they join the others).
                 g_car = CcB @ z
-                rel_lo = np.minimum(rel_lo - g_car, -tol)
-                rel_hi = np.maximum(rel_hi - g_car, tol)
+                np.subtract(rel_lo, g_car, out=rel_lo)
+                np.subtract(rel_hi, g_car, out=rel_hi)
+                np.minimum(rel_lo, -tol, out=rel_lo)
+                np.maximum(rel_hi, tol, out=rel_hi)
+            if deferred >= 0:
+                dlv = levels[deferred]
+                d_eq, d_viol = level_residuals(dlv, x)
+                out[deferred] = LevelSolution(True, "deferred", d_eq, d_viol, r, 0.0, 0)
+                deferred = -1
             if mi:
                 cx = cx + CB @ z
                 s_up = np.maximum(cx - lv.upper, 0.0)
                 s_dn = np.maximum(lv.lower - cx, 0.0)
                 viol = float(np.linalg.norm(s_up + s_dn))
-                # Carry the rows down (35); rows violated at the optimum are fixed instead
-                # (see _carry_rule).
+                # Carry the rows down (35); rows violated at the optimum are fixed
+                # instead (see _carry_rule).
                 violated = (s_up > self.active_tol) | (s_dn > self.active_tol)
-                keep = ~violated
-                Cc = np.vstack([Cc, C[keep]])
-                c_norm = np.concatenate([c_norm, np.linalg.norm(C[keep], axis=1)])
-                rel_lo = np.concatenate([rel_lo, (lv.lower - s_dn - cx)[keep] - tol])
-                rel_hi = np.concatenate([rel_hi, (lv.upper + s_up - cx)[keep] + tol])
+                lo_rows = lv.lower - s_dn - cx - tol
+                hi_rows = lv.upper + s_up - cx + tol
+                Ck = C
                 if violated.any():
                     fixed = C[violated]
-            out.append(LevelSolution(True, mode, eq, viol, r, time.perf_counter() - t0, iters))
+                    keep = ~violated
+                    Ck, lo_rows, hi_rows = C[keep], lo_rows[keep], hi_rows[keep]
+                mk = Ck.shape[0]
+                Cc_buf[ncar : ncar + mk] = Ck
+                norm_buf[ncar : ncar + mk] = np.sqrt(np.einsum("ij,ij->i", Ck, Ck))
+                lo_buf[ncar : ncar + mk] = lo_rows
+                hi_buf[ncar : ncar + mk] = hi_rows
+                ncar += mk
+            out[i] = LevelSolution(True, mode, eq, viol, r, time.perf_counter() - t0, iters)
 
             # Shrink the free space by the null space of this level's equalities (29)-(30),
             # and of its violated inequality rows (their value is fixed, see _carry_rule).
@@ -472,8 +528,29 @@ class HierarchicalQP:
                 else:
                     B = B @ Vt[rank:].T
                     r = B.shape[1]
+            i += 1
 
-        return Solution(x, True, out, time.perf_counter() - t_start)
+        if deferred >= 0:  # the last levels had no freedom: evaluate the deferred one
+            d_eq, d_viol = level_residuals(levels[deferred], x)
+            out[deferred] = LevelSolution(True, "deferred", d_eq, d_viol, 0, 0.0, 0)
+        return Solution(
+            x, True, [lvs for lvs in out if lvs is not None], time.perf_counter() - t_start
+        )
+
+    @staticmethod
+    def _defer_rule() -> None:
+        """Deferred inequality-only levels (``defer=True``), implemented in ``solve``.
+
+        A level with inequalities only and no equalities leaves the null space as it is;
+        when its rows hold with zero slack its optimal set is simply their feasible set,
+        and which feasible point it returns does not matter to the levels below (they
+        optimise over the same affine space, subject to the same rows). So instead of
+        solving it (a QP each tick for the WBC's force bounds), its rows are carried hard
+        to the next level, which solves its own problem subject to them. If the next
+        level cannot satisfy them (its QP is infeasible), the deferred level is solved
+        properly, with its slacks, and the next level is redone: the result is the same
+        lexicographic optimum either way.
+        """
 
     def _slack_qp(
         self,

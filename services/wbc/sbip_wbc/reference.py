@@ -1,0 +1,73 @@
+"""The WBC's reference at its own tick time, interpolated from the planner's sampled plan.
+
+Pure: plan fields (arrays) and a time in, a ``Reference``, the stance flags and the
+force-modulation scale out. Positions, velocities and accelerations are interpolated
+linearly between samples; the quaternion is interpolated and renormalised (samples are
+one control period apart, so the chord error is negligible). Contact flags are those of
+the sample at or before ``t`` (contact switches are instantaneous in the gait).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from sbip_wbc.controller import Reference
+
+
+def _bracket(ts: np.ndarray, t: float) -> tuple[int, float]:
+    if len(ts) == 1:
+        return 0, 0.0
+    i = int(np.clip(np.searchsorted(ts, t, side="right") - 1, 0, len(ts) - 2))
+    span = ts[i + 1] - ts[i]
+    a = float(np.clip((t - ts[i]) / span, 0.0, 1.0)) if span > 0 else 0.0
+    return i, a
+
+
+def _lerp(values: np.ndarray, i: int, a: float) -> np.ndarray:
+    if len(values) == 1:
+        return np.array(values[0], dtype=float)
+    return (1.0 - a) * values[i] + a * values[i + 1]
+
+
+def contact_flags_at(plan: dict[str, Any], t: float) -> np.ndarray:
+    """Planned stance flags at ``t`` (sample at or before t; the first before the plan)."""
+    ts = plan["t"]
+    i = int(np.clip(np.searchsorted(ts, t + 1e-9, side="right") - 1, 0, len(ts) - 1))
+    return np.asarray(plan["contact"][i], dtype=bool)
+
+
+def force_scale(plan: dict[str, Any], t: float, contact: np.ndarray, fade_time: float,
+                swing_duration: float) -> np.ndarray | None:
+    """Force-modulation factor (50) in [0, 1] per foot: ramps near touchdown and lift-off.
+
+    In the trot every stance lasts one step of ``swing_duration`` and the plan's ``phase``
+    is the step's phase, so the time since touchdown is ``phase * T_s`` and the time to
+    lift-off is ``(1 - phase) * T_s``. None when the fade is off.
+    """
+    if fade_time <= 0.0:
+        return None
+    i, a = _bracket(plan["t"], t)
+    phase = float(_lerp(plan["phase"], i, a))
+    since = phase * swing_duration
+    until = (1.0 - phase) * swing_duration
+    walking = not np.all(plan["contact"])  # standing: no fade
+    s = min(since, until) / fade_time if walking else 1.0
+    return np.where(contact, np.clip(s, 0.0, 1.0), 0.0)
+
+
+def reference_at(plan: dict[str, Any], t: float) -> Reference:
+    """The base and swing-foot reference of the plan at ``t`` (world frame)."""
+    i, a = _bracket(plan["t"], t)
+    quat = _lerp(plan["base_orientation"], i, a)
+    return Reference(
+        base_position=_lerp(plan["base_position"], i, a),
+        base_velocity=_lerp(plan["base_velocity"], i, a),
+        base_acceleration=_lerp(plan["base_acceleration"], i, a),
+        base_orientation=quat / np.linalg.norm(quat),
+        base_angular_velocity=_lerp(plan["base_angular_velocity"], i, a),
+        foot_positions=_lerp(plan["foot_positions"], i, a),
+        foot_velocities=_lerp(plan["foot_velocities"], i, a),
+        foot_accelerations=_lerp(plan["foot_accelerations"], i, a),
+    )
