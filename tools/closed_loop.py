@@ -16,7 +16,8 @@ import numpy as np
 from sbip_estimator.core import EstimatorParams, TerrainEstimator, contact_at
 from sbip_planner.planner import MotionPlanner
 from sbip_sim.emulator import Emulator
-from sbip_wbc.controller import Reference, WholeBodyController
+from sbip_wbc.controller import Reference
+from sbip_wbc.node import WbcTicker
 
 from sbip.args import add_common_args, config_from_args
 from sbip.node import due_stamp, seconds_to_ns
@@ -67,7 +68,8 @@ def main() -> None:
     sim.reset()
     est = TerrainEstimator(EstimatorParams.from_config(cfg, model.mass), model)
     planner = MotionPlanner(cfg, cfg["planner"]["kind"], model)
-    wbc = WholeBodyController(cfg, cfg["wbc"]["kind"], model)
+    ticker = WbcTicker(cfg, model)
+    wbc = ticker.wbc
     dt = 1.0 / cfg["rates"]["control_hz"]
     p_ctl = seconds_to_ns(dt)
     p_mpc = seconds_to_ns(1.0 / cfg["rates"]["mpc_hz"])
@@ -91,12 +93,9 @@ def main() -> None:
         if t_ns % p_mpc == 0:
             plans[t_ns] = planner.step(t, st["q"], st["v"], st["imu_linear_acceleration"],
                                        terrain, command_at(cfg, t))
-        ref, wbc_contact, scale = reference_from_plan(plan, t, st["q"], wbc)
-        kp = terrain["kp_est"] if terrain else cfg["terrain"]["kp"]
-        kd = terrain["kd_est"] if terrain else cfg["terrain"]["kd"]
-        normal = terrain["normal"] if terrain else np.array([0.0, 0.0, 1.0])
-        out = wbc.step(st["q"], st["v"], ref, wbc_contact, normal, kp, kd, dt,
-                       normal_force_scale=scale)
+        ref, wbc_contact, _ = reference_from_plan(plan, t, st["q"], wbc)
+        ticker.tick(t_ns, st, plan, terrain)
+        out = ticker.last
         if k % int(round(args.print_every / dt)) == 0 or truth["base_contact"] or truth["leg_contact"]:
             bp, bv = truth["base_position"], truth["base_velocity"]
             print(f"t={t:5.2f} base=({bp[0]:+.3f},{bp[1]:+.3f},{bp[2]:.3f}) "

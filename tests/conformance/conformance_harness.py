@@ -8,7 +8,8 @@ environment variables:
   an ``sbip.backends`` entry point and is checked by its name.
 - ``SBIP_CONFORMANCE_ROBOT``: robot config (default ``anymal_c``).
 - ``SBIP_CONFORMANCE_ARGS``: extra flags for the backend and for the config the suite
-  resolves (default ``--terrain rigid`` for the emulator, none otherwise), e.g.
+  resolves (default ``--terrain rigid --incline-deg 10`` for the emulator, none
+  otherwise), e.g.
   ``--config my_robot.toml``. The joint PD of the hold command is ``sim.hold_kp`` and
   ``sim.hold_kd`` of that config.
 - ``SBIP_CONFORMANCE_JOINT``: joint that the torque tests drive (default: the first
@@ -98,7 +99,8 @@ def load_setup() -> Setup:
     """The backend, robot and configuration that the environment selects."""
     backend = os.environ.get("SBIP_CONFORMANCE_BACKEND", "mujoco")
     robot = os.environ.get("SBIP_CONFORMANCE_ROBOT", "anymal_c")
-    default_args = "--terrain rigid" if backend in EMULATOR_NAMES else ""
+    # An incline tilts the base, so that the frame checks tell base from world.
+    default_args = "--terrain rigid --incline-deg 10" if backend in EMULATOR_NAMES else ""
     flags = tuple(shlex.split(os.environ.get("SBIP_CONFORMANCE_ARGS", default_args)))
     parser = argparse.ArgumentParser()
     add_common_args(parser)
@@ -199,7 +201,7 @@ class Peer:
         if rel.split("/")[0] == PEER_NAME:
             return
         msg = decode("status", payload)
-        msg["_key"] = rel
+        msg["_key"], msg["_recv_ns"] = rel, t_recv
         with self.cond:
             self.statuses.append(msg)
             self.cond.notify_all()
@@ -230,9 +232,10 @@ class Peer:
         else:
             msg = {"header": make_header("robot_command", stamp, self._seq, stamp), **body}
             payload, fields = encode("robot_command", msg, {"nj": self.setup.nj}), body
+        t_send = time.time_ns()  # before publishing: an answer cannot precede it
         self.bus.publish("robot/command", payload)
         with self.cond:
-            self.sent.append(Sent(stamp, label, fields, time.time_ns()))
+            self.sent.append(Sent(stamp, label, fields, t_send))
 
     def send_raw(self, payload: bytes) -> None:
         """Publish a bad payload on robot/command (counted in ``bad_payloads_sent``)."""

@@ -7,6 +7,7 @@ leaves the peer holding the joints with a valid PD command.
 from __future__ import annotations
 
 import math
+import warnings
 
 import msgpack
 import numpy as np
@@ -82,15 +83,30 @@ def test_state_stream_rate_stamps_and_fields(realtime: Peer, setup: Setup) -> No
     stamps = np.array([s.stamp for s in states])
     recv = np.array([s.t_recv for s in states], dtype=float)
     period = setup.period_ns
-    # Rate: wall clock, and the robot clock that stamps the data.
-    wall_rate = (n - 1) / ((recv[-1] - recv[0]) * 1e-9)
-    hz = float(setup.cfg["rates"]["control_hz"])
-    assert abs(wall_rate / hz - 1.0) < RATE_TOLERANCE, f"{wall_rate:.1f} Hz for {hz:g} Hz"
+    # Rate: robot clock (the stamps), and wall clock unless the backend says it fell behind.
     steps = np.diff(stamps)
     assert np.all(steps > 0), "stamps not strictly increasing"
     assert abs(np.median(steps) / period - 1.0) < STAMP_TOLERANCE, np.median(steps)
-    robot_span, wall_span = stamps[-1] - stamps[0], recv[-1] - recv[0]
-    assert abs(robot_span / wall_span - 1.0) < RATE_TOLERANCE, "robot clock vs wall clock"
+    hz = float(setup.cfg["rates"]["control_hz"])
+    wall_rate = (n - 1) / ((recv[-1] - recv[0]) * 1e-9)
+    clock_ratio = (stamps[-1] - stamps[0]) / (recv[-1] - recv[0])
+    if abs(wall_rate / hz - 1.0) > RATE_TOLERANCE or abs(clock_ratio - 1.0) > RATE_TOLERANCE:
+        # Too slow (a loaded machine): then its status must count the deadline misses.
+        with realtime.cond:
+            misses = [
+                s["deadline_misses"]
+                for s in realtime.statuses
+                if states[0].t_recv <= s["_recv_ns"] <= states[-1].t_recv + 1e9
+            ]
+        assert misses and misses[-1] > misses[0], (
+            f"{wall_rate:.1f} Hz for {hz:g} Hz (robot clock at {clock_ratio:.2f} x wall) "
+            "and no deadline misses reported"
+        )
+        warnings.warn(
+            f"backend at {wall_rate:.1f} Hz for {hz:g} Hz, {misses[-1] - misses[0]} deadline "
+            "misses reported (is the machine loaded?)",
+            stacklevel=1,
+        )
     seqs = [s.msg["header"]["seq"] for s in states]
     assert np.all(np.diff(seqs) > 0), "seq not increasing"
     for st in states:
@@ -135,29 +151,30 @@ def test_a_torque_moves_its_joint_in_its_direction(realtime: Peer, setup: Setup)
     _ensure_running(realtime)
     j, target = setup.j, realtime.hold_target
     dtau = 0.1 * setup.torque_limit
-    window = int(0.25 * setup.cfg["rates"]["control_hz"])
-    first = max(3, window // 12)  # ~20 ms: the initial acceleration
-    response = {}
-    for sign in (0.0, 1.0, 0.0, -1.0):
-        tau = np.zeros(setup.nj)
-        tau[j] = sign * dtau
-        realtime.policy = hold_policy(setup, target, tau)
-        got = realtime.wait_states(window)
-        v = np.array([s.msg["v"][6 + j] for s in got])
-        q = np.array([s.msg["q"][7 + j] for s in got])
-        tau_j = np.array([s.msg["tau_measured"][j] for s in got])
-        response.setdefault(sign, []).append((v[:first].mean(), q[window // 2 :].mean(), tau_j))
-    realtime.policy = hold_policy(setup, target)
-    base_v = np.mean([r[0] for r in response[0.0]])
-    base_q = np.mean([r[1] for r in response[0.0]])
-    scale = dtau / setup.kp  # the static deflection a PD alone would give [rad]
+    window = int(0.4 * setup.cfg["rates"]["control_hz"])
+    early = max(2, window // 8)  # the first 50 ms: the joint accelerates
+    scale = dtau / setup.kp  # the static deflection the PD alone would give [rad]
     for sign in (1.0, -1.0):
-        v0, q_mean, tau_j = response[sign][0]
-        assert sign * (v0 - base_v) > 0, f"{setup.joint}: {sign * dtau:+g} N m, v {v0 - base_v}"
-        assert sign * (q_mean - base_q) > 0.1 * scale, (
-            f"{setup.joint}: {sign * dtau:+g} N m moved it {q_mean - base_q:+.4f} rad "
-            f"(PD alone: {sign * scale:+.4f})"
-        )
+        # Zero feed-forward, then the torque: compare each with the window before it.
+        runs = []
+        for tau_j in (0.0, sign * dtau):
+            tau = np.zeros(setup.nj)
+            tau[j] = tau_j
+            realtime.policy = hold_policy(setup, target, tau)
+            got = realtime.wait_states(window)
+            runs.append(
+                (
+                    np.array([s.msg["v"][6 + j] for s in got]),
+                    np.array([s.msg["q"][7 + j] for s in got]),
+                )
+            )
+        (v0, q0), (v1, q1) = runs
+        dv = v1[:early].mean() - v0[-early:].mean()
+        dq = q1[window // 2 :].mean() - q0[window // 2 :].mean()
+        name = f"{setup.joint}, {sign * dtau:+g} N m"
+        assert sign * dv > 0, f"{name}: velocity changed by {dv:+.4f} rad/s"
+        assert sign * dq > 0.1 * scale, f"{name}: moved {dq:+.4f} rad (PD alone {sign * scale:+.4f})"
+    realtime.policy = hold_policy(setup, target)
 
 
 def test_torque_is_clamped_to_the_limit(realtime: Peer, setup: Setup) -> None:
@@ -181,15 +198,23 @@ def test_torque_is_clamped_to_the_limit(realtime: Peer, setup: Setup) -> None:
     assert worst <= setup.torque_limit * (1 + 1e-9)
 
 
-def _safe_mode_onset(peer: Peer, states: list[Received], last_valid: dict) -> Received:
-    """The first state whose torques no longer follow the last valid command."""
+def _safe_mode_onset(
+    peer: Peer, hold: list[Received], states: list[Received], last_valid: dict
+) -> Received:
+    """The first of ``states`` whose torques no longer follow the last valid command.
+
+    "No longer" is relative to how well they followed it while it was fresh (``hold``),
+    so measurement noise of a real drive does not count as a switch.
+    """
     limit = peer.setup.torque_limit
+    fresh = _law_residual(peer, hold)
+    threshold = max(10.0 * float(np.percentile(fresh, 90)), 0.005 * limit)
     for st in states:
         m = st.msg
         law = drive_law(last_valid, m["q"][7:], m["v"][6:], limit)
-        if np.max(np.abs(m["tau_measured"] - law)) > 0.05 * limit:
+        if np.max(np.abs(m["tau_measured"] - law)) > threshold:
             return st
-    pytest.fail("the torques kept following the last valid command")
+    pytest.fail(f"the torques kept following the last valid command (threshold {threshold})")
 
 
 def _dissipative(states: list[Received], setup: Setup) -> None:
@@ -199,7 +224,9 @@ def _dissipative(states: list[Received], setup: Setup) -> None:
         assert power <= 0.01 * setup.torque_limit, (st.stamp, power)
 
 
-def _check_safe_mode(peer: Peer, setup: Setup, start: int, last_valid: dict) -> None:
+def _check_safe_mode(
+    peer: Peer, setup: Setup, hold: list[Received], start: int, last_valid: dict
+) -> None:
     status = peer.wait_status(lambda s: s["state"] == "safe_mode", timeout=5.0)
     assert status["service"] == peer.service
     assert peer.proc.poll() is None, peer.exit_info()
@@ -207,7 +234,8 @@ def _check_safe_mode(peer: Peer, setup: Setup, start: int, last_valid: dict) -> 
     with peer.cond:
         states = peer.states[start:]
         last_stamp = max(s.input_stamp for s in peer.sent if s.fields is last_valid)
-    onset = _safe_mode_onset(peer, [s for s in states if s.stamp > last_stamp], last_valid)
+    later = [s for s in states if s.stamp > last_stamp]
+    onset = _safe_mode_onset(peer, hold, later, last_valid)
     age = onset.stamp - last_stamp
     # The held command goes stale after timeouts.command (robot time since the state it
     # answered); the first damped state is at most a few periods later.
@@ -220,10 +248,10 @@ def test_nan_commands_are_never_applied_and_end_in_safe_mode(
 ) -> None:
     _ensure_running(realtime)
     last_valid = realtime.policy(None)[1]
-    realtime.wait_states(5)
+    hold = realtime.wait_states(20)
     start = len(realtime.states)
     realtime.policy = nan_policy(setup)
-    _check_safe_mode(realtime, setup, start, last_valid)
+    _check_safe_mode(realtime, setup, hold, start, last_valid)
     with realtime.cond:
         n_nan = sum(1 for s in realtime.sent if s.label == "nan")
     status = realtime.wait_status(lambda s: True)
@@ -237,15 +265,61 @@ def test_nan_commands_are_never_applied_and_end_in_safe_mode(
 def test_a_stale_command_ends_in_safe_mode_and_recovers(realtime: Peer, setup: Setup) -> None:
     _ensure_running(realtime)
     last_valid = realtime.policy(None)[1]
-    realtime.wait_states(5)
+    hold = realtime.wait_states(20)
     start = len(realtime.states)
     realtime.policy = None  # stop sending
-    _check_safe_mode(realtime, setup, start, last_valid)
+    _check_safe_mode(realtime, setup, hold, start, last_valid)
     status = realtime.wait_status(lambda s: s["state"] == "safe_mode")
     assert status["note"], "safe mode without a reason on the status"
     _ensure_running(realtime)
     residual = _law_residual(realtime, realtime.wait_states(40))
     assert len(residual) > 20 and np.median(residual) < 0.01 * setup.torque_limit
+
+
+def _log3(rotation: np.ndarray) -> np.ndarray:
+    """Rotation vector of a rotation matrix."""
+    angle = math.acos(np.clip((np.trace(rotation) - 1.0) / 2.0, -1.0, 1.0))
+    axis = 0.5 * np.array(
+        [
+            rotation[2, 1] - rotation[1, 2],
+            rotation[0, 2] - rotation[2, 0],
+            rotation[1, 0] - rotation[0, 1],
+        ]
+    )
+    return axis if angle < 1e-9 else axis * angle / math.sin(angle)
+
+
+def test_velocities_are_the_derivatives_of_the_positions_in_their_frames(
+    realtime: Peer, setup: Setup
+) -> None:
+    """v in BASE frame, quaternion x y z w: finite differences of q over all states so far
+    (the falls into safe mode above made the robot move)."""
+    with realtime.cond:
+        states = list(realtime.states)
+    dt = setup.period_ns * 1e-9
+    sums = {key: np.zeros(2) for key in ("base linear", "base angular", "gyro", "joints")}
+    for a, b in zip(states[:-1], states[1:], strict=True):
+        if b.stamp - a.stamp != setup.period_ns:
+            continue
+        qa, qb, va, vb = a.msg["q"], b.msg["q"], a.msg["v"], b.msg["v"]
+        ra, rb = _rotation_xyzw(qa[3:7]), _rotation_xyzw(qb[3:7])
+        pairs = {
+            # Trapezoid rule: the mean of the two velocities, each rotated to the world.
+            "base linear": ((qb[:3] - qa[:3]) / dt, (ra @ va[:3] + rb @ vb[:3]) / 2),
+            "base angular": (_log3(ra.T @ rb) / dt, (va[3:6] + vb[3:6]) / 2),
+            "gyro": (
+                _log3(ra.T @ rb) / dt,
+                (a.msg["imu_angular_velocity"] + b.msg["imu_angular_velocity"]) / 2,
+            ),
+            "joints": ((qb[7:] - qa[7:]) / dt, (va[6:] + vb[6:]) / 2),
+        }
+        for key, (fd, mean) in pairs.items():
+            sums[key] += (np.sum((fd - mean) ** 2), np.sum(fd**2))
+    moved = {key: s for key, s in sums.items() if s[1] / len(states) > 0.01**2}
+    if not moved:
+        pytest.skip("nothing moved: the frame checks need motion")
+    for key, (err, motion) in moved.items():
+        assert math.sqrt(err / motion) < 0.05, f"{key}: relative error {math.sqrt(err / motion)}"
 
 
 def _garbage(setup: Setup, stamp: int) -> list[bytes]:

@@ -1,18 +1,22 @@
 """WBC benchmark: ``sbip bench wbc [--robot R] [--ticks N] [--json] [--profile]``.
 
-Times one control tick from the wire to the wire: decode a ``robot_state`` payload,
-build the reference, ``WholeBodyController.step`` (Pinocchio terms, the five levels, the
-hierarchical QP, torques (39)) and encode the ``robot_command``. Prints p50, p99 and max
-per case (trotting on two stance feet, standing on four; soft SC and rigid RC), with the
-split between the codec, the model and matrix build, and the QP levels.
+Times one control tick of the node from the wire to the wire: decode the ``robot_state``
+payload, the node's per-tick logic (:class:`sbip_wbc.node.WbcTicker`: plan interpolation,
+``WholeBodyController.step`` with Pinocchio terms, the five levels, the hierarchical QP and
+the torques (39)) and encode the ``robot_command``. Prints p50, p99 and max per case
+(trotting on two stance feet and standing on four; soft SC and rigid RC), with the split
+between the codec, the HQP and the rest (model terms, level matrices, interpolation), and
+how the levels were solved. Decoding a plan (at the MPC rate, in the subscriber thread) is
+timed apart.
 
 The plant is the controller's own model: the state is integrated with the solved
 accelerations (semi-implicit Euler at the control period), so the stance feet follow the
 contact model the WBC assumes (fixed for RC, sinking as (55) says for SC) and the solver
-sees the contact switches and active constraints of a real gait. The gait is a trot at
-``--vx`` with instant contact switches every ``gait.swing_duration``, swing feet on a
-cubic/quartic arc of ``planner.step_height``. Without a planner placing the ZMP the
-scripted trot drifts, so the state restarts from standing every two gait cycles.
+sees the contact switches and active constraints of a gait. The plan is a scripted trot
+at ``--vx`` (instant contact switches every ``gait.swing_duration``, footholds one stride
+ahead, swing feet on a cubic/quartic arc of ``planner.step_height``), sampled at the
+control rate and published every MPC period as the planner would. Without a planner
+placing the ZMP the scripted trot drifts, so it restarts from standing every two cycles.
 """
 
 from __future__ import annotations
@@ -31,7 +35,9 @@ import pinocchio as pin
 from sbip import messages
 from sbip.config import resolve
 from sbip.robot_model import build_robot_model
-from sbip_wbc.controller import Reference, WholeBodyController
+from sbip_wbc.node import WbcTicker
+
+GRAVITY = 9.81
 
 
 def _quantiles(values: list[float]) -> dict[str, float]:
@@ -43,139 +49,180 @@ def _quantiles(values: list[float]) -> dict[str, float]:
     }
 
 
-class _Trot:
-    """Scripted trot reference: base at constant speed, diagonal pairs alternating."""
+class ScriptedTrot:
+    """A time-parametrised trot plan from a standing pose (what the planner would send).
 
-    def __init__(self, cfg: dict[str, Any], wbc: WholeBodyController, q0: np.ndarray, vx: float):
+    Args:
+        cfg: resolved configuration.
+        q0: the standing configuration the plan starts from.
+        feet0: [4, 3] foot positions at q0.
+        vx: forward speed [m/s].
+        standing: all feet in contact, base still (the standing case).
+    """
+
+    def __init__(
+        self, cfg: dict[str, Any], q0: np.ndarray, feet0: np.ndarray, vx: float, standing: bool
+    ) -> None:
         self.T = float(cfg["gait"]["swing_duration"])
         self.h = float(cfg["planner"]["step_height"])
-        self.vx = vx
+        self.vx = 0.0 if standing else vx
+        self.standing = standing
         feet = cfg["robot"]["feet"]
-        pairs = cfg["robot"]["diagonal_pairs"]
-        self.pair = [np.array([f in pairs[k] for f in feet]) for k in range(2)]
-        self.p0 = np.array(q0[:3])
-        self.quat = np.array(q0[3:7])
-        self.lift = wbc.foot_positions(q0)  # lift-off position of each foot's current swing
-        self.wbc = wbc
+        first = cfg["robot"]["diagonal_pairs"][0]
+        self.pair = np.array([0 if f in first else 1 for f in feet])  # pair of each foot
+        self.q0 = np.array(q0, dtype=float)
+        self.feet0 = np.array(feet0, dtype=float)
+        self.dt = 1.0 / float(cfg["rates"]["control_hz"])
+        self.n = int(round(2 * 2 * self.T / self.dt))  # two steps ahead
 
-    def contact(self, t: float) -> np.ndarray:
-        k = int(t // self.T) % 2
-        return ~self.pair[k]  # pair k swings
+    def sample(self, t: np.ndarray) -> dict[str, np.ndarray]:
+        """Plan fields at times ``t`` [k] (s since the start)."""
+        k = t.size
+        T, h, vx = self.T, self.h, self.vx
+        step = 2.0 * vx * T  # stride of each foot per swing
+        base = np.tile(self.q0[:3], (k, 1))
+        base[:, 0] += vx * t
+        fp = np.tile(self.feet0, (k, 1, 1))
+        fv = np.zeros((k, 4, 3))
+        fa = np.zeros((k, 4, 3))
+        contact = np.ones((k, 4), dtype=bool)
+        if not self.standing:
+            n_step = np.floor(t / T).astype(int)  # step index; pair (n_step % 2) swings
+            s = t / T - n_step
+            for i in range(4):
+                swinging = n_step % 2 == self.pair[i]
+                swings_done = (n_step + (1 - self.pair[i])) // 2  # completed swings of foot i
+                x0 = self.feet0[i, 0] + step * swings_done
+                contact[:, i] = ~swinging
+                fp[:, i, 0] = x0 + np.where(swinging, step * (3 * s**2 - 2 * s**3), 0.0)
+                fp[:, i, 2] += np.where(swinging, 16 * h * s**2 * (1 - s) ** 2, 0.0)
+                fv[:, i, 0] = np.where(swinging, step * (6 * s - 6 * s**2) / T, 0.0)
+                fv[:, i, 2] = np.where(swinging, 16 * h * (2 * s - 6 * s**2 + 4 * s**3) / T, 0.0)
+                fa[:, i, 0] = np.where(swinging, step * (6 - 12 * s) / T**2, 0.0)
+                fa[:, i, 2] = np.where(swinging, 16 * h * (2 - 12 * s + 12 * s**2) / T**2, 0.0)
+        return {
+            "kind": "soft",
+            "t": t,
+            "base_position": base,
+            "base_velocity": np.tile([vx, 0.0, 0.0], (k, 1)),
+            "base_acceleration": np.zeros((k, 3)),
+            "base_orientation": np.tile(self.q0[3:7], (k, 1)),
+            "base_angular_velocity": np.zeros((k, 3)),
+            "foot_positions": fp,
+            "foot_velocities": fv,
+            "foot_accelerations": fa,
+            "contact": contact,
+            "phase": (t / T) % 1.0,
+            "footholds": fp[-1].copy(),
+            "zmp": np.zeros((4, 2)),
+            "step_height": h,
+            "base_height": float(self.q0[2]),
+            "cmd_vel": np.array([vx, 0.0, 0.0]),
+        }
 
-    def reference(self, t: float, q: np.ndarray) -> Reference:
-        contact = self.contact(t)
-        s = (t % self.T) / self.T
-        if s < 1e-9:  # a new swing starts where the foot is
-            self.lift[~contact] = self.wbc.foot_positions(q)[~contact]
-        ref = Reference(
-            base_position=self.p0 + np.array([self.vx * t, 0.0, 0.0]),
-            base_velocity=np.array([self.vx, 0.0, 0.0]),
-            base_orientation=self.quat,
-            foot_positions=self.wbc.foot_positions(q),
-        )
-        step = 2.0 * self.vx * self.T
-        for i in np.flatnonzero(~contact):
-            # x: cubic 3s^2 - 2s^3 over the step; z: 16 h s^2 (1 - s)^2 (apex h at s = 1/2)
-            T = self.T
-            ref.foot_positions[i] = self.lift[i] + [
-                step * (3 * s**2 - 2 * s**3),
-                0.0,
-                16 * self.h * s**2 * (1 - s) ** 2,
-            ]
-            ref.foot_velocities[i] = [
-                step * (6 * s - 6 * s**2) / T,
-                0.0,
-                16 * self.h * (2 * s - 6 * s**2 + 4 * s**3) / T,
-            ]
-            ref.foot_accelerations[i] = [
-                step * (6 - 12 * s) / T**2,
-                0.0,
-                16 * self.h * (2 - 12 * s + 12 * s**2) / T**2,
-            ]
-        return ref
+
+def _terrain(cfg: dict[str, Any], stamp: int) -> dict[str, Any]:
+    return {
+        "header": messages.make_header("terrain_estimate", stamp, 0),
+        "plane": np.zeros(3),
+        "normal": np.array([0.0, 0.0, 1.0]),
+        "filtered_points": np.zeros((4, 3)),
+        "penetration": np.zeros(4),
+        "delta_avg": 0.0,
+        "contact": np.ones(4, dtype=bool),
+        "kp_est": float(cfg["terrain"]["kp"]),
+        "kd_est": float(cfg["terrain"]["kd"]),
+        "kp_std": 1.0,
+        "kd_std": 1.0,
+    }
 
 
 def run_case(
     cfg: dict[str, Any], robot, kind: str, gait: str, ticks: int, vx: float
 ) -> dict[str, Any]:
     """Time ``ticks`` control ticks of one case; return quantiles and counters."""
-    wbc = WholeBodyController(cfg, kind=kind, robot=robot)
+    cfg = {**cfg, "wbc": {**cfg["wbc"], "kind": kind}}
+    ticker = WbcTicker(cfg, robot)
     model = robot.model
     dt = 1.0 / cfg["rates"]["control_hz"]
-    kp, kd = float(cfg["terrain"]["kp"]), float(cfg["terrain"]["kd"])
-    normal = np.array([0.0, 0.0, 1.0])
-    q = robot.q_standing.copy()
-    v = np.zeros(model.nv)
-    trot = _Trot(cfg, wbc, q, vx) if gait == "trot" else None
+    dt_ns = int(round(dt * 1e9))
+    mpc_every = int(round(cfg["rates"]["control_hz"] / cfg["rates"]["mpc_hz"]))
     restart = int(round(4 * cfg["gait"]["swing_duration"] / dt))  # two gait cycles
-    t_start = 0.0
-    stand_ref = wbc.standing_reference(q)
+    terrain = messages.decode(
+        "terrain_estimate", messages.encode("terrain_estimate", _terrain(cfg, 0))
+    )
     nj = model.nv - 6
-    tick_t, step_t, qp_t, codec_t = [], [], [], []
+    tick_t, qp_t, codec_t, plan_t = [], [], [], []
     modes: dict[str, int] = {}
     failures = 0
     tau = np.zeros(nj)
     warmup = 20
+    q, v, plan, script, t_start = None, None, None, None, 0.0
     for k in range(ticks + warmup):
         t = k * dt
-        if trot is not None and k % restart == 0:
+        if k % restart == 0:
             q, v = robot.q_standing.copy(), np.zeros(model.nv)
-            wbc.reset()
-            trot = _Trot(cfg, wbc, q, vx)
+            ticker.wbc.reset()
+            feet = ticker.wbc.foot_positions(q)
+            script = ScriptedTrot(cfg, q, feet, vx, standing=gait == "stand")
             t_start = t
+        if k % mpc_every == 0:  # the planner's message, decoded by the subscriber thread
+            fields = script.sample((t - t_start) + dt * np.arange(script.n))
+            fields["t"] = fields["t"] + t_start
+            payload = messages.encode(
+                "plan", {"header": messages.make_header("plan", k * dt_ns, k), **fields}
+            )
+            t0 = time.perf_counter()
+            plan = messages.decode("plan", payload)
+            plan_t.append(time.perf_counter() - t0)
         state = {
-            "header": messages.make_header("robot_state", int(round(t * 1e9)), k),
+            "header": messages.make_header("robot_state", k * dt_ns, k),
             "robot": cfg["robot"]["name"],
             "q": q,
             "v": v,
             "imu_angular_velocity": v[3:6].copy(),
-            "imu_linear_acceleration": np.array([0.0, 0.0, 9.81]),
+            "imu_linear_acceleration": np.array([0.0, 0.0, GRAVITY]),
             "imu_orientation": q[3:7].copy(),
             "tau_measured": tau,
         }
-        payload = messages.encode("robot_state", state)  # the sim's side, not timed
+        payload = messages.encode("robot_state", state)  # the robot's side, not timed
         t0 = time.perf_counter()
         msg = messages.decode("robot_state", payload)
         t1 = time.perf_counter()
-        qm, vm = msg["q"], msg["v"]
-        if trot is None:
-            ref, contact = stand_ref, np.ones(4, bool)
-        else:
-            ref, contact = trot.reference(t - t_start, qm), trot.contact(t - t_start)
+        fields = ticker.tick(k * dt_ns, msg, plan, terrain)
         t2 = time.perf_counter()
-        out = wbc.step(qm, vm, ref, contact, normal, kp, kd, dt)
-        t3 = time.perf_counter()
         cmd = {
             "header": messages.make_header(
                 "robot_command", msg["header"]["stamp"], k, msg["header"]["stamp"]
             ),
-            "tau": out.tau,
+            **fields,
         }
         messages.encode("robot_command", cmd)
-        t4 = time.perf_counter()
+        t3 = time.perf_counter()
+        out = ticker.last
         if k >= warmup:
-            tick_t.append(t4 - t0)
-            step_t.append(t3 - t2)
+            tick_t.append(t3 - t0)
             qp_t.append(out.solve_time)
-            codec_t.append((t1 - t0) + (t4 - t3))
+            codec_t.append((t1 - t0) + (t3 - t2))
             for lv in out.levels:
                 modes[lv.mode] = modes.get(lv.mode, 0) + 1
         if not out.found:
             failures += 1
             continue
-        tau = out.tau
+        tau = fields["tau"]
         # Plant: the controller's own model with the solved accelerations.
         v = v + out.v_dot * dt
         q = pin.integrate(model, q, v * dt)
+    rest = [a - b - c for a, b, c in zip(tick_t, qp_t, codec_t, strict=True)]
     return {
         "tick": _quantiles(tick_t),
-        "wbc_step": _quantiles(step_t),
         "hqp": _quantiles(qp_t),
         "codec": _quantiles(codec_t),
+        "model_and_levels": _quantiles(rest),
+        "plan_decode_per_mpc_tick": _quantiles(plan_t),
         "ticks": ticks,
         "failures": failures,
         "level_modes": modes,
-        "final_base_position": [float(x) for x in q[:3]],
     }
 
 
@@ -218,20 +265,22 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     print(
         f"WBC benchmark, {args.robot}, terrain {cfg['terrain']['name']}, "
-        f"{args.ticks} ticks per case [us]"
+        f"{args.ticks} ticks per case [us]; tick = decode state + WbcTicker.tick + encode"
     )
     print(
-        f"{'case':12s} {'tick p50':>9s} {'p99':>7s} {'max':>7s} | {'hqp p50':>8s} {'p99':>7s}"
-        f" | {'codec p50':>9s} | fails  level modes"
+        f"{'case':12s} {'tick p50':>9s} {'p99':>6s} {'max':>6s} | {'hqp p50':>7s} {'p99':>5s}"
+        f" | {'rest p50':>8s} {'p99':>5s} | {'codec':>5s} | fails  level modes"
     )
     for name, r in results.items():
-        tk, hq, cd = r["tick"], r["hqp"], r["codec"]
+        tk, hq, ml, cd = r["tick"], r["hqp"], r["model_and_levels"], r["codec"]
         modes = ", ".join(f"{m} {c}" for m, c in sorted(r["level_modes"].items()))
         print(
-            f"{name:12s} {tk['p50_us']:9.0f} {tk['p99_us']:7.0f} {tk['max_us']:7.0f} |"
-            f" {hq['p50_us']:8.0f} {hq['p99_us']:7.0f} | {cd['p50_us']:9.0f} |"
-            f" {r['failures']:5d}  {modes}"
+            f"{name:12s} {tk['p50_us']:9.0f} {tk['p99_us']:6.0f} {tk['max_us']:6.0f} |"
+            f" {hq['p50_us']:7.0f} {hq['p99_us']:5.0f} | {ml['p50_us']:8.0f} {ml['p99_us']:5.0f}"
+            f" | {cd['p50_us']:5.0f} | {r['failures']:5d}  {modes}"
         )
+    pd = results["soft/trot"]["plan_decode_per_mpc_tick"]
+    print(f"plan decode (once per MPC tick, subscriber thread): p50 {pd['p50_us']:.0f} us")
     if args.profile:
         print(report["profile"])
     return 0

@@ -259,6 +259,9 @@ class WholeBodyController:
         self._J = np.zeros((4, 3, self.nv))
         self._Jdv = np.zeros((4, 3))
         self._p = np.zeros((4, 3))
+        self._N = np.zeros((4, 3))  # terrain normal, heading, lateral at each foot
+        self._H = np.zeros((4, 3))
+        self._L = np.zeros((4, 3))
 
     def reset(self) -> None:
         """Forget the penetration history and the last torques."""
@@ -329,6 +332,7 @@ class WholeBodyController:
         ws = self.workspace(nc)
         f0, d0 = ws.f0, ws.d0
 
+        single = np.ndim(terrain_normal) == 1
         if not (
             np.isfinite(q).all()
             and np.isfinite(v).all()
@@ -362,22 +366,9 @@ class WholeBodyController:
 
         # Terrain frames at every foot: normal n, heading h (base x projected on the
         # terrain plane) and lateral l = n x h, for (45)-(49) and (55).
-        N = np.asarray(terrain_normal, dtype=float)
-        if N.ndim == 1:
-            N = np.broadcast_to(N / math.sqrt(float(N @ N)), (4, 3))
-        else:
-            N = N / np.sqrt(np.einsum("ij,ij->i", N, N))[:, None]
-        x_axis = R[:, 0]
-        Hd = x_axis - (N @ x_axis)[:, None] * N
-        hn = np.sqrt(np.einsum("ij,ij->i", Hd, Hd))
-        if (hn < 1e-6).any():  # base x along the normal: any tangent will do
-            alt = np.array([1.0, 0.0, 0.0]) - N[:, :1] * N
-            Hd = np.where((hn < 1e-6)[:, None], alt, Hd)
-            hn = np.sqrt(np.einsum("ij,ij->i", Hd, Hd))
-        Hd = Hd / hn[:, None]
-        Ld = N[:, [1, 2, 0]] * Hd[:, [2, 0, 1]] - N[:, [2, 0, 1]] * Hd[:, [1, 2, 0]]
-        kp_f = np.broadcast_to(np.asarray(kp, dtype=float), (4,))
-        kd_f = np.broadcast_to(np.asarray(kd, dtype=float), (4,))
+        N, Hd, Ld = self._terrain_frames(terrain_normal, R[:, 0], single)
+        kp_f = np.broadcast_to(np.asarray(kp, dtype=float), (4,)) if np.ndim(kp) else kp
+        kd_f = np.broadcast_to(np.asarray(kd, dtype=float), (4,)) if np.ndim(kd) else kd
 
         Jc, Jcdv = ws.Jc, ws.Jcdv
         Ns = N[stance]
@@ -423,21 +414,32 @@ class WholeBodyController:
         if self.soft and nc:
             d1, d2 = self.delta_prev1[stance], self.delta_prev2[stance]
             inv_dt, inv_dt2 = 1.0 / dt, 1.0 / (dt * dt)
-            kds = kd_f[stance] * inv_dt
+            kp_s = kp_f if np.ndim(kp_f) == 0 else kp_f[stance]
+            kds = (kd_f if np.ndim(kd_f) == 0 else kd_f[stance]) * inv_dt
             k = np.arange(nc)
             # force rows: n'f - (kp + kd/dt) delta = -kd/dt delta_{k-1}
             A3[ws.row_k, ws.force_cols] = Ns.ravel()
-            A3[k, ws.delta_cols] = -(kp_f[stance] + kds)
+            A3[k, ws.delta_cols] = -(kp_s + kds)
             b3[:nc] = -kds * d1
             # normal kinematics: n'J v_dot + delta/dt^2 = -n'J_dot v + (2 d1 - d2)/dt^2
-            Js = J[stance]
-            A3[nc : 2 * nc, :nv] = np.einsum("kc,kcn->kn", Ns, Js)
-            A3[nc + k, ws.delta_cols] = inv_dt2
-            b3[nc : 2 * nc] = (2.0 * d1 - d2) * inv_dt2 - np.einsum("kc,kc->k", Ns, Jdv[stance])
             # tangential: [h; l]' (J v_dot + J_dot v) = 0
-            T = np.stack([Hd[stance], Ld[stance]], axis=1)  # (nc, 2, 3)
-            A3[2 * nc :, :nv] = np.einsum("kjc,kcn->kjn", T, Js).reshape(2 * nc, nv)
-            b3[2 * nc :] = -np.einsum("kjc,kc->kj", T, Jdv[stance]).ravel()
+            Js = J[stance]
+            if single:
+                nJ = N[0] @ Js  # (nc, nv)
+                tJ = np.stack([Hd[0], Ld[0]]) @ Js  # (nc, 2, nv)
+                nJdv = Jdv[stance] @ N[0]
+                tJdv = Jdv[stance] @ np.stack([Hd[0], Ld[0]]).T  # (nc, 2)
+            else:
+                T = np.stack([Hd[stance], Ld[stance]], axis=1)  # (nc, 2, 3)
+                nJ = np.einsum("kc,kcn->kn", Ns, Js)
+                tJ = T @ Js
+                nJdv = np.einsum("kc,kc->k", Ns, Jdv[stance])
+                tJdv = np.einsum("kjc,kc->kj", T, Jdv[stance])
+            A3[nc : 2 * nc, :nv] = nJ
+            A3[nc + k, ws.delta_cols] = inv_dt2
+            b3[nc : 2 * nc] = (2.0 * d1 - d2) * inv_dt2 - nJdv
+            A3[2 * nc :, :nv] = tJ.reshape(2 * nc, nv)
+            b3[2 * nc :] = -tJdv.ravel()
         elif nc:
             A3[:, :nv] = Jc
             b3[:] = -Jcdv
@@ -453,7 +455,7 @@ class WholeBodyController:
             - R @ _cross(wB, vB)
         )
         A4[3:6, 3:6] = R
-        R_des = quat_xyzw_to_matrix(np.asarray(ref.base_orientation, dtype=float))
+        R_des = pin.Quaternion(np.asarray(ref.base_orientation, dtype=float)).toRotationMatrix()
         b4[3:6] = (
             ref.base_angular_acceleration
             + self.kd_ang * (ref.base_angular_velocity - R @ wB)
@@ -518,6 +520,44 @@ class WholeBodyController:
             solve_time=sol.solve_time,
             torque_saturated=saturated,
         )
+
+    def _terrain_frames(
+        self, terrain_normal: np.ndarray, x_axis: np.ndarray, single: bool
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per-foot unit normal, heading and lateral directions, each [4, 3].
+
+        The heading is the base x axis projected on the terrain plane (47)-(49); where the
+        base x axis is along the normal any tangent is used.
+        """
+        N, Hd, Ld = self._N, self._H, self._L
+        if single:
+            # One plane for all feet (the estimator's): scalar arithmetic, then broadcast.
+            nx, ny, nz = (float(c) for c in terrain_normal)
+            inv = 1.0 / math.sqrt(nx * nx + ny * ny + nz * nz)
+            nx, ny, nz = nx * inv, ny * inv, nz * inv
+            ax, ay, az = (float(c) for c in x_axis)
+            d = ax * nx + ay * ny + az * nz
+            hx, hy, hz = ax - d * nx, ay - d * ny, az - d * nz
+            hn = math.sqrt(hx * hx + hy * hy + hz * hz)
+            if hn < 1e-6:
+                hx, hy, hz = 1.0 - nx * nx, -nx * ny, -nx * nz
+                hn = math.sqrt(hx * hx + hy * hy + hz * hz)
+            hx, hy, hz = hx / hn, hy / hn, hz / hn
+            N[:] = (nx, ny, nz)
+            Hd[:] = (hx, hy, hz)
+            Ld[:] = (ny * hz - nz * hy, nz * hx - nx * hz, nx * hy - ny * hx)
+            return N, Hd, Ld
+        N[:] = terrain_normal
+        N /= np.sqrt(np.einsum("ij,ij->i", N, N))[:, None]
+        Hd[:] = x_axis - (N @ x_axis)[:, None] * N
+        hn = np.sqrt(np.einsum("ij,ij->i", Hd, Hd))
+        if (hn < 1e-6).any():
+            alt = np.array([1.0, 0.0, 0.0]) - N[:, :1] * N
+            Hd[:] = np.where((hn < 1e-6)[:, None], alt, Hd)
+            hn = np.sqrt(np.einsum("ij,ij->i", Hd, Hd))
+        Hd /= hn[:, None]
+        Ld[:] = N[:, [1, 2, 0]] * Hd[:, [2, 0, 1]] - N[:, [2, 0, 1]] * Hd[:, [1, 2, 0]]
+        return N, Hd, Ld
 
     def _failure(self, nc: int) -> WbcOutput:
         return WbcOutput(

@@ -1,16 +1,20 @@
 """WBC node: ``robot/state``, ``planner/plan``, ``estimator/terrain`` in; ``robot/command`` out.
 
 Ticks at ``rates.control_hz`` on the state stamps (lockstep) or a wall timer (realtime).
-The plan is interpolated at the tick time; the terrain normal and stiffness come from the
-estimator's latest due estimate (its online kp, kd when ``wbc.terrain_source`` is
-``"estimate"``, else the configured terrain values). Before the first plan the robot holds
-its standing posture on four feet. A solver failure keeps the last safe command.
+The plan due by ``latency.plan`` is interpolated at the tick time (``sbip_wbc.reference``);
+the terrain normal and stiffness come from the estimate due by ``latency.terrain`` (its
+online kp, kd when ``wbc.terrain_source`` is ``"estimate"``, else the configured terrain
+values; before the first estimate a flat plane and the configured values, which are the
+estimator's prior). Before the first plan the robot holds its standing posture: all four
+feet in contact, the base where it was at the first tick. A solver failure keeps the last
+safe command. Status: tick times (the node's), QP solve times and failure counts (note).
 
 Run: ``sbip service wbc --robot anymal_c --wbc soft`` (``--help`` for flags).
 """
 
 from __future__ import annotations
 
+import collections
 import logging
 from typing import Any
 
@@ -18,30 +22,55 @@ import numpy as np
 
 from sbip.args import config_from_args, endpoint_list, service_args
 from sbip.node import ServiceNode, setup_logging
-from sbip_wbc.controller import WholeBodyController
+from sbip.robot_model import RobotModel, build_robot_model
+from sbip_wbc.controller import Reference, WbcOutput, WholeBodyController
 from sbip_wbc.reference import contact_flags_at, force_scale, reference_at
 
 log = logging.getLogger("sbip")
 
 
 class WbcTicker:
-    """The pure per-tick logic of the node (no I/O): inputs in, command fields out."""
+    """The pure per-tick logic of the node (no I/O): inputs in, command fields out.
 
-    def __init__(self, cfg: dict[str, Any]) -> None:
+    Args:
+        cfg: the resolved configuration.
+        robot: a prebuilt RobotModel (default: built from ``cfg["robot"]``).
+
+    Attributes:
+        wbc: the WholeBodyController.
+        last: the WbcOutput of the last tick (None before the first).
+        ticks: ticks solved.
+        failures: ticks whose QP failed (the last safe command was sent again).
+        rejected: states that did not fit the model (wrong robot or sizes).
+    """
+
+    def __init__(self, cfg: dict[str, Any], robot: RobotModel | None = None) -> None:
         self.cfg = cfg
-        self.wbc = WholeBodyController(cfg, cfg["wbc"]["kind"])
+        self.robot = robot or build_robot_model(cfg["robot"])
+        self.wbc = WholeBodyController(cfg, cfg["wbc"]["kind"], self.robot)
         self.dt = 1.0 / cfg["rates"]["control_hz"]
         self.fade = float(cfg["wbc"].get("force_fade_time", 0.0))
         self.swing = float(cfg["gait"]["swing_duration"])
         self.source = cfg["wbc"].get("terrain_source", "estimate")
+        self.nq, self.nv = self.robot.model.nq, self.robot.model.nv
+        self.ticks = 0
         self.failures = 0
-        self._stand_ref = None
+        self.rejected = 0
+        self.last: WbcOutput | None = None
+        self.tau = np.zeros(self.nv - 6)  # last safe command
+        self._stand_ref: Reference | None = None
+        self._solve_us: collections.deque = collections.deque(maxlen=2000)
 
     def tick(self, t_ns: int, state: dict, plan: dict | None, terrain: dict | None) -> dict:
+        """Command fields for the state at ``t_ns`` [ns] with the due plan and terrain."""
         t = t_ns / 1e9
-        q, v = state["q"], state["v"]
-        if plan is None:
-            if self._stand_ref is None:
+        q, v = np.asarray(state["q"]), np.asarray(state["v"])
+        name = state.get("robot", self.cfg["robot"]["name"])
+        if name != self.cfg["robot"]["name"] or q.shape != (self.nq,) or v.shape != (self.nv,):
+            self.rejected += 1
+            return {"tau": self.tau.copy()}
+        if plan is None or len(plan["t"]) == 0:
+            if self._stand_ref is None:  # hold the pose of the first tick
                 self._stand_ref = self.wbc.standing_reference(q)
             ref, contact, scale = self._stand_ref, np.ones(4, bool), None
         else:
@@ -53,28 +82,61 @@ class WbcTicker:
         else:
             kp, kd = self.cfg["terrain"]["kp"], self.cfg["terrain"]["kd"]
             normal = terrain["normal"] if terrain is not None else np.array([0.0, 0.0, 1.0])
-        out = self.wbc.step(q, v, ref, contact, normal, kp, kd, self.dt,
-                            normal_force_scale=scale)
-        if not out.found:
+        out = self.wbc.step(q, v, ref, contact, normal, kp, kd, self.dt, normal_force_scale=scale)
+        self.last = out
+        self.ticks += 1
+        self._solve_us.append(out.solve_time * 1e6)
+        if out.found:
+            self.tau = out.tau
+        else:
             self.failures += 1
-        return {"tau": np.ascontiguousarray(out.tau, dtype=np.float64)}
+            if self.failures <= 3 or self.failures % 100 == 0:
+                log.warning(
+                    "wbc: QP failed at t = %.3f s (#%d): last safe command kept", t, self.failures
+                )
+        return {"tau": np.ascontiguousarray(self.tau, dtype=np.float64)}
+
+    def note(self) -> str:
+        """One-line status: kind, QP solve times, failure counts."""
+        s = np.fromiter(self._solve_us, float) if self._solve_us else np.zeros(1)
+        return (
+            f"kind={self.wbc.kind} qp_p50_us={np.percentile(s, 50):.0f} "
+            f"qp_p99_us={np.percentile(s, 99):.0f} solver_failures={self.failures} "
+            f"rejected_states={self.rejected}"
+        )
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run the whole-body controller service until stopped; return the exit code."""
     args = service_args("wbc", argv, "Hierarchical-QP whole-body controller (paper V).")
     setup_logging(args.verbose)
     cfg = config_from_args(args)
     ticker = WbcTicker(cfg)
-    node = ServiceNode("wbc", cfg, args.namespace, endpoint_list(args.listen),
-                       endpoint_list(args.connect))
+    node = ServiceNode(
+        "wbc", cfg, args.namespace, endpoint_list(args.listen), endpoint_list(args.connect)
+    )
     node.add_input("planner/plan", 1.0 / cfg["rates"]["mpc_hz"], cfg["latency"]["plan"])
-    node.add_input("estimator/terrain", 1.0 / cfg["rates"]["control_hz"],
-                   cfg["latency"]["terrain"])
-    node.note = f"kind={cfg['wbc']['kind']}"
+    node.add_input("estimator/terrain", 1.0 / cfg["rates"]["control_hz"], cfg["latency"]["terrain"])
+    node.note = ticker.note()
+    log.info(
+        "wbc: %s, %s contact, %.0f Hz, sigma %g (%s regularisation), terrain from %s",
+        cfg["robot"]["name"],
+        ticker.wbc.kind,
+        cfg["rates"]["control_hz"],
+        ticker.wbc.hqp.sigma,
+        ticker.wbc.hqp.regularization,
+        ticker.source,
+    )
 
     def tick(t_ns: int, state: dict, inputs: dict) -> dict:
+        rejected, failures = ticker.rejected, ticker.failures
         fields = ticker.tick(t_ns, state, inputs["planner/plan"], inputs["estimator/terrain"])
-        node.note = f"kind={cfg['wbc']['kind']} solver_failures={ticker.failures}"
+        if ticker.rejected != rejected:
+            node.reject("robot/state", f"state of robot {state['robot']!r} does not fit the model")
+        if ticker.ticks % 100 == 1 or ticker.failures != failures:
+            node.note = ticker.note()
         return {"robot/command": fields}
 
-    return node.run_ticks(1.0 / cfg["rates"]["control_hz"], tick)
+    code = node.run_ticks(1.0 / cfg["rates"]["control_hz"], tick)
+    log.info("wbc: %s", ticker.note())
+    return code

@@ -3,7 +3,8 @@
 Pure: plan fields (arrays) and a time in, a ``Reference``, the stance flags and the
 force-modulation scale out. Positions, velocities and accelerations are interpolated
 linearly between samples; the quaternion is interpolated and renormalised (samples are
-one control period apart, so the chord error is negligible). Contact flags are those of
+one control period apart, so the chord error is negligible); the angular acceleration is
+the slope of the sampled angular velocity. Contact flags are those of
 the sample at or before ``t`` (contact switches are instantaneous in the gait).
 """
 
@@ -17,11 +18,12 @@ from sbip_wbc.controller import Reference
 
 
 def _bracket(ts: np.ndarray, t: float) -> tuple[int, float]:
+    # Scalar min/max: np.clip on scalars costs microseconds per call.
     if len(ts) == 1:
         return 0, 0.0
-    i = int(np.clip(np.searchsorted(ts, t, side="right") - 1, 0, len(ts) - 2))
-    span = ts[i + 1] - ts[i]
-    a = float(np.clip((t - ts[i]) / span, 0.0, 1.0)) if span > 0 else 0.0
+    i = min(max(int(np.searchsorted(ts, t, side="right")) - 1, 0), len(ts) - 2)
+    span = float(ts[i + 1] - ts[i])
+    a = min(max((t - float(ts[i])) / span, 0.0), 1.0) if span > 0 else 0.0
     return i, a
 
 
@@ -34,12 +36,13 @@ def _lerp(values: np.ndarray, i: int, a: float) -> np.ndarray:
 def contact_flags_at(plan: dict[str, Any], t: float) -> np.ndarray:
     """Planned stance flags at ``t`` (sample at or before t; the first before the plan)."""
     ts = plan["t"]
-    i = int(np.clip(np.searchsorted(ts, t + 1e-9, side="right") - 1, 0, len(ts) - 1))
+    i = min(max(int(np.searchsorted(ts, t + 1e-9, side="right")) - 1, 0), len(ts) - 1)
     return np.asarray(plan["contact"][i], dtype=bool)
 
 
-def force_scale(plan: dict[str, Any], t: float, contact: np.ndarray, fade_time: float,
-                swing_duration: float) -> np.ndarray | None:
+def force_scale(
+    plan: dict[str, Any], t: float, contact: np.ndarray, fade_time: float, swing_duration: float
+) -> np.ndarray | None:
     """Force-modulation factor (50) in [0, 1] per foot: ramps near touchdown and lift-off.
 
     In the trot every stance lasts one step of ``swing_duration`` and the plan's ``phase``
@@ -58,15 +61,30 @@ def force_scale(plan: dict[str, Any], t: float, contact: np.ndarray, fade_time: 
 
 
 def reference_at(plan: dict[str, Any], t: float) -> Reference:
-    """The base and swing-foot reference of the plan at ``t`` (world frame)."""
+    """The base and swing-foot reference of the plan at ``t`` (world frame).
+
+    The base angular acceleration (not a plan field) is the slope of the angular velocity
+    between the two samples around ``t``; quaternions are taken on one hemisphere.
+    """
     i, a = _bracket(plan["t"], t)
-    quat = _lerp(plan["base_orientation"], i, a)
+    quats = plan["base_orientation"]
+    if len(quats) > 1 and quats[i] @ quats[i + 1] < 0.0:
+        quat = (1.0 - a) * quats[i] - a * quats[i + 1]
+    else:
+        quat = _lerp(quats, i, a)
+    w = plan["base_angular_velocity"]
+    ts = plan["t"]
+    if len(ts) > 1 and ts[i + 1] > ts[i]:
+        w_dot = (w[i + 1] - w[i]) / (ts[i + 1] - ts[i])
+    else:
+        w_dot = np.zeros(3)
     return Reference(
         base_position=_lerp(plan["base_position"], i, a),
         base_velocity=_lerp(plan["base_velocity"], i, a),
         base_acceleration=_lerp(plan["base_acceleration"], i, a),
         base_orientation=quat / np.linalg.norm(quat),
-        base_angular_velocity=_lerp(plan["base_angular_velocity"], i, a),
+        base_angular_velocity=_lerp(w, i, a),
+        base_angular_acceleration=np.asarray(w_dot, dtype=float),
         foot_positions=_lerp(plan["foot_positions"], i, a),
         foot_velocities=_lerp(plan["foot_velocities"], i, a),
         foot_accelerations=_lerp(plan["foot_accelerations"], i, a),

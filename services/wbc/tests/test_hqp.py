@@ -251,3 +251,20 @@ def test_regularisation_modes():
     s = np.array([1.0, 0.1])
     np.testing.assert_allclose(ridge.x[:2], s * b / (s**2 + sigma), rtol=1e-12)
     assert ridge.x[2] == 0.0
+
+
+@SETTINGS
+@given(problem)
+def test_deferring_inequality_levels_gives_the_same_hierarchy(p):
+    """Inequality-only levels carried hard to the next level (defer) or solved on their
+    own: the same residuals at every level, feasible or not (then the deferred level is
+    solved with its slacks after all)."""
+    seed, n, n_levels = p
+    levels = random_levels(seed, n, n_levels)
+    # Make every other level inequality-only, the pattern the deferral acts on.
+    for lv in levels[::2]:
+        lv.A, lv.b = np.zeros((0, n)), np.zeros(0)
+    a = HierarchicalQP(defer=True).solve(levels, n)
+    b = HierarchicalQP(defer=False).solve(levels, n)
+    assert a.found and b.found
+    np.testing.assert_allclose(a.residuals, b.residuals, rtol=1e-5, atol=1e-6)

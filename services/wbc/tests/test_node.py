@@ -1,0 +1,219 @@
+"""The WBC node: plan interpolation, start-up and failure behaviour of its tick, and the
+node as a real process on a real Zenoh bus in lockstep against the tick run here."""
+
+from __future__ import annotations
+
+import subprocess
+import threading
+import time
+
+import numpy as np
+import pinocchio as pin
+import pytest
+from sbip_wbc.node import WbcTicker
+from sbip_wbc.reference import contact_flags_at, reference_at
+
+from sbip.bus import Bus, BusSettings, service_endpoint
+from sbip.config import resolve
+from sbip.messages import decode, encode, make_header
+from sbip.node import NS_PER_S, due_stamp, seconds_to_ns
+from sbip.testing import free_port_block, sbip_cmd
+
+NS = "wbc_test"
+
+
+def standing_plan(ticker: WbcTicker, q: np.ndarray, t0: float, k: int = 8, dt: float = 0.005):
+    """A plan holding the pose of q, the base rising 2 mm per sample, all feet down."""
+    feet = ticker.wbc.foot_positions(q)
+    t = t0 + dt * np.arange(k)
+    base = np.tile(q[:3], (k, 1))
+    base[:, 2] += 0.002 * np.arange(k)
+    return {
+        "kind": "soft",
+        "t": t,
+        "base_position": base,
+        "base_velocity": np.tile([0.0, 0.0, 0.4], (k, 1)),
+        "base_acceleration": np.zeros((k, 3)),
+        "base_orientation": np.tile(q[3:7], (k, 1)),
+        "base_angular_velocity": np.zeros((k, 3)),
+        "foot_positions": np.tile(feet, (k, 1, 1)),
+        "foot_velocities": np.zeros((k, 4, 3)),
+        "foot_accelerations": np.zeros((k, 4, 3)),
+        "contact": np.ones((k, 4), dtype=bool),
+        "phase": np.zeros(k),
+        "footholds": feet.copy(),
+        "zmp": np.zeros((4, 2)),
+        "step_height": 0.1,
+        "base_height": 0.5,
+        "cmd_vel": np.zeros(3),
+    }
+
+
+def test_reference_interpolates_the_plan():
+    t = np.array([0.0, 0.01, 0.02])
+    q0 = np.array([0.0, 0.0, 0.0, 1.0])
+    q1 = pin.Quaternion(pin.rpy.rpyToMatrix(0.0, 0.0, 0.2)).coeffs()
+    plan = {
+        "t": t,
+        "base_position": np.array([[0.0, 0, 0], [1.0, 2, 3], [2.0, 4, 6]]),
+        "base_velocity": np.zeros((3, 3)),
+        "base_acceleration": np.zeros((3, 3)),
+        "base_orientation": np.array([q0, -q1, -q1]),  # same rotation, other hemisphere
+        "base_angular_velocity": np.array([[0.0, 0, 0], [0, 0, 1.0], [0, 0, 1.0]]),
+        "foot_positions": np.arange(36, dtype=float).reshape(3, 4, 3),
+        "foot_velocities": np.zeros((3, 4, 3)),
+        "foot_accelerations": np.zeros((3, 4, 3)),
+        "contact": np.array([[1, 1, 1, 1], [1, 0, 0, 1], [0, 1, 1, 0]], dtype=bool),
+    }
+    ref = reference_at(plan, 0.0025)  # a quarter of the first interval
+    np.testing.assert_allclose(ref.base_position, [0.25, 0.5, 0.75])
+    np.testing.assert_allclose(ref.foot_positions, plan["foot_positions"][0] + 0.25 * 12.0)
+    np.testing.assert_allclose(ref.base_angular_velocity, [0, 0, 0.25])
+    np.testing.assert_allclose(ref.base_angular_acceleration, [0, 0, 100.0])  # 1 / 0.01
+    # A quarter of the way from identity to 0.2 rad of yaw (nlerp: within 1e-4 rad).
+    yaw = pin.rpy.matrixToRpy(pin.Quaternion(ref.base_orientation).toRotationMatrix())[2]
+    assert yaw == pytest.approx(0.05, abs=1e-4)
+    np.testing.assert_array_equal(contact_flags_at(plan, 0.0149), [1, 0, 0, 1])
+    np.testing.assert_array_equal(contact_flags_at(plan, 0.02), [0, 1, 1, 0])
+
+
+def test_ticker_stands_before_a_plan_and_keeps_the_last_command_on_failure():
+    # RC: its forces answer the reference at once (SC's start from a zero penetration).
+    cfg = resolve("anymal_c", overrides={"wbc": {"kind": "rigid"}})
+    ticker = WbcTicker(cfg)
+    q = ticker.robot.q_standing.copy()
+    v = np.zeros(18)
+    t0 = ticker.tick(0, {"robot": "anymal_c", "q": q, "v": v}, None, None)["tau"]
+    assert ticker.last.found
+    # The standing reference is the first tick's pose: a later, lower state is pushed up.
+    q_low = q.copy()
+    q_low[2] -= 0.02
+    ticker.tick(5_000_000, {"robot": "anymal_c", "q": q_low, "v": v}, None, None)
+    assert ticker.last.found
+    np.testing.assert_array_equal(ticker._stand_ref.base_position, q[:3])
+    assert ticker.last.f_c[:, 2].sum() > 1.05 * ticker.robot.mass * 9.81  # pushed up
+    good = ticker.tau.copy()
+    bad = v.copy()
+    bad[9] = np.nan
+    out = ticker.tick(10_000_000, {"robot": "anymal_c", "q": q, "v": bad}, None, None)
+    assert not ticker.last.found and ticker.failures == 1
+    np.testing.assert_array_equal(out["tau"], good)
+    # A state of another robot is not used: the last command again.
+    out = ticker.tick(15_000_000, {"robot": "solo12", "q": q, "v": v}, None, None)
+    assert ticker.rejected == 1
+    np.testing.assert_array_equal(out["tau"], good)
+    assert np.all(np.isfinite(t0))
+
+
+def terrain_msg(stamp_ns: int, kp: float, kd: float) -> dict:
+    return {
+        "header": make_header("terrain_estimate", stamp_ns, stamp_ns // 5_000_000),
+        "plane": np.zeros(3),
+        "normal": np.array([0.0, 0.0, 1.0]),
+        "filtered_points": np.zeros((4, 3)),
+        "penetration": np.zeros(4),
+        "delta_avg": 0.0,
+        "contact": np.ones(4, dtype=bool),
+        "kp_est": kp,
+        "kd_est": kd,
+        "kp_std": 1.0,
+        "kd_std": 1.0,
+    }
+
+
+def state_msg(stamp_ns: int, seq: int, q: np.ndarray, v: np.ndarray, robot: str) -> dict:
+    return {
+        "header": make_header("robot_state", stamp_ns, seq),
+        "robot": robot,
+        "q": q,
+        "v": v,
+        "imu_angular_velocity": np.zeros(3),
+        "imu_linear_acceleration": np.array([0.0, 0.0, 9.81]),
+        "imu_orientation": q[3:7].copy(),
+        "tau_measured": np.zeros(12),
+    }
+
+
+@pytest.mark.timeout(180)
+def test_node_matches_the_ticker_in_lockstep():
+    cfg = resolve("anymal_c")
+    port = free_port_block()
+    cfg["bus"]["base_port"] = port
+    proc = subprocess.Popen(
+        sbip_cmd(
+            "service", "wbc", "--robot", "anymal_c", "--namespace", NS, "--base-port", str(port)
+        ),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    bus = Bus(BusSettings(NS, (), (service_endpoint(cfg["bus"], "wbc"),)), "test")
+    got: dict[int, dict] = {}
+    cond = threading.Condition()
+
+    def on_command(key, payload, t_recv):
+        msg = decode("robot_command", payload)
+        with cond:
+            got[msg["header"]["stamp"]] = msg
+            cond.notify_all()
+
+    ref_ticker = WbcTicker(cfg)
+    q0 = ref_ticker.robot.q_standing.copy()
+    n_ticks = 40
+    dt_ns = seconds_to_ns(1 / cfg["rates"]["control_hz"])
+    mpc_ns = seconds_to_ns(1 / cfg["rates"]["mpc_hz"])
+    plans, terrains, states = {}, {}, []
+    rng = np.random.default_rng(1)
+    try:
+        bus.subscribe("robot/command", on_command)
+        assert bus.wait_for_peers(["wbc"], 90.0), "wbc never came up"
+        time.sleep(0.3)
+        for j in range(n_ticks * dt_ns // mpc_ns + 1):
+            stamp = j * mpc_ns
+            fields = standing_plan(ref_ticker, q0, stamp / NS_PER_S)
+            plans[stamp] = {"header": make_header("plan", stamp, j), **fields}
+            bus.publish("planner/plan", encode("plan", plans[stamp]))
+        for i in range(n_ticks):
+            stamp = i * dt_ns
+            terrains[stamp] = terrain_msg(stamp, 2000.0 + 10.0 * i, 100.0)
+            bus.publish("estimator/terrain", encode("terrain_estimate", terrains[stamp]))
+        time.sleep(0.2)
+        for i in range(n_ticks):
+            q = q0.copy()
+            q[2] -= 0.0002 * i
+            v = rng.normal(0.0, 0.01, 18)
+            robot = "solo12" if i == 25 else "anymal_c"  # one state of the wrong robot
+            states.append(state_msg(i * dt_ns, i, q, v, robot))
+            bus.publish("robot/state", encode("robot_state", states[-1]))
+        deadline = time.monotonic() + 90
+        with cond:
+            while len(got) < n_ticks and time.monotonic() < deadline:
+                cond.wait(0.5)
+        assert len(got) == n_ticks, f"got {len(got)} of {n_ticks} commands"
+    finally:
+        bus.close()
+        proc.send_signal(2)
+        try:
+            out, _ = proc.communicate(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            out, _ = proc.communicate()
+    assert proc.returncode == 0, out
+
+    lat_plan = seconds_to_ns(cfg["latency"]["plan"])
+    lat_ter = seconds_to_ns(cfg["latency"]["terrain"])
+    for st in states:
+        stamp = st["header"]["stamp"]
+        dp = due_stamp(stamp, mpc_ns, lat_plan)
+        dt_due = due_stamp(stamp, dt_ns, lat_ter)
+        plan = None if dp is None else decode("plan", encode("plan", plans[dp]))
+        ter = None if dt_due is None else terrains[dt_due]
+        expected = ref_ticker.tick(
+            stamp, decode("robot_state", encode("robot_state", st)), plan, ter
+        )["tau"]
+        msg = got[stamp]
+        assert msg["header"]["input_stamp"] == stamp
+        np.testing.assert_allclose(msg["tau"], expected, rtol=0, atol=1e-9)
+    assert ref_ticker.rejected == 1
+    np.testing.assert_array_equal(got[25 * dt_ns]["tau"], got[24 * dt_ns]["tau"])
+    assert ref_ticker.failures == 0
