@@ -11,8 +11,11 @@ def test_plans_have_the_papers_configurations():
     t3 = plan_runs("table3", 3)
     assert len(t3) == 2 * 2 * 2 * 3
     assert {(r.robot, r.terrain) for r in t3} == {
-        ("anymal_c", "rigid"), ("anymal_c", "soft_anymal"), ("solo12", "rigid"),
-        ("solo12", "soft_solo")}
+        ("anymal_c", "rigid"),
+        ("anymal_c", "soft_anymal"),
+        ("solo12", "rigid"),
+        ("solo12", "soft_solo"),
+    }
     assert {r.combo for r in t3} == {"RC+RP", "SC+SP"} and {r.vx for r in t3} == {0.15}
     f8 = plan_runs("fig8", 3)
     assert len(f8) == 2 * 4 * 3 and {r.vx for r in f8} == {0.2}
@@ -26,13 +29,24 @@ def test_plans_have_the_papers_configurations():
 
 
 def row(combo, seed, h, cot):
-    return {"robot": "anymal_c", "terrain": "soft_anymal", "incline_deg": 0.0, "combo": combo,
-            "seed": seed, "h_rmse": h, "cot_paper": cot}
+    return {
+        "robot": "anymal_c",
+        "terrain": "soft_anymal",
+        "incline_deg": 0.0,
+        "combo": combo,
+        "seed": seed,
+        "h_rmse": h,
+        "cot_paper": cot,
+    }
 
 
 def test_summary_mean_std_and_relative_change_against_rcrp():
-    rows = [row("RC+RP", 0, 0.10, 2.0), row("RC+RP", 1, 0.14, 2.0),
-            row("SC+SP", 0, 0.09, 3.0), row("SC+SP", 1, 0.09, 1.0)]
+    rows = [
+        row("RC+RP", 0, 0.10, 2.0),
+        row("RC+RP", 1, 0.14, 2.0),
+        row("SC+SP", 0, 0.09, 3.0),
+        row("SC+SP", 1, 0.09, 1.0),
+    ]
     summary = {e["combo"]: e for e in summarise(rows)}
     assert summary["RC+RP"]["h_rmse_mean"] == pytest.approx(0.12)
     assert summary["RC+RP"]["h_rmse_std"] == pytest.approx(0.02)

@@ -11,15 +11,33 @@ from sbip.mcap_io import read_messages, read_metadata
 from sbip.testing import run_sbip, sbip_cmd
 
 STACK_KEYS = {
-    "robot/state", "sim/truth", "clock", "robot/command", "planner/plan",
-    "estimator/terrain", "sim/status", "wbc/status", "planner/status", "estimator/status",
+    "robot/state",
+    "sim/truth",
+    "clock",
+    "robot/command",
+    "planner/plan",
+    "estimator/terrain",
+    "sim/status",
+    "wbc/status",
+    "planner/status",
+    "estimator/status",
 }
 
 
 def up(tmp_path, base_port, name, *flags, duration="1.0"):
     path = tmp_path / f"{name}.mcap"
-    out = run_sbip("up", "--duration", duration, "--record", str(path), "--base-port",
-                   str(base_port), "--no-kpi", *flags, timeout=600)
+    out = run_sbip(
+        "up",
+        "--duration",
+        duration,
+        "--record",
+        str(path),
+        "--base-port",
+        str(base_port),
+        "--no-kpi",
+        *flags,
+        timeout=600,
+    )
     return out, path
 
 
@@ -41,7 +59,9 @@ def test_up_records_every_key_with_counts_matching_publishers(tmp_path, base_por
     assert counts["planner/plan"] == 201
     # The publishers' final status counts equal what the file holds.
     finals = {}
-    for m in read_messages(path, {"sim/status", "wbc/status", "planner/status", "estimator/status"}):
+    for m in read_messages(
+        path, {"sim/status", "wbc/status", "planner/status", "estimator/status"}
+    ):
         msg = m.decode()
         if not msg["alive"]:
             finals[msg["service"]] = msg["published"]
@@ -55,8 +75,18 @@ def test_up_records_every_key_with_counts_matching_publishers(tmp_path, base_por
 def test_lockstep_runs_are_identical(tmp_path, base_port):
     payloads = []
     for i in range(2):
-        out, path = up(tmp_path, base_port + 20 * i, f"det{i}", "--robot", "solo12",
-                       "--vx", "0.1", "--start-time", "0.2", duration="1.0")
+        out, path = up(
+            tmp_path,
+            base_port + 20 * i,
+            f"det{i}",
+            "--robot",
+            "solo12",
+            "--vx",
+            "0.1",
+            "--start-time",
+            "0.2",
+            duration="1.0",
+        )
         assert out.returncode == 0, out.stdout + out.stderr
         runs = {}
         for m in read_messages(path):
@@ -72,14 +102,30 @@ def test_lockstep_runs_are_identical(tmp_path, base_port):
 
 def test_a_dying_service_stops_the_stack_and_is_named(tmp_path, base_port):
     path = tmp_path / "dies.mcap"
-    proc = subprocess.Popen(sbip_cmd("up", "--duration", "60", "--record", str(path),
-                                     "--base-port", str(base_port), "--no-kpi",
-                                     "--mode", "realtime"),
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        sbip_cmd(
+            "up",
+            "--duration",
+            "60",
+            "--record",
+            str(path),
+            "--base-port",
+            str(base_port),
+            "--no-kpi",
+            "--mode",
+            "realtime",
+        ),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         time.sleep(12)
-        pids = subprocess.run(["pgrep", "-f", f"service planner.*--base-port {base_port}"],
-                              capture_output=True, text=True).stdout.split()
+        pids = subprocess.run(
+            ["pgrep", "-f", f"service planner.*--base-port {base_port}"],
+            capture_output=True,
+            text=True,
+        ).stdout.split()
         assert pids, "planner process not found"
         for pid in pids:
             subprocess.run(["kill", "-9", pid])

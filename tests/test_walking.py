@@ -15,13 +15,32 @@ WALKS = [
 ]
 
 
-@pytest.mark.parametrize("robot, terrain, wbc, planner", WALKS,
-                         ids=[f"{w[0]}-{w[1][-1]}-{w[2]}{w[3]}" for w in WALKS])
+@pytest.mark.parametrize(
+    "robot, terrain, wbc, planner", WALKS, ids=[f"{w[0]}-{w[1][-1]}-{w[2]}{w[3]}" for w in WALKS]
+)
 def test_trot_without_falling(tmp_path, base_port, robot, terrain, wbc, planner):
     path = tmp_path / "walk.mcap"
-    out = run_sbip("up", "--robot", robot, *terrain, "--wbc", wbc, "--planner", planner,
-                   "--vx", "0.15", "--start-time", "0.5", "--duration", "4",
-                   "--record", str(path), "--base-port", str(base_port), "--no-kpi")
+    out = run_sbip(
+        "up",
+        "--robot",
+        robot,
+        *terrain,
+        "--wbc",
+        wbc,
+        "--planner",
+        planner,
+        "--vx",
+        "0.15",
+        "--start-time",
+        "0.5",
+        "--duration",
+        "4",
+        "--record",
+        str(path),
+        "--base-port",
+        str(base_port),
+        "--no-kpi",
+    )
     assert out.returncode == 0, out.stdout + out.stderr
     k = kpis_from_mcap(path)
     assert k["fell"] == 0.0, f"fell at {k['fall_time']} s"

@@ -91,26 +91,37 @@ def main() -> None:
         ts = due_stamp(t_ns, p_ctl, l_ter)
         terrain = terrains.get(ts) if ts is not None else None
         if t_ns % p_mpc == 0:
-            plans[t_ns] = planner.step(t, st["q"], st["v"], st["imu_linear_acceleration"],
-                                       terrain, command_at(cfg, t))
+            plans[t_ns] = planner.step(
+                t, st["q"], st["v"], st["imu_linear_acceleration"], terrain, command_at(cfg, t)
+            )
         ref, wbc_contact, _ = reference_from_plan(plan, t, st["q"], wbc)
         ticker.tick(t_ns, st, plan, terrain)
         out = ticker.last
-        if k % int(round(args.print_every / dt)) == 0 or truth["base_contact"] or truth["leg_contact"]:
+        if (
+            k % int(round(args.print_every / dt)) == 0
+            or truth["base_contact"]
+            or truth["leg_contact"]
+        ):
             bp, bv = truth["base_position"], truth["base_velocity"]
-            print(f"t={t:5.2f} base=({bp[0]:+.3f},{bp[1]:+.3f},{bp[2]:.3f}) "
-                  f"v=({bv[0]:+.3f},{bv[1]:+.3f},{bv[2]:+.3f}) contact={truth['contact'].astype(int)} "
-                  f"plan_c={wbc_contact.astype(int)} found={out.found} "
-                  f"|tau|max={np.abs(out.tau).max():.1f} fz={out.f_c[:, 2].round(0)} "
-                  f"pen={truth['penetration'].round(3)} footz={truth['foot_positions'][:, 2].round(3)} refz={ref.foot_positions[:, 2].round(3)} rpy={_rpy(truth['base_quaternion'])}")
+            print(
+                f"t={t:5.2f} base=({bp[0]:+.3f},{bp[1]:+.3f},{bp[2]:.3f}) "
+                f"v=({bv[0]:+.3f},{bv[1]:+.3f},{bv[2]:+.3f}) contact={truth['contact'].astype(int)} "
+                f"plan_c={wbc_contact.astype(int)} found={out.found} "
+                f"|tau|max={np.abs(out.tau).max():.1f} fz={out.f_c[:, 2].round(0)} "
+                f"pen={truth['penetration'].round(3)} footz={truth['foot_positions'][:, 2].round(3)} refz={ref.foot_positions[:, 2].round(3)} rpy={_rpy(truth['base_quaternion'])}"
+            )
         if truth["base_contact"] or truth["leg_contact"]:
-            print("FELL at", t, "base" if truth["base_contact"] else "", "leg" if truth["leg_contact"] else "")
+            print(
+                "FELL at",
+                t,
+                "base" if truth["base_contact"] else "",
+                "leg" if truth["leg_contact"] else "",
+            )
             break
         if k == n:
             break
         sim.step_control({"tau": out.tau}, dt)
     print(f"wall {time.perf_counter() - t_wall:.1f} s for {cfg['duration']} s sim")
-
 
 
 def _rpy(q):

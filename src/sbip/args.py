@@ -54,8 +54,12 @@ def add_common_args(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--physics-hz", type=float, default=None, help="MuJoCo step rate [Hz]")
     g.add_argument("--seed", type=int, default=None, help="sensor noise / initial state seed")
     g.add_argument("--noise", action="store_true", default=None, help="enable sensor noise")
-    g.add_argument("--stop-on-fall", action="store_true", default=None,
-                   help="end the run when the base touches the terrain (Table IV)")
+    g.add_argument(
+        "--stop-on-fall",
+        action="store_true",
+        default=None,
+        help="end the run when the base touches the terrain (Table IV)",
+    )
     g.add_argument("--config", default=None, help="TOML file merged over the defaults")
     b = parser.add_argument_group("bus")
     b.add_argument(

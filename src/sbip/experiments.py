@@ -298,6 +298,23 @@ def write_outputs(name: str, rows: list[dict], out_dir: Path) -> list[dict]:
     return summary
 
 
+def rescore(name: str, out_dir: Path) -> int:
+    """Recompute every run's KPIs from its recording and rewrite the outputs."""
+    from sbip.kpi_mcap import kpis_from_mcap
+
+    with (out_dir / "runs.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    for r in rows:
+        for key in ("seed", "exit"):
+            r[key] = int(r[key])
+        for key in ("incline_deg", "vx", "duration", "wall_s"):
+            r[key] = float(r[key])
+        r.update({k: v for k, v in kpis_from_mcap(r["mcap"]).items() if k in KPIS})
+    write_outputs(name, rows, out_dir)
+    print((out_dir / "summary.md").read_text())
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         prog="sbip experiment",
@@ -315,11 +332,15 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--duration", type=float, default=None, help="override run length [s]")
     p.add_argument("--timeout", type=float, default=1800.0, help="per run [s wall]")
+    p.add_argument("--rescore", action="store_true",
+                   help="recompute KPIs and outputs from the MCAPs already in --out")
     args = p.parse_args(argv)
     if args.runs < 1 or args.jobs < 1:
         print("sbip experiment: --runs and --jobs must be >= 1", file=sys.stderr)
         return 2
     out_dir = Path(args.out or f"results/{args.name}")
+    if args.rescore:
+        return rescore(args.name, out_dir)
     specs = plan_runs(args.name, args.runs, args.duration)
     rows: list[dict] = []
     t0 = time.monotonic()

@@ -53,8 +53,12 @@ def load_streams(path: str | Path) -> dict[str, Any]:
             cmds.append((msg["header"]["stamp"], msg["cmd_vel"]))
     if not states:
         raise ValueError(f"{path}: no robot/state messages: not a stack recording?")
-    return {"states": states, "truths": truths, "cmds": sorted(cmds, key=lambda c: c[0]),
-            "rejected": rejected}
+    return {
+        "states": states,
+        "truths": truths,
+        "cmds": sorted(cmds, key=lambda c: c[0]),
+        "rejected": rejected,
+    }
 
 
 def _robot_mass(cfg: dict[str, Any] | None) -> float:
@@ -101,12 +105,27 @@ def kpis_from_mcap(path: str | Path, mass: float | None = None, **window: Any) -
         cmd[idx >= 0] = values[idx[idx >= 0]]
     cfg = recorded_config(path)
     result = compute_kpis(
-        t_ns / 1e9, base_vel, cmd[:, 0], cmd[:, 1], foot_v, contact, tau, v[:, 6:],
+        t_ns / 1e9,
+        base_vel,
+        cmd[:, 0],
+        cmd[:, 1],
+        foot_v,
+        contact,
+        tau,
+        v[:, 6:],
         mass if mass is not None else _robot_mass(cfg),
-        base_quaternion=quat, base_contact=base_contact, leg_contact=leg_contact, **window,
+        base_quaternion=quat,
+        base_contact=base_contact,
+        leg_contact=leg_contact,
+        **window,
     )
     if not use_truth:
         result["slip"] = result["slip_per_m"] = math.nan
+    # (63) inverted: squared torque per unit progress, a cost (lower is better). The paper's
+    # Table III reads its CoT as a cost ("CoT is significantly reduced" is an improvement),
+    # so relative changes are compared on this one.
+    cot = result["cot_paper"]
+    result["cot_tau2"] = 1.0 / cot if cot > 0 else math.nan
     result["source"] = "sim/truth" if use_truth else "robot/state"
     result["rejected_messages"] = float(streams["rejected"])
     if cfg is not None:
@@ -124,6 +143,7 @@ LABELS = [
     ("slip", "slip (62) [m]"),
     ("slip_per_m", "slip per metre travelled [m/m]"),
     ("cot_paper", "CoT as printed in (63): progress / sum tau^2, higher is better"),
+    ("cot_tau2", "1 / (63): sum tau^2 per unit progress, a cost, lower is better"),
     ("cot_mech", "cost of transport, conventional: sum|tau qdot| dt / (m g d), lower is better"),
     ("distance", "distance travelled [m]"),
     ("mean_speed", "mean speed [m/s]"),
@@ -143,8 +163,10 @@ def format_kpis(k: dict[str, Any]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
-        prog="sbip kpi", description="KPIs of a recording (paper eqs. (60)-(63)).",
-        epilog="example: sbip kpi runs/walk.mcap --json")
+        prog="sbip kpi",
+        description="KPIs of a recording (paper eqs. (60)-(63)).",
+        epilog="example: sbip kpi runs/walk.mcap --json",
+    )
     p.add_argument("file", help="MCAP recording")
     p.add_argument("--json", action="store_true", help="print JSON")
     p.add_argument("--mass", type=float, default=None, help="robot mass [kg] if not recorded")
@@ -157,8 +179,15 @@ def main(argv: list[str] | None = None) -> int:
         print(f"sbip kpi: {exc}", file=sys.stderr)
         return 2
     if args.json:
-        print(json.dumps({key: (None if isinstance(v, float) and math.isnan(v) else v)
-                          for key, v in k.items()}, sort_keys=True))
+        print(
+            json.dumps(
+                {
+                    key: (None if isinstance(v, float) and math.isnan(v) else v)
+                    for key, v in k.items()
+                },
+                sort_keys=True,
+            )
+        )
     else:
         print(format_kpis(k))
     return 0

@@ -20,8 +20,13 @@ from sbip.config import resolve
 from sbip.mcap_io import Recorded, read_messages
 
 
-def select(messages: list[Recorded], topics: list[str] | None, exclude: list[str] | None,
-           start: float, end: float | None) -> list[Recorded]:
+def select(
+    messages: list[Recorded],
+    topics: list[str] | None,
+    exclude: list[str] | None,
+    start: float,
+    end: float | None,
+) -> list[Recorded]:
     """Messages whose key matches ``topics`` (glob) and not ``exclude``, in the
     window [start, end] seconds after the first stamp."""
     if not messages:
@@ -59,8 +64,13 @@ def play(bus: Bus, messages: list[Recorded], rate: float, progress: bool = True)
         if progress and (now - last_print > 0.5 or i == len(messages) - 1):
             pos = (m.stamp - t0_rec) / 1e9
             wall = now - t0_wall
-            print(f"\rreplay: {pos:7.2f} / {span:.2f} s  ({i + 1} msgs, "
-                  f"x{pos / wall if wall > 0 else 0:.2f})", end="", file=sys.stderr, flush=True)
+            print(
+                f"\rreplay: {pos:7.2f} / {span:.2f} s  ({i + 1} msgs, "
+                f"x{pos / wall if wall > 0 else 0:.2f})",
+                end="",
+                file=sys.stderr,
+                flush=True,
+            )
             last_print = now
     if progress:
         print(file=sys.stderr)
@@ -69,8 +79,10 @@ def play(bus: Bus, messages: list[Recorded], rate: float, progress: bool = True)
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
-        prog="sbip replay", description=__doc__.split("\n\n")[0],
-        epilog="example: sbip replay run.mcap --rate 2 --topics 'robot/*' --remap replay1")
+        prog="sbip replay",
+        description=__doc__.split("\n\n")[0],
+        epilog="example: sbip replay run.mcap --rate 2 --topics 'robot/*' --remap replay1",
+    )
     p.add_argument("file")
     p.add_argument("--rate", type=float, default=1.0, help="time scale; 0 = as fast as possible")
     p.add_argument("--topics", nargs="*", default=None, help="key globs to play (default all)")
@@ -89,16 +101,26 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     path = Path(args.file)
     try:
-        messages = select(list(read_messages(path)), args.topics, args.exclude,
-                          args.start, args.end)
+        messages = select(
+            list(read_messages(path)), args.topics, args.exclude, args.start, args.end
+        )
     except FileNotFoundError as exc:
         print(f"sbip replay: {exc}", file=sys.stderr)
         return 2
     messages.sort(key=lambda m: (m.stamp, m.log_time))
-    cfg = resolve("anymal_c", overrides={"bus": {"base_port": args.base_port}}
-                  if args.base_port else None)
-    bus = Bus(bus_settings(cfg["bus"], None, args.remap, endpoint_list(args.listen) or [],
-                           endpoint_list(args.connect)), "replay")
+    cfg = resolve(
+        "anymal_c", overrides={"bus": {"base_port": args.base_port}} if args.base_port else None
+    )
+    bus = Bus(
+        bus_settings(
+            cfg["bus"],
+            None,
+            args.remap,
+            endpoint_list(args.listen) or [],
+            endpoint_list(args.connect),
+        ),
+        "replay",
+    )
     bus.announce()
     try:
         wait = endpoint_list(args.wait_for)

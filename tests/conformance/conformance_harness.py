@@ -314,7 +314,9 @@ def nan_policy(setup: Setup) -> Policy:
 def drive_law(fields: dict, q: np.ndarray, v: np.ndarray, limit: float) -> np.ndarray:
     """Torque the contract says the drives apply: tau + kp (q_des - q) + kd (v_des - v),
     clamped to the torque limit."""
-    tau = fields["tau"] + fields["kp"] * (fields["q_des"] - q) + fields["kd"] * (fields["v_des"] - v)
+    tau = (
+        fields["tau"] + fields["kp"] * (fields["q_des"] - q) + fields["kd"] * (fields["v_des"] - v)
+    )
     return np.clip(tau, -limit, limit)
 
 
@@ -334,7 +336,9 @@ def start_backend(setup: Setup, base_port: int, namespace: str, *flags: str) -> 
         *flags,
     )
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+    return subprocess.Popen(
+        cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env
+    )
 
 
 def connect(setup: Setup, mode: str, *flags: str) -> Peer:
@@ -370,4 +374,3 @@ def stop(peer: Peer, timeout: float = 15.0) -> tuple[int | None, str]:
     time.sleep(0.3)  # the final status
     peer.close()
     return (None if peer.proc is None else peer.proc.returncode), out
-

@@ -72,7 +72,9 @@ def test_a_nan_command_answers_its_tick_in_safe_mode(runs, setup: Setup) -> None
     assert after["tau_measured"] @ after["v"][6:] <= 0.0
     hold = next(s.fields for s in peer.sent if s.fields is not None)
     before = peer.states[NAN_TICK].msg
-    law = hold["tau"] + hold["kp"] * (hold["q_des"] - before["q"][7:]) - hold["kd"] * before["v"][6:]
+    law = (
+        hold["tau"] + hold["kp"] * (hold["q_des"] - before["q"][7:]) - hold["kd"] * before["v"][6:]
+    )
     assert np.max(np.abs(after["tau_measured"] - law)) > 0.01 * setup.torque_limit
     finals = [s for s in peer.statuses if not s["alive"]]
     assert finals and finals[-1]["rejected"].get("robot/command", 0) == 1

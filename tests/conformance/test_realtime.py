@@ -12,10 +12,9 @@ import warnings
 import msgpack
 import numpy as np
 import pytest
+from conformance_harness import Peer, Received, Setup, drive_law, hold_policy, nan_policy, stop
 
 from sbip.messages import make_header
-
-from conformance_harness import Peer, Received, Setup, drive_law, hold_policy, nan_policy, stop
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -173,7 +172,9 @@ def test_a_torque_moves_its_joint_in_its_direction(realtime: Peer, setup: Setup)
         dq = q1[window // 2 :].mean() - q0[window // 2 :].mean()
         name = f"{setup.joint}, {sign * dtau:+g} N m"
         assert sign * dv > 0, f"{name}: velocity changed by {dv:+.4f} rad/s"
-        assert sign * dq > 0.1 * scale, f"{name}: moved {dq:+.4f} rad (PD alone {sign * scale:+.4f})"
+        assert sign * dq > 0.1 * scale, (
+            f"{name}: moved {dq:+.4f} rad (PD alone {sign * scale:+.4f})"
+        )
     realtime.policy = hold_policy(setup, target)
 
 
@@ -243,9 +244,7 @@ def _check_safe_mode(
     _dissipative([s for s in states if s.stamp > onset.stamp], setup)
 
 
-def test_nan_commands_are_never_applied_and_end_in_safe_mode(
-    realtime: Peer, setup: Setup
-) -> None:
+def test_nan_commands_are_never_applied_and_end_in_safe_mode(realtime: Peer, setup: Setup) -> None:
     _ensure_running(realtime)
     last_valid = realtime.policy(None)[1]
     hold = realtime.wait_states(20)

@@ -49,18 +49,6 @@ from sbip_wbc.hqp import HierarchicalQP, Level, LevelSolution
 LEVEL_NAMES = ("consistency", "limits", "contact", "tracking", "minimisation")
 
 
-def quat_xyzw_to_matrix(q: np.ndarray) -> np.ndarray:
-    """Rotation matrix of a quaternion given as [x, y, z, w] (normalised here)."""
-    x, y, z, w = q / math.sqrt(float(q @ q))
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     # np.cross costs ~10 us on 3-vectors; this is ~1 us.
     return np.array(

@@ -36,6 +36,11 @@ Per level (exact shortcuts first, piqp only when needed):
 3. the slack QP (31)-(35) over [z, s] (or, when the level has no inequalities of its
    own, the plain QP with the carried rows).
 
+A level with inequalities only that its z = 0 violates is deferred: its rows are carried
+hard to the next level instead of solving a QP for a feasible point the levels below
+would move anyway (``_defer_rule``; solved properly if the next level finds them
+infeasible). Violated rows of a level are fixed as equalities below it (``_carry_rule``).
+
 Failures are data: a level whose QP does not solve returns ``found=False``, the solve
 stops and ``Solution.x`` holds the (finite) solution of the levels above it.
 """

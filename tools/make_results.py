@@ -1,0 +1,117 @@
+"""Write docs/RESULTS.md from the experiment outputs in results/ (run after experiments).
+
+.venv/bin/python tools/make_results.py
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+
+PAPER_T3 = {  # relative change SC+SP vs RC+RP: h_rmse, l_rmse, slip, CoT (63)
+    ("anymal_c", "rigid"): (3, 4, 0.1, 1),
+    ("anymal_c", "soft_anymal"): (-12, -36, 3.6, -10),
+    ("solo12", "rigid"): (0.9, 0.6, -0.4, 1),
+    ("solo12", "soft_solo"): (-10, -50, 1, -58),
+}
+
+
+def pct(x: float) -> str:
+    return "n/a" if x is None or math.isnan(x) else f"{x * 100:+.0f} %"
+
+
+def num(x: float) -> str:
+    return "n/a" if x is None or math.isnan(x) else f"{x:.4g}"
+
+
+def table3(summary: list[dict]) -> str:
+    rows = [
+        "| terrain - robot | runs | fell (RC+RP / SC+SP) | h_RMSE ours (paper) | "
+        "l_RMSE ours (paper) | slip ours (paper) | CoT ours (paper) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    by = {(e["robot"], e["terrain"], e["combo"]): e for e in summary}
+    for (robot, terrain), paper in PAPER_T3.items():
+        sc, rc = by.get((robot, terrain, "SC+SP")), by.get((robot, terrain, "RC+RP"))
+        if sc is None or rc is None:
+            continue
+        cells = [
+            f"{pct(sc[f'{k}_rel'])} ({p:+g} %)"
+            for k, p in zip(("h_rmse", "l_rmse", "slip", "cot_tau2"), paper, strict=True)
+        ]
+        fell = f"{rc['fell_mean'] * rc['runs']:.0f}/{rc['runs']} / {sc['fell_mean'] * sc['runs']:.0f}/{sc['runs']}"
+        rows.append(f"| {terrain} - {robot} | {sc['runs']} | {fell} | " + " | ".join(cells) + " |")
+    return "\n".join(rows)
+
+
+def absolute(summary: list[dict]) -> str:
+    keys = (
+        "h_rmse",
+        "l_rmse",
+        "slip",
+        "slip_per_m",
+        "cot_paper",
+        "cot_tau2",
+        "cot_mech",
+        "mean_speed",
+        "fell",
+    )
+    rows = [
+        "| robot | terrain | combo | " + " | ".join(keys) + " |",
+        "|---|---|---|" + "---|" * len(keys),
+    ]
+    for e in summary:
+        rows.append(
+            f"| {e['robot']} | {e['terrain']} | {e['combo']} | "
+            + " | ".join(f"{num(e[f'{k}_mean'])} ± {num(e[f'{k}_std'])}" for k in keys)
+            + " |"
+        )
+    return "\n".join(rows)
+
+
+def main() -> None:
+    parts = [Path(ROOT / "docs" / "results_intro.md").read_text()]
+    for name in ("table3", "fig8", "table4", "table5"):
+        path = ROOT / "results" / name / "summary.json"
+        if not path.is_file():
+            parts.append(
+                f"## {name}\n\nNot run yet in this revision "
+                f"(`sbip experiment {name} --runs 3 --out results/{name}`).\n"
+            )
+            continue
+        summary = json.loads(path.read_text())
+        runs_md = (ROOT / "results" / name / "summary.md").read_text()
+        section = [
+            f"## {name}\n",
+            f"Command: `sbip experiment {name} --runs 3 --out results/{name}`\n",
+        ]
+        if name == "table3":
+            section += [
+                "Relative change of SC+SP against RC+RP, ours beside the paper's "
+                "Table III. CoT here is the inverse of (63) as printed (sum of squared "
+                "torques per metre of progress, lower is better), the reading under "
+                "which the paper's negative CoT changes are improvements.\n",
+                table3(summary),
+                "",
+            ]
+        section += [
+            "Absolute values, mean ± std over the runs:\n",
+            absolute(summary),
+            "",
+            "<details><summary>generated table</summary>\n",
+            runs_md,
+            "</details>\n",
+        ]
+        for png in sorted((ROOT / "results" / name).glob("*.png")):
+            section.append(f"![{png.stem}](../results/{name}/{png.name})\n")
+        parts.append("\n".join(section))
+    parts.append(Path(ROOT / "docs" / "results_discussion.md").read_text())
+    (ROOT / "docs" / "RESULTS.md").write_text("\n\n".join(parts))
+    print("wrote docs/RESULTS.md")
+
+
+if __name__ == "__main__":
+    main()
