@@ -1,0 +1,213 @@
+"""``sbip bench bus``: codec cost, one-hop latency between two processes, recorder rate.
+
+- encode / decode: time per message of ``robot_state``, ``robot_command`` and a full
+  ``plan`` (validation included), in this process.
+- one hop: a child process echoes ``bench/ping`` back on ``bench/pong`` over real Zenoh
+  (loopback TCP); one hop = round trip / 2.
+- recorder: a real recorder process; messages are published as fast as the BLOCK QoS
+  allows and the recorder's own final counts give the rate it recorded at.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from sbip.bus import Bus, BusSettings
+from sbip.messages import decode, encode, make_header
+from sbip.testing import free_port_block, sbip_cmd
+
+
+def _sample_messages() -> dict[str, dict]:
+    k = 40
+    return {
+        "robot_state": {
+            "header": make_header("robot_state", 5_000_000, 1),
+            "robot": "anymal_c",
+            "q": np.zeros(19),
+            "v": np.zeros(18),
+            "imu_angular_velocity": np.zeros(3),
+            "imu_linear_acceleration": np.zeros(3),
+            "imu_orientation": np.array([0, 0, 0, 1.0]),
+            "tau_measured": np.zeros(12),
+        },
+        "robot_command": {
+            "header": make_header("robot_command", 5_000_000, 1, 5_000_000),
+            "tau": np.zeros(12),
+        },
+        "plan": {
+            "header": make_header("plan", 0, 0, 0),
+            "kind": "soft",
+            "t": np.arange(k) * 0.005,
+            "base_position": np.zeros((k, 3)),
+            "base_velocity": np.zeros((k, 3)),
+            "base_acceleration": np.zeros((k, 3)),
+            "base_orientation": np.tile([0, 0, 0, 1.0], (k, 1)),
+            "base_angular_velocity": np.zeros((k, 3)),
+            "foot_positions": np.zeros((k, 4, 3)),
+            "foot_velocities": np.zeros((k, 4, 3)),
+            "foot_accelerations": np.zeros((k, 4, 3)),
+            "contact": np.ones((k, 4), bool),
+            "phase": np.zeros(k),
+            "footholds": np.zeros((4, 3)),
+            "zmp": np.zeros((4, 2)),
+            "step_height": 0.1,
+            "base_height": 0.5,
+            "cmd_vel": np.zeros(3),
+        },
+    }
+
+
+def codec_figures(n: int) -> dict[str, dict[str, float]]:
+    out = {}
+    for name, msg in _sample_messages().items():
+        t0 = time.perf_counter()
+        for _ in range(n):
+            payload = encode(name, msg)
+        t1 = time.perf_counter()
+        for _ in range(n):
+            decode(name, payload)
+        t2 = time.perf_counter()
+        out[name] = {
+            "bytes": len(payload),
+            "encode_us": (t1 - t0) / n * 1e6,
+            "decode_us": (t2 - t1) / n * 1e6,
+        }
+    return out
+
+
+def _echo(ep_self: str, ep_other: str) -> None:
+    bus = Bus(BusSettings("bench", (ep_self,), (ep_other,)), "echo")
+    bus.subscribe("bench/ping", lambda k, p, t: bus.publish("bench/pong", p))
+    bus.announce()
+    signal.sigwait([signal.SIGTERM, signal.SIGINT])
+    bus.close()
+
+
+def latency_figures(n: int) -> dict[str, float]:
+    port = free_port_block()
+    ep_a, ep_b = f"tcp/127.0.0.1:{port}", f"tcp/127.0.0.1:{port + 1}"
+    child = subprocess.Popen(
+        [sys.executable, "-c", f"from sbip.bench_bus import _echo; _echo({ep_b!r}, {ep_a!r})"]
+    )
+    bus = Bus(BusSettings("bench", (ep_a,), (ep_b,)), "bench")
+    got = threading.Event()
+    bus.subscribe("bench/pong", lambda k, p, t: got.set())
+    try:
+        if not bus.wait_for_peers(["echo"], 30.0):
+            raise RuntimeError("echo process did not come up")
+        payload = encode("robot_command", _sample_messages()["robot_command"])
+        rtts = []
+        for i in range(n + 20):
+            got.clear()
+            t0 = time.perf_counter()
+            bus.publish("bench/ping", payload)
+            if not got.wait(2.0):
+                continue
+            if i >= 20:  # warm-up
+                rtts.append(time.perf_counter() - t0)
+        hop = np.array(rtts) / 2 * 1e6
+    finally:
+        child.send_signal(signal.SIGTERM)
+        child.wait(10)
+        bus.close()
+    return {
+        "samples": len(hop),
+        "one_hop_p50_us": float(np.percentile(hop, 50)),
+        "one_hop_p99_us": float(np.percentile(hop, 99)),
+        "one_hop_max_us": float(hop.max()),
+    }
+
+
+def recorder_figures(n: int) -> dict[str, float]:
+    port = free_port_block()
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "bench.mcap"
+        rec = subprocess.Popen(
+            sbip_cmd(
+                "service",
+                "recorder",
+                "--record",
+                str(path),
+                "--base-port",
+                str(port),
+                "--namespace",
+                "benchrec",
+            ),
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+        bus = Bus(BusSettings("benchrec", (), (f"tcp/127.0.0.1:{port + 4}",)), "bench")
+        try:
+            if not bus.wait_for_peers(["recorder"], 30.0):
+                raise RuntimeError("recorder did not come up")
+            time.sleep(0.3)
+            msg = _sample_messages()["robot_state"]
+            payloads = [
+                encode(
+                    "robot_state", {**msg, "header": make_header("robot_state", i * 5_000_000, i)}
+                )
+                for i in range(n)
+            ]
+            t0 = time.perf_counter()
+            for p in payloads:
+                bus.publish("robot/state", p)
+            t_pub = time.perf_counter() - t0
+            time.sleep(1.0)
+        finally:
+            bus.close()
+            rec.send_signal(signal.SIGINT)
+            rec.wait(30)
+        from sbip.mcap_io import read_messages
+
+        recorded = [m.log_time for m in read_messages(path)]
+    span = (max(recorded) - min(recorded)) / 1e9 if len(recorded) > 1 else float("nan")
+    return {
+        "published": n,
+        "recorded": len(recorded),
+        "publish_rate_hz": n / t_pub,
+        "recorded_rate_hz": len(recorded) / span if span > 0 else float("nan"),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="sbip bench bus", description=__doc__.split("\n\n")[0])
+    p.add_argument("--n", type=int, default=2000, help="messages per figure")
+    p.add_argument("--json", action="store_true")
+    args = p.parse_args(argv)
+    figures = {
+        "codec": codec_figures(args.n),
+        "latency": latency_figures(args.n // 2),
+        "recorder": recorder_figures(args.n * 5),
+        "cpus": os.cpu_count(),
+    }
+    if args.json:
+        print(json.dumps(figures, indent=1))
+        return 0
+    for name, f in figures["codec"].items():
+        print(
+            f"codec {name:<14} {f['bytes']:6d} B  encode {f['encode_us']:6.1f} us  "
+            f"decode {f['decode_us']:6.1f} us"
+        )
+    lat = figures["latency"]
+    print(
+        f"one hop (2 processes, loopback TCP): p50 {lat['one_hop_p50_us']:.0f} us, "
+        f"p99 {lat['one_hop_p99_us']:.0f} us, max {lat['one_hop_max_us']:.0f} us "
+        f"({lat['samples']} samples)"
+    )
+    rec = figures["recorder"]
+    print(
+        f"recorder: {rec['recorded']}/{rec['published']} recorded at "
+        f"{rec['recorded_rate_hz']:.0f} msg/s (publisher {rec['publish_rate_hz']:.0f} msg/s)"
+    )
+    return 0
