@@ -55,6 +55,12 @@ def add_common_args(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--seed", type=int, default=None, help="sensor noise / initial state seed")
     g.add_argument("--noise", action="store_true", default=None, help="enable sensor noise")
     g.add_argument(
+        "--initial-joint-std",
+        type=float,
+        default=None,
+        help="[rad] seeded perturbation of the initial joint angles",
+    )
+    g.add_argument(
         "--stop-on-fall",
         action="store_true",
         default=None,

@@ -2,7 +2,7 @@
 
 Every run is a real ``sbip up`` (separate processes over Zenoh, lockstep, recorded); the
 KPIs come from its MCAP alone. Runs of one configuration differ only by their seed, which
-seeds the emulator's sensor noise (joint encoders, IMU, motion capture; ``sim.noise``).
+seeds a perturbation of the initial joint angles (``sim.initial_joint_std``).
 
 Definitions (``../shared/paper/parameters.md``):
 - ``table3``: ANYmal C and SOLO12, rigid and soft terrain, SC+SP vs RC+RP, 0.15 m/s, 10 s.
@@ -31,6 +31,9 @@ import numpy as np
 
 from sbip.testing import free_port_block
 
+# Runs of one configuration differ by their seed through the initial joint angles (std
+# [rad]), as a robot put down by hand; sensor noise (--noise) stays off: see RESULTS.md.
+INITIAL_JOINT_STD = 0.03
 COMBOS = {
     "RC+RP": ("rigid", "rigid"),
     "SC+RP": ("soft", "rigid"),
@@ -90,7 +93,8 @@ class RunSpec:
             str(self.duration),
             "--seed",
             str(self.seed),
-            "--noise",
+            "--initial-joint-std",
+            str(INITIAL_JOINT_STD),
             "--incline-deg",
             str(self.incline_deg),
         ]
@@ -332,8 +336,11 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--duration", type=float, default=None, help="override run length [s]")
     p.add_argument("--timeout", type=float, default=1800.0, help="per run [s wall]")
-    p.add_argument("--rescore", action="store_true",
-                   help="recompute KPIs and outputs from the MCAPs already in --out")
+    p.add_argument(
+        "--rescore",
+        action="store_true",
+        help="recompute KPIs and outputs from the MCAPs already in --out",
+    )
     args = p.parse_args(argv)
     if args.runs < 1 or args.jobs < 1:
         print("sbip experiment: --runs and --jobs must be >= 1", file=sys.stderr)

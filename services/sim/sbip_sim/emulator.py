@@ -138,6 +138,12 @@ class Emulator:
         """SRDF standing pose aligned with the terrain, feet just touching it (q, v)."""
         sm = self.sim_model
         q = np.array(sm.robot.q_standing, dtype=float)
+        std = float(self.cfg["sim"].get("initial_joint_std", 0.0))
+        if std > 0.0:
+            # Runs of one configuration differ by their seed through the initial joint
+            # angles (a different start each time, like a robot put down by hand).
+            rng = np.random.default_rng(int(self.cfg["sim"].get("seed", 0)) + 1_000_003)
+            q[7:] += rng.normal(0.0, std, self.n_joints)
         quat = incline_quat_wxyz(self.params.incline_deg)
         q[0:3] = 0.0
         q[3:7] = [quat[1], quat[2], quat[3], quat[0]]

@@ -287,3 +287,25 @@ def test_settle_time_starts_the_run_settled_at_t0():
     # Settled on soft ground: each foot carries about m g / 4 and sinks m g / (4 kp).
     np.testing.assert_allclose(truth["penetration"], mass * G / (4 * kp), rtol=0.1)
     assert np.linalg.norm(truth["base_velocity"]) < 0.02
+
+
+def test_initial_joint_perturbation_is_seeded_and_keeps_feet_on_the_terrain():
+    from sbip_sim.emulator import Emulator
+
+    from sbip.config import resolve
+
+    def start(seed):
+        cfg = resolve(
+            "solo12", "rigid", overrides={"sim": {"seed": seed, "initial_joint_std": 0.03}}
+        )
+        em = Emulator(cfg)
+        em.reset()
+        return em.state()["q"], em.truth()
+
+    q1, truth1 = start(1)
+    q1b, _ = start(1)
+    q2, _ = start(2)
+    np.testing.assert_array_equal(q1, q1b)
+    assert np.abs(q1[7:] - q2[7:]).max() > 0.01
+    # The lowest foot just touches: no foot starts inside the rigid terrain.
+    assert truth1["penetration"].max() < 1e-6
