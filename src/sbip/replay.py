@@ -4,20 +4,46 @@ Timing follows the recorded stamps (publish time: sim or robot time), scaled by
 ``--rate`` (2 = twice as fast, 0 = as fast as possible). The recorded ``clock`` is
 republished with the rest, so services can run against it. ``--remap`` puts the messages
 under another namespace (recordings store keys relative to the namespace).
+
+Status messages (``*/status``) are stamped with wall time, not sim time: each is placed on
+the sim timeline at the stamp of the last sim-stamped message recorded before it, so it
+plays where it was heard (and ``--start``/``--end`` treat it the same way).
 """
 
 from __future__ import annotations
 
 import argparse
 import fnmatch
+import math
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 from sbip.args import endpoint_list
 from sbip.bus import Bus, bus_settings
 from sbip.config import resolve
 from sbip.mcap_io import Recorded, read_messages
+
+
+def is_wall_stamped(key: str) -> bool:
+    """Status keys carry wall-clock stamps; every other key carries sim (robot) time."""
+    return key.endswith("/status")
+
+
+def timeline(messages: list[Recorded]) -> list[int]:
+    """Sim-time position [ns] of each message (messages in recorded order).
+
+    A sim-stamped message sits at its stamp; a wall-stamped one (status) at the stamp of
+    the last sim-stamped message recorded before it (the first sim stamp if none).
+    """
+    first = next((m.stamp for m in messages if not is_wall_stamped(m.key)), 0)
+    out, last = [], first
+    for m in messages:
+        if not is_wall_stamped(m.key):
+            last = m.stamp
+        out.append(m.stamp if not is_wall_stamped(m.key) else last)
+    return out
 
 
 def select(
@@ -28,27 +54,50 @@ def select(
     end: float | None,
 ) -> list[Recorded]:
     """Messages whose key matches ``topics`` (glob) and not ``exclude``, in the
-    window [start, end] seconds after the first stamp."""
+    window [start, end] seconds after the first stamp, ordered by sim-time position
+    (recorded order among equal positions); ``messages`` in recorded order. Each returned
+    message's ``stamp`` is its position on the sim timeline (see ``timeline``)."""
     if not messages:
         return []
-    t0 = min(m.stamp for m in messages)
+    order = sorted(range(len(messages)), key=lambda i: messages[i].log_time)
+    messages = [messages[i] for i in order]
+    positions = timeline(messages)
+    t0 = min(positions)
     out = []
-    for m in messages:
-        rel = (m.stamp - t0) / 1e9
+    for m, pos in zip(messages, positions, strict=True):
+        rel = (pos - t0) / 1e9
         if rel < start or (end is not None and rel > end):
             continue
         if topics and not any(fnmatch.fnmatch(m.key, p) for p in topics):
             continue
         if exclude and any(fnmatch.fnmatch(m.key, p) for p in exclude):
             continue
-        out.append(m)
+        out.append(Recorded(m.key, m.payload, m.log_time, pos))
+    # Stable: messages of one position keep their recorded order (state before command).
+    out.sort(key=lambda m: m.stamp)
     return out
 
 
-def play(bus: Bus, messages: list[Recorded], rate: float, progress: bool = True) -> int:
-    """Publish ``messages`` in recorded order; returns how many were sent."""
+@dataclass(frozen=True)
+class PlayStats:
+    """One pass of a replay: messages sent, recording span and wall time [s]."""
+
+    messages: int
+    span: float
+    wall: float
+
+    def line(self) -> str:
+        speed = self.span / self.wall if self.wall > 0 else math.inf
+        return (
+            f"replay: {self.messages} messages, {self.span:.3f} s of recording in "
+            f"{self.wall:.3f} s wall (x{speed:.2f})"
+        )
+
+
+def play(bus: Bus, messages: list[Recorded], rate: float, progress: bool = True) -> PlayStats:
+    """Publish ``messages`` (ordered by ``select``) at ``rate``; return what was sent."""
     if not messages:
-        return 0
+        return PlayStats(0, 0.0, 0.0)
     t0_rec = messages[0].stamp
     span = (messages[-1].stamp - t0_rec) / 1e9
     t0_wall = time.monotonic()
@@ -72,9 +121,10 @@ def play(bus: Bus, messages: list[Recorded], rate: float, progress: bool = True)
                 flush=True,
             )
             last_print = now
+    wall = time.monotonic() - t0_wall
     if progress:
         print(file=sys.stderr)
-    return len(messages)
+    return PlayStats(len(messages), span, wall)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -95,6 +145,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--listen", default=None, help="comma-separated endpoints to listen on")
     p.add_argument("--base-port", type=int, default=None)
     p.add_argument("--wait-for", default="", help="services to wait for before playing")
+    p.add_argument("--linger", type=float, default=0.3, help="[s] wait after the last message")
+    p.add_argument("--quiet", action="store_true", help="no progress line")
     args = p.parse_args(argv)
     if args.rate < 0:
         print("sbip replay: --rate must be >= 0", file=sys.stderr)
@@ -107,20 +159,24 @@ def main(argv: list[str] | None = None) -> int:
     except FileNotFoundError as exc:
         print(f"sbip replay: {exc}", file=sys.stderr)
         return 2
-    messages.sort(key=lambda m: (m.stamp, m.log_time))
+    if not messages:
+        print(f"sbip replay: no messages of {path} selected", file=sys.stderr)
+        return 1
     cfg = resolve(
         "anymal_c", overrides={"bus": {"base_port": args.base_port}} if args.base_port else None
     )
-    bus = Bus(
-        bus_settings(
+    try:
+        settings = bus_settings(
             cfg["bus"],
             None,
             args.remap,
             endpoint_list(args.listen) or [],
             endpoint_list(args.connect),
-        ),
-        "replay",
-    )
+        )
+    except ValueError as exc:
+        print(f"sbip replay: {exc}", file=sys.stderr)
+        return 2
+    bus = Bus(settings, "replay")
     bus.announce()
     try:
         wait = endpoint_list(args.wait_for)
@@ -129,9 +185,12 @@ def main(argv: list[str] | None = None) -> int:
             return 1
         time.sleep(0.3)
         while True:
-            play(bus, messages, args.rate)
+            stats = play(bus, messages, args.rate, progress=not args.quiet)
+            print(stats.line(), file=sys.stderr, flush=True)
             if not args.loop:
                 break
+        # Let the last samples leave before the session closes.
+        time.sleep(args.linger)
     except KeyboardInterrupt:
         pass
     finally:

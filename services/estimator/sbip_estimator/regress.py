@@ -1,0 +1,24 @@
+"""``sbip regress --service estimator``: the estimator's per-tick core as the regression
+tool drives it.
+
+The same :class:`sbip_estimator.node.EstimatorTick` (without a node) and the same input
+as the node: the plan due by ``latency.plan`` (its contact schedule).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from sbip.regress import RegressTarget
+from sbip_estimator.node import EstimatorTick
+
+
+def regress_target(cfg: dict[str, Any]) -> RegressTarget:
+    """A fresh estimator (state as at the start of a run) for ``cfg``."""
+    return RegressTarget(
+        service="estimator",
+        period=1.0 / cfg["rates"]["control_hz"],
+        inputs={"planner/plan": (1.0 / cfg["rates"]["mpc_hz"], cfg["latency"]["plan"])},
+        outputs=("estimator/terrain",),
+        tick=EstimatorTick(None, cfg),
+    )

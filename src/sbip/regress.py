@@ -1,0 +1,758 @@
+"""``sbip regress FILE --service NAME``: re-run a service's algorithm on a recording.
+
+The service's per-tick core is fed the recorded inputs in recorded order, in process and
+without timing, and each output is compared with the one the service published in the
+recorded run, field by field, with the tolerances of a TOML file (default
+``config/regress_tolerances.toml``). Lockstep runs are deterministic, so a service whose
+code has not changed reproduces its outputs to round-off (in practice bit for bit).
+
+The inputs are chosen by the lockstep rule of ``sbip.node.ServiceNode.input_at``: at a
+tick with state stamp t the output of a producer with period P and latency L used is the
+one stamped ``due_stamp(t, P, L)``; if the producer skipped that stamp (and a newer one
+exists), the newest older one. P and L come from the recorded configuration (the
+recording's ``config`` metadata), with ``--set section.key=value`` overrides applied to it
+(``--set wbc.base_linear_kp=120`` shows what a gain change does to the outputs).
+
+A service takes part through an entry point of the ``sbip.regress`` group named after it,
+``module:function``; the function takes the resolved config and returns a
+:class:`RegressTarget` (the runtime never imports a service package directly).
+
+``--live`` runs the service as a real process instead, against ``sbip replay`` of the
+recorded inputs and clock under a private namespace, and compares what it publishes (the
+distributed path: codec, bus, lockstep waits).
+
+Exit codes: 0 every field within tolerance, 1 a mismatch (key, field, first diverging
+stamp, largest error are printed), 2 a bad file, service or argument.
+
+Example:
+    sbip regress tests/golden/anymal_soft.mcap --service wbc
+    sbip regress tests/golden/solo12_soft.mcap --service planner --set planner.step_height=0.06 --json
+"""
+
+from __future__ import annotations
+
+import argparse
+import bisect
+import json
+import math
+import os
+import subprocess
+import sys
+import tempfile
+import time
+import tomllib
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from importlib.metadata import entry_points
+from pathlib import Path
+from typing import Any
+
+from sbip.compare import FieldDelta, fields_of
+from sbip.config import ConfigError, deep_merge, resolve, validate
+from sbip.mcap_io import Recorded, read_messages, recorded_config
+from sbip.messages import MessageError, decode, encode, make_header, type_for_key
+from sbip.node import due_stamp, seconds_to_ns
+from sbip.paths import data_dir
+
+ENTRY_GROUP = "sbip.regress"
+STATE_KEY = "robot/state"
+
+
+@dataclass
+class RegressTarget:
+    """A service's algorithm core as ``sbip regress`` drives it.
+
+    Attributes:
+        service: service name (``wbc``, ``planner``, ``estimator``).
+        period: tick period [s]; the service ticks on the state stamps that are multiples.
+        inputs: lockstep inputs: key -> (producer period [s], latency [s]).
+        outputs: keys the tick returns (and the recording holds).
+        tick: ``tick(t_ns, state, inputs) -> {key: fields}``, the same function the node
+            runs (``inputs`` maps each lockstep input key to its due message or None).
+        feed: optional ``feed(key, payload)`` for asynchronous inputs (``async_inputs``),
+            called, before a tick, with each message the recorder received before that
+            tick's state (the service takes the latest it has, it does not wait).
+        async_inputs: keys delivered through ``feed``.
+    """
+
+    service: str
+    period: float
+    inputs: dict[str, tuple[float, float]]
+    outputs: tuple[str, ...]
+    tick: Callable[[int, dict, dict[str, dict | None]], dict[str, dict[str, Any]]]
+    feed: Callable[[str, bytes], None] | None = None
+    async_inputs: tuple[str, ...] = ()
+
+
+def regress_targets() -> dict[str, str]:
+    """Installed services with a regress function: name -> ``module:function``."""
+    return {ep.name: ep.value for ep in entry_points(group=ENTRY_GROUP)}
+
+
+def load_target(service: str, cfg: dict[str, Any]) -> RegressTarget:
+    """Build the service's RegressTarget for ``cfg`` through its entry point."""
+    found = [ep for ep in entry_points(group=ENTRY_GROUP) if ep.name == service]
+    if not found:
+        known = ", ".join(sorted(regress_targets())) or "none"
+        raise ConfigError(
+            f"no regress entry point for service {service!r} (group {ENTRY_GROUP!r}); "
+            f"installed: {known}"
+        )
+    return found[0].load()(cfg)
+
+
+# ---- configuration and tolerances -----------------------------------------------------
+def parse_set(items: list[str]) -> dict[str, Any]:
+    """``["wbc.base_linear_kp=120", "planner.kind=rigid"]`` -> nested overrides.
+
+    Values are TOML values (numbers, booleans, arrays, quoted strings); anything that
+    does not parse as one is taken as a plain string.
+    """
+    out: dict[str, Any] = {}
+    for item in items:
+        path, sep, text = item.partition("=")
+        parts = [p.strip() for p in path.split(".")]
+        if not sep or not all(parts):
+            raise ConfigError(f"--set {item!r}: expected section.key=value")
+        try:
+            value = tomllib.loads(f"v = {text.strip()}")["v"]
+        except tomllib.TOMLDecodeError:
+            value = text.strip()
+        node = out
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+        node[parts[-1]] = value
+    return out
+
+
+def _check_override_keys(cfg: dict[str, Any], overrides: dict[str, Any], prefix: str = "") -> None:
+    # A typo in --set would silently test nothing: every key must exist already.
+    for key, value in overrides.items():
+        name = f"{prefix}{key}"
+        if key not in cfg:
+            raise ConfigError(f"--set {name}: no such key in the recorded config")
+        if isinstance(value, dict) and isinstance(cfg[key], dict):
+            _check_override_keys(cfg[key], value, name + ".")
+
+
+def apply_overrides(cfg: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
+    """The recorded config with ``overrides`` merged in, validated."""
+    _check_override_keys(cfg, overrides)
+    out = deep_merge(cfg, overrides)
+    validate(out)
+    return out
+
+
+@dataclass(frozen=True)
+class Tolerances:
+    """Per-field tolerances: ``|replayed - recorded| <= atol + rtol * |recorded|``."""
+
+    default: tuple[float, float]
+    per_field: dict[str, dict[str, tuple[float, float]]] = field(default_factory=dict)
+
+    def of(self, key: str, name: str) -> tuple[float, float]:
+        table = self.per_field.get(key, {})
+        return table.get(name, table.get("*", self.default))
+
+
+def default_tolerance_file() -> Path:
+    return data_dir("config") / "regress_tolerances.toml"
+
+
+def load_tolerances(path: str | Path | None = None) -> Tolerances:
+    """Read a tolerance file (format: see ``config/regress_tolerances.toml``)."""
+    path = Path(path) if path is not None else default_tolerance_file()
+    if not path.is_file():
+        raise ConfigError(f"tolerance file not found: {path}")
+    try:
+        raw = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
+
+    def pair(spec: Any, where: str) -> tuple[float, float]:
+        if not isinstance(spec, dict) or not set(spec) <= {"atol", "rtol"}:
+            raise ConfigError(f"{path}: {where} must be a table of atol and rtol")
+        atol, rtol = float(spec.get("atol", 0.0)), float(spec.get("rtol", 0.0))
+        if not (atol >= 0 and rtol >= 0):
+            raise ConfigError(f"{path}: {where}: tolerances must be >= 0")
+        return atol, rtol
+
+    default = pair(raw.pop("default", {"atol": 1e-9, "rtol": 1e-9}), "[default]")
+    per_field: dict[str, dict[str, tuple[float, float]]] = {}
+    for key, table in raw.items():
+        if not isinstance(table, dict):
+            raise ConfigError(f"{path}: [{key!r}] must be a table of fields")
+        per_field[key] = {name: pair(spec, f"{key}.{name}") for name, spec in table.items()}
+    return Tolerances(default, per_field)
+
+
+# ---- the in-process replay ------------------------------------------------------------
+class _Stream:
+    """The recorded messages of one key, by stamp, decoded on first use."""
+
+    def __init__(self, key: str) -> None:
+        self.key = key
+        self.msg_type = type_for_key(key)
+        self.records: dict[int, Recorded] = {}
+        self.rejected = 0
+        self._decoded: dict[int, dict] = {}
+        self._sorted: list[int] | None = None
+
+    def add(self, rec: Recorded, check: bool = False) -> None:
+        """Add a record; with ``check``, an invalid one is counted and left out, as the
+        node's boundary check rejects it (it never reaches the tick)."""
+        if check:
+            try:
+                self._decoded[rec.stamp] = decode(self.msg_type, rec.payload)
+            except MessageError:
+                self.rejected += 1
+                return
+        self.records[rec.stamp] = rec
+        self._sorted = None
+
+    @property
+    def stamps(self) -> list[int]:
+        if self._sorted is None:
+            self._sorted = sorted(self.records)
+        return self._sorted
+
+    def get(self, stamp: int) -> dict:
+        msg = self._decoded.get(stamp)
+        if msg is None:
+            msg = decode(self.msg_type, self.records[stamp].payload)
+            self._decoded[stamp] = msg
+        return msg
+
+    def due(self, t_ns: int, period_ns: int, latency_ns: int) -> tuple[int | None, bool]:
+        """(stamp of the due message or None, whether the input is missing).
+
+        Mirrors ``ServiceNode.input_at``: the exact due stamp; if the producer skipped
+        it and a newer stamp exists, the newest older one; if nothing at or after the
+        due stamp was recorded, the node would have waited: missing.
+        """
+        stamp = due_stamp(t_ns, period_ns, latency_ns)
+        if stamp is None:
+            return None, False
+        if stamp in self.records:
+            return stamp, False
+        stamps = self.stamps
+        i = bisect.bisect_left(stamps, stamp)
+        if i == len(stamps):
+            return None, True
+        return (stamps[i - 1] if i > 0 else None), False
+
+
+@dataclass
+class RegressResult:
+    """What one regress run found."""
+
+    file: str
+    service: str
+    mode: str
+    ticks: int = 0
+    compared: int = 0
+    missing_recorded: list[int] = field(default_factory=list)
+    missing_replayed: list[int] = field(default_factory=list)
+    input_stamp_mismatches: int = 0
+    stopped_at: int | None = None
+    stop_reason: str = ""
+    notes: list[str] = field(default_factory=list)
+    fields: list[FieldDelta] = field(default_factory=list)
+    overrides: dict[str, Any] = field(default_factory=dict)
+    tolerance_file: str = ""
+
+    @property
+    def failures(self) -> list[FieldDelta]:
+        return sorted(
+            (f for f in self.fields if not f.ok),
+            key=lambda f: (f.first_fail_stamp, f.key, f.field),
+        )
+
+    @property
+    def ok(self) -> bool:
+        return (
+            not self.failures
+            and not self.missing_recorded
+            and not self.missing_replayed
+            and self.input_stamp_mismatches == 0
+            and self.compared > 0
+            and self.stopped_at is None
+        )
+
+    def as_dict(self) -> dict[str, Any]:
+        first = self.failures[0] if self.failures else None
+        return {
+            "file": self.file,
+            "service": self.service,
+            "mode": self.mode,
+            "ok": self.ok,
+            "ticks": self.ticks,
+            "compared": self.compared,
+            "missing_recorded": self.missing_recorded[:20],
+            "n_missing_recorded": len(self.missing_recorded),
+            "missing_replayed": self.missing_replayed[:20],
+            "n_missing_replayed": len(self.missing_replayed),
+            "input_stamp_mismatches": self.input_stamp_mismatches,
+            "stopped_at": self.stopped_at,
+            "stop_reason": self.stop_reason,
+            "notes": self.notes,
+            "overrides": self.overrides,
+            "tolerance_file": self.tolerance_file,
+            "first_failure": first.as_dict() if first else None,
+            "failures": [f.as_dict() for f in self.failures],
+            "fields": [f.as_dict() for f in self.fields],
+        }
+
+
+class _Comparer:
+    """FieldDelta per (key, field) with the tolerances applied."""
+
+    def __init__(self, result: RegressResult, tol: Tolerances) -> None:
+        self.result = result
+        self.tol = tol
+        self.stats: dict[tuple[str, str], FieldDelta] = {}
+
+    def add(self, key: str, stamp: int, recorded: dict, replayed: dict) -> None:
+        for name in dict.fromkeys([*fields_of(recorded), *fields_of(replayed)]):
+            entry = self.stats.get((key, name))
+            if entry is None:
+                atol, rtol = self.tol.of(key, name)
+                entry = FieldDelta(key, name, atol, rtol)
+                self.stats[(key, name)] = entry
+                self.result.fields.append(entry)
+            entry.add(stamp, recorded.get(name), replayed.get(name))
+
+
+def _published(key: str, fields: dict[str, Any], t_ns: int, seq: int) -> dict:
+    """The message as the node would publish it: validated, encoded, decoded."""
+    msg_type = type_for_key(key)
+    msg = {"header": make_header(msg_type, t_ns, seq, t_ns), **fields}
+    return decode(msg_type, encode(msg_type, msg))
+
+
+def read_recording(path: str | Path, keys: set[str]) -> tuple[list[Recorded], dict[str, _Stream]]:
+    """States in recorded (file) order and the streams of ``keys`` by stamp."""
+    states: list[Recorded] = []
+    streams = {k: _Stream(k) for k in keys}
+    for rec in read_messages(path, keys | {STATE_KEY}):
+        if rec.key == STATE_KEY:
+            states.append(rec)
+        if rec.key in streams:
+            streams[rec.key].add(rec, check=True)
+    return states, streams
+
+
+def _absent_keys(base: dict[str, Any], cfg: dict[str, Any], prefix: str = "") -> list[str]:
+    out = []
+    for key, value in base.items():
+        if key not in cfg:
+            out.append(prefix + key)
+        elif isinstance(value, dict) and isinstance(cfg[key], dict):
+            out += _absent_keys(value, cfg[key], f"{prefix}{key}.")
+    return out
+
+
+def recording_config(
+    path: str | Path, overrides: dict[str, Any], notes: list[str] | None = None
+) -> dict[str, Any]:
+    """The recorded config with overrides; ConfigError if absent or not lockstep.
+
+    Keys added to the project's config after the recording was made (which the current
+    code may read) take today's defaults for the recorded robot and terrain; every
+    recorded value wins. Such keys are listed in ``notes``.
+    """
+    recorded = recorded_config(path)
+    if recorded is None:
+        raise ConfigError(f"{path}: no config metadata (not an sbip recording?)")
+    try:
+        base = resolve(recorded["robot"]["name"], recorded["terrain"]["name"])
+    except (ConfigError, KeyError):
+        base = {}
+    absent = _absent_keys(base, recorded)
+    if absent and notes is not None:
+        notes.append(f"not in the recorded config, today's defaults used: {', '.join(absent)}")
+    cfg = apply_overrides(deep_merge(base, recorded), overrides)
+    if cfg["mode"] != "lockstep":
+        raise ConfigError(f"{path}: a {cfg['mode']} recording: regress needs lockstep")
+    return cfg
+
+
+def run_regress(
+    path: str | Path,
+    service: str,
+    tolerances: Tolerances,
+    overrides: dict[str, Any] | None = None,
+    max_ticks: int | None = None,
+) -> RegressResult:
+    """Feed the service core the recorded inputs and compare its outputs (in process)."""
+    overrides = overrides or {}
+    result = RegressResult(str(path), service, "in-process", overrides=overrides)
+    cfg = recording_config(path, overrides, result.notes)
+    target = load_target(service, cfg)
+    keys = {*target.inputs, *target.outputs, *target.async_inputs}
+    states, streams = read_recording(path, keys)
+    if not states:
+        raise ConfigError(f"{path}: no {STATE_KEY} messages")
+    for key in target.outputs:
+        if not streams[key].records:
+            raise ConfigError(f"{path}: no {key} messages: was {service} running?")
+    timing = {k: (seconds_to_ns(p), seconds_to_ns(lat)) for k, (p, lat) in target.inputs.items()}
+    period_ns = seconds_to_ns(target.period)
+    pending = sorted(
+        (r for k in target.async_inputs for r in streams[k].records.values()),
+        key=lambda r: r.log_time,
+    )
+    if pending:
+        result.notes.append(
+            f"{len(pending)} asynchronous messages ({', '.join(target.async_inputs)}) "
+            "delivered by recorder receive time: their tick is approximate"
+        )
+    comparer = _Comparer(result, tolerances)
+    ticked: set[int] = set()
+    seq = 0
+    rejected_states = 0
+    for rec in states:
+        t_ns = rec.stamp
+        if t_ns % period_ns or t_ns in ticked:
+            continue
+        if max_ticks is not None and result.ticks >= max_ticks:
+            break
+        inputs: dict[str, dict | None] = {}
+        for key, (p_ns, l_ns) in timing.items():
+            stamp, missing = streams[key].due(t_ns, p_ns, l_ns)
+            if missing:
+                result.stopped_at = t_ns
+                result.stop_reason = (
+                    f"{key} due at stamp {due_stamp(t_ns, p_ns, l_ns)} ns is not recorded "
+                    "(the recording ends before it): the node would have waited"
+                )
+                break
+            inputs[key] = None if stamp is None else streams[key].get(stamp)
+        if result.stopped_at is not None:
+            break
+        while pending and pending[0].log_time <= rec.log_time:
+            msg = pending.pop(0)
+            if target.feed is not None:
+                target.feed(msg.key, msg.payload)
+        try:
+            state = decode("robot_state", rec.payload)
+        except MessageError:
+            rejected_states += 1  # the node rejects it at the boundary: no tick
+            continue
+        state["_recv_ns"] = rec.log_time
+        outputs = target.tick(t_ns, state, inputs)
+        ticked.add(t_ns)
+        result.ticks += 1
+        for key in target.outputs:
+            if key not in outputs:
+                result.missing_replayed.append(t_ns)
+                continue
+            replayed = _published(key, outputs[key], t_ns, seq)
+            if t_ns not in streams[key].records:
+                result.missing_recorded.append(t_ns)
+                continue
+            recorded = streams[key].get(t_ns)
+            if recorded["header"].get("input_stamp") != t_ns:
+                result.input_stamp_mismatches += 1
+            comparer.add(key, t_ns, recorded, replayed)
+            result.compared += 1
+        seq += 1
+    bad = {k: st.rejected for k, st in streams.items() if st.rejected}
+    if rejected_states:
+        bad[STATE_KEY] = rejected_states
+    if bad:
+        result.notes.append(f"invalid recorded messages left out (as the node would): {bad}")
+    for key in target.outputs:
+        extra = sorted(set(streams[key].records) - ticked)
+        if extra and result.stopped_at is None and max_ticks is None:
+            result.notes.append(
+                f"{len(extra)} recorded {key} messages at stamps with no state to tick on "
+                f"(first {extra[0]} ns)"
+            )
+    return result
+
+
+# ---- the distributed path (--live) ----------------------------------------------------
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (int, float)):
+        if isinstance(value, float) and not math.isfinite(value):
+            return ("-" if value < 0 else "") + ("nan" if math.isnan(value) else "inf")
+        return repr(value)
+    if isinstance(value, str):
+        return json.dumps(value)  # a JSON string is a valid TOML basic string
+    if isinstance(value, list):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    if isinstance(value, dict):
+        return (
+            "{" + ", ".join(f"{json.dumps(k)} = {_toml_value(v)}" for k, v in value.items()) + "}"
+        )
+    raise TypeError(f"cannot write {type(value).__name__} to TOML")
+
+
+def to_toml(cfg: dict[str, Any]) -> str:
+    """A resolved config (nested tables of scalars and lists) as TOML text."""
+    lines: list[str] = []
+
+    def table(prefix: str, data: dict[str, Any]) -> None:
+        subtables = []
+        for key, value in data.items():
+            if isinstance(value, dict):
+                subtables.append((key, value))
+            else:
+                lines.append(f"{json.dumps(key)} = {_toml_value(value)}")
+        for key, value in subtables:
+            name = f"{prefix}.{json.dumps(key)}" if prefix else json.dumps(key)
+            lines.append(f"\n[{name}]")
+            table(name, value)
+
+    table("", cfg)
+    return "\n".join(lines) + "\n"
+
+
+def run_live(
+    path: str | Path,
+    service: str,
+    tolerances: Tolerances,
+    overrides: dict[str, Any] | None = None,
+    rate: float = 1.0,
+    timeout: float = 60.0,
+) -> RegressResult:
+    """Run ``sbip service NAME`` against ``sbip replay`` of its recorded inputs and
+    compare what it publishes with the recorded outputs."""
+    from sbip.bus import Bus, bus_settings
+    from sbip.testing import free_port_block, sbip_cmd
+
+    overrides = overrides or {}
+    result = RegressResult(str(path), service, "live", overrides=overrides)
+    cfg = recording_config(path, overrides, result.notes)
+    target = load_target(service, cfg)  # for its keys and period only
+    states, streams = read_recording(path, set(target.outputs))
+    period_ns = seconds_to_ns(target.period)
+    tick_stamps = sorted({r.stamp for r in states if r.stamp % period_ns == 0})
+    base_port = free_port_block()
+    namespace = f"regress{os.getpid()}"
+    cfg = deep_merge(cfg, {"bus": {"base_port": base_port, "namespace": namespace}})
+    received: dict[str, dict[int, bytes]] = {k: {} for k in target.outputs}
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    with tempfile.TemporaryDirectory(prefix="sbip-regress-") as tmp:
+        cfg_file = Path(tmp) / "config.toml"
+        cfg_file.write_text(to_toml(cfg))
+        log_file = (Path(tmp) / f"{service}.log").open("w+")
+        flags = [
+            "--robot",
+            cfg["robot"]["name"],
+            "--config",
+            str(cfg_file),
+            "--namespace",
+            namespace,
+            "--base-port",
+            str(base_port),
+        ]
+        proc = subprocess.Popen(
+            sbip_cmd("service", service, *flags),
+            env=env,
+            stdout=log_file,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+        )
+        # The regress session takes the recorder's slot (its endpoint), so that the replay,
+        # which connects to every slot, sees its liveliness directly.
+        bus = Bus(bus_settings(cfg["bus"], "recorder", namespace), "regress")
+        try:
+            for key in target.outputs:
+                bus.subscribe(
+                    key, lambda k, payload, t: received[k].setdefault(_stamp(payload), payload)
+                )
+            bus.announce()
+            topics = [STATE_KEY, "clock", *target.inputs, *target.async_inputs]
+            replay = subprocess.run(
+                sbip_cmd(
+                    "replay",
+                    str(path),
+                    "--topics",
+                    *topics,
+                    "--remap",
+                    namespace,
+                    "--base-port",
+                    str(base_port),
+                    "--rate",
+                    str(rate),
+                    "--wait-for",
+                    f"{service},regress",
+                ),
+                env=env,
+                capture_output=True,
+                text=True,
+                timeout=timeout + 60,
+            )
+            if replay.returncode != 0:
+                raise RuntimeError(f"sbip replay failed ({replay.returncode}): {replay.stderr}")
+            deadline = time.monotonic() + timeout
+            want = len(tick_stamps)
+            while time.monotonic() < deadline and proc.poll() is None:
+                if all(len(received[k]) >= want for k in target.outputs):
+                    break
+                time.sleep(0.05)
+        finally:
+            if proc.poll() is None:
+                proc.send_signal(2)  # SIGINT: the node publishes its last status and exits
+                try:
+                    proc.wait(timeout=10)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    proc.wait()
+            bus.close()
+            log_file.seek(0)
+            service_log = log_file.read()
+            log_file.close()
+    if proc.returncode not in (0, -2):
+        result.notes.append(f"{service} exited {proc.returncode}: {service_log[-2000:]}")
+    comparer = _Comparer(result, tolerances)
+    result.ticks = len(tick_stamps)
+    for key in target.outputs:
+        msg_type = type_for_key(key)
+        got = received[key]
+        for t_ns in tick_stamps:
+            if t_ns not in got:
+                result.missing_replayed.append(t_ns)
+                continue
+            if t_ns not in streams[key].records:
+                result.missing_recorded.append(t_ns)
+                continue
+            try:
+                replayed = decode(msg_type, got[t_ns])
+            except MessageError as exc:
+                result.notes.append(f"{key} at {t_ns}: undecodable ({exc})")
+                result.missing_replayed.append(t_ns)
+                continue
+            if replayed["header"].get("input_stamp") != t_ns:
+                result.input_stamp_mismatches += 1
+            comparer.add(key, t_ns, streams[key].get(t_ns), replayed)
+            result.compared += 1
+    if rate <= 0 or rate > 4:
+        result.notes.append(
+            f"replayed at rate {rate:g}: a service that falls behind by more than its input "
+            "history (256 messages) uses wrong inputs; a mismatch may come from that"
+        )
+    if result.missing_replayed:
+        result.notes.append(
+            f"{service} published {sum(map(len, received.values()))} of "
+            f"{len(tick_stamps) * len(target.outputs)} outputs; log tail: {service_log[-800:]}"
+        )
+    return result
+
+
+def _stamp(payload: bytes) -> int:
+    import msgpack
+
+    try:
+        return int(msgpack.unpackb(payload, raw=False)["header"]["stamp"])
+    except (KeyError, TypeError, ValueError, msgpack.UnpackException):
+        return -1
+
+
+# ---- report ---------------------------------------------------------------------------
+def _t(stamp: int | None) -> str:
+    return "-" if stamp is None else f"{stamp / 1e9:.3f} s ({stamp} ns)"
+
+
+def format_result(r: RegressResult) -> str:
+    """Human-readable report: one line per field, then the failures."""
+    head = (
+        f"regress {r.service} ({r.mode}) on {r.file}: {r.ticks} ticks, {r.compared} outputs "
+        f"compared"
+    )
+    if r.overrides:
+        head += f", overrides {json.dumps(r.overrides, sort_keys=True)}"
+    lines = [head]
+    for f in r.fields:
+        where = f" at {f.max_stamp / 1e9:.3f} s" if f.max_stamp is not None and f.max_abs else ""
+        lines.append(
+            f"  {'ok  ' if f.ok else 'FAIL'} {f.key + '.' + f.field:<40} max |err| {f.max_abs:.3g}"
+            f"{where}  (atol {f.atol:g}, rtol {f.rtol:g})"
+        )
+    for note in r.notes:
+        lines.append(f"  note: {note}")
+    if r.missing_recorded:
+        lines.append(
+            f"  FAIL {len(r.missing_recorded)} ticks have no recorded output "
+            f"(first at {_t(r.missing_recorded[0])})"
+        )
+    if r.missing_replayed:
+        lines.append(
+            f"  FAIL {len(r.missing_replayed)} ticks produced no output "
+            f"(first at {_t(r.missing_replayed[0])})"
+        )
+    if r.input_stamp_mismatches:
+        lines.append(
+            f"  FAIL {r.input_stamp_mismatches} outputs whose header.input_stamp is not the tick's"
+        )
+    if r.stopped_at is not None:
+        lines.append(f"  FAIL stopped at {_t(r.stopped_at)}: {r.stop_reason}")
+    if r.compared == 0:
+        lines.append("  FAIL nothing was compared")
+    for f in r.failures:
+        lines.append(
+            f"MISMATCH {f.key} field {f.field}: first diverging stamp {_t(f.first_fail_stamp)}, "
+            f"largest error {f.max_abs:.6g} at {_t(f.max_stamp)}, {f.failed} of "
+            f"{f.messages} messages outside atol {f.atol:g} + rtol {f.rtol:g}"
+        )
+    lines.append("OK" if r.ok else "FAILED")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``sbip regress FILE --service NAME [--tolerances F] [--set k=v ...] [--json] [--live]``."""
+    p = argparse.ArgumentParser(
+        prog="sbip regress",
+        description="Re-run a service on a recording's inputs and compare its outputs with "
+        "the recorded ones (in process; --live: as a process against sbip replay).",
+        epilog="example: sbip regress tests/golden/anymal_soft.mcap --service wbc "
+        "--set wbc.base_linear_kp=120",
+    )
+    p.add_argument("file", help="lockstep MCAP recording of the stack")
+    p.add_argument(
+        "--service",
+        required=True,
+        help="service to check (an 'sbip.regress' entry point: wbc, planner, estimator)",
+    )
+    p.add_argument("--tolerances", default=None, help="TOML tolerance file")
+    p.add_argument(
+        "--set",
+        dest="sets",
+        action="append",
+        default=[],
+        metavar="SECTION.KEY=VALUE",
+        help="override a recorded config value (repeatable; value in TOML syntax)",
+    )
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
+    p.add_argument("--live", action="store_true", help="run the service as a real process")
+    p.add_argument(
+        "--rate",
+        type=float,
+        default=1.0,
+        help="--live: replay rate (1 = recorded timing). 0 (as fast as possible) is unsafe: "
+        "a node keeps the last 256 messages of each input, so a replay far ahead of it "
+        "evicts inputs before they are due",
+    )
+    p.add_argument(
+        "--max-ticks", type=int, default=None, help="in process: stop after this many ticks"
+    )
+    args = p.parse_args(argv)
+    try:
+        tol = load_tolerances(args.tolerances)
+        overrides = parse_set(args.sets)
+        if not Path(args.file).is_file():
+            raise FileNotFoundError(f"recording not found: {args.file}")
+        if args.live:
+            result = run_live(args.file, args.service, tol, overrides, rate=args.rate)
+        else:
+            result = run_regress(args.file, args.service, tol, overrides, args.max_ticks)
+    except (ConfigError, FileNotFoundError, MessageError, RuntimeError) as exc:
+        print(f"sbip regress: {exc}", file=sys.stderr)
+        return 2
+    result.tolerance_file = str(args.tolerances or default_tolerance_file())
+    print(json.dumps(result.as_dict(), sort_keys=True) if args.json else format_result(result))
+    return 0 if result.ok else 1
