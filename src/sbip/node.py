@@ -208,6 +208,11 @@ class ServiceNode:
                 if self.stop_event.is_set():
                     return None
                 newer = [s for s in entry.history if s > stamp]
+                if newer and stamp < next(iter(entry.history)):
+                    raise LockstepTimeoutError(
+                        f"{self.name}: {key} at stamp {stamp} ns is older than the "
+                        f"{len(entry.history)} messages kept: this service fell behind"
+                    )
                 if newer:
                     # The exact stamp was skipped by its producer: use the newest older one.
                     older = [s for s in entry.history if s < stamp]
