@@ -271,7 +271,10 @@ class ServiceNode:
                 log.warning("%s: status publish failed: %s", self.name, exc)
 
     def _on_signal(self, signum: int, frame: Any) -> None:
-        self.stop_event.set()
+        # Event.set() takes a lock: if the main thread is inside set() (in close()) when
+        # the signal lands, setting it here would deadlock. Set it from another thread.
+        if not self.stop_event.is_set():
+            threading.Thread(target=self.stop_event.set, daemon=True).start()
 
     def start(self) -> None:
         """Announce liveliness and start the status heartbeat (call once the node's

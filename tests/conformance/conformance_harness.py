@@ -6,12 +6,13 @@ environment variables:
 - ``SBIP_CONFORMANCE_BACKEND``: the name given to ``sbip service NAME`` (default
   ``mujoco``, the emulator; ``sim`` is the same program). A hardware adapter registers
   an ``sbip.backends`` entry point and is checked by its name.
+- ``SBIP_CONFORMANCE_COMMAND``: a program to run instead of ``sbip service NAME``
+  (an adapter that is not a Python entry point); it gets the same flags.
 - ``SBIP_CONFORMANCE_ROBOT``: robot config (default ``anymal_c``).
 - ``SBIP_CONFORMANCE_ARGS``: extra flags for the backend and for the config the suite
-  resolves (default ``--terrain rigid --incline-deg 10`` for the emulator, none
-  otherwise), e.g.
-  ``--config my_robot.toml``. The joint PD of the hold command is ``sim.hold_kp`` and
-  ``sim.hold_kd`` of that config.
+  resolves, e.g. ``--config my_robot.toml`` (default ``--terrain rigid --incline-deg 10``
+  for the emulator, none otherwise). The joint PD of the hold command is
+  ``sim.hold_kp`` and ``sim.hold_kd`` of that config.
 - ``SBIP_CONFORMANCE_JOINT``: joint that the torque tests drive (default: the first
   knee, ``*_KFE``, else the first joint).
 - ``SBIP_CONFORMANCE_LOCKSTEP``: ``1`` to also check lockstep mode (default ``1`` for
@@ -28,6 +29,7 @@ import argparse
 import os
 import queue
 import shlex
+import signal
 import subprocess
 import threading
 import time
@@ -162,7 +164,8 @@ class Peer:
     sent: list[Sent] = field(default_factory=list)
     bad_states: list[str] = field(default_factory=list)
     bad_payloads_sent: int = 0
-    hold_target: np.ndarray | None = None
+    hold_target: np.ndarray | None = None  # joint positions the peer holds now
+    stand_target: np.ndarray | None = None  # the first pose, the tests return to it
 
     def __post_init__(self) -> None:
         self.lock = threading.Lock()
@@ -244,10 +247,12 @@ class Peer:
             self.bad_payloads_sent += 1
 
     # ---- waiting --------------------------------------------------------------------
-    def wait_states(self, n: int, timeout: float = 30.0) -> list[Received]:
-        """Block until ``n`` more states arrived; return them."""
+    def wait_states(
+        self, n: int, timeout: float = 30.0, start: int | None = None
+    ) -> list[Received]:
+        """Block until ``n`` more states (than now, or than ``start``) arrived; return them."""
         with self.cond:
-            start = len(self.states)
+            start = len(self.states) if start is None else start
             ok = self.cond.wait_for(lambda: len(self.states) >= start + n, timeout)
             got = self.states[start:]
         assert ok, f"only {len(got)} of {n} states within {timeout} s; {self.exit_info()}"
@@ -275,6 +280,10 @@ class Peer:
         if self.proc is None or self.proc.poll() is None:
             return "backend running"
         return f"backend exited with {self.proc.returncode}"
+
+    @property
+    def closed(self) -> bool:
+        return self._stop.is_set()
 
     def close(self) -> None:
         self._stop.set()
@@ -321,9 +330,9 @@ def drive_law(fields: dict, q: np.ndarray, v: np.ndarray, limit: float) -> np.nd
 
 
 def start_backend(setup: Setup, base_port: int, namespace: str, *flags: str) -> subprocess.Popen:
-    cmd = sbip_cmd(
-        "service",
-        setup.backend,
+    """``sbip service BACKEND`` (or ``SBIP_CONFORMANCE_COMMAND``) with the suite's flags."""
+    program = shlex.split(os.environ.get("SBIP_CONFORMANCE_COMMAND", ""))
+    cmd = (program or sbip_cmd("service", setup.backend)) + [
         "--robot",
         setup.robot,
         *setup.flags,
@@ -334,18 +343,20 @@ def start_backend(setup: Setup, base_port: int, namespace: str, *flags: str) -> 
         "--wait-for",
         PEER_NAME,
         *flags,
-    )
+    ]
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     return subprocess.Popen(
         cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env
     )
 
 
-def connect(setup: Setup, mode: str, *flags: str) -> Peer:
-    """Start the backend in ``mode`` and a peer; wait for its liveliness token."""
+def connect(setup: Setup, mode: str, *flags: str, policy: Policy | None = None) -> Peer:
+    """Start the backend in ``mode`` and a peer answering with ``policy``; wait for the
+    backend's liveliness token."""
     base_port = free_port_block()
     namespace = f"conformance_{mode}_{os.getpid()}_{base_port}"
     peer = Peer(setup, namespace, base_port)
+    peer.policy = policy
     peer.proc = start_backend(setup, base_port, namespace, "--mode", mode, *flags)
     deadline = time.monotonic() + 60.0
     while time.monotonic() < deadline and peer.proc.poll() is None:
@@ -360,12 +371,17 @@ def connect(setup: Setup, mode: str, *flags: str) -> Peer:
     pytest.fail(f"backend {setup.backend!r} did not come up ({peer.exit_info()}): {out}")
 
 
-def stop(peer: Peer, timeout: float = 15.0) -> tuple[int | None, str]:
-    """SIGINT the backend and close the peer; return (exit code, output)."""
+def stop(peer: Peer, timeout: float = 15.0, exit_by_itself: float = 0.0) -> tuple[int | None, str]:
+    """SIGINT the backend (after ``exit_by_itself`` [s] for it to end on its own) and close
+    the peer; return (exit code, output)."""
     out = ""
     if peer.proc is not None:
-        if peer.proc.poll() is None:
-            peer.proc.send_signal(2)
+        try:
+            # A signal that lands while the process is already closing can hang the shared
+            # ServiceNode (see docs/hardware.md): do not send one to a process that ends.
+            peer.proc.wait(timeout=exit_by_itself)
+        except subprocess.TimeoutExpired:
+            peer.proc.send_signal(signal.SIGINT)
         try:
             out, _ = peer.proc.communicate(timeout=timeout)
         except subprocess.TimeoutExpired:

@@ -22,10 +22,12 @@ def setup() -> Setup:
 def realtime(setup: Setup):
     """A backend in realtime mode, answered by a joint PD on its first joint positions."""
     peer = connect(setup, "realtime", "--duration", "300")
-    first = peer.wait_states(1, timeout=60.0)[0].msg
-    peer.hold_target = first["q"][7:].copy()
-    peer.policy = hold_policy(setup, peer.hold_target)
-    peer.wait_states(20)
-    yield peer
-    if peer.proc.poll() is None:
-        stop(peer)
+    try:
+        first = peer.wait_states(1, timeout=60.0, start=0)[0].msg
+        peer.stand_target = peer.hold_target = first["q"][7:].copy()
+        peer.policy = hold_policy(setup, peer.hold_target)
+        peer.wait_states(20)
+        yield peer
+    finally:
+        if not peer.closed:
+            stop(peer)

@@ -17,7 +17,6 @@ LATE_TICK = 5  # answered 0.3 s (wall) late
 
 
 def _run(setup: Setup) -> tuple[Peer, int | None, str]:
-    peer = connect(setup, "lockstep", "--duration", str(DURATION))
     period = setup.period_ns
     hold = None
 
@@ -32,10 +31,12 @@ def _run(setup: Setup) -> tuple[Peer, int | None, str]:
             time.sleep(0.3)
         return hold(state)
 
-    peer.policy = policy
-    n = round(DURATION * 1e9 / period) + 1
-    peer.wait_states(n, timeout=60.0)
-    code, out = stop(peer, timeout=30.0)
+    peer = connect(setup, "lockstep", "--duration", str(DURATION), policy=policy)
+    try:
+        peer.wait_states(round(DURATION * 1e9 / period) + 1, timeout=60.0, start=0)
+    finally:
+        # The backend ends by itself after the state at the duration.
+        code, out = stop(peer, timeout=30.0, exit_by_itself=20.0)
     return peer, code, out
 
 
@@ -55,7 +56,7 @@ def test_each_state_waits_for_the_command_of_the_one_before(runs, setup: Setup) 
     # The backend is the clock: one state per period from 0, ending at the duration.
     assert stamps == [k * period for k in range(n)]
     sent = {s.input_stamp: s for s in peer.sent}
-    assert sorted(sent) == stamps[:-1], "one command per state"
+    assert sorted(sent) == stamps[: len(sent)] and len(sent) >= n - 1, "one command per state"
     for before, after in zip(peer.states[:-1], peer.states[1:], strict=True):
         assert after.t_recv > sent[before.stamp].t_send, f"state {after.stamp} came first"
     # The late answer held the clock back (it was sent 0.3 s after its state).
