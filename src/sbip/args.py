@@ -101,6 +101,8 @@ def overrides_from_args(args: argparse.Namespace) -> dict[str, Any]:
         "physics_hz": ("rates", "physics_hz"),
         "seed": ("sim", "seed"),
         "noise": ("sim", "noise"),
+        "stop_on_fall": ("sim", "stop_on_fall"),
+        "initial_joint_std": ("sim", "initial_joint_std"),
         "namespace": ("bus", "namespace"),
         "base_port": ("bus", "base_port"),
     }
