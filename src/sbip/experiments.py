@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from sbip.mcap_io import read_metadata
 from sbip.testing import free_port_block
 
 # Runs of one configuration differ by their seed through the initial joint angles (std
@@ -164,12 +165,25 @@ def plan_runs(name: str, runs: int, duration: float | None = None) -> list[RunSp
     return specs
 
 
-def run_one(spec: RunSpec, out_dir: Path, timeout: float) -> dict[str, Any]:
+def run_one(spec: RunSpec, out_dir: Path, timeout: float, resume: bool = False) -> dict[str, Any]:
     """Run one configuration with ``sbip up`` and score its recording."""
     from sbip.kpi_mcap import kpis_from_mcap
 
     mcap = out_dir / "runs" / f"{spec.name}.mcap"
     mcap.parent.mkdir(parents=True, exist_ok=True)
+    if resume and mcap.is_file() and "recording" in read_metadata(mcap):
+        # Finished earlier (the recorder writes its summary metadata on a clean stop).
+        row = {
+            **asdict(spec),
+            "name": spec.name,
+            "mcap": str(mcap),
+            "exit": 0,
+            "wall_s": math.nan,
+            "resumed": True,
+        }
+        row.pop("extra")
+        row.update({k: v for k, v in kpis_from_mcap(mcap).items() if k in KPIS})
+        return row
     port = free_port_block()
     cmd = [
         sys.executable,
@@ -352,7 +366,7 @@ def main(argv: list[str] | None = None) -> int:
     rows: list[dict] = []
     t0 = time.monotonic()
     with ThreadPoolExecutor(max_workers=args.jobs) as pool:
-        futures = {pool.submit(run_one, s, out_dir, args.timeout): s for s in specs}
+        futures = {pool.submit(run_one, s, out_dir, args.timeout, args.resume): s for s in specs}
         for i, fut in enumerate(as_completed(futures), 1):
             row = fut.result()
             rows.append(row)
