@@ -351,6 +351,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--duration", type=float, default=None, help="override run length [s]")
     p.add_argument("--timeout", type=float, default=1800.0, help="per run [s wall]")
     p.add_argument(
+        "--resume", action="store_true", help="keep the runs whose recording finished in --out"
+    )
+    p.add_argument(
         "--rescore",
         action="store_true",
         help="recompute KPIs and outputs from the MCAPs already in --out",
