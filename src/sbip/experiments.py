@@ -182,8 +182,14 @@ def run_one(spec: RunSpec, out_dir: Path, timeout: float, resume: bool = False) 
             "resumed": True,
         }
         row.pop("extra")
-        row.update({k: v for k, v in kpis_from_mcap(mcap).items() if k in KPIS})
-        return row
+        try:
+            k = kpis_from_mcap(mcap)
+            row.update({key: v for key, v in k.items() if key in KPIS})
+        except (ValueError, FileNotFoundError) as exc:
+            k, row["error"] = {}, str(exc)
+        # A run stopped early (Ctrl-C) also has a clean file: keep only complete ones.
+        if k and (k["t_end"] >= spec.duration - 0.01 or k["fell"] == 1.0):
+            return row
     port = free_port_block()
     cmd = [
         sys.executable,

@@ -104,6 +104,9 @@ def kpis_from_mcap(path: str | Path, mass: float | None = None, **window: Any) -
         values = np.array([c[1] for c in cmds])
         cmd[idx >= 0] = values[idx[idx >= 0]]
     cfg = recorded_config(path)
+    if not np.any(np.hypot(cmd[:, 0], cmd[:, 1]) > 1e-9) and window.get("t_start") is None:
+        # The run ended (a fall) before the command started: score it from the start.
+        window = {**window, "t_start": float(t_ns[0] / 1e9)}
     result = compute_kpis(
         t_ns / 1e9,
         base_vel,
