@@ -155,6 +155,48 @@ LABELS = [
 ]
 
 
+def service_stats(path: str | Path) -> dict[str, dict[str, Any]]:
+    """The last status each service published: tick times, deadline misses, latency."""
+    last: dict[str, dict[str, Any]] = {}
+    for rec in read_messages(path):
+        if rec.key.endswith("/status"):
+            try:
+                msg = rec.decode()
+            except MessageError:
+                continue
+            last[msg["service"]] = {
+                k: msg[k]
+                for k in (
+                    "mode",
+                    "ticks",
+                    "tick_p50_us",
+                    "tick_p99_us",
+                    "tick_max_us",
+                    "deadline_misses",
+                    "latency_p50_us",
+                    "latency_p99_us",
+                    "rejected",
+                    "note",
+                )
+            }
+    return last
+
+
+def format_stats(stats: dict[str, dict[str, Any]]) -> str:
+    lines = [
+        "service status (last message):",
+        f"  {'service':<10} {'mode':<9} {'ticks':>6} {'tick p50/p99/max [us]':>24} "
+        f"{'misses':>7} {'latency p50/p99 [us]':>21}",
+    ]
+    for name, st in sorted(stats.items()):
+        lines.append(
+            f"  {name:<10} {st['mode']:<9} {st['ticks']:>6} "
+            f"{st['tick_p50_us']:>8.0f}/{st['tick_p99_us']:.0f}/{st['tick_max_us']:.0f}".ljust(53)
+            + f" {st['deadline_misses']:>7} {st['latency_p50_us']:>10.0f}/{st['latency_p99_us']:.0f}"
+        )
+    return "\n".join(lines)
+
+
 def format_kpis(k: dict[str, Any]) -> str:
     """Human-readable KPI table."""
     lines = [f"KPIs ({k.get('source')}, window {k['t_start']:.2f}-{k['t_end']:.2f} s):"]
@@ -175,22 +217,26 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--mass", type=float, default=None, help="robot mass [kg] if not recorded")
     p.add_argument("--start", type=float, default=None, help="window start [s]")
     p.add_argument("--end", type=float, default=None, help="window end [s]")
+    p.add_argument(
+        "--status",
+        action="store_true",
+        help="also print each service's last status (tick times, deadline "
+        "misses, state-to-command latency)",
+    )
     args = p.parse_args(argv)
     try:
         k = kpis_from_mcap(args.file, args.mass, t_start=args.start, t_end=args.end)
     except (ValueError, FileNotFoundError) as exc:
         print(f"sbip kpi: {exc}", file=sys.stderr)
         return 2
+    stats = service_stats(args.file) if args.status else None
     if args.json:
-        print(
-            json.dumps(
-                {
-                    key: (None if isinstance(v, float) and math.isnan(v) else v)
-                    for key, v in k.items()
-                },
-                sort_keys=True,
-            )
-        )
+        out = {key: (None if isinstance(v, float) and math.isnan(v) else v) for key, v in k.items()}
+        if stats is not None:
+            out["status"] = stats
+        print(json.dumps(out, sort_keys=True))
     else:
         print(format_kpis(k))
+        if stats is not None:
+            print(format_stats(stats))
     return 0
