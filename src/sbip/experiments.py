@@ -47,6 +47,7 @@ KPIS = (
     "slip",
     "slip_per_m",
     "cot_paper",
+    "cot_tau2",
     "cot_mech",
     "distance",
     "mean_speed",
@@ -304,7 +305,7 @@ def write_outputs(name: str, rows: list[dict], out_dir: Path) -> list[dict]:
     kpis = (
         ("cmd_speed_at_fall", "fall_time")
         if name == "table4"
-        else ("h_rmse", "l_rmse", "slip", "slip_per_m", "cot_paper", "cot_mech", "fell")
+        else ("h_rmse", "l_rmse", "slip", "slip_per_m", "cot_tau2", "cot_mech", "fell")
     )
     md = (
         f"# {name}\n\nMean ± std over runs; (relative change vs RC+RP).\n\n"
