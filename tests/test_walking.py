@@ -48,3 +48,41 @@ def test_trot_without_falling(tmp_path, base_port, robot, terrain, wbc, planner)
     # It walks forward: at least a third of the commanded distance over the window.
     assert k["progress"] > 0.15 * (4.0 - 0.5) / 3, k
     assert k["h_rmse"] < 0.3 and k["l_rmse"] < 0.3, k
+
+
+@pytest.mark.parametrize("robot, kp", [("anymal_c", 2000.0), ("solo12", 400.0)])
+def test_estimated_sink_of_a_standing_robot_matches_the_emulator(tmp_path, base_port, robot, kp):
+    """delta_avg of the estimator equals the known sink m g / (4 kp) within 10 %."""
+    from sbip.config import resolve
+    from sbip.mcap_io import read_messages
+    from sbip.robot_model import build_robot_model
+
+    path = tmp_path / "stand.mcap"
+    out = run_sbip(
+        "up",
+        "--robot",
+        robot,
+        "--kp",
+        str(kp),
+        "--vx",
+        "0",
+        "--duration",
+        "3",
+        "--record",
+        str(path),
+        "--base-port",
+        str(base_port),
+        "--no-kpi",
+    )
+    assert out.returncode == 0, out.stdout + out.stderr
+    mass = build_robot_model(resolve(robot)["robot"]).mass
+    sink = mass * 9.81 / (4 * kp)
+    last = [
+        m.decode()
+        for m in read_messages(path, {"estimator/terrain", "sim/truth"})
+        if m.stamp == 3_000_000_000
+    ]
+    est = next(m for m in last if "delta_avg" in m)
+    truth = next(m for m in last if "penetration" in m and "base_contact" in m)
+    assert est["delta_avg"] == pytest.approx(sink, rel=0.10)
+    assert truth["penetration"].mean() == pytest.approx(sink, rel=0.05)
