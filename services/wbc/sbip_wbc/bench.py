@@ -1,6 +1,7 @@
 """WBC benchmark: ``sbip bench wbc [--robot R] [--ticks N] [--json] [--profile]``.
 
-Times one control tick of the node from the wire to the wire: decode the ``robot_state``
+Times one control tick of the node from the wire to the wire (wall time, and the
+thread's CPU time, which other processes on a shared machine disturb less): decode the ``robot_state``
 payload, the node's per-tick logic (:class:`sbip_wbc.node.WbcTicker`: plan interpolation,
 ``WholeBodyController.step`` with Pinocchio terms, the five levels, the hierarchical QP and
 the torques (39)) and encode the ``robot_command``. Prints p50, p99 and max per case
@@ -25,6 +26,7 @@ import argparse
 import cProfile
 import io
 import json
+import os
 import pstats
 import time
 from typing import Any
@@ -152,7 +154,7 @@ def run_case(
         "terrain_estimate", messages.encode("terrain_estimate", _terrain(cfg, 0))
     )
     nj = model.nv - 6
-    tick_t, qp_t, codec_t, plan_t = [], [], [], []
+    tick_t, cpu_t, qp_t, codec_t, plan_t = [], [], [], [], []
     modes: dict[str, int] = {}
     failures = 0
     tau = np.zeros(nj)
@@ -186,6 +188,7 @@ def run_case(
             "tau_measured": tau,
         }
         payload = messages.encode("robot_state", state)  # the robot's side, not timed
+        c0 = time.thread_time()
         t0 = time.perf_counter()
         msg = messages.decode("robot_state", payload)
         t1 = time.perf_counter()
@@ -199,9 +202,11 @@ def run_case(
         }
         messages.encode("robot_command", cmd)
         t3 = time.perf_counter()
+        c3 = time.thread_time()
         out = ticker.last
         if k >= warmup:
             tick_t.append(t3 - t0)
+            cpu_t.append(c3 - c0)
             qp_t.append(out.solve_time)
             codec_t.append((t1 - t0) + (t3 - t2))
             for lv in out.levels:
@@ -216,6 +221,7 @@ def run_case(
     rest = [a - b - c for a, b, c in zip(tick_t, qp_t, codec_t, strict=True)]
     return {
         "tick": _quantiles(tick_t),
+        "tick_cpu": _quantiles(cpu_t),
         "hqp": _quantiles(qp_t),
         "codec": _quantiles(codec_t),
         "model_and_levels": _quantiles(rest),
@@ -268,17 +274,21 @@ def main(argv: list[str] | None = None) -> int:
         f"{args.ticks} ticks per case [us]; tick = decode state + WbcTicker.tick + encode"
     )
     print(
-        f"{'case':12s} {'tick p50':>9s} {'p99':>6s} {'max':>6s} | {'hqp p50':>7s} {'p99':>5s}"
-        f" | {'rest p50':>8s} {'p99':>5s} | {'codec':>5s} | fails  level modes"
+        f"{'case':12s} {'tick p50':>9s} {'p99':>6s} {'max':>6s} | {'cpu p50':>7s} {'p99':>5s}"
+        f" | {'hqp p50':>7s} {'p99':>5s} | {'rest p50':>8s} {'p99':>5s} | {'codec':>5s} |"
+        " fails  level modes"
     )
     for name, r in results.items():
-        tk, hq, ml, cd = r["tick"], r["hqp"], r["model_and_levels"], r["codec"]
+        tk, cp, hq = r["tick"], r["tick_cpu"], r["hqp"]
+        ml, cd = r["model_and_levels"], r["codec"]
         modes = ", ".join(f"{m} {c}" for m, c in sorted(r["level_modes"].items()))
         print(
             f"{name:12s} {tk['p50_us']:9.0f} {tk['p99_us']:6.0f} {tk['max_us']:6.0f} |"
+            f" {cp['p50_us']:7.0f} {cp['p99_us']:5.0f} |"
             f" {hq['p50_us']:7.0f} {hq['p99_us']:5.0f} | {ml['p50_us']:8.0f} {ml['p99_us']:5.0f}"
             f" | {cd['p50_us']:5.0f} | {r['failures']:5d}  {modes}"
         )
+    print(f"load average (1 min) at the end: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
     pd = results["soft/trot"]["plan_decode_per_mpc_tick"]
     print(f"plan decode (once per MPC tick, subscriber thread): p50 {pd['p50_us']:.0f} us")
     if args.profile:

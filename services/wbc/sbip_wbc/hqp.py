@@ -193,9 +193,10 @@ class HierarchicalQP:
             higher levels' optimum stays strictly feasible for the QP solver.
         eps_abs, eps_rel, eps_gap_abs, eps_gap_rel, max_iter: piqp settings (primal/dual
             residual and duality-gap tolerances; piqp's defaults).
-        hard_first: solve inequality-only levels as hard QPs first (see module doc).
+        hard_first: before the slack QP, try the hard QP in the null space of the level's
+            equalities (step 2 of the module doc).
         active_tol: an inequality row violated by more than this at its level's optimum
-            is fixed at its value for the lower levels (see ``_carry``).
+            is fixed at its value for the lower levels (see ``_carry_rule``).
         defer: defer inequality-only levels to the next level (see ``_defer_rule``).
         accept_tol: largest row violation of an unconverged piqp iterate accepted as an
             inexact level solution (see ``_qp``).
@@ -359,17 +360,28 @@ class HierarchicalQP:
             # Reduced equality task: min ||AB z - res||^2 + sigma ||z||^2 (full) or
             # + sigma ||z_null||^2 (null: only where the task leaves z undetermined).
             rank = 0
+            H = None
             if me:
                 AB = A @ B
                 res = lv.b - A @ x
-                U, sv, Vt = np.linalg.svd(AB, full_matrices=True)
-                smax = sv[0] if sv.size else 0.0
-                rank = int(np.count_nonzero(sv > self.rank_tol * max(smax, 1e-300)))
-                if full_reg:
-                    k = sv.size
-                    z_unc = Vt[:k].T @ ((sv / (sv * sv + sigma)) * (U[:, :k].T @ res))
+                if me >= r and not projector:
+                    # Square or tall and well conditioned: no null space left, and the
+                    # normal equations (a Cholesky) are cheaper than an SVD.
+                    H = _well_conditioned_normal_matrix(AB)
+                if H is not None:
+                    rank, Vt = r, None
+                    if full_reg:
+                        H[np.diag_indices(r)] += sigma
+                    z_unc = np.linalg.solve(H, AB.T @ res)
                 else:
-                    z_unc = Vt[:rank].T @ ((U[:, :rank].T @ res) / sv[:rank])
+                    U, sv, Vt = np.linalg.svd(AB, full_matrices=True)
+                    smax = sv[0] if sv.size else 0.0
+                    rank = int(np.count_nonzero(sv > self.rank_tol * max(smax, 1e-300)))
+                    if full_reg:
+                        k = sv.size
+                        z_unc = Vt[:k].T @ ((sv / (sv * sv + sigma)) * (U[:, :k].T @ res))
+                    else:
+                        z_unc = Vt[:rank].T @ ((U[:, :rank].T @ res) / sv[:rank])
             else:
                 z_unc = np.zeros(r)
 
@@ -437,13 +449,14 @@ class HierarchicalQP:
                         mode = "hard_qp" if exact else "hard_qp_inexact"
                 # 2) Otherwise the level trades its equalities against the rows: the
                 #    slack QP (31)-(35), or a plain QP when only carried rows bind.
-                if z is None and car[3]:
+                if z is None and car[3] and H is None:
                     H = AB.T @ AB if me else np.zeros((r, r))
                     if full_reg or not me:
                         H[np.diag_indices(r)] += sigma
                     else:
                         Vn = Vt[rank:].T
                         H += sigma * (Vn @ Vn.T)
+                if z is None and car[3]:
                     cz = -(AB.T @ res) if me else np.zeros(r)
                     if mi:
                         sol, exact, it2 = self._slack_qp(H, cz, CB, own_lo, own_hi, *car[:3])
@@ -530,6 +543,9 @@ class HierarchicalQP:
                     B = B @ (self._identity(n) - Vr @ Vr.T)
                     if _projector_rank(B) == 0:
                         r = 0
+                elif Vt is None:  # full column rank: nothing left
+                    B = B[:, :0]
+                    r = 0
                 else:
                     B = B @ Vt[rank:].T
                     r = B.shape[1]
@@ -667,6 +683,18 @@ def _condition_rows(
         GB, lo, hi, nrm = GB[keep], lo[keep], hi[keep], nrm[keep]
     inv = 1.0 / nrm
     return GB * inv[:, None], lo * inv, hi * inv, ok
+
+
+def _well_conditioned_normal_matrix(AB: np.ndarray) -> np.ndarray | None:
+    """``AB' AB`` if AB has full column rank and a condition number below about 1e3
+    (from the Cholesky pivots), else None (the caller then takes the SVD). The normal
+    equations square the condition number: 1e3 keeps the solve accurate to ~1e-10."""
+    H = AB.T @ AB
+    try:
+        d = np.diagonal(np.linalg.cholesky(H))
+    except np.linalg.LinAlgError:
+        return None
+    return H if d.min() > 1e-3 * d.max() else None
 
 
 def _projector_rank(N: np.ndarray) -> int:
