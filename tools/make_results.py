@@ -47,6 +47,46 @@ def table3(summary: list[dict]) -> str:
     return "\n".join(rows)
 
 
+PAPER_T4 = {"soft_anymal": (0.9, 0.5), "table4_t2": (0.6, 0.4)}  # SC+SP, RC+RP [m/s]
+PAPER_T5 = {0.0: (-69, -80, -27), 5.0: (-29, -58, -25), 10.0: (-13, 3, -10)}
+
+
+def table4(summary: list[dict]) -> str:
+    rows = ["| terrain | SC+SP ours (paper) | RC+RP ours (paper) |", "|---|---|---|"]
+    by = {(e["terrain"], e["combo"]): e for e in summary}
+    for terrain, (p_sc, p_rc) in PAPER_T4.items():
+        sc, rc = by.get((terrain, "SC+SP")), by.get((terrain, "RC+RP"))
+        if sc and rc:
+            rows.append(
+                f"| {terrain} | {num(sc['cmd_speed_at_fall_mean'])} m/s ({p_sc} m/s) | "
+                f"{num(rc['cmd_speed_at_fall_mean'])} m/s ({p_rc} m/s) |"
+            )
+    return "\n".join(rows)
+
+
+def table5(summary: list[dict]) -> str:
+    rows = [
+        "| incline | fell (RC+RP / SC+SP) | h_RMSE ours (paper) | l_RMSE ours (paper) | "
+        "CoT ours (paper) |",
+        "|---|---|---|---|---|",
+    ]
+    by = {(e["incline_deg"], e["combo"]): e for e in summary}
+    for inc, paper in PAPER_T5.items():
+        sc, rc = by.get((inc, "SC+SP")), by.get((inc, "RC+RP"))
+        if sc is None or rc is None:
+            continue
+        cells = [
+            f"{pct(sc[f'{k}_rel'])} ({p:+g} %)"
+            for k, p in zip(("h_rmse", "l_rmse", "cot_tau2"), paper, strict=True)
+        ]
+        fell = (
+            f"{rc['fell_mean'] * rc['runs']:.0f}/{rc['runs']} / "
+            f"{sc['fell_mean'] * sc['runs']:.0f}/{sc['runs']}"
+        )
+        rows.append(f"| {inc:g} deg | {fell} | " + " | ".join(cells) + " |")
+    return "\n".join(rows)
+
+
 def absolute(summary: list[dict]) -> str:
     keys = (
         "h_rmse",
@@ -95,6 +135,21 @@ def main() -> None:
                 "torques per metre of progress, lower is better), the reading under "
                 "which the paper's negative CoT changes are improvements.\n",
                 table3(summary),
+                "",
+            ]
+        if name == "table4":
+            section += [
+                "Commanded speed at the first base or knee contact, ours beside the "
+                "paper's Table IV (1 run per configuration: runs last up to 130 s).\n",
+                table4(summary),
+                "",
+            ]
+        if name == "table5":
+            section += [
+                "SOLO12 on the foam-like terrain (kp 1000, kd 20: our choice of "
+                "damping), relative change of SC+SP against RC+RP beside the paper's "
+                "Table V (which comes from hardware experiments).\n",
+                table5(summary),
                 "",
             ]
         section += [
