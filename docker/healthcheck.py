@@ -1,0 +1,56 @@
+#!/opt/sbip/bin/python
+"""Container health check: is this service up on the bus?
+
+``sbip-healthcheck SLOT [the service's flags]`` exits 0 when the liveliness token of the
+service in stack slot SLOT (sim, estimator, planner, wbc, recorder) is seen through that
+service's own endpoint, 1 otherwise. It takes the same flags as the service (unknown ones
+are ignored), so ``--base-port``, ``--namespace``, ``--config`` and ``SBIP_NAMESPACE``
+resolve the endpoint and the namespace exactly as the service did. A service declares its
+token once its inputs are subscribed, so healthy means "ready to be talked to", which is
+what the sim waits for before its first state.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+from sbip.args import add_common_args, config_from_args, endpoint_list
+from sbip.bus import SERVICES, Bus, bus_settings, service_endpoint
+from sbip.launcher import backend_service
+
+
+def main(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(prog="sbip-healthcheck", description=__doc__)
+    parser.add_argument("slot", choices=SERVICES, help="the service's slot in the stack")
+    parser.add_argument("--timeout", type=float, default=5.0, help="[s] give up after this")
+    add_common_args(parser)
+    args, _ = parser.parse_known_args(argv)
+    cfg = config_from_args(args)
+    # The "sim" slot runs the configured backend, which announces its own name.
+    name = backend_service(cfg) if args.slot == "sim" else args.slot
+    # Where the service listens: its flag, else its environment, else the stack default.
+    endpoints = (
+        endpoint_list(args.listen)
+        or endpoint_list(os.environ.get("SBIP_LISTEN"))
+        or [service_endpoint(cfg["bus"], args.slot)]
+    )
+    settings = bus_settings(cfg["bus"], None, args.namespace, listen=[], connect=endpoints)
+    bus = Bus(settings, "healthcheck")
+    try:
+        deadline = time.monotonic() + args.timeout
+        while True:
+            if name in bus.alive_services():
+                return 0
+            if time.monotonic() > deadline:
+                print(f"{name} not alive in {settings.namespace} via {endpoints}", file=sys.stderr)
+                return 1
+            time.sleep(0.2)
+    finally:
+        bus.close()
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
