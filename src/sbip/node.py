@@ -142,6 +142,19 @@ class ServiceNode:
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, self._on_signal)
 
+    @classmethod
+    def from_args(cls, name: str, cfg: dict[str, Any], args: Any) -> ServiceNode:
+        """A node for service ``name`` with the bus flags of ``sbip.args.add_common_args``."""
+        from sbip.args import endpoint_list
+
+        return cls(
+            name,
+            cfg,
+            namespace=args.namespace,
+            listen=endpoint_list(args.listen),
+            connect=endpoint_list(args.connect),
+        )
+
     # ---- inputs -------------------------------------------------------------------
     def reject(self, key: str, reason: str) -> None:
         """Count a rejected message on ``key`` and log it (first few, then every 100th)."""

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from sbip.args import config_from_args, endpoint_list, service_args
+from sbip.args import config_from_args, service_args
 from sbip.node import NS_PER_S, ServiceNode, setup_logging
 from sbip.robot_model import build_robot_model
 from sbip_estimator.core import EstimatorParams, TerrainEstimator, contact_at
@@ -100,13 +100,7 @@ def main(argv: list[str] | None = None) -> int:
     args = service_args("estimator", argv, __doc__.splitlines()[0])
     setup_logging(args.verbose)
     cfg = config_from_args(args)
-    node = ServiceNode(
-        "estimator",
-        cfg,
-        namespace=args.namespace,
-        listen=endpoint_list(args.listen),
-        connect=endpoint_list(args.connect),
-    )
+    node = ServiceNode.from_args("estimator", cfg, args)
     tick = EstimatorTick(node, cfg)
     log.info(
         "estimator: %s, filter beta %.4f at %.0f Hz, prior kp %.0f N/m kd %.1f N s/m",

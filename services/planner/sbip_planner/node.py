@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from sbip.args import config_from_args, endpoint_list, service_args
+from sbip.args import config_from_args, service_args
 from sbip.messages import MessageError, decode
 from sbip.node import NS_PER_S, ServiceNode, setup_logging
 from sbip.robot_model import build_robot_model
@@ -147,13 +147,7 @@ def main(argv: list[str] | None = None) -> int:
     args = service_args("planner", argv, __doc__.splitlines()[0])
     setup_logging(args.verbose)
     cfg = config_from_args(args)
-    node = ServiceNode(
-        "planner",
-        cfg,
-        namespace=args.namespace,
-        listen=endpoint_list(args.listen),
-        connect=endpoint_list(args.connect),
-    )
+    node = ServiceNode.from_args("planner", cfg, args)
     tick = PlannerTick(node, cfg)
     p = tick.core.p
     log.info(

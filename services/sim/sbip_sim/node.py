@@ -286,13 +286,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     setup_logging(args.verbose)
     cfg = config_from_args(args)
-    node = ServiceNode(
-        "sim",
-        cfg,
-        namespace=args.namespace,
-        listen=endpoint_list(args.listen),
-        connect=endpoint_list(args.connect),
-    )
+    node = ServiceNode.from_args("sim", cfg, args)
     render = None
     try:
         emulator = Emulator(cfg)

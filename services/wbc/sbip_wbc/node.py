@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from sbip.args import config_from_args, endpoint_list, service_args
+from sbip.args import config_from_args, service_args
 from sbip.node import ServiceNode, setup_logging
 from sbip.robot_model import RobotModel, build_robot_model
 from sbip_wbc.controller import Reference, WbcOutput, WholeBodyController
@@ -112,9 +112,7 @@ def main(argv: list[str] | None = None) -> int:
     setup_logging(args.verbose)
     cfg = config_from_args(args)
     ticker = WbcTicker(cfg)
-    node = ServiceNode(
-        "wbc", cfg, args.namespace, endpoint_list(args.listen), endpoint_list(args.connect)
-    )
+    node = ServiceNode.from_args("wbc", cfg, args)
     node.add_input("planner/plan", 1.0 / cfg["rates"]["mpc_hz"], cfg["latency"]["plan"])
     node.add_input("estimator/terrain", 1.0 / cfg["rates"]["control_hz"], cfg["latency"]["terrain"])
     node.note = ticker.note()
