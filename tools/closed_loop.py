@@ -61,6 +61,12 @@ def main() -> None:
     p = argparse.ArgumentParser()
     add_common_args(p)
     p.add_argument("--print-every", type=float, default=0.5)
+    p.add_argument(
+        "--delay-ticks",
+        type=int,
+        default=0,
+        help="apply each command this many control ticks late (delay tolerance)",
+    )
     args = p.parse_args()
     cfg = config_from_args(args)
     model = build_robot_model(cfg["robot"])
@@ -78,6 +84,7 @@ def main() -> None:
     plans: dict[int, dict] = {}
     terrains: dict[int, dict] = {}
     n = int(round(cfg["duration"] / dt))
+    pending: list[np.ndarray] = []  # commands not applied yet (--delay-ticks)
     t_wall = time.perf_counter()
     for k in range(n + 1):
         t_ns = k * p_ctl
@@ -120,7 +127,10 @@ def main() -> None:
             break
         if k == n:
             break
-        sim.step_control({"tau": out.tau}, dt)
+        pending.append(out.tau.copy())
+        # Until the first delayed command is due, the drives hold the first one.
+        tau = pending.pop(0) if len(pending) > args.delay_ticks else pending[0]
+        sim.step_control({"tau": tau}, dt)
     print(f"wall {time.perf_counter() - t_wall:.1f} s for {cfg['duration']} s sim")
 
 
