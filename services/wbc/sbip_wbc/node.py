@@ -19,6 +19,7 @@ import logging
 from typing import Any
 
 import numpy as np
+import pinocchio as pin
 
 from sbip.args import config_from_args, service_args
 from sbip.node import ServiceNode, setup_logging
@@ -52,6 +53,10 @@ class WbcTicker:
         self.fade = float(cfg["wbc"].get("force_fade_time", 0.0))
         self.swing = float(cfg["gait"]["swing_duration"])
         self.source = cfg["wbc"].get("terrain_source", "estimate")
+        # [s] latency compensation: none in lockstep (commands act at once), the measured
+        # state-to-actuation delay in realtime.
+        key = "state_prediction_realtime" if cfg["mode"] == "realtime" else "state_prediction"
+        self.predict = float(cfg["wbc"].get(key, 0.0))
         self.nq, self.nv = self.robot.model.nq, self.robot.model.nv
         self.ticks = 0
         self.failures = 0
@@ -69,6 +74,14 @@ class WbcTicker:
         if name != self.cfg["robot"]["name"] or q.shape != (self.nq,) or v.shape != (self.nv,):
             self.rejected += 1
             return {"tau": self.tau.copy()}
+        if self.predict > 0.0 and self.last is not None:
+            # Latency compensation: the command acts `predict` seconds after the state was
+            # measured, so plan it for the state predicted that far with the last solved
+            # accelerations.
+            h, a = self.predict, self.last.v_dot
+            q = pin.integrate(self.robot.model, q, v * h + 0.5 * a * h * h)
+            v = v + a * h
+            t = t + h
         if plan is None or len(plan["t"]) == 0:
             if self._stand_ref is None:  # hold the pose of the first tick
                 self._stand_ref = self.wbc.standing_reference(q)
