@@ -6,5 +6,5 @@ cd "$(dirname "$0")/.."
 bash scripts/setup.sh
 out=${1:-runs/walk.mcap}
 .venv/bin/sbip up --robot anymal_c --kp 2000 --kd 100 --planner soft --wbc soft \
-  --vx 0.15 --duration 10 --record "$out"
-.venv/bin/sbip kpi "$out"
+  --vx 0.15 --duration 10 --record "$out" --no-kpi
+.venv/bin/sbip kpi "$out" --status
