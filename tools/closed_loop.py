@@ -16,37 +16,12 @@ import numpy as np
 from sbip_estimator.core import EstimatorParams, TerrainEstimator, contact_at
 from sbip_planner.planner import MotionPlanner
 from sbip_sim.emulator import Emulator
-from sbip_wbc.controller import Reference
 from sbip_wbc.node import WbcTicker
+from sbip_wbc.reference import contact_flags_at, reference_at
 
 from sbip.args import add_common_args, config_from_args
 from sbip.node import due_stamp, seconds_to_ns
 from sbip.robot_model import build_robot_model
-
-
-def _interp(plan: dict, name: str, t: float) -> np.ndarray:
-    ts = plan["t"]
-    i = int(np.clip(np.searchsorted(ts, t, side="right") - 1, 0, len(ts) - 2))
-    a = float(np.clip((t - ts[i]) / (ts[i + 1] - ts[i]), 0.0, 1.0))
-    return (1 - a) * plan[name][i] + a * plan[name][i + 1]
-
-
-def reference_from_plan(plan, t, q, wbc):
-    """Reference, contact flags and force-fade scale at t from the sampled plan."""
-    if plan is None:
-        return wbc.standing_reference(q), np.ones(4, bool), None
-    quat = _interp(plan, "base_orientation", t)
-    ref = Reference(
-        base_position=_interp(plan, "base_position", t),
-        base_velocity=_interp(plan, "base_velocity", t),
-        base_acceleration=_interp(plan, "base_acceleration", t),
-        base_orientation=quat / np.linalg.norm(quat),
-        base_angular_velocity=_interp(plan, "base_angular_velocity", t),
-        foot_positions=_interp(plan, "foot_positions", t),
-        foot_velocities=_interp(plan, "foot_velocities", t),
-        foot_accelerations=_interp(plan, "foot_accelerations", t),
-    )
-    return ref, contact_at(plan["t"], plan["contact"], t), None
 
 
 def command_at(cfg, t: float) -> np.ndarray:
@@ -101,7 +76,10 @@ def main() -> None:
             plans[t_ns] = planner.step(
                 t, st["q"], st["v"], st["imu_linear_acceleration"], terrain, command_at(cfg, t)
             )
-        ref, wbc_contact, _ = reference_from_plan(plan, t, st["q"], wbc)
+        if plan is None:
+            ref, wbc_contact = wbc.standing_reference(st["q"]), np.ones(4, bool)
+        else:
+            ref, wbc_contact = reference_at(plan, t), contact_flags_at(plan, t)
         ticker.tick(t_ns, st, plan, terrain)
         out = ticker.last
         if (
