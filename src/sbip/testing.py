@@ -41,3 +41,60 @@ def run_sbip(
     return subprocess.run(
         sbip_cmd(*args), capture_output=True, text=True, timeout=timeout, env=env, cwd=cwd
     )
+
+
+class ByStamp:
+    """A bus callback that keeps decoded messages of one type by their header stamp.
+
+    Example:
+        >>> got = ByStamp("robot_command")
+        >>> bus.subscribe("robot/command", got)        # doctest: +SKIP
+        >>> got.wait(40, timeout=60.0)                 # doctest: +SKIP
+    """
+
+    def __init__(self, msg_type: str) -> None:
+        import threading
+
+        self.msg_type = msg_type
+        self.messages: dict[int, dict] = {}
+        self._cond = threading.Condition()
+
+    def __call__(self, key: str, payload: bytes, t_recv: int) -> None:
+        from sbip.messages import decode
+
+        msg = decode(self.msg_type, payload)
+        with self._cond:
+            self.messages[msg["header"]["stamp"]] = msg
+            self._cond.notify_all()
+
+    def wait(self, n: int, timeout: float) -> int:
+        """Block until ``n`` messages arrived or ``timeout`` [s]; return how many did."""
+        import time
+
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while len(self.messages) < n and time.monotonic() < deadline:
+                self._cond.wait(0.5)
+            return len(self.messages)
+
+    def __getitem__(self, stamp: int) -> dict:
+        return self.messages[stamp]
+
+    def __len__(self) -> int:
+        return len(self.messages)
+
+
+def stop_process(proc: subprocess.Popen, timeout: float = 20.0) -> str:
+    """SIGINT a service started with captured output; kill it if it does not stop.
+
+    Returns its combined output.
+    """
+    import signal
+
+    proc.send_signal(signal.SIGINT)
+    try:
+        out, _ = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, _ = proc.communicate()
+    return out or ""

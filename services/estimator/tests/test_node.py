@@ -4,7 +4,6 @@ in this process on the same inputs (the due-plan rule of ``sbip.node``)."""
 from __future__ import annotations
 
 import subprocess
-import threading
 import time
 
 import numpy as np
@@ -16,7 +15,7 @@ from sbip.bus import Bus, BusSettings, service_endpoint
 from sbip.config import resolve
 from sbip.messages import decode, encode, make_header
 from sbip.node import NS_PER_S, due_stamp, seconds_to_ns
-from sbip.testing import free_port_block, sbip_cmd
+from sbip.testing import ByStamp, free_port_block, sbip_cmd, stop_process
 
 NS = "est_test"
 
@@ -80,17 +79,10 @@ def test_node_matches_the_core_in_lockstep():
         text=True,
     )
     bus = Bus(BusSettings(NS, (), (service_endpoint(cfg["bus"], "estimator"),)), "test")
-    got: dict[int, dict] = {}
-    cond = threading.Condition()
-
-    def on_terrain(key, payload, t_recv):
-        msg = decode("terrain_estimate", payload)
-        with cond:
-            got[msg["header"]["stamp"]] = msg
-            cond.notify_all()
+    got = ByStamp("terrain_estimate")
 
     try:
-        bus.subscribe("estimator/terrain", on_terrain)
+        bus.subscribe("estimator/terrain", got)
         assert bus.wait_for_peers(["estimator"], 60.0), "estimator never came up"
         time.sleep(0.3)
         rng = np.random.default_rng(0)
@@ -113,19 +105,11 @@ def test_node_matches_the_core_in_lockstep():
             robot = "solo12" if i == 30 else "anymal_c"  # one state from the wrong robot
             states.append(state_msg(i * dt_ns, i, q, robot))
             bus.publish("robot/state", encode("robot_state", states[-1]))
-        deadline = time.monotonic() + 60
-        with cond:
-            while len(got) < n_ticks and time.monotonic() < deadline:
-                cond.wait(0.5)
+        got.wait(n_ticks, timeout=60)
         assert len(got) == n_ticks, f"got {len(got)} of {n_ticks} estimates"
     finally:
         bus.close()
-        proc.send_signal(2)
-        try:
-            out, _ = proc.communicate(timeout=20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            out, _ = proc.communicate()
+        out = stop_process(proc, timeout=20)
     assert proc.returncode == 0, out
 
     ref = EstimatorTick(None, cfg)
@@ -147,7 +131,7 @@ def test_node_matches_the_core_in_lockstep():
     np.testing.assert_allclose(got[30 * dt_ns]["plane"], got[29 * dt_ns]["plane"])
     assert ref.failures == 1
     # The schedule came from the plans: both trot pairs were seen, and swing feet count 0.
-    seen = {tuple(m["contact"].tolist()) for m in got.values()}
+    seen = {tuple(m["contact"].tolist()) for m in got.messages.values()}
     assert {(True, False, False, True), (False, True, True, False)} <= seen
-    swinging = [m for m in got.values() if not m["contact"].all()]
+    swinging = [m for m in got.messages.values() if not m["contact"].all()]
     assert all((m["penetration"][~m["contact"]] == 0).all() for m in swinging)

@@ -5,7 +5,6 @@ operator's cmd_vel)."""
 from __future__ import annotations
 
 import subprocess
-import threading
 import time
 
 import numpy as np
@@ -17,7 +16,7 @@ from sbip.bus import Bus, BusSettings, service_endpoint
 from sbip.config import resolve
 from sbip.messages import decode, encode, make_header
 from sbip.node import due_stamp, seconds_to_ns
-from sbip.testing import free_port_block, sbip_cmd
+from sbip.testing import ByStamp, free_port_block, sbip_cmd, stop_process
 
 NS = "planner_test"
 GRAVITY = 9.81
@@ -96,14 +95,7 @@ def test_node_matches_the_core_in_lockstep() -> None:
         text=True,
     )
     bus = Bus(BusSettings(NS, (), (service_endpoint(cfg["bus"], "planner"),)), "test")
-    got: dict[int, dict] = {}
-    cond = threading.Condition()
-
-    def on_plan(key, payload, t_recv):
-        msg = decode("plan", payload)
-        with cond:
-            got[msg["header"]["stamp"]] = msg
-            cond.notify_all()
+    got = ByStamp("plan")
 
     dt_ns = seconds_to_ns(1 / cfg["rates"]["control_hz"])
     mpc_ns = seconds_to_ns(1 / cfg["rates"]["mpc_hz"])
@@ -122,15 +114,9 @@ def test_node_matches_the_core_in_lockstep() -> None:
         robot = "solo12" if i == 24 else "anymal_c"  # one state from the wrong robot
         states.append(state_msg(stamp, q, v, robot))
 
-    def wait_for(n: int) -> None:
-        deadline = time.monotonic() + 60
-        with cond:
-            while len(got) < n and time.monotonic() < deadline:
-                cond.wait(0.5)
-
     operator = np.array([0.1, 0.05, 0.2])
     try:
-        bus.subscribe("planner/plan", on_plan)
+        bus.subscribe("planner/plan", got)
         assert bus.wait_for_peers(["planner"], 60.0), "planner never came up"
         time.sleep(0.3)
         for stamp in sorted(terrains):
@@ -138,22 +124,17 @@ def test_node_matches_the_core_in_lockstep() -> None:
         time.sleep(0.2)
         for st in states[:n_first]:
             bus.publish("robot/state", encode("robot_state", st))
-        wait_for(n_first // 2)
+        got.wait(n_first // 2, timeout=60)
         cmd = {"header": make_header("cmd_vel", 0, 0), "vx": 0.1, "vy": 0.05, "yaw_rate": 0.2}
         bus.publish("operator/cmd_vel", encode("cmd_vel", cmd))
         time.sleep(0.5)
         for st in states[n_first:]:
             bus.publish("robot/state", encode("robot_state", st))
-        wait_for(n_total // 2)
+        got.wait(n_total // 2, timeout=60)
         assert len(got) == n_total // 2, f"got {len(got)} of {n_total // 2} plans"
     finally:
         bus.close()
-        proc.send_signal(2)
-        try:
-            out, _ = proc.communicate(timeout=20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            out, _ = proc.communicate()
+        out = stop_process(proc, timeout=20)
     assert proc.returncode == 0, out
 
     for i, st in enumerate(states):

@@ -4,7 +4,6 @@ node as a real process on a real Zenoh bus in lockstep against the tick run here
 from __future__ import annotations
 
 import subprocess
-import threading
 import time
 
 import numpy as np
@@ -17,7 +16,7 @@ from sbip.bus import Bus, BusSettings, service_endpoint
 from sbip.config import resolve
 from sbip.messages import decode, encode, make_header
 from sbip.node import NS_PER_S, due_stamp, seconds_to_ns
-from sbip.testing import free_port_block, sbip_cmd
+from sbip.testing import ByStamp, free_port_block, sbip_cmd, stop_process
 
 NS = "wbc_test"
 
@@ -148,14 +147,7 @@ def test_node_matches_the_ticker_in_lockstep():
         text=True,
     )
     bus = Bus(BusSettings(NS, (), (service_endpoint(cfg["bus"], "wbc"),)), "test")
-    got: dict[int, dict] = {}
-    cond = threading.Condition()
-
-    def on_command(key, payload, t_recv):
-        msg = decode("robot_command", payload)
-        with cond:
-            got[msg["header"]["stamp"]] = msg
-            cond.notify_all()
+    got = ByStamp("robot_command")
 
     ref_ticker = WbcTicker(cfg)
     q0 = ref_ticker.robot.q_standing.copy()
@@ -165,7 +157,7 @@ def test_node_matches_the_ticker_in_lockstep():
     plans, terrains, states = {}, {}, []
     rng = np.random.default_rng(1)
     try:
-        bus.subscribe("robot/command", on_command)
+        bus.subscribe("robot/command", got)
         assert bus.wait_for_peers(["wbc"], 90.0), "wbc never came up"
         time.sleep(0.3)
         for j in range(n_ticks * dt_ns // mpc_ns + 1):
@@ -185,19 +177,11 @@ def test_node_matches_the_ticker_in_lockstep():
             robot = "solo12" if i == 25 else "anymal_c"  # one state of the wrong robot
             states.append(state_msg(i * dt_ns, i, q, v, robot))
             bus.publish("robot/state", encode("robot_state", states[-1]))
-        deadline = time.monotonic() + 90
-        with cond:
-            while len(got) < n_ticks and time.monotonic() < deadline:
-                cond.wait(0.5)
+        got.wait(n_ticks, timeout=90)
         assert len(got) == n_ticks, f"got {len(got)} of {n_ticks} commands"
     finally:
         bus.close()
-        proc.send_signal(2)
-        try:
-            out, _ = proc.communicate(timeout=30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            out, _ = proc.communicate()
+        out = stop_process(proc, timeout=30)
     assert proc.returncode == 0, out
 
     lat_plan = seconds_to_ns(cfg["latency"]["plan"])
