@@ -191,7 +191,8 @@ class SimNode:
             log.error("sim: %s", exc)
             self.node.note = str(exc)
             return EXIT_DIVERGED
-        self.node.state_note = "done"
+        if self.node.state_note != "fell":
+            self.node.state_note = "done"
         return 0
 
     def _fell(self) -> bool:
