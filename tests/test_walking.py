@@ -10,6 +10,7 @@ WALKS = [
     # robot, terrain flags, wbc, planner
     ("anymal_c", ["--kp", "2000", "--kd", "100"], "soft", "soft"),
     ("anymal_c", ["--terrain", "rigid"], "rigid", "rigid"),
+    ("anymal_c", ["--terrain", "rigid"], "soft", "soft"),
     ("solo12", ["--terrain", "rigid"], "soft", "soft"),
     ("solo12", ["--terrain", "rigid"], "rigid", "rigid"),
 ]

@@ -42,6 +42,8 @@ from typing import Any
 
 import numpy as np
 
+from sbip.plane import fit_plane, plane_normal
+
 GRAVITY = 9.81  # [m/s^2] world z is up, gravity is -GRAVITY along z
 
 
@@ -127,35 +129,7 @@ class FadingMemoryFilter:
 # --------------------------------------------------------------------------------------
 
 
-def fit_plane(points: np.ndarray) -> np.ndarray:
-    """Least-squares plane (22) ``z = a x + b y + c`` through ``points`` [n, 3].
-
-    Solved on coordinates centred at the points' mean, which leaves the least-squares
-    solution unchanged and keeps the normal equations well conditioned far from the
-    origin. Degenerate (collinear) points give the minimum-norm slope.
-
-    Returns:
-        [a, b, c].
-    """
-    points = np.asarray(points, dtype=float)
-    mean = points.mean(axis=0)
-    d = points - mean
-    # Normal equations of the centred problem, 2 x 2, by Cramer's rule (cheap per tick).
-    sxx, syy, sxy = d[:, 0] @ d[:, 0], d[:, 1] @ d[:, 1], d[:, 0] @ d[:, 1]
-    sxz, syz = d[:, 0] @ d[:, 2], d[:, 1] @ d[:, 2]
-    det = sxx * syy - sxy * sxy
-    if det > 1e-12 * max(sxx * syy, 1e-300):
-        a = (syy * sxz - sxy * syz) / det
-        b = (sxx * syz - sxy * sxz) / det
-    else:
-        (a, b), *_ = np.linalg.lstsq(d[:, :2], d[:, 2], rcond=None)
-    return np.array([a, b, mean[2] - a * mean[0] - b * mean[1]])
-
-
-def plane_normal(plane: np.ndarray) -> np.ndarray:
-    """Unit upward normal of ``z = a x + b y + c``: ``(-a, -b, 1) / |(-a, -b, 1)|``."""
-    n = np.array([-plane[0], -plane[1], 1.0])
-    return n / np.linalg.norm(n)
+# fit_plane and plane_normal: sbip.plane (shared with the planner and the WBC).
 
 
 # --------------------------------------------------------------------------------------

@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 import pinocchio as pin
 
+from sbip.plane import ground_under_spheres, plane_height, plane_normal
 from sbip.robot_model import build_robot_model
 from sbip_planner.gait import TrotGait, pair_indices
 from sbip_planner.lip import GRAVITY, StepModel
@@ -42,11 +43,8 @@ from sbip_planner.trajectory import (
     SwingTrajectory,
     base_height,
     base_rotation,
-    fit_plane,
     foot_angles,
     footholds_xy,
-    plane_height,
-    plane_normal,
     quaternion_from_matrix,
     rotate_heading,
     step_height,
@@ -271,9 +269,7 @@ class MotionPlanner:
         if self._t_prev is None:
             self._yaw_cmd = yaw_of(rot)
             if p.rigid_ground == "initial_plane":
-                ground = fit_plane(feet)
-                ground[2] -= p.foot_radius * math.sqrt(1.0 + ground[0] ** 2 + ground[1] ** 2)
-                self._rigid_plane = ground
+                self._rigid_plane = ground_under_spheres(feet, p.foot_radius)
             else:
                 self._rigid_plane = np.zeros(3)
             self._stance_latch[:] = feet

@@ -10,26 +10,6 @@ from collections.abc import Sequence
 import numpy as np
 
 
-def plane_height(
-    plane: np.ndarray, x: np.ndarray | float, y: np.ndarray | float
-) -> np.ndarray | float:
-    """z of the plane ``z = a x + b y + c`` at (x, y)."""
-    return plane[0] * x + plane[1] * y + plane[2]
-
-
-def plane_normal(plane: np.ndarray) -> np.ndarray:
-    """Unit upward normal of ``z = a x + b y + c``."""
-    n = np.array([-plane[0], -plane[1], 1.0])
-    return n / np.linalg.norm(n)
-
-
-def fit_plane(points: np.ndarray) -> np.ndarray:
-    """Least-squares plane (22) through points (n, 3): returns ``[a, b, c]``."""
-    a = np.column_stack([points[:, 0], points[:, 1], np.ones(len(points))])
-    coef, *_ = np.linalg.lstsq(a, points[:, 2], rcond=None)
-    return coef
-
-
 def step_height(nominal: float, delta_avg: float, gain: float, max_increase: float) -> float:
     """Commanded step height (21): ``h_bar + clip(gain * delta_avg, 0, delta_h_max)``.
 

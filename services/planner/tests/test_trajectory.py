@@ -11,13 +11,13 @@ from sbip_planner.trajectory import (
     base_rotation,
     cubic_coefficients,
     cubic_evaluate,
-    fit_plane,
     foot_angles,
     footholds_xy,
-    plane_normal,
     quaternion_from_matrix,
     step_height,
 )
+
+from sbip.plane import fit_plane, plane_normal
 
 
 def test_step_height_is_piecewise_21() -> None:

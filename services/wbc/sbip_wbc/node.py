@@ -23,9 +23,16 @@ import pinocchio as pin
 
 from sbip.args import config_from_args, service_args
 from sbip.node import ServiceNode, setup_logging
+from sbip.plane import ground_under_spheres, sphere_depth
 from sbip.robot_model import RobotModel, build_robot_model
 from sbip_wbc.controller import Reference, WbcOutput, WholeBodyController
-from sbip_wbc.reference import contact_flags_at, force_scale, reference_at
+from sbip_wbc.reference import (
+    contact_flags_at,
+    force_scale,
+    phase_at,
+    reference_at,
+    with_early_touchdowns,
+)
 
 log = logging.getLogger("sbip")
 
@@ -53,6 +60,17 @@ class WbcTicker:
         self.fade = float(cfg["wbc"].get("force_fade_time", 0.0))
         self.swing = float(cfg["gait"]["swing_duration"])
         self.source = cfg["wbc"].get("terrain_source", "estimate")
+        # Early touchdowns, judged against the undeformed ground: the plane under the feet at
+        # the first tick (a run starts with the feet resting on the ground, unloaded).
+        self.early_phase = float(cfg["wbc"].get("early_contact_phase", 1.0))
+        self.early_depth = float(cfg["wbc"].get("early_contact_depth", 0.001))
+        if not 0.0 <= self.early_phase <= 1.0:
+            raise ValueError(f"wbc.early_contact_phase must be in [0, 1], got {self.early_phase}")
+        if not self.early_depth >= 0.0:
+            raise ValueError(f"wbc.early_contact_depth must be >= 0, got {self.early_depth}")
+        self.foot_radius = float(cfg["robot"]["foot_radius"])
+        self.ground: np.ndarray | None = None
+        self.early = np.zeros(4, dtype=bool)
         # [s] latency compensation: none in lockstep (commands act at once), the measured
         # state-to-actuation delay in realtime.
         key = "state_prediction_realtime" if cfg["mode"] == "realtime" else "state_prediction"
@@ -82,6 +100,8 @@ class WbcTicker:
             q = pin.integrate(self.robot.model, q, v * h + 0.5 * a * h * h)
             v = v + a * h
             t = t + h
+        if self.ground is None:
+            self.ground = ground_under_spheres(self.wbc.foot_positions(q), self.foot_radius)
         if plan is None or len(plan["t"]) == 0:
             if self._stand_ref is None:  # hold the pose of the first tick
                 self._stand_ref = self.wbc.standing_reference(q)
@@ -89,6 +109,16 @@ class WbcTicker:
         else:
             ref = reference_at(plan, t)
             contact = contact_flags_at(plan, t)
+            if self.early_phase < 1.0:
+                depth = sphere_depth(self.ground, self.wbc.foot_positions(q), self.foot_radius)
+                contact = with_early_touchdowns(
+                    contact,
+                    phase_at(plan, t),
+                    depth,
+                    self.early,
+                    self.early_phase,
+                    self.early_depth,
+                )
             scale = force_scale(plan, t, contact, self.fade, self.swing)
         if terrain is not None and self.source == "estimate":
             kp, kd, normal = terrain["kp_est"], terrain["kd_est"], terrain["normal"]

@@ -40,6 +40,35 @@ def contact_flags_at(plan: dict[str, Any], t: float) -> np.ndarray:
     return np.asarray(plan["contact"][i], dtype=bool)
 
 
+def phase_at(plan: dict[str, Any], t: float) -> float:
+    """The plan's step phase at ``t`` in [0, 1] (interpolated between samples)."""
+    i, a = _bracket(plan["t"], t)
+    return float(_lerp(plan["phase"], i, a))
+
+
+def with_early_touchdowns(
+    planned: np.ndarray,
+    phase: float,
+    depth: np.ndarray,
+    latched: np.ndarray,
+    phase_min: float,
+    depth_min: float,
+) -> np.ndarray:
+    """Stance flags with early touchdowns: planned stance, or a swing foot that has reached
+    the ground late in its swing.
+
+    A planned swing foot whose step phase is at least ``phase_min`` and whose depth below
+    the undeformed ground exceeds ``depth_min`` [m] is in stance from then until its planned
+    touchdown (``latched`` [4] bool keeps that across ticks and is updated in place). Without
+    this the swing task keeps driving a landed foot towards its target below the surface,
+    and the ground force it meets is in no level of the controller.
+    """
+    latched &= ~planned  # a planned touchdown ends the early one
+    if phase >= phase_min:
+        latched |= ~planned & (depth > depth_min)
+    return planned | latched
+
+
 def force_scale(
     plan: dict[str, Any], t: float, contact: np.ndarray, fade_time: float, swing_duration: float
 ) -> np.ndarray | None:
@@ -51,8 +80,7 @@ def force_scale(
     """
     if fade_time <= 0.0:
         return None
-    i, a = _bracket(plan["t"], t)
-    phase = float(_lerp(plan["phase"], i, a))
+    phase = phase_at(plan, t)
     since = phase * swing_duration
     until = (1.0 - phase) * swing_duration
     walking = not np.all(plan["contact"])  # standing: no fade

@@ -10,7 +10,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 from sbip_wbc.node import WbcTicker
-from sbip_wbc.reference import contact_flags_at, reference_at
+from sbip_wbc.reference import contact_flags_at, reference_at, with_early_touchdowns
 
 from sbip.bus import Bus, BusSettings, service_endpoint
 from sbip.config import resolve
@@ -201,3 +201,67 @@ def test_node_matches_the_ticker_in_lockstep():
     assert ref_ticker.rejected == 1
     np.testing.assert_array_equal(got[25 * dt_ns]["tau"], got[24 * dt_ns]["tau"])
     assert ref_ticker.failures == 0
+
+
+def test_early_touchdown_flags_latch_from_the_phase_until_the_planned_touchdown():
+    planned = np.array([False, True, True, False])
+    latched = np.zeros(4, dtype=bool)
+    deep = np.array([0.004, 0.0, 0.0, 0.0005])  # foot 0 4 mm below the ground, foot 3 0.5 mm
+    early = with_early_touchdowns(planned, 0.4, deep, latched, 0.5, 0.001)
+    np.testing.assert_array_equal(early, planned)  # too early in the swing
+    early = with_early_touchdowns(planned, 0.6, deep, latched, 0.5, 0.001)
+    np.testing.assert_array_equal(early, [True, True, True, False])  # 0.5 mm is not contact
+    # Latched until its planned touchdown, even when it comes out of the ground again.
+    early = with_early_touchdowns(planned, 0.7, np.zeros(4), latched, 0.5, 0.001)
+    np.testing.assert_array_equal(early, [True, True, True, False])
+    next_step = np.array([True, False, False, True])
+    early = with_early_touchdowns(next_step, 0.0, np.zeros(4), latched, 0.5, 0.001)
+    np.testing.assert_array_equal(early, next_step)
+    assert not latched.any()
+
+
+def trot_plan(plan: dict, phase: float) -> dict:
+    """The standing plan with the first diagonal pair (FL, HR) in swing at ``phase``."""
+    plan = dict(plan)
+    k = len(plan["t"])
+    plan["contact"] = np.tile([False, True, True, False], (k, 1))
+    plan["phase"] = np.full(k, phase)
+    plan["base_velocity"] = np.zeros((k, 3))
+    plan["base_position"] = np.tile(plan["base_position"][0], (k, 1))
+    return plan
+
+
+@pytest.mark.parametrize("kind", ["soft", "rigid"])
+def test_a_swing_foot_that_lands_late_in_its_swing_is_a_stance_foot(kind):
+    """Feet 4 mm below the ground of the first tick: the swinging pair is only a stance pair
+    (with the force bounds (50) on it) after early_contact_phase."""
+    cfg = resolve("anymal_c", overrides={"wbc": {"kind": kind}})
+    f_min = cfg["wbc"]["normal_force_min"]
+    ticker = WbcTicker(cfg)
+    q = ticker.robot.q_standing.copy()
+    v = np.zeros(18)
+    ticker.tick(0, {"robot": "anymal_c", "q": q, "v": v}, None, None)  # latches the ground
+    sunk = q.copy()
+    sunk[2] -= 0.004
+    state = {"robot": "anymal_c", "q": sunk, "v": v}
+    plan = standing_plan(ticker, q, 0.005)
+    ticker.tick(5_000_000, state, trot_plan(plan, 0.3), None)
+    assert ticker.last.found
+    np.testing.assert_array_equal(ticker.last.f_c[[0, 3]], 0.0)  # still swinging
+    ticker.tick(10_000_000, state, trot_plan(plan, 0.6), None)
+    assert ticker.last.found
+    assert (ticker.last.f_c[[0, 3], 2] > f_min - 1e-6).all()
+    np.testing.assert_array_equal(ticker.early, [True, False, False, True])
+    # Switched off, the same foot keeps swinging.
+    off = WbcTicker(
+        resolve("anymal_c", overrides={"wbc": {"kind": kind, "early_contact_phase": 1.0}})
+    )
+    off.tick(0, {"robot": "anymal_c", "q": q, "v": v}, None, None)
+    off.tick(10_000_000, state, trot_plan(plan, 0.6), None)
+    np.testing.assert_array_equal(off.last.f_c[[0, 3]], 0.0)
+
+
+def test_bad_early_contact_settings_are_refused():
+    for key, value in (("early_contact_phase", 1.5), ("early_contact_depth", -0.001)):
+        with pytest.raises(ValueError, match=key):
+            WbcTicker(resolve("anymal_c", overrides={"wbc": {key: value}}))
