@@ -52,14 +52,19 @@ PAPER_T5 = {0.0: (-69, -80, -27), 5.0: (-29, -58, -25), 10.0: (-13, 3, -10)}
 
 
 def table4(summary: list[dict]) -> str:
-    rows = ["| terrain | SC+SP ours (paper) | RC+RP ours (paper) |", "|---|---|---|"]
+    rows = [
+        "| terrain | runs | SC+SP ours (paper) | RC+RP ours (paper) |",
+        "|---|---|---|---|",
+    ]
     by = {(e["terrain"], e["combo"]): e for e in summary}
     for terrain, (p_sc, p_rc) in PAPER_T4.items():
         sc, rc = by.get((terrain, "SC+SP")), by.get((terrain, "RC+RP"))
         if sc and rc:
             rows.append(
-                f"| {terrain} | {num(sc['cmd_speed_at_fall_mean'])} m/s ({p_sc} m/s) | "
-                f"{num(rc['cmd_speed_at_fall_mean'])} m/s ({p_rc} m/s) |"
+                f"| {terrain} | {sc['runs']} | {sc['cmd_speed_at_fall_mean']:.2f} ± "
+                f"{sc['cmd_speed_at_fall_std']:.2f} m/s ({p_sc} m/s) | "
+                f"{rc['cmd_speed_at_fall_mean']:.2f} ± {rc['cmd_speed_at_fall_std']:.2f} m/s "
+                f"({p_rc} m/s) |"
             )
     return "\n".join(rows)
 
@@ -140,7 +145,8 @@ def main() -> None:
         if name == "table4":
             section += [
                 "Commanded speed at the first base or knee contact, ours beside the "
-                "paper's Table IV (1 run per configuration: runs last up to 130 s).\n",
+                "paper's Table IV (mean ± std over the runs; each run lasts until the "
+                "fall or 130 s).\n",
                 table4(summary),
                 "",
             ]
