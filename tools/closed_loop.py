@@ -5,6 +5,13 @@ themselves never do, to iterate on walking quickly and to print where a run goes
 The distributed stack (``sbip up``) must give the same behaviour.
 
     .venv/bin/python tools/closed_loop.py --robot anymal_c --duration 5 --vx 0.15
+    .venv/bin/python tools/closed_loop.py --robot solo12 --duration 2 --trace 1.0,1.3
+
+``--trace T0,T1`` prints every tick in [T0, T1]: the WBC's stance set (early touchdowns
+included), its normal forces beside the emulator's, desired beside true penetrations,
+the largest torque, the level-3/4 residuals and the base velocity beside the plan's. The
+last line is a summary: fall time, distance, heading/lateral velocity RMSE and mean speed
+from the emulator's truth after the command starts.
 """
 
 from __future__ import annotations
@@ -42,7 +49,16 @@ def main() -> None:
         default=0,
         help="apply each command this many control ticks late (delay tolerance)",
     )
+    p.add_argument(
+        "--trace",
+        default=None,
+        metavar="T0,T1",
+        help="print every control tick between T0 and T1 [s]",
+    )
     args = p.parse_args()
+    trace = tuple(float(x) for x in args.trace.split(",")) if args.trace else None
+    if trace is not None and len(trace) != 2:
+        p.error("--trace takes T0,T1")
     cfg = config_from_args(args)
     model = build_robot_model(cfg["robot"])
     sim = Emulator(cfg)
@@ -59,6 +75,8 @@ def main() -> None:
     plans: dict[int, dict] = {}
     terrains: dict[int, dict] = {}
     n = int(round(cfg["duration"] / dt))
+    samples: list[tuple[float, float, float, float]] = []  # t, vx, vy, x (truth)
+    fell = None
     pending: list[np.ndarray] = []  # commands not applied yet (--delay-ticks)
     t_wall = time.perf_counter()
     for k in range(n + 1):
@@ -82,6 +100,9 @@ def main() -> None:
             ref, wbc_contact = reference_at(plan, t), contact_flags_at(plan, t)
         ticker.tick(t_ns, st, plan, terrain)
         out = ticker.last
+        if trace is not None and trace[0] <= t <= trace[1]:
+            print(_trace_line(t, out, truth, ref, wbc_contact | ticker.early))
+        samples.append((t, *truth["base_velocity"][:2], truth["base_position"][0]))
         if (
             k % int(round(args.print_every / dt)) == 0
             or truth["base_contact"]
@@ -102,6 +123,7 @@ def main() -> None:
                 "base" if truth["base_contact"] else "",
                 "leg" if truth["leg_contact"] else "",
             )
+            fell = t
             break
         if k == n:
             break
@@ -110,6 +132,31 @@ def main() -> None:
         tau = pending.pop(0) if len(pending) > args.delay_ticks else pending[0]
         sim.step_control({"tau": tau}, dt)
     print(f"wall {time.perf_counter() - t_wall:.1f} s for {cfg['duration']} s sim")
+    print(_summary(cfg, np.array(samples), fell))
+
+
+def _trace_line(t, out, truth, ref, stance) -> str:
+    lv = out.level_residuals
+    return (
+        f"  {t:.3f} stance={stance.astype(int)} fz_wbc={out.f_c[:, 2].round(1)} "
+        f"fz_sim={truth['contact_forces'][:, 2].round(1)} "
+        f"delta_d[mm]={(out.delta_d * 1e3).round(1)} pen[mm]={(truth['penetration'] * 1e3).round(1)} "
+        f"|tau|max={np.abs(out.tau).max():.2f} res3={lv[2, 0]:.3g} res4={lv[3, 0]:.3g} "
+        f"vx={truth['base_velocity'][0]:+.3f} vx_ref={ref.base_velocity[0]:+.3f}"
+    )
+
+
+def _summary(cfg, samples: np.ndarray, fell: float | None) -> str:
+    c = cfg["command"]
+    window = samples[samples[:, 0] >= c["start_time"]]
+    if len(window) == 0:
+        return f"summary: fell={fell} (no sample after the command starts)"
+    h = np.sqrt(np.mean((window[:, 1] - c["vx"]) ** 2))
+    lat = np.sqrt(np.mean((window[:, 2] - c["vy"]) ** 2))
+    return (
+        f"summary: fell={fell} distance={samples[-1, 3] - samples[0, 3]:.3f} m "
+        f"h_rmse={h:.3f} l_rmse={lat:.3f} m/s mean_vx={window[:, 1].mean():.3f} m/s"
+    )
 
 
 def _rpy(q):
