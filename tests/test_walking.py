@@ -13,6 +13,7 @@ WALKS = [
     ("anymal_c", ["--terrain", "rigid"], "soft", "soft"),
     ("solo12", ["--terrain", "rigid"], "soft", "soft"),
     ("solo12", ["--terrain", "rigid"], "rigid", "rigid"),
+    ("solo12", ["--kp", "400", "--kd", "15"], "soft", "soft"),
 ]
 
 

@@ -79,6 +79,7 @@ class PlannerParams:
     step_height_max_increase: float
     touchdown_depth: float
     touchdown_velocity: float
+    swing_horizontal_fraction: float
     foothold_radius: float
     foothold_angle: float
     foothold_freeze_phase: float
@@ -113,6 +114,13 @@ class PlannerParams:
         freeze = float(p.get("foothold_freeze_phase", 0.8))
         if not 0.0 < freeze <= 1.0:
             raise ValueError(f"planner.foothold_freeze_phase must be in (0, 1], got {freeze}")
+        horizontal = float(p.get("swing_horizontal_fraction", 1.0))
+        if not 0.0 < horizontal <= 1.0:
+            raise ValueError(
+                f"planner.swing_horizontal_fraction must be in (0, 1], got {horizontal}"
+            )
+        # A foothold stops moving once the foot holds it horizontally.
+        freeze = min(freeze, horizontal)
         beta = float(p.get("acc_filter_beta", 0.5))
         if not 0.0 <= beta < 1.0:
             raise ValueError(f"planner.acc_filter_beta must be in [0, 1), got {beta}")
@@ -131,6 +139,7 @@ class PlannerParams:
             step_height_max_increase=float(p["step_height_max_increase"]),
             touchdown_depth=float(p["touchdown_depth"]),
             touchdown_velocity=float(p.get("touchdown_velocity", 0.0)),
+            swing_horizontal_fraction=horizontal,
             foothold_radius=float(p["foothold_radius"]),
             foothold_angle=float(p["foothold_angle"]),
             foothold_freeze_phase=freeze,
@@ -533,6 +542,7 @@ class MotionPlanner:
             z_apex,
             foothold[2],
             -p.touchdown_velocity,
+            p.swing_horizontal_fraction,
         )
 
     def _sample(

@@ -92,7 +92,8 @@ class SwingTrajectory:
     """Swing-foot trajectory of one footstep, re-planned from the current reference state.
 
     Horizontal: one cubic from the current reference (position, velocity) to the foothold
-    with zero velocity at touchdown. Vertical: lift to the apex with zero vertical
+    with zero velocity, reached at ``horizontal_fraction`` of the swing and held after it
+    (1: at touchdown). Vertical: lift to the apex with zero vertical
     velocity at mid-swing, then touchdown over the second half; the piece under way starts
     from the current reference, so position and velocity stay continuous across
     re-plans.
@@ -109,6 +110,7 @@ class SwingTrajectory:
         z_apex: float,
         z_touchdown: float,
         vz_touchdown: float = 0.0,
+        horizontal_fraction: float = 1.0,
     ) -> None:
         """Args:
         t_now: time of the re-plan [s] (in [t_lift, t_lift + duration]).
@@ -119,6 +121,8 @@ class SwingTrajectory:
         z_apex: height at mid-swing [m] (world).
         z_touchdown: height at touchdown [m] (world).
         vz_touchdown: vertical velocity at touchdown [m/s].
+        horizontal_fraction: part of the swing in which the foot reaches the foothold
+            horizontally, in (0, 1].
         """
         self.t_lift = t_lift
         self.t_mid = t_lift + 0.5 * duration
@@ -126,8 +130,9 @@ class SwingTrajectory:
         self.t_now = t_now
         self.foothold = np.array([foothold_xy[0], foothold_xy[1], z_touchdown])
         self.z_apex = z_apex
+        self.t_h_end = max(t_lift + horizontal_fraction * duration, t_now)
         self.h_coef = cubic_coefficients(
-            position[:2], velocity[:2], foothold_xy, np.zeros(2), self.t_end - t_now
+            position[:2], velocity[:2], foothold_xy, np.zeros(2), self.t_h_end - t_now
         )
         # Vertical pieces: (start time, coefficients), last piece ends at t_end.
         self.v_pieces: list[tuple[float, np.ndarray]] = []
@@ -159,7 +164,10 @@ class SwingTrajectory:
     def evaluate(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Foot position, velocity, acceleration (world) at ``t`` (clamped to the swing)."""
         t = min(max(t, self.t_now), self.t_end)
-        ph, vh, ah = cubic_evaluate(self.h_coef, t - self.t_now)
+        if t >= self.t_h_end:  # at the foothold horizontally: hold it
+            ph, vh, ah = self.foothold[:2], np.zeros(2), np.zeros(2)
+        else:
+            ph, vh, ah = cubic_evaluate(self.h_coef, t - self.t_now)
         t0, coef = self.v_pieces[0]
         if len(self.v_pieces) > 1 and t >= self.v_pieces[1][0]:
             t0, coef = self.v_pieces[1]

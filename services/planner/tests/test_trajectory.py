@@ -116,6 +116,37 @@ def test_swing_trajectory_boundary_conditions() -> None:
     assert max(zs) == pytest.approx(z_apex, abs=1e-9)
 
 
+def test_swing_reaches_the_foothold_horizontally_at_its_fraction_and_holds_it() -> None:
+    lift = np.array([0.3, 0.2, 0.02])
+    target = np.array([0.42, 0.25])
+    tr = SwingTrajectory(1.0, 1.0, 0.2, lift, np.zeros(3), target, 0.13, 0.005, 0.0, 0.75)
+    full = SwingTrajectory(1.0, 1.0, 0.2, lift, np.zeros(3), target, 0.13, 0.005)
+    for t in (1.15, 1.17, 1.2):  # from 3/4 of the swing on: over the foothold, at rest
+        p, v, a = tr.evaluate(t)
+        np.testing.assert_allclose(p[:2], target, atol=1e-12)
+        np.testing.assert_allclose(np.r_[v[:2], a[:2]], 0.0, atol=1e-12)
+        # the vertical profile does not depend on the horizontal one
+        assert p[2] == pytest.approx(full.evaluate(t)[0][2], abs=1e-12)
+    # before: continuous velocity into the hold, ahead of the full-swing cubic
+    np.testing.assert_allclose(tr.evaluate(1.15 - 1e-9)[1][:2], 0.0, atol=1e-6)
+    p_frac, p_full = tr.evaluate(1.1)[0], full.evaluate(1.1)[0]
+    assert p_frac[0] > p_full[0] and p_frac[1] > p_full[1]
+    # a re-plan after the fraction holds the (frozen) foothold from then on
+    late = SwingTrajectory(1.16, 1.0, 0.2, *tr.evaluate(1.16)[:2], target, 0.13, 0.005, 0.0, 0.75)
+    np.testing.assert_allclose(late.evaluate(1.18)[0][:2], target, atol=1e-12)
+
+
+def test_bad_swing_horizontal_fraction_is_refused() -> None:
+    from sbip_planner.planner import MotionPlanner
+
+    from sbip.config import resolve
+
+    for bad in (0.0, 1.2):
+        cfg = resolve("solo12", overrides={"planner": {"swing_horizontal_fraction": bad}})
+        with pytest.raises(ValueError, match="swing_horizontal_fraction"):
+            MotionPlanner(cfg, "soft")
+
+
 def test_swing_replan_keeps_position_and_velocity_continuous() -> None:
     lift = np.array([0.3, 0.2, 0.02])
     tr = SwingTrajectory(0.0, 0.0, 0.2, lift, np.zeros(3), np.array([0.42, 0.25]), 0.13, 0.005)
