@@ -19,7 +19,7 @@ declare -A RUNS=(
   [anymal_soft]="--robot anymal_c --terrain soft_anymal --kp 2000 --kd 100 --wbc soft --planner soft"
   # ANYmal C, rigid contact WBC + LIP planner (RC+RP) on rigid ground.
   [anymal_rigid]="--robot anymal_c --terrain rigid --wbc rigid --planner rigid"
-  # SOLO12, SC+SP on soft_solo (kp 400, kd 15); 2 s is before any fall.
+  # SOLO12, SC+SP on soft_solo (kp 400, kd 15).
   [solo12_soft]="--robot solo12 --terrain soft_solo --wbc soft --planner soft"
   # SOLO12, RC+RP on rigid ground.
   [solo12_rigid]="--robot solo12 --terrain rigid --wbc rigid --planner rigid"
