@@ -252,7 +252,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", action="store_true", help="print JSON")
     parser.add_argument("--profile", action="store_true", help="also print a cProfile of soft/trot")
     args = parser.parse_args(argv)
-    cfg = resolve(args.robot)
+    # The plant is the controller's own model, with no terrain: early touchdowns, which
+    # compare the feet with the undeformed ground, would switch its scripted swing feet
+    # to stance at random (and the solver then sees infeasible force bounds).
+    cfg = resolve(args.robot, overrides={"wbc": {"early_contact_phase": 1.0}})
     robot = build_robot_model(cfg["robot"])
     results = {}
     for gait in ("trot", "stand"):
