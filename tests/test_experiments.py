@@ -1,10 +1,14 @@
-"""Experiment bookkeeping: run plans and the relative-change summary (no runs here)."""
+"""Experiment bookkeeping (run plans, the relative-change summary) and one short
+experiment through the CLI with real stacks."""
 
+import csv
 import math
 
 import pytest
 
 from sbip.experiments import markdown_table, plan_runs, summarise
+from sbip.mcap_io import recorded_config
+from sbip.testing import run_sbip
 
 
 def test_plans_have_the_papers_configurations():
@@ -57,3 +61,26 @@ def test_summary_mean_std_and_relative_change_against_rcrp():
     assert math.isnan(summary["SC+SP"]["slip_mean"])  # KPI missing from the rows
     table = markdown_table(list(summary.values()), ("h_rmse",))
     assert "-25 %" in table
+
+
+def test_an_ablation_experiment_runs_its_subset_with_its_config(tmp_path):
+    """table3, RC+RP only, 1 s runs, with RP planning on the stance feet: four real stacks."""
+    ablation = tmp_path / "rp_stance_feet.toml"
+    ablation.write_text('[planner]\nrigid_ground = "stance_feet"\n')
+    out = tmp_path / "out"
+    args = ("experiment", "table3", "--runs", "1", "--duration", "1", "--out", str(out))
+    res = run_sbip(*args, "--combos", "RC+RP", "--config", str(ablation), "--jobs", "2")
+    assert res.returncode == 0, res.stdout + res.stderr
+    rows = list(csv.DictReader((out / "runs.csv").open()))
+    assert len(rows) == 4 and {r["combo"] for r in rows} == {"RC+RP"}
+    assert all(r["exit"] == "0" for r in rows)
+    for r in rows:
+        cfg = recorded_config(r["mcap"])
+        assert cfg["planner"]["rigid_ground"] == "stance_feet"
+        assert cfg["robot"]["name"] == r["robot"] and cfg["terrain"]["kp"] > 0
+    assert (out / "summary.md").is_file()
+    # Bad subsets and missing files are refused before anything runs.
+    bad = run_sbip(*args, "--combos", "XX+YY")
+    assert bad.returncode == 2 and "RC+RP" in bad.stderr
+    missing = run_sbip(*args, "--config", str(tmp_path / "nope.toml"))
+    assert missing.returncode == 2 and "no config file" in missing.stderr

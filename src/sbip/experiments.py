@@ -166,8 +166,14 @@ def plan_runs(name: str, runs: int, duration: float | None = None) -> list[RunSp
     return specs
 
 
-def run_one(spec: RunSpec, out_dir: Path, timeout: float, resume: bool = False) -> dict[str, Any]:
-    """Run one configuration with ``sbip up`` and score its recording."""
+def run_one(
+    spec: RunSpec,
+    out_dir: Path,
+    timeout: float,
+    resume: bool = False,
+    extra_args: tuple[str, ...] = (),
+) -> dict[str, Any]:
+    """Run one configuration with ``sbip up`` (plus ``extra_args``) and score its recording."""
     from sbip.kpi_mcap import kpis_from_mcap
 
     mcap = out_dir / "runs" / f"{spec.name}.mcap"
@@ -198,6 +204,7 @@ def run_one(spec: RunSpec, out_dir: Path, timeout: float, resume: bool = False) 
         "sbip",
         "up",
         *spec.flags(),
+        *extra_args,
         "--record",
         str(mcap),
         "--base-port",
@@ -365,18 +372,46 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="recompute KPIs and outputs from the MCAPs already in --out",
     )
+    p.add_argument(
+        "--combos",
+        default=None,
+        help="comma-separated subset of the combinations to run, e.g. RC+RP,SC+SP",
+    )
+    p.add_argument(
+        "--config",
+        default=None,
+        help="TOML file layered into every run (an ablation); use with its own --out",
+    )
     args = p.parse_args(argv)
     if args.runs < 1 or args.jobs < 1:
         print("sbip experiment: --runs and --jobs must be >= 1", file=sys.stderr)
         return 2
+    extra: tuple[str, ...] = ()
+    if args.config is not None:
+        if not Path(args.config).is_file():
+            print(f"sbip experiment: no config file {args.config}", file=sys.stderr)
+            return 2
+        extra = ("--config", str(Path(args.config).resolve()))
     out_dir = Path(args.out or f"results/{args.name}")
     if args.rescore:
         return rescore(args.name, out_dir)
     specs = plan_runs(args.name, args.runs, args.duration)
+    if args.combos is not None:
+        wanted = {c.strip() for c in args.combos.split(",") if c.strip()}
+        known = {s.combo for s in specs}
+        if not wanted or not wanted <= known:
+            print(
+                f"sbip experiment: --combos {args.combos!r}: {args.name} has {sorted(known)}",
+                file=sys.stderr,
+            )
+            return 2
+        specs = [s for s in specs if s.combo in wanted]
     rows: list[dict] = []
     t0 = time.monotonic()
     with ThreadPoolExecutor(max_workers=args.jobs) as pool:
-        futures = {pool.submit(run_one, s, out_dir, args.timeout, args.resume): s for s in specs}
+        futures = {
+            pool.submit(run_one, s, out_dir, args.timeout, args.resume, extra): s for s in specs
+        }
         for i, fut in enumerate(as_completed(futures), 1):
             row = fut.result()
             rows.append(row)

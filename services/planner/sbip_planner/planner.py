@@ -16,7 +16,10 @@ terrain they plan on:
   mass-spring-damper (8) of the estimated terrain (kp_est, kd_est).
 - RP plans on undeformed ground: the plane through the feet at the first tick
   (``rigid_ground = "initial_plane"``, which also covers an inclined plane) or
-  ``z = 0`` (``"zero"``), the nominal CoM height and step height.
+  ``z = 0`` (``"zero"``), the nominal CoM height and step height. ``"stance_feet"`` is an
+  ablation, not the paper's baseline: the plane under each foot's last stance position
+  (latched at the start of each footstep), i.e. a contact plane that sinks with the feet
+  but without the estimator's filter (23) or any penetration term.
 
 Both use the same ``touchdown_depth`` below their plane (a swing-trajectory setting, not
 a terrain term), so SP fed a rigid terrain estimate plans exactly as RP.
@@ -56,7 +59,7 @@ _CHOICES = {
     "vertical_model": ("linearised", "time_varying"),
     "pendulum_height": ("planned", "measured"),
     "zmp0_source": ("stance_feet", "imu", "velocity_difference"),
-    "rigid_ground": ("initial_plane", "zero"),
+    "rigid_ground": ("initial_plane", "zero", "stance_feet"),
     "vertical_state": ("force", "penetration"),
 }
 
@@ -297,6 +300,8 @@ class MotionPlanner:
         if self.kind == "soft" and terrain is not None:
             ground = np.asarray(terrain["plane"], dtype=float)
             delta = max(float(terrain["delta_avg"]), 0.0)
+        elif p.rigid_ground == "stance_feet":
+            ground = ground_under_spheres(self._stance_latch, p.foot_radius)
         else:
             ground = self._rigid_plane
         centres = self._centre_plane(ground)

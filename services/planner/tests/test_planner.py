@@ -424,6 +424,32 @@ def test_rigid_planner_on_an_incline_uses_the_initial_plane() -> None:
     )
 
 
+def test_rigid_planner_stance_feet_ground_sinks_with_the_latched_feet(anymal) -> None:
+    """Ablation ground of RP: the plane under the last stance feet, where "initial_plane"
+    keeps the plane of the first tick."""
+    _, robot = anymal
+    q = robot.q_standing.copy()
+    sunk = q.copy()
+    sunk[2] -= 0.05  # every foot 5 cm lower, as on soft ground
+    acc = np.array([0.0, 0.0, GRAVITY])
+    planes = {}
+    for ground in ("initial_plane", "stance_feet"):
+        cfg = resolve("anymal_c", overrides={"planner": {"rigid_ground": ground}})
+        planner = MotionPlanner(cfg, "rigid", robot)
+        planner.step(0.0, q, np.zeros(18), acc, None, np.zeros(3))
+        first = planner.info.plane.copy()
+        for t in (0.2, 0.21):  # a new footstep interval latches the stance feet
+            out = planner.step(t, sunk, np.zeros(18), acc, None, np.zeros(3))
+        planes[ground] = (first, planner.info.plane.copy(), out)
+    first, last, _ = planes["initial_plane"]
+    np.testing.assert_allclose(last, first, atol=1e-12)
+    first, last, out = planes["stance_feet"]
+    np.testing.assert_allclose(last, first - np.array([0.0, 0.0, 0.05]), atol=1e-9)
+    h = resolve("anymal_c")["robot"]["base_height"]
+    x, y = out["base_position"][0, :2]
+    assert out["base_position"][0, 2] == pytest.approx(last[0] * x + last[1] * y + last[2] + h)
+
+
 def test_stance_feet_zmp_source_is_the_support_midpoint(anymal) -> None:
     cfg, robot = anymal
     cfg = resolve("anymal_c", overrides={"planner": {"zmp0_source": "stance_feet"}})
