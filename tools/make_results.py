@@ -117,6 +117,55 @@ def absolute(summary: list[dict]) -> str:
     return "\n".join(rows)
 
 
+ABLATIONS = {
+    # folder prefix under results/: (config file, what it is)
+    "ablation_rp_stance_feet": (
+        "config/ablations/rp_stance_feet.toml",
+        "RP planning on the plane under the last stance feet (a contact plane that sinks "
+        "with the feet, without the estimator's filter or any penetration term) instead "
+        "of the undeformed initial plane",
+    ),
+}
+
+
+def fall_speeds(summary: list[dict]) -> list[str]:
+    rows = ["| terrain | combo | runs | commanded speed at the fall [m/s] |", "|---|---|---|---|"]
+    for e in summary:
+        rows.append(
+            f"| {e['terrain']} | {e['combo']} | {e['runs']} | "
+            f"{e['cmd_speed_at_fall_mean']:.2f} ± {e['cmd_speed_at_fall_std']:.2f} |"
+        )
+    return ["\n".join(rows), ""]
+
+
+def ablations() -> list[str]:
+    """One section per ablation run folder (results/<prefix>_<experiment>/)."""
+    parts = []
+    for prefix, (config, what) in ABLATIONS.items():
+        for name in ("table3", "fig8", "table4", "table5"):
+            folder = ROOT / "results" / f"{prefix}_{name}"
+            path = folder / "summary.json"
+            if not path.is_file():
+                continue
+            summary = json.loads(path.read_text())
+            combos = ",".join(sorted({e["combo"] for e in summary}))
+            parts.append(
+                "\n".join(
+                    [
+                        f"## Ablation: {name} with {what}\n",
+                        f"Command: `sbip experiment {name} --runs 3 --combos {combos} "
+                        f"--config {config} --out results/{folder.name}`\n",
+                        "Absolute values, mean ± std over the runs (compare with the "
+                        f"{name} section above):\n",
+                        absolute(summary),
+                        "",
+                        *(fall_speeds(summary) if name == "table4" else []),
+                    ]
+                )
+            )
+    return parts
+
+
 def main() -> None:
     parts = [Path(ROOT / "docs" / "results_intro.md").read_text()]
     for name in ("table3", "fig8", "table4", "table5"):
@@ -169,6 +218,7 @@ def main() -> None:
         for png in sorted((ROOT / "results" / name).glob("*.png")):
             section.append(f"![{png.stem}](../results/{name}/{png.name})\n")
         parts.append("\n".join(section))
+    parts += ablations()
     parts.append(Path(ROOT / "docs" / "results_discussion.md").read_text())
     (ROOT / "docs" / "RESULTS.md").write_text("\n\n".join(parts))
     print("wrote docs/RESULTS.md")
