@@ -27,6 +27,7 @@ from sbip_wbc.node import WbcTicker
 from sbip_wbc.reference import contact_flags_at, reference_at
 
 from sbip.args import add_common_args, config_from_args
+from sbip.kpi import heading_lateral, rmse, yaw_from_quaternion
 from sbip.node import due_stamp, seconds_to_ns
 from sbip.robot_model import build_robot_model
 
@@ -75,7 +76,7 @@ def main() -> None:
     plans: dict[int, dict] = {}
     terrains: dict[int, dict] = {}
     n = int(round(cfg["duration"] / dt))
-    samples: list[tuple[float, float, float, float]] = []  # t, vx, vy, x (truth)
+    samples: list[tuple[float, ...]] = []  # t, world vx, vy, vz, yaw, x (truth)
     fell = None
     pending: list[np.ndarray] = []  # commands not applied yet (--delay-ticks)
     t_wall = time.perf_counter()
@@ -102,7 +103,8 @@ def main() -> None:
         out = ticker.last
         if trace is not None and trace[0] <= t <= trace[1]:
             print(_trace_line(t, out, truth, ref, wbc_contact | ticker.early))
-        samples.append((t, *truth["base_velocity"][:2], truth["base_position"][0]))
+        yaw = float(yaw_from_quaternion(truth["base_quaternion"]))
+        samples.append((t, *truth["base_velocity"], yaw, truth["base_position"][0]))
         if (
             k % int(round(args.print_every / dt)) == 0
             or truth["base_contact"]
@@ -151,11 +153,12 @@ def _summary(cfg, samples: np.ndarray, fell: float | None) -> str:
     window = samples[samples[:, 0] >= c["start_time"]]
     if len(window) == 0:
         return f"summary: fell={fell} (no sample after the command starts)"
-    h = np.sqrt(np.mean((window[:, 1] - c["vx"]) ** 2))
-    lat = np.sqrt(np.mean((window[:, 2] - c["vy"]) ** 2))
+    # Heading/lateral velocities as (60)-(61) score them (sbip.kpi), not world x/y.
+    v_h, v_l = heading_lateral(window[:, 1:4], window[:, 4])
     return (
-        f"summary: fell={fell} distance={samples[-1, 3] - samples[0, 3]:.3f} m "
-        f"h_rmse={h:.3f} l_rmse={lat:.3f} m/s mean_vx={window[:, 1].mean():.3f} m/s"
+        f"summary: fell={fell} distance={samples[-1, 5] - samples[0, 5]:.3f} m "
+        f"h_rmse={rmse(v_h, c['vx']):.3f} l_rmse={rmse(v_l, c['vy']):.3f} m/s "
+        f"mean_vx={window[:, 1].mean():.3f} m/s"
     )
 
 

@@ -42,7 +42,7 @@ from typing import Any
 
 import numpy as np
 
-from sbip.plane import fit_plane, plane_normal
+from sbip.plane import fit_plane, plane_normal  # the contact plane (22)
 
 GRAVITY = 9.81  # [m/s^2] world z is up, gravity is -GRAVITY along z
 
@@ -122,14 +122,6 @@ class FadingMemoryFilter:
         old = mask & ~new
         self.state[old] = self.beta * self.state[old] + (1.0 - self.beta) * x[old]
         return self.state
-
-
-# --------------------------------------------------------------------------------------
-# Plane (22)
-# --------------------------------------------------------------------------------------
-
-
-# fit_plane and plane_normal: sbip.plane (shared with the planner and the WBC).
 
 
 # --------------------------------------------------------------------------------------

@@ -62,8 +62,8 @@ class WbcTicker:
         self.source = cfg["wbc"].get("terrain_source", "estimate")
         # Early touchdowns, judged against the undeformed ground: the plane under the feet at
         # the first tick (a run starts with the feet resting on the ground, unloaded).
-        self.early_phase = float(cfg["wbc"].get("early_contact_phase", 1.0))
-        self.early_depth = float(cfg["wbc"].get("early_contact_depth", 0.001))
+        self.early_phase = float(cfg["wbc"]["early_contact_phase"])
+        self.early_depth = float(cfg["wbc"]["early_contact_depth"])
         if not 0.0 <= self.early_phase <= 1.0:
             raise ValueError(f"wbc.early_contact_phase must be in [0, 1], got {self.early_phase}")
         if not self.early_depth >= 0.0:
@@ -100,8 +100,10 @@ class WbcTicker:
             q = pin.integrate(self.robot.model, q, v * h + 0.5 * a * h * h)
             v = v + a * h
             t = t + h
+        feet = None
         if self.ground is None:
-            self.ground = ground_under_spheres(self.wbc.foot_positions(q), self.foot_radius)
+            feet = self.wbc.foot_positions(q)
+            self.ground = ground_under_spheres(feet, self.foot_radius)
         if plan is None or len(plan["t"]) == 0:
             if self._stand_ref is None:  # hold the pose of the first tick
                 self._stand_ref = self.wbc.standing_reference(q)
@@ -110,7 +112,8 @@ class WbcTicker:
             ref = reference_at(plan, t)
             contact = contact_flags_at(plan, t)
             if self.early_phase < 1.0:
-                depth = sphere_depth(self.ground, self.wbc.foot_positions(q), self.foot_radius)
+                feet = self.wbc.foot_positions(q) if feet is None else feet
+                depth = sphere_depth(self.ground, feet, self.foot_radius)
                 contact = with_early_touchdowns(
                     contact,
                     phase_at(plan, t),
