@@ -1,10 +1,25 @@
 """Codec: round trips and every rejection path of decode."""
 
+from pathlib import Path
+
 import msgpack
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
-from sbip.messages import MessageError, decode, encode, load_schema, make_header
+from sbip.mcap_io import read_messages
+from sbip.messages import (
+    MessageError,
+    _from_struct,
+    _typed_decoder,
+    decode,
+    decode_reference,
+    encode,
+    load_schema,
+    make_header,
+    type_for_key,
+)
 
 
 def state(**over):
@@ -109,3 +124,164 @@ def test_encode_refuses_nan_so_nothing_bad_is_sent():
 def test_unknown_type_lists_known():
     with pytest.raises(MessageError, match="known"):
         load_schema("nope")
+
+
+# ---- fast paths against the reference ---------------------------------------------------
+
+GOLDEN = sorted((Path(__file__).parent / "golden").glob("*.mcap"))
+
+
+def _golden_messages(per_key: int = 40):
+    """Up to ``per_key`` recorded payloads of every key of every golden recording."""
+    out = []
+    for path in GOLDEN:
+        seen: dict[str, int] = {}
+        for rec in read_messages(path):
+            if seen.get(rec.key, 0) < per_key:
+                seen[rec.key] = seen.get(rec.key, 0) + 1
+                out.append((rec.key, rec.payload))
+    return out
+
+
+def _same(a, b):
+    assert a.keys() == b.keys()
+    for key in a:
+        if isinstance(a[key], np.ndarray):
+            assert a[key].dtype == b[key].dtype and a[key].shape == b[key].shape
+            np.testing.assert_array_equal(a[key], b[key])
+        else:
+            assert a[key] == b[key] and type(a[key]) is type(b[key]), key
+
+
+def test_golden_messages_decode_and_reencode_byte_for_byte():
+    messages = _golden_messages()
+    assert len({k for k, _ in messages}) >= 7  # every stack key, status included
+    for key, payload in messages:
+        msg_type = type_for_key(key)
+        fast, ref = decode(msg_type, payload), decode_reference(msg_type, payload)
+        _same(fast, ref)
+        typed = _typed_decoder(msg_type)
+        if msg_type != "status":  # status has free-form maps: reference path only
+            # A valid message takes the typed path (a broken one would fall back silently).
+            assert _from_struct(typed, typed.decoder.decode(payload), None) is not None, key
+        # The cached-framing encoder gives msgpack's bytes, validated or trusted.
+        assert encode(msg_type, ref) == payload, key
+        assert encode(msg_type, ref, trusted=True) == payload, key
+
+
+def _outcome(fn, msg_type, payload):
+    try:
+        return ("ok", fn(msg_type, payload))
+    except MessageError as exc:
+        return ("rejected", str(exc))
+
+
+_SAMPLES = None
+
+
+def _samples():
+    global _SAMPLES
+    if _SAMPLES is None:
+        _SAMPLES = [
+            (type_for_key(k), msgpack.unpackb(p, raw=False)) for k, p in _golden_messages(3)
+        ]
+    return _SAMPLES
+
+
+_leaf = st.one_of(
+    st.none(),
+    st.booleans(),
+    st.integers(min_value=-(2**64), max_value=2**64),
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.text(max_size=8),
+    st.binary(max_size=64),
+    st.sampled_from(["<f8", "|b1", "|O", "<f4", "float64", "V8", "<i8"]),
+)
+_value = st.recursive(
+    _leaf,
+    lambda inner: st.one_of(
+        st.lists(inner, max_size=4), st.dictionaries(st.text(max_size=6), inner, max_size=4)
+    ),
+    max_leaves=12,
+)
+
+
+def _mutate(data, obj):
+    """A random structural mutation of a decoded message (nested maps and lists)."""
+    path = []
+    node = obj
+    while isinstance(node, (dict, list)) and node and data.draw(st.booleans()):
+        key = data.draw(
+            st.sampled_from(sorted(node, key=str) if isinstance(node, dict) else range(len(node)))
+        )
+        path.append((node, key))
+        node = node[key]
+    if not path:
+        return data.draw(_value)
+    parent, key = path[-1]
+    action = data.draw(st.sampled_from(["replace", "delete", "add"]))
+    if action == "delete":
+        del parent[key]
+    elif action == "add" and isinstance(parent, dict):
+        parent[data.draw(st.text(max_size=6))] = data.draw(_value)
+    else:
+        parent[key] = data.draw(_value)
+    return obj
+
+
+@settings(max_examples=600, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.data())
+def test_fuzz_decode_raises_only_message_error_and_agrees_with_reference(data):
+    import copy
+
+    msg_type, sample = data.draw(st.sampled_from(_samples()))
+    kind = data.draw(st.sampled_from(["mutate", "bytes", "truncate"]))
+    if kind == "bytes":
+        payload = data.draw(st.binary(max_size=256))
+    else:
+        mutated = _mutate(data, copy.deepcopy(sample))
+        try:
+            payload = msgpack.packb(mutated, use_bin_type=True)
+        except (TypeError, ValueError, OverflowError):
+            return  # not representable in msgpack at all
+        if kind == "truncate" and payload:
+            payload = payload[: data.draw(st.integers(0, len(payload) - 1))]
+    fast = _outcome(decode, msg_type, payload)
+    ref = _outcome(decode_reference, msg_type, payload)
+    assert fast[0] == ref[0], (fast, ref)
+    if fast[0] == "ok":
+        _same(fast[1], ref[1])
+    else:
+        assert fast[1] == ref[1]
+
+
+@pytest.mark.parametrize("msg_type", ["robot_state", "plan", "robot_command"])
+def test_oversize_payload_refused_before_unpacking(msg_type):
+    cap = load_schema(msg_type).max_bytes
+    with pytest.raises(MessageError, match="exceeds the limit"):
+        decode(msg_type, b"\x00" * (cap + 1))
+
+
+@pytest.mark.parametrize(
+    "header, reason",
+    [
+        ({"stamp": -1}, "outside"),
+        ({"stamp": 2**63}, "outside"),
+        ({"stamp": 1.0e30}, "must be an integer"),
+        ({"input_stamp": 2**64 - 1}, "outside"),
+        ({"seq": -5}, "outside"),
+        ({"extra": 1}, "unknown field"),
+    ],
+)
+def test_impossible_stamps_rejected(header, reason):
+    msg = state()
+    msg["header"] = {**msg["header"], **header}
+    with pytest.raises(MessageError, match=reason):
+        decode("robot_state", raw(msg))
+
+
+def test_object_dtype_is_a_counted_rejection_not_a_crash():
+    packed = msgpack.unpackb(encode("robot_state", state()), raw=False)
+    packed["q"]["dtype"] = "|O"
+    with pytest.raises(MessageError, match="dtype"):
+        decode("robot_state", msgpack.packb(packed, use_bin_type=True))

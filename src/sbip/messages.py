@@ -17,13 +17,16 @@ from __future__ import annotations
 
 import json
 import math
+import warnings
 from dataclasses import dataclass, field
 from functools import cache
 from typing import Any
 
 import msgpack
+import msgspec
 import numpy as np
 
+from sbip.message_structs import TypedDecoder, typed_decoder
 from sbip.paths import data_dir
 
 # Key (relative to the stack namespace) -> message type. Status keys end in "/status".
@@ -44,6 +47,12 @@ _DTYPES = {
     "int64": np.dtype("<i8"),
     "int32": np.dtype("<i4"),
 }
+# The wire spelling of each schema dtype (numpy's ``dtype.str``): the only ones accepted.
+_DTYPE_STR = {name: dtype.str for name, dtype in _DTYPES.items()}
+_ARRAY_KEYS = frozenset({"dtype", "shape", "data"})
+_HEADER_KEYS = frozenset({"type", "version", "stamp", "seq", "input_stamp"})
+_MAX_NDIM = 8
+MAX_STAMP = 2**63 - 1  # stamps and sequence numbers are non-negative int64 [ns]
 
 
 class MessageError(ValueError):
@@ -69,6 +78,7 @@ class Schema:
     text: str
     required: frozenset[str]
     properties: dict[str, dict[str, Any]] = field(hash=False)
+    max_bytes: int = 0
 
 
 @cache
@@ -86,6 +96,7 @@ def load_schema(name: str) -> Schema:
         text=text,
         required=frozenset(raw["required"]),
         properties=raw["properties"],
+        max_bytes=int(raw["x-max-bytes"]),
     )
 
 
@@ -105,7 +116,10 @@ def _check_scalar(name: str, spec: dict[str, Any], value: Any) -> Any:
     if kind == "number":
         if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
             raise MessageError(f"field {name!r}: expected a number, got {type(value).__name__}")
-        value = float(value)
+        try:
+            value = float(value)
+        except OverflowError:  # an integer beyond float range
+            raise MessageError(f"field {name!r}: not finite ({value})") from None
         if not math.isfinite(value):
             raise MessageError(f"field {name!r}: not finite ({value})")
         return value
@@ -146,8 +160,31 @@ def _check_array(name: str, spec: dict[str, Any], value: np.ndarray, dims: dict[
                 f"field {name!r}: axis {axis} has size {size} but dimension {dim!r} is "
                 f"{dims[dim]} elsewhere in the message"
             )
-    if value.dtype.kind == "f" and not np.all(np.isfinite(value)):
+    # One reduction instead of isfinite + all: 0 * x is 0 for every finite x and NaN for
+    # NaN and +-inf, so the dot product is NaN exactly when an element is not finite.
+    if value.dtype.kind == "f" and value.size and math.isnan(_zero_dot(value)):
         raise MessageError(f"field {name!r}: contains NaN or infinite values")
+
+
+_ZEROS: dict[int, np.ndarray] = {}
+# 0 * inf is NaN by design here (that is the test), not a numerical accident.
+warnings.filterwarnings("ignore", "invalid value encountered in dot", RuntimeWarning, __name__)
+
+
+def _zero_dot(value: np.ndarray) -> float:
+    zeros = _ZEROS.get(value.size)
+    if zeros is None:
+        zeros = _ZEROS[value.size] = np.zeros(value.size)
+    return float(value.reshape(-1).dot(zeros))
+
+
+def _check_stamp(key: str, value: Any, optional: bool = False) -> None:
+    if value is None and optional:
+        return
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise MessageError(f"header {key!r} must be an integer")
+    if not 0 <= value <= MAX_STAMP:
+        raise MessageError(f"header {key!r} = {value} is outside [0, 2^63) ns")
 
 
 def _check_header(msg_type: str, schema: Schema, header: Any) -> dict:
@@ -156,17 +193,18 @@ def _check_header(msg_type: str, schema: Schema, header: Any) -> dict:
     for key in ("type", "version", "stamp", "seq"):
         if key not in header:
             raise MessageError(f"header has no {key!r}")
+    extra = header.keys() - _HEADER_KEYS
+    if extra:
+        raise MessageError(f"header has unknown field(s) {sorted(map(str, extra))}")
     if header["type"] != msg_type:
         raise MessageError(f"message type {header['type']!r} where {msg_type!r} is expected")
     if header["version"] != schema.version:
         raise MessageError(
             f"{msg_type} version {header['version']!r}; this build speaks version {schema.version}"
         )
-    for key in ("stamp", "seq"):
-        if isinstance(header[key], bool) or not isinstance(header[key], int):
-            raise MessageError(f"header {key!r} must be an integer")
-    if header.get("input_stamp") is not None and not isinstance(header["input_stamp"], int):
-        raise MessageError("header 'input_stamp' must be an integer or null")
+    _check_stamp("stamp", header["stamp"])
+    _check_stamp("seq", header["seq"])
+    _check_stamp("input_stamp", header.get("input_stamp"), optional=True)
     return header
 
 
@@ -187,7 +225,7 @@ def validate(msg_type: str, msg: dict[str, Any], dims: dict[str, int] | None = N
         raise MessageError(f"{msg_type}: missing field(s) {sorted(missing)}")
     unknown = msg.keys() - schema.properties.keys()
     if unknown:
-        raise MessageError(f"{msg_type}: unknown field(s) {sorted(unknown)}")
+        raise MessageError(f"{msg_type}: unknown field(s) {sorted(map(str, unknown))}")
     seen: dict[str, int] = dict(dims or {})
     out = {"header": msg["header"]}
     for name, value in msg.items():
@@ -215,31 +253,201 @@ def _pack_default(obj: Any) -> Any:
     raise TypeError(f"cannot encode {type(obj).__name__}")
 
 
-def encode(msg_type: str, msg: dict[str, Any], dims: dict[str, int] | None = None) -> bytes:
-    """Validate ``msg`` and return its msgpack payload; MessageError if it is invalid."""
-    checked = validate(msg_type, msg, dims)
-    return msgpack.packb(checked, default=_pack_default, use_bin_type=True)
+# Encoding: msgpack is a stream format, so a map is its header followed by its packed keys
+# and values. The framing of a field (its packed name, and for an array the packed
+# {dtype, shape, data} map up to the raw bytes) depends only on the name, dtype and shape,
+# so it is packed once by msgpack and cached; a message is then one join of cached framing
+# and array bytes. The output is byte for byte what ``msgpack.packb`` gives
+# (tests/test_messages.py checks it on every recorded golden message).
+_KEY_BYTES: dict[str, bytes] = {}
+_ARRAY_PREFIX: dict[tuple[str, tuple[int, ...]], bytes] = {}
+_SCALAR_KIND = {"number": float, "integer": int, "boolean": bool}
 
 
-def _unpack_array(name: str, raw: Any) -> np.ndarray:
-    if not isinstance(raw, dict) or set(raw) != {"dtype", "shape", "data"}:
+def _key_bytes(name: str) -> bytes:
+    packed = _KEY_BYTES.get(name)
+    if packed is None:
+        packed = _KEY_BYTES[name] = msgpack.packb(name, use_bin_type=True)
+    return packed
+
+
+def _array_prefix(dtype: str, shape: tuple[int, ...], nbytes: int) -> bytes:
+    key = (dtype, shape)
+    prefix = _ARRAY_PREFIX.get(key)
+    if prefix is None:
+        whole = msgpack.packb(
+            {"dtype": dtype, "shape": list(shape), "data": bytes(nbytes)}, use_bin_type=True
+        )
+        prefix = _ARRAY_PREFIX[key] = whole[: len(whole) - nbytes]
+    return prefix
+
+
+def _map_header(n: int) -> bytes:
+    # msgpack spec: fixmap up to 15 entries, else map16.
+    return bytes((0x80 | n,)) if n < 16 else b"\xde" + n.to_bytes(2, "big")
+
+
+def _pack(schema: Schema, msg: dict[str, Any]) -> bytes:
+    parts = [_map_header(len(msg))]
+    properties = schema.properties
+    for name, value in msg.items():
+        parts.append(_key_bytes(name))
+        if isinstance(value, np.ndarray):
+            if not value.flags.c_contiguous:
+                value = np.ascontiguousarray(value)
+            parts.append(_array_prefix(value.dtype.str, value.shape, value.nbytes))
+            parts.append(value.tobytes())
+            continue
+        spec = properties.get(name)
+        cast = _SCALAR_KIND.get(spec.get("type")) if spec is not None else None
+        if cast is not None and value is not None:
+            value = cast(value)
+        parts.append(msgpack.packb(value, default=_pack_default, use_bin_type=True))
+    return b"".join(parts)
+
+
+def encode(
+    msg_type: str, msg: dict[str, Any], dims: dict[str, int] | None = None, trusted: bool = False
+) -> bytes:
+    """Return the msgpack payload of ``msg``; MessageError if it is invalid.
+
+    Args:
+        msg_type: schema name.
+        msg: the message dict (arrays as numpy arrays).
+        dims: expected sizes of named dimensions, optional.
+        trusted: skip validation, for a message a node built itself from a contract it
+            has already checked (``ServiceNode.publish`` validates the first message of
+            every key and trusts the rest); consumers validate every message anyway.
+    """
+    schema = load_schema(msg_type)
+    if not trusted:
+        msg = validate(msg_type, msg, dims)
+    return _pack(schema, msg)
+
+
+def _unpack_array(name: str, spec: dict[str, Any], raw: Any) -> np.ndarray:
+    if not isinstance(raw, dict) or raw.keys() != _ARRAY_KEYS:
         raise MessageError(f"field {name!r}: expected a typed array map {{dtype, shape, data}}")
-    try:
-        dtype = np.dtype(raw["dtype"])
-        shape = tuple(int(s) for s in raw["shape"])
-    except (TypeError, ValueError) as exc:
-        raise MessageError(f"field {name!r}: bad dtype or shape ({exc})") from None
-    data = raw["data"]
+    dtype_str, shape, data = raw["dtype"], raw["shape"], raw["data"]
+    want = _DTYPE_STR[spec["dtype"]]
+    if dtype_str != want:
+        # An allow-list, never np.dtype() of what the sender wrote: object or structured
+        # dtypes must not get near numpy.
+        raise MessageError(f"field {name!r}: dtype {dtype_str!r} where {want!r} is required")
+    if (
+        not isinstance(shape, list)
+        or len(shape) > _MAX_NDIM
+        or not all(type(s) is int and 0 <= s <= MAX_STAMP for s in shape)
+    ):
+        raise MessageError(f"field {name!r}: shape {shape!r} is not a list of sizes")
+    dtype = _DTYPES[spec["dtype"]]
     if not isinstance(data, bytes) or len(data) != dtype.itemsize * math.prod(shape):
         raise MessageError(
             f"field {name!r}: {len(data) if isinstance(data, bytes) else '?'} bytes "
-            f"do not fill shape {shape} of {dtype}"
+            f"do not fill shape {tuple(shape)} of {dtype}"
         )
     return np.frombuffer(data, dtype=dtype).reshape(shape)
 
 
 def decode(msg_type: str, payload: bytes, dims: dict[str, int] | None = None) -> dict[str, Any]:
-    """Decode and validate a payload; MessageError with a one-line reason if it is bad."""
+    """Decode and validate a payload; MessageError with a one-line reason if it is bad.
+
+    Any input raises MessageError and nothing else: the size is checked against the
+    schema's ``x-max-bytes`` before unpacking, array dtypes against an allow-list, stamps
+    are non-negative int64 nanoseconds. Valid payloads take the typed msgspec decoder
+    (``sbip.message_structs``); anything it refuses goes through the reference checks
+    below, which accept it or say why not.
+    """
+    schema = load_schema(msg_type)
+    if not isinstance(payload, (bytes, bytearray, memoryview)):
+        raise MessageError(f"{msg_type}: payload is {type(payload).__name__}, not bytes")
+    if len(payload) > schema.max_bytes:
+        raise MessageError(
+            f"{msg_type}: payload of {len(payload)} bytes exceeds the limit of "
+            f"{schema.max_bytes} (schema x-max-bytes)"
+        )
+    typed = _typed_decoder(msg_type)
+    if typed is not None:
+        try:
+            obj = typed.decoder.decode(payload)
+        except Exception:  # msgspec's decode and validation errors: the reference says why
+            obj = None
+        if obj is not None:
+            msg = _from_struct(typed, obj, dims)
+            if msg is not None:
+                return msg
+    return decode_reference(msg_type, payload, dims)
+
+
+@cache
+def _typed_decoder(msg_type: str) -> TypedDecoder | None:
+    schema = load_schema(msg_type)
+    return typed_decoder(msg_type, schema.version, schema.required, schema.properties, _DTYPES)
+
+
+def _from_struct(typed: TypedDecoder, obj: Any, dims: dict[str, int] | None) -> dict | None:
+    """The message dict of a typed decode, or None if a check the types cannot express
+    fails (the reference path then gives the reason)."""
+    header = msgspec.structs.asdict(obj.header)
+    if header["input_stamp"] is msgspec.UNSET:
+        del header["input_stamp"]
+    msg: dict[str, Any] = {"header": header}
+    for name in typed.fields:
+        value = getattr(obj, name)
+        if value is not msgspec.UNSET:
+            msg[name] = value
+    seen: dict[str, int] = dict(dims or {})
+    floats: list[bytes] = []
+    for field_ in typed.arrays:
+        raw = msg.get(field_.name)
+        if raw is None:
+            continue
+        shape = raw.shape
+        if field_.fixed is not None:
+            if shape != field_.fixed:
+                return None
+        else:
+            if len(shape) != len(field_.shape):
+                return None
+            for size, dim in zip(shape, field_.shape, strict=True):
+                if size != (dim if isinstance(dim, int) else seen.setdefault(dim, size)):
+                    return None
+        dtype = field_.numpy_dtype
+        if len(raw.data) != dtype.itemsize * math.prod(shape):
+            return None
+        array = np.frombuffer(raw.data, dtype=dtype)
+        if len(shape) != 1:
+            array = array.reshape(shape)
+        if field_.is_float:
+            if dtype.itemsize == 8:
+                floats.append(raw.data)
+            elif array.size and math.isnan(_zero_dot(array)):
+                return None
+        msg[field_.name] = array
+    # One finiteness check over every float array of the message.
+    if floats and math.isnan(_zero_dot(np.frombuffer(b"".join(floats), dtype=np.float64))):
+        return None
+    for name in typed.numbers:
+        value = msg.get(name)
+        if value is not None and not math.isfinite(value):
+            return None
+    return msg
+
+
+def decode_reference(
+    msg_type: str, payload: bytes, dims: dict[str, int] | None = None
+) -> dict[str, Any]:
+    """The reference decoder: plain msgpack and the checks of ``validate`` in Python.
+
+    Slower than ``decode``; it is the oracle the fast path is tested against, and the
+    path that words the reason for a rejected payload.
+    """
+    schema = load_schema(msg_type)
+    if len(payload) > schema.max_bytes:
+        raise MessageError(
+            f"{msg_type}: payload of {len(payload)} bytes exceeds the limit of "
+            f"{schema.max_bytes} (schema x-max-bytes)"
+        )
     try:
         raw = msgpack.unpackb(payload, raw=False, strict_map_key=True)
     except Exception as exc:  # msgpack raises several unrelated types
@@ -248,15 +456,14 @@ def decode(msg_type: str, payload: bytes, dims: dict[str, int] | None = None) ->
         ) from None
     if not isinstance(raw, dict):
         raise MessageError(f"{msg_type}: payload is not a map")
-    schema = load_schema(msg_type)
-    msg: dict[str, Any] = {}
+    properties = schema.properties
     for name, value in raw.items():
-        spec = schema.properties.get(name)
-        if spec is not None and "x-ndarray" in spec and value is not None:
-            msg[name] = _unpack_array(name, value)
-        else:
-            msg[name] = value
-    return validate(msg_type, msg, dims)
+        spec = properties.get(name)
+        if spec is not None and value is not None:
+            array = spec.get("x-ndarray")
+            if array is not None:
+                raw[name] = _unpack_array(name, array, value)
+    return validate(msg_type, raw, dims)
 
 
 def decode_any(key: str, payload: bytes) -> dict[str, Any]:

@@ -22,12 +22,42 @@ from pathlib import Path
 from typing import Any
 
 import msgpack
+import msgspec
 from mcap.writer import CompressionType, Writer
 
 from sbip.bus import Bus, bus_settings
-from sbip.messages import MessageError, load_schema, type_for_key
+from sbip.messages import MAX_STAMP, MessageError, load_schema, type_for_key
 
 log = logging.getLogger("sbip.recorder")
+
+
+class _Header(msgspec.Struct):
+    stamp: Any
+    seq: Any
+
+
+class _Headed(msgspec.Struct):
+    header: _Header
+
+
+_PEEK = msgspec.msgpack.Decoder(_Headed)
+
+
+def peek_header(payload: bytes) -> tuple[int | None, int] | None:
+    """(stamp, seq) of a payload's header without decoding the rest, or None when there is
+    no map with a header holding both. The rest of the payload is only skipped over, in
+    compiled code: the recorder never builds or validates a message. A stamp that is not
+    an integer in [0, 2^63) comes back as None."""
+    try:
+        header = _PEEK.decode(payload).header
+    except (msgspec.DecodeError, msgspec.ValidationError):
+        return None
+    stamp, seq = header.stamp, header.seq
+    if type(seq) is not int or seq < 0:
+        return None
+    if type(stamp) is not int or not 0 <= stamp <= MAX_STAMP:
+        stamp = None
+    return stamp, seq
 
 
 class McapSink:
@@ -49,6 +79,8 @@ class McapSink:
         self._channels: dict[str, int] = {}
         self.counts: dict[str, int] = {}
         self.rejected = 0
+        self.oversize = 0
+        self.bad_stamps = 0
         self.namespace = namespace
         for name, data in (metadata or {}).items():
             self._writer.add_metadata(name, data)
@@ -73,26 +105,30 @@ class McapSink:
         return channel
 
     def write(self, key: str, payload: bytes, recv_ns: int) -> bool:
-        """Record one message; False (and counted) if it has no readable header."""
+        """Record one message; False (and counted) if it has no readable header or is
+        larger than its type allows. A header stamp outside [0, 2^63) ns is recorded with
+        the receive time as publish time and counted in ``bad_stamps``."""
         try:
             msg_type = type_for_key(key)
-            head = msgpack.unpackb(payload, raw=False)["header"]
-            stamp, seq = int(head["stamp"]), int(head["seq"])
-        except (
-            MessageError,
-            KeyError,
-            TypeError,
-            ValueError,
-            msgpack.UnpackException,
-            msgpack.ExtraData,
-        ):
+        except MessageError:
             self.rejected += 1
             return False
+        if len(payload) > load_schema(msg_type).max_bytes:
+            self.oversize += 1
+            return False
+        header = peek_header(payload)
+        if header is None:
+            self.rejected += 1
+            return False
+        stamp, seq = header
+        if stamp is None:
+            self.bad_stamps += 1
+            stamp = recv_ns
         self._writer.add_message(
             self._channel(key, msg_type),
             log_time=recv_ns,
             data=payload,
-            publish_time=max(stamp, 0),
+            publish_time=stamp,
             sequence=seq & 0xFFFFFFFF,
         )
         self.counts[key] = self.counts.get(key, 0) + 1
@@ -183,6 +219,8 @@ def run(
             {
                 "counts": json.dumps(sink.counts, sort_keys=True),
                 "rejected": str(sink.rejected),
+                "oversize": str(sink.oversize),
+                "bad_stamps": str(sink.bad_stamps),
                 "gaps": json.dumps(gaps),
                 "final_status_missing": json.dumps(missing),
             },
