@@ -47,12 +47,21 @@ stops and ``Solution.x`` holds the (finite) solution of the levels above it.
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 import piqp
+from numpy.linalg import _umath_linalg
+
+# numpy's LAPACK gufuncs, called without the Python wrappers of np.linalg (the same C
+# kernels, so the same bits; failures come back as NaN and are checked by the caller).
+_svd_full = _umath_linalg.svd_f
+_cholesky = _umath_linalg.cholesky_lo
+_solve1 = _umath_linalg.solve1
+_now = time.perf_counter
 
 _SOLVED = piqp.PIQP_SOLVED
 _INFEASIBLE = piqp.PIQP_PRIMAL_INFEASIBLE
@@ -240,6 +249,8 @@ class HierarchicalQP:
         self.accept_tol = float(accept_tol)
         self.defer = bool(defer)
         self._solvers: dict[tuple[int, int], piqp.DenseSolver] = {}
+        # carried-row buffers per (rows, variables), reused by solve
+        self._bufs: dict[tuple[int, int], tuple[np.ndarray, ...]] = {}
         self._eye: dict[int, np.ndarray] = {}
 
     # -- helpers -------------------------------------------------------------------------
@@ -300,6 +311,274 @@ class HierarchicalQP:
 
     def solve(self, levels: Sequence[Level], n: int | None = None, check: bool = True) -> Solution:
         """Solve ``levels`` (highest priority first).
+
+        The same arithmetic as :meth:`solve_reference` (bit for bit), without its per-tick
+        overhead: the first level's identity basis and zero start are not multiplied out,
+        the carried-row buffers are reused across solves, and the LAPACK kernels are called
+        without numpy's per-call wrappers. The projector method and full regularisation
+        (tests only) run the reference.
+
+        Args:
+            levels: the priority levels; all share the variable dimension n.
+            n: number of variables (default: from the first level).
+            check: validate shapes and finiteness of every level first (a caller that
+                builds the levels from checked inputs may skip it; a non-finite result is
+                still reported as a failure).
+
+        Returns:
+            A Solution; never raises on infeasibility or solver failure.
+        """
+        if self.method == "projector" or self.regularization == "full":
+            return self.solve_reference(levels, n, check)
+        t_start = _now()
+        if n is None:
+            n = levels[0].A.shape[1] if levels else 0
+        if check:
+            for lv in levels:
+                if not _finite_level(lv, n):
+                    bad = LevelSolution(found=False, mode="invalid")
+                    return Solution(np.zeros(n), False, [bad], _now() - t_start)
+        with np.errstate(all="ignore"):  # LAPACK failures are checked, as numpy would
+            return self._solve(levels, n, t_start)
+
+    def _solve(self, levels: Sequence[Level], n: int, t_start: float) -> Solution:
+        sigma = self.sigma
+        tol = self.feas_tol
+        rank_tol = self.rank_tol
+        active_tol = self.active_tol
+        # The basis starts as the identity and x at zero: `eye` and `x is None` skip the
+        # products with them (exact: A I = A, b - A 0 = b, 0 + y = y).
+        x = None if n else np.zeros(0)
+        B = None
+        r = n
+        m_all = 0
+        for lv in levels:
+            m_all += lv.C.shape[0]
+        bufs = self._bufs.get((m_all, n))
+        if bufs is None:
+            bufs = self._bufs[(m_all, n)] = (
+                np.empty((m_all, n)),
+                np.empty(m_all),
+                np.empty(m_all),
+                np.empty(m_all),
+            )
+        Cc_buf, norm_buf, lo_buf, hi_buf = bufs
+        ncar = 0
+        deferred = -1
+        no_defer: set[int] = set()
+        nlev = len(levels)
+        out: list[LevelSolution | None] = [None] * nlev
+        state = None
+
+        i = 0
+        while i < nlev:
+            lv = levels[i]
+            t0 = _now()
+            A, C = lv.A, lv.C
+            me, mi = A.shape[0], C.shape[0]
+            if r == 0:
+                eq, viol = level_residuals(lv, x)
+                out[i] = LevelSolution(True, "no_freedom", eq, viol, 0, _now() - t0)
+                i += 1
+                continue
+            rel_lo, rel_hi = lo_buf[:ncar], hi_buf[:ncar]
+            CcB = (Cc_buf[:ncar] + 0.0 if B is None else Cc_buf[:ncar] @ B) if ncar else None
+
+            rank = 0
+            H = None
+            Vt = None
+            if me:
+                AB = A + 0.0 if B is None else A @ B
+                res = lv.b if x is None else lv.b - A @ x
+                if me >= r:
+                    H = _normal_matrix_fast(AB)
+                if H is not None:
+                    rank = r
+                    z_unc = _solve1(H, AB.T @ res, signature="dd->d")
+                    if z_unc.size and not np.isfinite(z_unc).all():
+                        raise np.linalg.LinAlgError("Singular matrix")
+                else:
+                    U, sv, Vt = _svd_full(AB, signature="d->ddd")
+                    if sv.size and not np.isfinite(sv[0]):
+                        raise np.linalg.LinAlgError("SVD did not converge")
+                    smax = sv[0] if sv.size else 0.0
+                    rank = int(np.count_nonzero(sv > rank_tol * max(smax, 1e-300)))
+                    z_unc = Vt[:rank].T @ ((U[:, :rank].T @ res) / sv[:rank])
+            else:
+                z_unc = np.zeros(r)
+
+            if mi:
+                CB = C + 0.0 if B is None else C @ B
+                cx = np.zeros(mi) if x is None else C @ x
+                own_lo, own_hi = lv.lower - cx, lv.upper - cx
+                g_own = CB @ z_unc
+                feasible = not ((g_own > own_hi).any() or (g_own < own_lo).any())
+            else:
+                feasible = True
+            if feasible and ncar:
+                g_car = CcB @ z_unc
+                feasible = not ((g_car > rel_hi).any() or (g_car < rel_lo).any())
+
+            if (
+                not feasible
+                and me == 0
+                and self.defer
+                and i not in no_defer
+                and deferred < 0
+                and i + 1 < nlev
+                and levels[i + 1].A.shape[0]
+            ):
+                state = (x, B, r, ncar, rel_lo.copy(), rel_hi.copy())
+                Cc_buf[ncar : ncar + mi] = C
+                norm_buf[ncar : ncar + mi] = np.sqrt(np.einsum("ij,ij->i", C, C))
+                lo_buf[ncar : ncar + mi] = own_lo - tol
+                hi_buf[ncar : ncar + mi] = own_hi + tol
+                ncar += mi
+                deferred = i
+                out[i] = LevelSolution(True, "deferred", null_dim=r)
+                i += 1
+                continue
+
+            mode = "unconstrained"
+            iters = 0
+            z = z_unc
+            if not feasible:
+                z = None
+                car = (
+                    _condition_rows(CcB, rel_lo, rel_hi, norm_buf[:ncar])
+                    if ncar
+                    else (np.zeros((0, r)), np.zeros(0), np.zeros(0), True)
+                )
+                own = _condition_rows(CB, own_lo, own_hi, None, tol) if mi else None
+                if rank < r and self.hard_first and (own is None or own[3]) and car[3]:
+                    N = Vt[rank:].T if me else None
+                    rows = [car[0]] if own is None else [own[0], car[0]]
+                    Gz = np.vstack(rows) if len(rows) > 1 else rows[0]
+                    lo_z = car[1] if own is None else np.concatenate([own[1], car[1]])
+                    hi_z = car[2] if own is None else np.concatenate([own[2], car[2]])
+                    shift = Gz @ z_unc
+                    Gw = Gz @ N if N is not None else Gz
+                    k = Gw.shape[1]
+                    sol, exact, iters = self._qp(
+                        self._identity(k), np.zeros(k), Gw, lo_z - shift, hi_z - shift
+                    )
+                    if sol is not None:
+                        z = z_unc + (N @ sol if N is not None else sol)
+                        mode = "hard_qp" if exact else "hard_qp_inexact"
+                if z is None and car[3] and H is None:
+                    H = AB.T @ AB if me else np.zeros((r, r))
+                    if not me:
+                        H[np.diag_indices(r)] += sigma
+                    else:
+                        Vn = Vt[rank:].T
+                        H += sigma * (Vn @ Vn.T)
+                if z is None and car[3]:
+                    cz = -(AB.T @ res) if me else np.zeros(r)
+                    if mi:
+                        sol, exact, it2 = self._slack_qp(H, cz, CB, own_lo, own_hi, *car[:3])
+                        label = "slack_qp"
+                    else:
+                        sol, exact, it2 = self._qp(H, cz, *car[:3])
+                        label = "qp"
+                    iters += it2
+                    if sol is not None:
+                        z = sol[:r]
+                        mode = label if exact else label + "_inexact"
+                if z is None and deferred >= 0:
+                    x, B, r, ncar, lo_saved, hi_saved = state
+                    lo_buf[:ncar], hi_buf[:ncar] = lo_saved, hi_saved
+                    no_defer.add(deferred)
+                    i, deferred = deferred, -1
+                    continue
+                if z is None or not np.isfinite(z).all():
+                    out[i] = LevelSolution(
+                        False,
+                        "failed",
+                        null_dim=r,
+                        solve_time=_now() - t0,
+                        iterations=iters,
+                    )
+                    done = [lvs for lvs in out if lvs is not None]
+                    x_out = np.zeros(n) if x is None else x
+                    return Solution(x_out, False, done, _now() - t_start)
+
+            if B is None:  # x = 0 + I z
+                x = z + 0.0 if x is None else x + z
+            else:
+                x = x + B @ z
+            if me:
+                e = res - AB @ z
+                eq = math.sqrt(e.dot(e))
+            else:
+                eq = 0.0
+            viol = 0.0
+            fixed = None
+            if ncar:
+                g_car = CcB @ z
+                np.subtract(rel_lo, g_car, out=rel_lo)
+                np.subtract(rel_hi, g_car, out=rel_hi)
+                np.minimum(rel_lo, -tol, out=rel_lo)
+                np.maximum(rel_hi, tol, out=rel_hi)
+            if deferred >= 0:
+                d_eq, d_viol = level_residuals(levels[deferred], x)
+                out[deferred] = LevelSolution(True, "deferred", d_eq, d_viol, r, 0.0, 0)
+                deferred = -1
+            if mi:
+                cx = cx + CB @ z
+                s_up = np.maximum(cx - lv.upper, 0.0)
+                s_dn = np.maximum(lv.lower - cx, 0.0)
+                s = s_up + s_dn
+                viol = math.sqrt(s.dot(s))
+                violated = (s_up > active_tol) | (s_dn > active_tol)
+                lo_rows = lv.lower - s_dn - cx - tol
+                hi_rows = lv.upper + s_up - cx + tol
+                Ck = C
+                if violated.any():
+                    fixed = C[violated]
+                    keep = ~violated
+                    Ck, lo_rows, hi_rows = C[keep], lo_rows[keep], hi_rows[keep]
+                mk = Ck.shape[0]
+                Cc_buf[ncar : ncar + mk] = Ck
+                norm_buf[ncar : ncar + mk] = np.sqrt(np.einsum("ij,ij->i", Ck, Ck))
+                lo_buf[ncar : ncar + mk] = lo_rows
+                hi_buf[ncar : ncar + mk] = hi_rows
+                ncar += mk
+            out[i] = LevelSolution(True, mode, eq, viol, r, _now() - t0, iters)
+
+            if fixed is not None:
+                E = np.vstack([A, fixed])
+                if B is not None:
+                    E = E @ B
+                _, sv, Vt = _svd_full(E, signature="d->ddd")
+                if sv.size and not np.isfinite(sv[0]):
+                    raise np.linalg.LinAlgError("SVD did not converge")
+                smax = sv[0] if sv.size else 0.0
+                rank = int(np.count_nonzero(sv > rank_tol * max(smax, 1e-300)))
+            if rank:
+                if Vt is None:  # full column rank: nothing left
+                    B = np.zeros((n, 0))
+                    r = 0
+                elif B is None:  # I V, as the C-ordered array the product would be
+                    B = np.ascontiguousarray(Vt[rank:].T)
+                    B += 0.0
+                    r = B.shape[1]
+                else:
+                    B = B @ Vt[rank:].T
+                    r = B.shape[1]
+            i += 1
+
+        if x is None:
+            x = np.zeros(n)
+        if deferred >= 0:
+            d_eq, d_viol = level_residuals(levels[deferred], x)
+            out[deferred] = LevelSolution(True, "deferred", d_eq, d_viol, 0, 0.0, 0)
+        return Solution(x, True, [lvs for lvs in out if lvs is not None], _now() - t_start)
+
+    def solve_reference(
+        self, levels: Sequence[Level], n: int | None = None, check: bool = True
+    ) -> Solution:
+        """The original implementation of :meth:`solve`, kept as its test oracle (and
+        ``sbip bench wbc --reference``); same arguments and results, bit for bit.
 
         Args:
             levels: the priority levels; all share the variable dimension n.
@@ -694,6 +973,15 @@ def _well_conditioned_normal_matrix(AB: np.ndarray) -> np.ndarray | None:
         d = np.diagonal(np.linalg.cholesky(H))
     except np.linalg.LinAlgError:
         return None
+    return H if d.min() > 1e-3 * d.max() else None
+
+
+def _normal_matrix_fast(AB: np.ndarray) -> np.ndarray | None:
+    """:func:`_well_conditioned_normal_matrix` with numpy's Cholesky kernel called directly
+    (a failed factorisation is NaN: the comparison below is then False, as the
+    reference's LinAlgError)."""
+    H = AB.T @ AB
+    d = np.diagonal(_cholesky(H, signature="d->d"))
     return H if d.min() > 1e-3 * d.max() else None
 
 

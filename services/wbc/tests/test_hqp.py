@@ -268,3 +268,25 @@ def test_deferring_inequality_levels_gives_the_same_hierarchy(p):
     b = HierarchicalQP(defer=False).solve(levels, n)
     assert a.found and b.found
     np.testing.assert_allclose(a.residuals, b.residuals, rtol=1e-5, atol=1e-6)
+
+
+def _outcome(sol) -> tuple:
+    return (
+        sol.x.tobytes(),
+        sol.found,
+        [(s.mode, s.eq_residual, s.ineq_violation, s.null_dim, s.iterations) for s in sol.levels],
+    )
+
+
+@pytest.mark.parametrize("defer", [True, False])
+@pytest.mark.parametrize("seed", range(40))
+def test_fast_solve_equals_the_reference_bit_for_bit(seed, defer):
+    """The lean solve is the reference's arithmetic: same x, same levels, to the bit."""
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(3, 9))
+    levels = random_levels(seed, n, int(rng.integers(1, 5)))
+    if seed % 3 == 0:  # a level with a violated row fixed below it, an equality-free top
+        levels.insert(0, Level.make(n, C=np.ones((1, n)), d=np.array([-1.0])))
+    # Separate instances: a piqp solver that is updated rounds differently from a fresh one.
+    fast = HierarchicalQP(defer=defer).solve(levels, n)
+    assert _outcome(fast) == _outcome(HierarchicalQP(defer=defer).solve_reference(levels, n))
