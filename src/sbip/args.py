@@ -76,6 +76,14 @@ def add_common_args(parser: argparse.ArgumentParser) -> None:
     b.add_argument(
         "--base-port", type=int, default=None, help="first port of the stack's endpoints"
     )
+    r = parser.add_argument_group("real time")
+    r.add_argument(
+        "--rt",
+        action="store_true",
+        default=None,
+        help="pin each service to its CPUs and run it SCHED_FIFO (config [realtime]); "
+        "without the privilege it runs on normally and says so on its status",
+    )
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
 
 
@@ -105,6 +113,7 @@ def overrides_from_args(args: argparse.Namespace) -> dict[str, Any]:
         "initial_joint_std": ("sim", "initial_joint_std"),
         "namespace": ("bus", "namespace"),
         "base_port": ("bus", "base_port"),
+        "rt": ("realtime", "rt"),
     }
     out: dict[str, Any] = {}
     for attr, (section, key) in table.items():

@@ -41,6 +41,7 @@ import numpy as np
 
 from sbip.bus import Bus, bus_settings
 from sbip.messages import MessageError, decode, encode, make_header, type_for_key
+from sbip.realtime import GcScheduler, apply_rt
 
 log = logging.getLogger("sbip")
 
@@ -135,9 +136,16 @@ class ServiceNode:
         self._inputs: dict[str, _Input] = {}
         self._cond = threading.Condition()
         self._states: queue.Queue = queue.Queue()
-        self._latest_state: dict | None = None
         self._wait_s = float(cfg.get("timeouts", {}).get("lockstep_wait", 30.0))
         self._status_period = 0.5
+        rt_cfg = cfg.get("realtime", {})
+        self.rt_cfg = rt_cfg
+        self.gc = GcScheduler(
+            int(rt_cfg.get("gc_every_ticks", 0)), float(rt_cfg.get("gc_idle_budget", 0.0))
+        )
+        self.rt_note = ""
+        # Keys whose first message was validated: later ones are encoded trusted.
+        self._checked: set[str] = set()
         self._status_thread = threading.Thread(target=self._status_loop, daemon=True)
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, self._on_signal)
@@ -202,7 +210,6 @@ class ServiceNode:
             if msg is None:
                 return
             msg["_recv_ns"] = t_recv
-            self._latest_state = msg
             self._states.put(msg)
 
         self.bus.subscribe("robot/state", _on)
@@ -248,7 +255,13 @@ class ServiceNode:
         seq = self.seq.get(key, 0)
         self.seq[key] = seq + 1
         msg = {"header": make_header(msg_type, stamp, seq, input_stamp), **fields}
-        self.bus.publish(key, encode(msg_type, msg))
+        # The first message of a key is validated against its schema (a node that builds
+        # it wrongly fails there, loudly); the node builds every later one the same way,
+        # so they skip re-validation. Every consumer still validates every message.
+        trusted = key in self._checked
+        payload = encode(msg_type, msg, trusted=trusted)
+        self._checked.add(key)
+        self.bus.publish(key, payload)
 
     # ---- status and lifecycle -----------------------------------------------------
     def status_fields(self, alive: bool = True) -> dict[str, Any]:
@@ -261,7 +274,7 @@ class ServiceNode:
             "deadline_misses": self.stats.deadline_misses,
             "rejected": dict(self.rejected),
             "published": dict(self.bus.published),
-            "note": self.note,
+            "note": "; ".join(n for n in (self.note, self.rt_note) if n),
             **self.stats.summary(),
         }
 
@@ -292,8 +305,12 @@ class ServiceNode:
     def start(self) -> None:
         """Announce liveliness and start the status heartbeat (call once the node's
         inputs are declared, so that a peer that sees it alive can rely on being heard)."""
+        if self.rt_cfg.get("rt"):
+            self.rt_note = apply_rt(self.name, self.rt_cfg)
+            log.info("%s: %s", self.name, self.rt_note)
         self.bus.announce()
         self._status_thread.start()
+        self.gc.start()
 
     def close(self) -> None:
         """Publish the final status (alive = False) and close the bus session."""
@@ -322,7 +339,7 @@ class ServiceNode:
             if self.mode == "lockstep":
                 self._run_lockstep(period, period_ns, tick)
             else:
-                self._run_realtime(period, tick)
+                self._run_realtime(period, period_ns, tick)
         except LockstepTimeoutError as exc:
             log.error("%s", exc)
             return 3
@@ -352,21 +369,35 @@ class ServiceNode:
             if t_ns % period_ns:
                 continue
             self._do_tick(period, t_ns, state, tick)
+            self.gc.idle(period)  # no deadline in lockstep: the next state is a period away
 
-    def _run_realtime(self, period: float, tick: Callable) -> None:
-        next_t = time.monotonic()
-        last_stamp = None
+    def _run_realtime(self, period: float, period_ns: int, tick: Callable) -> None:
+        # Ticks are triggered by the robot's state stream, not by a free-running timer: a
+        # timer out of phase with the robot adds up to a period of latency to every
+        # command. A service ticks on the newest state once its stamp reaches the next
+        # multiple of its period; states it had no time for are dropped and the periods
+        # they leave untouched are counted as missed (deadline_misses).
+        last_due: int | None = None
         while not self.stop_event.is_set():
-            next_t += period
-            state = self._latest_state
-            if state is not None and state["header"]["stamp"] != last_stamp:
-                last_stamp = state["header"]["stamp"]
-                self._do_tick(period, last_stamp, state, tick)
-            sleep = next_t - time.monotonic()
-            if sleep > 0:
-                time.sleep(sleep)
-            elif sleep < -period:
-                next_t = time.monotonic()  # fell behind by more than a period: resync
+            try:
+                state = self._states.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            while True:  # keep only the newest state
+                try:
+                    state = self._states.get_nowait()
+                except queue.Empty:
+                    break
+            t_ns = state["header"]["stamp"]
+            due = (t_ns // period_ns) * period_ns
+            if last_due is not None:
+                if due <= last_due:
+                    continue
+                self.stats.deadline_misses += (due - last_due) // period_ns - 1
+            last_due = due
+            started = time.perf_counter()
+            self._do_tick(period, t_ns, state, tick)
+            self.gc.idle(period - (time.perf_counter() - started))
 
 
 def setup_logging(verbose: bool = False) -> None:
