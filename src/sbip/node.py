@@ -84,12 +84,20 @@ class TickStats:
         self._tick_us: collections.deque = collections.deque(maxlen=window)
         self._lat_us: collections.deque = collections.deque(maxlen=window)
 
-    def add(self, tick_s: float, period_s: float, latency_s: float | None = None) -> None:
+    def add(
+        self,
+        tick_s: float,
+        period_s: float,
+        latency_s: float | None = None,
+        count_overrun: bool = True,
+    ) -> None:
+        """Add one tick of ``tick_s`` [s]; a tick longer than ``period_s`` is a deadline miss
+        unless ``count_overrun`` is False (the caller counts missed periods itself)."""
         self.ticks += 1
         self._tick_us.append(tick_s * 1e6)
         if latency_s is not None:
             self._lat_us.append(latency_s * 1e6)
-        if tick_s > period_s:
+        if count_overrun and tick_s > period_s:
             self.deadline_misses += 1
 
     @staticmethod
@@ -357,7 +365,8 @@ class ServiceNode:
             self.publish(key, fields, t_ns, input_stamp=state["header"]["stamp"])
         t1 = time.perf_counter()
         latency = (time.time_ns() - state["_recv_ns"]) / 1e9
-        self.stats.add(t1 - t0, period, latency)
+        # Realtime counts the periods left without a tick instead (see _run_realtime).
+        self.stats.add(t1 - t0, period, latency, count_overrun=self.mode == "lockstep")
 
     def _run_lockstep(self, period: float, period_ns: int, tick: Callable) -> None:
         while not self.stop_event.is_set():

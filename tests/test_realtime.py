@@ -1,0 +1,127 @@
+"""Real-time discipline: GC scheduling, --rt fallback, and the realtime tick trigger."""
+
+import gc
+import json
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from sbip.bus import Bus, BusSettings
+from sbip.config import resolve
+from sbip.messages import encode, make_header
+from sbip.node import ServiceNode
+from sbip.realtime import GcScheduler
+from sbip.testing import free_port_block
+
+
+@pytest.fixture
+def restore_gc():
+    yield
+    gc.unfreeze()
+    gc.enable()
+
+
+def test_gc_is_frozen_disabled_and_collected_only_when_idle(restore_gc):
+    sched = GcScheduler(every=3, budget_s=0.001)
+    sched.start()
+    assert not gc.isenabled() and gc.get_freeze_count() > 0
+    for _ in range(9):
+        sched.idle(time_left_s=0.0005)  # less idle time than the budget: never collect
+    assert sched.collections == 0
+    for _ in range(9):
+        sched.idle(time_left_s=0.01)
+    assert sched.collections == 3
+    assert not gc.isenabled()  # collecting by hand never re-enables the collector
+
+
+def _rt_probe(cfg: dict) -> dict:
+    code = (
+        "import json, os, sys; from sbip.realtime import apply_rt; "
+        f"note = apply_rt('wbc', json.loads({json.dumps(json.dumps(cfg))})); "
+        "print(json.dumps({'note': note, 'cpus': sorted(os.sched_getaffinity(0)), "
+        "'fifo': os.sched_getscheduler(0) == os.SCHED_FIFO}))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    return json.loads(out.stdout)
+
+
+def test_rt_applies_what_the_os_allows_and_says_what_it_refused():
+    one = sorted(__import__("os").sched_getaffinity(0))[:1]
+    got = _rt_probe({"cpus": {"wbc": one}, "priority": {"wbc": 5}})
+    assert got["cpus"] == one and f"cpus {one}" in got["note"]
+    # Root may get SCHED_FIFO, an unprivileged user is refused: the note says which.
+    assert got["fifo"] == ("SCHED_FIFO 5" in got["note"] and "refused" not in got["note"])
+    bad = _rt_probe({"cpus": {"wbc": [4095]}})
+    assert "refused" in bad["note"] and bad["cpus"] == sorted(__import__("os").sched_getaffinity(0))
+
+
+def _state(stamp: int) -> bytes:
+    return encode(
+        "robot_state",
+        {
+            "header": make_header("robot_state", stamp, stamp // 5_000_000),
+            "robot": "anymal_c",
+            "q": np.r_[np.zeros(6), 1.0, np.zeros(12)],
+            "v": np.zeros(18),
+            "imu_angular_velocity": np.zeros(3),
+            "imu_linear_acceleration": np.array([0.0, 0.0, 9.81]),
+            "imu_orientation": np.array([0.0, 0.0, 0.0, 1.0]),
+            "tau_measured": np.zeros(12),
+        },
+    )
+
+
+def _run_node(tick_sleep: float, stamps: list[int], gap_s: float) -> tuple[list[int], int]:
+    """A realtime node at 100 Hz fed states at ``stamps`` over real Zenoh; returns the
+    stamps it ticked on and its missed-period count."""
+    port = free_port_block(2)
+    ns = f"rt{port}"
+    cfg = resolve("anymal_c", None, None, {"mode": "realtime"})
+    node = ServiceNode("estimator", cfg, ns, [f"tcp/127.0.0.1:{port}"], [])
+    ticked: list[int] = []
+
+    def tick(t_ns, state, inputs):
+        ticked.append(t_ns)
+        time.sleep(tick_sleep)
+        return {}
+
+    runner = threading.Thread(target=node.run_ticks, args=(0.01, tick), daemon=True)
+    runner.start()
+    pub = Bus(BusSettings(ns, (), (f"tcp/127.0.0.1:{port}",)), "feeder")
+    try:
+        assert pub.wait_for_peers(["estimator"], 30.0)
+        time.sleep(0.3)
+        for stamp in stamps:
+            pub.publish("robot/state", _state(stamp))
+            time.sleep(gap_s)
+        time.sleep(0.5)
+    finally:
+        node.stop_event.set()
+        runner.join(10)
+        pub.close()
+    return ticked, node.stats.deadline_misses
+
+
+def test_realtime_ticks_once_per_period_on_the_state_stream(restore_gc):
+    # States every 5 ms of robot time, 30-45 ms never sent: the node ticks on the first
+    # state of each 10 ms period and counts the two periods it never saw.
+    ms = 1_000_000
+    stamps = [k * 5 * ms for k in range(20) if not 30 * ms <= k * 5 * ms < 50 * ms]
+    ticked, missed = _run_node(0.0, stamps, gap_s=0.005)
+    assert ticked == [t for t in stamps if t % (10 * ms) == 0]
+    assert missed == 2
+
+
+def test_a_slow_tick_takes_the_newest_state_and_counts_what_it_skipped(restore_gc):
+    ms = 1_000_000
+    stamps = [k * 5 * ms for k in range(40)]
+    ticked, missed = _run_node(0.025, stamps, gap_s=0.005)
+    assert ticked[0] == 0 and len(ticked) < 20
+    # Every 10 ms period of the stream was either ticked or counted as missed.
+    assert len(ticked) + missed == (ticked[-1] // (10 * ms)) + 1
+    assert ticked[-1] // (10 * ms) >= stamps[-1] // (10 * ms) - 1
