@@ -7,7 +7,7 @@ import time
 
 import numpy as np
 import pytest
-from mcap.exceptions import EndOfFile
+from mcap.exceptions import EndOfFile, McapError
 from mcap.reader import NonSeekingReader, make_reader
 
 from sbip.bus import Bus, BusSettings
@@ -168,3 +168,46 @@ def test_bad_flags_fail_before_start():
     assert out.returncode == 2 and "incline" in out.stderr
     out = subprocess.run(sbip_cmd("service", "nope"), capture_output=True, text=True)
     assert out.returncode == 2 and "installed" in out.stderr
+
+
+def test_recover_makes_a_cut_recording_readable_by_the_indexed_reader(tmp_path, base_port):
+    proc, path = start_recorder(tmp_path, base_port)
+    bus = Bus(BusSettings("sbip", (), (f"tcp/127.0.0.1:{base_port + 4}",)), "tester")
+    try:
+        wait_alive(bus, "recorder")
+        for i in range(200):
+            bus.publish("operator/cmd_vel", cmd_vel(i))
+        time.sleep(1.0)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=10)
+    finally:
+        bus.close()
+    with path.open("rb") as f, pytest.raises(McapError):
+        list(make_reader(f).iter_messages())  # what a user meets without recover
+    out = tmp_path / "fixed.mcap"
+    done = subprocess.run(
+        sbip_cmd("recover", str(path), str(out)), capture_output=True, text=True, timeout=60
+    )
+    assert done.returncode == 0, done.stderr
+    assert "200 messages" in done.stdout and "cut" in done.stdout
+    with out.open("rb") as f:
+        reader = make_reader(f, validate_crcs=True)
+        stamps = [m.publish_time for _, _, m in reader.iter_messages()]
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}
+    assert stamps == [i * 1000 for i in range(200)]
+    assert json.loads(meta["config"]["json"])["robot"]["name"] == "anymal_c"
+
+
+@pytest.mark.parametrize("content", [None, b"not an mcap file at all", b""])
+def test_recover_refuses_missing_or_foreign_files(tmp_path, content):
+    src = tmp_path / "in.mcap"
+    if content is not None:
+        src.write_bytes(content)
+    done = subprocess.run(
+        sbip_cmd("recover", str(src), str(tmp_path / "out.mcap")),
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert done.returncode == 2 and done.stderr.count("\n") == 1
+    assert "sbip recover:" in done.stderr and not (tmp_path / "out.mcap").exists()

@@ -116,6 +116,30 @@ def zenoh_config(settings: BusSettings) -> zenoh.Config:
     return cfg
 
 
+class BusError(RuntimeError):
+    """The Zenoh session cannot be opened (e.g. its listening port is taken)."""
+
+
+EXIT_BUS = 6  # exit code of a service whose session could not be opened
+
+
+def open_session(settings: BusSettings) -> zenoh.Session:
+    """Open the session; BusError with a one-line reason (and the fix) if it fails."""
+    try:
+        return zenoh.open(zenoh_config(settings))
+    except zenoh.ZError as exc:
+        text = str(exc)
+        if "Address already in use" in text:
+            busy = [ep for ep in settings.listen if ep in text] or list(settings.listen)
+            port = busy[0].rsplit(":", 1)[-1] if busy else "?"
+            raise BusError(
+                f"port {port} ({', '.join(busy)}) is already in use, probably by another "
+                "stack: start this one with --base-port N (a free block of 5 ports) or "
+                "stop the other"
+            ) from None
+        raise BusError(f"cannot open the Zenoh session: {text.splitlines()[0][:300]}") from None
+
+
 class Bus:
     """One Zenoh session of one process, with keys relative to the stack namespace.
 
@@ -128,7 +152,7 @@ class Bus:
     def __init__(self, settings: BusSettings, name: str) -> None:
         self.settings = settings
         self.name = name
-        self.session = zenoh.open(zenoh_config(settings))
+        self.session = open_session(settings)
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._subscribers: list[zenoh.Subscriber] = []
         self._token = None

@@ -56,11 +56,18 @@ def cmd_service(argv: list[str]) -> int:
             file=sys.stderr,
         )
         return 2
+    from sbip.bus import EXIT_BUS, BusError
+
     try:
         return int(_load(targets[name])(rest) or 0)
     except ConfigError as exc:
         print(f"sbip service {name}: {exc}", file=sys.stderr)
         return 2
+    except BusError as exc:
+        print(f"sbip service {name}: {exc}", file=sys.stderr)
+        return EXIT_BUS
+    except KeyboardInterrupt:  # stopped while starting up, before its handlers existed
+        return 130
 
 
 def _up_parser() -> argparse.ArgumentParser:
@@ -242,6 +249,7 @@ COMMANDS = {
     "replay": (_delegate("sbip.replay:main"), "publish a recording back onto Zenoh"),
     "regress": (_delegate("sbip.regress:main"), "check a service against a recording"),
     "compare": (_delegate("sbip.compare:main"), "compare two recordings"),
+    "recover": (_delegate("sbip.mcap_recover:main"), "make a cut recording readable"),
 }
 
 
