@@ -1,4 +1,4 @@
-"""WBC benchmark: ``sbip bench wbc [--robot R] [--ticks N] [--json] [--profile]``.
+"""WBC benchmark: ``sbip bench wbc [--robot R] [--ticks N] [--json] [--profile] [--reference|--compare]``.
 
 Times one control tick of the node from the wire to the wire (wall time, and the
 thread's CPU time, which other processes on a shared machine disturb less): decode the ``robot_state``
@@ -140,11 +140,19 @@ def _terrain(cfg: dict[str, Any], stamp: int) -> dict[str, Any]:
 
 
 def run_case(
-    cfg: dict[str, Any], robot, kind: str, gait: str, ticks: int, vx: float
+    cfg: dict[str, Any],
+    robot,
+    kind: str,
+    gait: str,
+    ticks: int,
+    vx: float,
+    reference: bool = False,
+    raw: bool = False,
 ) -> dict[str, Any]:
-    """Time ``ticks`` control ticks of one case; return quantiles and counters."""
+    """Time ``ticks`` control ticks of one case; return quantiles and counters (and with
+    ``raw`` the samples [s] under "_raw"). ``reference``: the original per-tick path."""
     cfg = {**cfg, "wbc": {**cfg["wbc"], "kind": kind}}
-    ticker = WbcTicker(cfg, robot)
+    ticker = WbcTicker(cfg, robot, reference=reference)
     model = robot.model
     dt = 1.0 / cfg["rates"]["control_hz"]
     dt_ns = int(round(dt * 1e9))
@@ -219,7 +227,10 @@ def run_case(
         v = v + out.v_dot * dt
         q = pin.integrate(model, q, v * dt)
     rest = [a - b - c for a, b, c in zip(tick_t, qp_t, codec_t, strict=True)]
-    return {
+    extra: dict[str, Any] = {}
+    if raw:
+        extra["_raw"] = {"tick": tick_t, "cpu": cpu_t, "hqp": qp_t, "codec": codec_t}
+    return extra | {
         "tick": _quantiles(tick_t),
         "tick_cpu": _quantiles(cpu_t),
         "hqp": _quantiles(qp_t),
@@ -230,6 +241,38 @@ def run_case(
         "failures": failures,
         "level_modes": modes,
     }
+
+
+def _compare(
+    cfg: dict[str, Any], robot, kind: str, gait: str, ticks: int, vx: float
+) -> dict[str, dict[str, Any]]:
+    """The reference (" ref") and the lean path (" new") of one case, interleaved A B A B
+    in halves, so that the load of a shared machine falls on both alike."""
+    parts: dict[str, list[dict[str, Any]]] = {" ref": [], " new": []}
+    half = max(ticks // 2, 1)
+    for _ in range(2):
+        for label, ref in ((" ref", True), (" new", False)):
+            parts[label].append(run_case(cfg, robot, kind, gait, half, vx, ref, raw=True))
+    out = {}
+    for label, runs in parts.items():
+        raw = {k: sum((r["_raw"][k] for r in runs), []) for k in runs[0]["_raw"]}
+        rest = [a - b - c for a, b, c in zip(raw["tick"], raw["hqp"], raw["codec"], strict=True)]
+        modes: dict[str, int] = {}
+        for r in runs:
+            for m, c in r["level_modes"].items():
+                modes[m] = modes.get(m, 0) + c
+        out[label] = {
+            "tick": _quantiles(raw["tick"]),
+            "tick_cpu": _quantiles(raw["cpu"]),
+            "hqp": _quantiles(raw["hqp"]),
+            "codec": _quantiles(raw["codec"]),
+            "model_and_levels": _quantiles(rest),
+            "plan_decode_per_mpc_tick": runs[0]["plan_decode_per_mpc_tick"],
+            "ticks": 2 * half,
+            "failures": sum(r["failures"] for r in runs),
+            "level_modes": modes,
+        }
+    return out
 
 
 def profile_case(cfg: dict[str, Any], robot, kind: str, gait: str, ticks: int, vx: float) -> str:
@@ -251,6 +294,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--vx", type=float, default=0.15, help="trot speed [m/s]")
     parser.add_argument("--json", action="store_true", help="print JSON")
     parser.add_argument("--profile", action="store_true", help="also print a cProfile of soft/trot")
+    parser.add_argument(
+        "--reference", action="store_true", help="time the original (reference) per-tick path"
+    )
+    parser.add_argument(
+        "--compare",
+        action="store_true",
+        help="before/after in one run: reference and lean path interleaved (A B A B)",
+    )
     args = parser.parse_args(argv)
     # The plant is the controller's own model, with no terrain: early touchdowns, which
     # compare the feet with the undeformed ground, would switch its scripted swing feet
@@ -260,7 +311,13 @@ def main(argv: list[str] | None = None) -> int:
     results = {}
     for gait in ("trot", "stand"):
         for kind in ("soft", "rigid"):
-            results[f"{kind}/{gait}"] = run_case(cfg, robot, kind, gait, args.ticks, args.vx)
+            if args.compare:
+                for label, r in _compare(cfg, robot, kind, gait, args.ticks, args.vx).items():
+                    results[f"{kind}/{gait}{label}"] = r
+            else:
+                results[f"{kind}/{gait}"] = run_case(
+                    cfg, robot, kind, gait, args.ticks, args.vx, reference=args.reference
+                )
     report: dict[str, Any] = {
         "robot": args.robot,
         "control_hz": cfg["rates"]["control_hz"],
@@ -276,6 +333,8 @@ def main(argv: list[str] | None = None) -> int:
         f"WBC benchmark, {args.robot}, terrain {cfg['terrain']['name']}, "
         f"{args.ticks} ticks per case [us]; tick = decode state + WbcTicker.tick + encode"
     )
+    if args.reference:
+        print("reference path (the original per-tick code)")
     print(
         f"{'case':12s} {'tick p50':>9s} {'p99':>6s} {'max':>6s} | {'cpu p50':>7s} {'p99':>5s}"
         f" | {'hqp p50':>7s} {'p99':>5s} | {'rest p50':>8s} {'p99':>5s} | {'codec':>5s} |"
@@ -292,7 +351,7 @@ def main(argv: list[str] | None = None) -> int:
             f" | {cd['p50_us']:5.0f} | {r['failures']:5d}  {modes}"
         )
     print(f"load average (1 min) at the end: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
-    pd = results["soft/trot"]["plan_decode_per_mpc_tick"]
+    pd = next(iter(results.values()))["plan_decode_per_mpc_tick"]
     print(f"plan decode (once per MPC tick, subscriber thread): p50 {pd['p50_us']:.0f} us")
     if args.profile:
         print(report["profile"])

@@ -250,6 +250,13 @@ class WholeBodyController:
         self._N = np.zeros((4, 3))  # terrain normal, heading, lateral at each foot
         self._H = np.zeros((4, 3))
         self._L = np.zeros((4, 3))
+        # lean-step constants and buffers
+        self._patterns: dict[int, tuple] = {}
+        self._neg_tau_max = -self.tau_max
+        self._tau_max_tol = self.tau_max + 1e-6  # saturation test of step_reference
+        self._cos3 = self._cos[:, None].copy()
+        self._sin3 = self._sin[:, None].copy()
+        self._T2 = np.zeros((2, 3))  # heading and lateral rows of one terrain plane
 
     def reset(self) -> None:
         """Forget the penetration history and the last torques."""
@@ -281,6 +288,35 @@ class WholeBodyController:
 
     # ---------------------------------------------------------------------------------
 
+    def model_terms(self, q: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """Pinocchio terms of the next :meth:`step` at (q, v): M, h, the foot Jacobians,
+        J_dot v and positions (one computeAllTerms). Returns the foot positions [4, 3]
+        (world; a view, valid until the next call), which the ticker's early-touchdown
+        test reads instead of a second forward kinematics. Call :meth:`step` with
+        ``terms_ready=True`` and the same q, v afterwards."""
+        model, data = self.model, self.data
+        pin.computeAllTerms(model, data, q, v)
+        J, Jdv, p = self._J, self._Jdv, self._p
+        LWA = pin.LOCAL_WORLD_ALIGNED
+        for i, fid in enumerate(self.foot_ids):
+            J[i] = pin.getFrameJacobian(model, data, fid, LWA)[:3]
+            # computeAllTerms leaves the zero-acceleration (bias) accelerations in data.a,
+            # so the classical acceleration of the frame is J_dot v (checked in the tests).
+            Jdv[i] = pin.getFrameClassicalAcceleration(model, data, fid, LWA).linear
+            p[i] = data.oMf[fid].translation
+        return p
+
+    def _pattern(self, contact: np.ndarray) -> tuple:
+        """Index arrays of one contact pattern (16 at most), built once."""
+        key = int(contact[0]) | int(contact[1]) << 1 | int(contact[2]) << 2 | int(contact[3]) << 3
+        pat = self._patterns.get(key)
+        if pat is None:
+            stance = np.flatnonzero(contact)
+            swing = np.flatnonzero(~contact)
+            pat = (stance, swing, stance.size, self.workspace(stance.size), np.arange(stance.size))
+            self._patterns[key] = pat
+        return pat
+
     def step(
         self,
         q: np.ndarray,
@@ -292,8 +328,245 @@ class WholeBodyController:
         kd: float | np.ndarray,
         dt: float,
         normal_force_scale: np.ndarray | None = None,
+        terms_ready: bool = False,
     ) -> WbcOutput:
         """One control tick.
+
+        The arithmetic of :meth:`step_reference` (its oracle, equal bit for bit) with less
+        per-tick overhead: index patterns per contact set, fewer temporaries, the lean
+        HQP solve.
+
+        Args:
+            q: [nq] configuration (Pinocchio order, quaternion x y z w).
+            v: [nv] velocity (base linear/angular in the BASE frame).
+            reference: desired motion (world frame).
+            contact: [4] bool, planned stance feet.
+            terrain_normal: [3] unit normal of the terrain plane, or [4, 3] per foot.
+            kp: terrain stiffness [N/m], scalar or [4].
+            kd: terrain damping [N s/m], scalar or [4].
+            dt: control period [s] for the backward differences (56)-(57).
+            normal_force_scale: optional [4] in [0, 1] fading the force-modulation bounds
+                (50) at lift-off/touchdown: F_min = scale * normal_force_min (and F_max =
+                max(scale * normal_force_max, F_min) when wbc.force_fade_max).
+            terms_ready: :meth:`model_terms` was called with this q, v (skip it here).
+
+        Returns:
+            WbcOutput (never NaN; ``found`` False means: keep the last safe command).
+        """
+        nv, nj = self.nv, self.nj
+        contact = np.asarray(contact, dtype=bool)
+        stance, swing, nc, ws, k = self._pattern(contact)
+        f0, d0 = ws.f0, ws.d0
+
+        single = np.ndim(terrain_normal) == 1
+        if not (
+            np.isfinite(q).all()
+            and np.isfinite(v).all()
+            and np.isfinite(kp).all()
+            and np.isfinite(kd).all()
+            and np.isfinite(terrain_normal).all()
+        ):
+            return self._failure(nc)
+
+        # Touchdown resets the history (paper: the penetration starts from zero).
+        reset = ~contact | (contact & ~self._prev_contact)
+        self.delta_prev1[reset] = 0.0
+        self.delta_prev2[reset] = 0.0
+        self._prev_contact[:] = contact
+
+        if not terms_ready:
+            self.model_terms(q, v)
+        data = self.data
+        M, h = data.M, data.nle
+        J, Jdv, p = self._J, self._Jdv, self._p
+        R = data.oMi[1].rotation
+        vB, wB = v[:3], v[3:6]
+        Jv = (J.reshape(12, nv) @ v).reshape(4, 3)  # foot velocities (world)
+
+        N, Hd, Ld = self._terrain_frames(terrain_normal, R[:, 0], single)
+        Jc, Jcdv = ws.Jc, ws.Jcdv
+        Ns = N[stance]
+        if nc:
+            Jc[:] = J[stance].reshape(3 * nc, nv)
+            Jcdv[:] = Jdv[stance].reshape(3 * nc)
+        JcT = Jc.T
+        M6, h6 = M[6:], h[6:]
+        mJcT = -JcT
+
+        # -- level 1: physical consistency (41) -------------------------------------------
+        ws.A1[:, :nv] = M[:6]
+        ws.A1[:, f0:d0] = mJcT[:6]
+        np.negative(h[:6], out=ws.b1)
+
+        # -- level 2: torque limits (43), friction pyramid (45), force modulation (50) -----
+        C2, lo2, hi2 = ws.C2, ws.lo2, ws.hi2
+        C2[:nj, :nv] = M6
+        C2[:nj, f0:d0] = mJcT[6:]
+        np.subtract(self._neg_tau_max, h6, out=lo2[:nj])
+        np.subtract(self.tau_max, h6, out=hi2[:nj])
+        if nc:
+            # side j of foot k: (cos t_j h_k + sin t_j l_k - mu n_k)' f_k <= 0
+            if single:  # the same sides at every foot
+                D = self._cos3 * Hd[0] + self._sin3 * Ld[0] - self.mu * N[0]
+                C2[ws.fr_rows, ws.fr_cols] = np.tile(D.ravel(), nc)
+            else:
+                D = (
+                    self._cos[None, :, None] * Hd[stance, None, :]
+                    + self._sin[None, :, None] * Ld[stance, None, :]
+                    - self.mu * Ns[:, None, :]
+                )
+                C2[ws.fr_rows, ws.fr_cols] = D.ravel()
+            C2[ws.fm_rows, ws.force_cols] = Ns.ravel()
+            r_fm = nj + self.sides * nc
+            if normal_force_scale is None:
+                lo2[r_fm:] = self.f_min  # scale 1
+                hi2[r_fm:] = np.maximum(self.f_max, self.f_min) if self.fade_max else self.f_max
+            else:
+                scale = np.asarray(normal_force_scale, dtype=float)[stance]
+                scale = np.minimum(np.maximum(scale, 0.0), 1.0)
+                lo2[r_fm:] = scale * self.f_min
+                hi2[r_fm:] = (
+                    np.maximum(scale * self.f_max, scale * self.f_min)
+                    if self.fade_max
+                    else self.f_max
+                )
+            # friction rows keep lo = -inf, hi = 0 from the allocation
+
+        # -- level 3: soft contact (55) / rigid contact (3) ------------------------------
+        A3, b3 = ws.A3, ws.b3
+        if self.soft and nc:
+            d1, d2 = self.delta_prev1[stance], self.delta_prev2[stance]
+            inv_dt, inv_dt2 = 1.0 / dt, 1.0 / (dt * dt)
+            kp_s = kp if np.ndim(kp) == 0 else np.asarray(kp, dtype=float)[stance]
+            kd_s = kd if np.ndim(kd) == 0 else np.asarray(kd, dtype=float)[stance]
+            kds = kd_s * inv_dt
+            # force rows: n'f - (kp + kd/dt) delta = -kd/dt delta_{k-1}
+            A3[ws.row_k, ws.force_cols] = Ns.ravel()
+            A3[k, ws.delta_cols] = -(kp_s + kds)
+            b3[:nc] = -kds * d1
+            # normal kinematics: n'J v_dot + delta/dt^2 = -n'J_dot v + (2 d1 - d2)/dt^2
+            # tangential: [h; l]' (J v_dot + J_dot v) = 0
+            Js = J[stance]
+            Jdvs = Jdv[stance]
+            if single:
+                T2 = self._T2
+                T2[0] = Hd[0]
+                T2[1] = Ld[0]
+                nJ = N[0] @ Js  # (nc, nv)
+                tJ = T2 @ Js  # (nc, 2, nv)
+                nJdv = Jdvs @ N[0]
+                tJdv = Jdvs @ T2.T  # (nc, 2)
+            else:
+                T = np.stack([Hd[stance], Ld[stance]], axis=1)  # (nc, 2, 3)
+                nJ = np.einsum("kc,kcn->kn", Ns, Js)
+                tJ = T @ Js
+                nJdv = np.einsum("kc,kc->k", Ns, Jdvs)
+                tJdv = np.einsum("kjc,kc->kj", T, Jdvs)
+            A3[nc : 2 * nc, :nv] = nJ
+            A3[nc + k, ws.delta_cols] = inv_dt2
+            b3[nc : 2 * nc] = (2.0 * d1 - d2) * inv_dt2 - nJdv
+            A3[2 * nc :, :nv] = tJ.reshape(2 * nc, nv)
+            np.negative(tJdv.ravel(), out=b3[2 * nc :])
+        elif nc:
+            A3[:, :nv] = Jc
+            np.negative(Jcdv, out=b3)
+
+        # -- level 4: base linear (51), base angular (52), swing feet (53) ---------------
+        A4, b4 = ws.A4, ws.b4
+        ref = reference
+        A4[0:3, 0:3] = R
+        b4[0:3] = (
+            ref.base_acceleration
+            + self.kd_lin * (ref.base_velocity - R @ vB)
+            + self.kp_lin * (ref.base_position - q[:3])
+            - R @ _cross(wB, vB)
+        )
+        A4[3:6, 3:6] = R
+        R_des = pin.Quaternion(np.asarray(ref.base_orientation, dtype=float)).toRotationMatrix()
+        b4[3:6] = (
+            ref.base_angular_acceleration
+            + self.kd_ang * (ref.base_angular_velocity - R @ wB)
+            + self.kp_ang * pin.log3(R_des @ R.T)
+        )
+        if swing.size:
+            A4[6:, :nv] = J[swing].reshape(3 * swing.size, nv)
+            b4[6:] = (
+                ref.foot_accelerations[swing]
+                + self.kd_sw * (ref.foot_velocities[swing] - Jv[swing])
+                + self.kp_sw * (ref.foot_positions[swing] - p[swing])
+                - Jdv[swing]
+            ).ravel()
+
+        # -- level 5: energy (58) and contact forces (59) -------------------------------
+        A5, b5 = ws.A5, ws.b5
+        we, wf = self.w_energy, self.w_force
+        if we == 1.0:  # 1 x = x, -1 x = -x
+            A5[:nj, :nv] = M6
+            A5[:nj, f0:d0] = mJcT[6:]
+            np.negative(h6, out=b5[:nj])
+        else:
+            A5[:nj, :nv] = we * M6
+            A5[:nj, f0:d0] = -we * JcT[6:]
+            b5[:nj] = -we * h6
+        if nc and ws.force_weight != wf:
+            A5[nj:, f0:d0] = wf * np.eye(3 * nc)
+            ws.force_weight = wf
+
+        # -- solve ----------------------------------------------------------------------
+        try:
+            # Inputs were checked above; a non-finite reference or terrain value still
+            # fails the solve (or its result) below, never the control loop.
+            sol = self.hqp.solve(ws.levels, ws.n, check=False)
+        except np.linalg.LinAlgError:
+            return self._failure(nc)
+        x = sol.x
+        if sol.found and not np.isfinite(x).all():
+            sol.found = False
+        if not sol.found:
+            out = self._failure(nc)
+            out.levels = sol.levels
+            out.solve_time = sol.solve_time
+            return out
+        v_dot = x[:nv]
+        f_stance = x[f0:d0]
+        tau = M6 @ v_dot + h6 - Jc[:, 6:].T @ f_stance  # (39)
+        saturated = bool((np.abs(tau) > self._tau_max_tol).any())
+        tau = np.minimum(np.maximum(tau, self._neg_tau_max), self.tau_max)
+        f_c = np.zeros((4, 3))
+        f_c[stance] = f_stance.reshape(nc, 3)
+        delta = np.zeros(4)
+        if self.soft and nc:
+            delta[stance] = x[d0:]
+            # Shift the history (56)-(57) with the optimised delta_d.
+            self.delta_prev2[:] = self.delta_prev1
+            self.delta_prev1[:] = delta
+        self.last_tau[:] = tau
+        return WbcOutput(
+            tau=tau,
+            v_dot=v_dot.copy(),
+            f_c=f_c,
+            delta_d=delta,
+            found=True,
+            level_residuals=sol.residuals,
+            levels=sol.levels,
+            solve_time=sol.solve_time,
+            torque_saturated=saturated,
+        )
+
+    def step_reference(
+        self,
+        q: np.ndarray,
+        v: np.ndarray,
+        reference: Reference,
+        contact: np.ndarray,
+        terrain_normal: np.ndarray,
+        kp: float | np.ndarray,
+        kd: float | np.ndarray,
+        dt: float,
+        normal_force_scale: np.ndarray | None = None,
+    ) -> WbcOutput:
+        """The original implementation of :meth:`step` (with the original HQP solve), kept as
+        its test oracle and for ``sbip bench wbc --reference``: the same results, bit for bit.
 
         Args:
             q: [nq] configuration (Pinocchio order, quaternion x y z w).
@@ -472,7 +745,7 @@ class WholeBodyController:
         try:
             # Inputs were checked above; a non-finite reference or terrain value still
             # fails the solve (or its result) below, never the control loop.
-            sol = self.hqp.solve(ws.levels, ws.n, check=False)
+            sol = self.hqp.solve_reference(ws.levels, ws.n, check=False)
         except np.linalg.LinAlgError:
             return self._failure(nc)
         if sol.found and not np.isfinite(sol.x).all():

@@ -16,17 +16,21 @@ from __future__ import annotations
 
 import collections
 import logging
+import math
+import time
 from typing import Any
 
 import numpy as np
 import pinocchio as pin
 
 from sbip.args import config_from_args, service_args
+from sbip.messages import MessageError, decode
 from sbip.node import ServiceNode, setup_logging
 from sbip.plane import ground_under_spheres, sphere_depth
 from sbip.robot_model import RobotModel, build_robot_model
 from sbip_wbc.controller import Reference, WbcOutput, WholeBodyController
 from sbip_wbc.reference import (
+    PlanCursor,
     contact_flags_at,
     force_scale,
     phase_at,
@@ -35,6 +39,79 @@ from sbip_wbc.reference import (
 )
 
 log = logging.getLogger("sbip")
+
+# Defaults of the realtime latency estimate (wbc.latency_* in the config override them).
+LATENCY_SOURCE = "emulator"  # emulator: sim/status latency_p50_us; own: own delay + transport
+LATENCY_MAX = 0.03  # [s] clamp of the prediction horizon
+LATENCY_FILTER = 0.2  # weight of a new sample in the exponential filter
+LATENCY_TRANSPORT = 0.0005  # [s] state + command transport, added to the own measurement
+
+
+class LatencyEstimator:
+    """State-to-actuation delay for the realtime state prediction.
+
+    Filtered (exponentially, weight ``weight`` per sample, the first sample taken as is)
+    and clamped to [0, ``max_s``]; ``fallback`` until a sample arrives. Samples are the
+    emulator's measured state->command latency (``sim/status`` latency_p50_us, which
+    includes both transports) or, for ``source="own"``, the WBC's own state-receive to
+    command-publish time plus ``transport`` [s]. Non-positive and non-finite samples are
+    ignored (an emulator that does not measure reports 0).
+    """
+
+    def __init__(
+        self,
+        fallback: float,
+        max_s: float = LATENCY_MAX,
+        weight: float = LATENCY_FILTER,
+        source: str = LATENCY_SOURCE,
+        transport: float = LATENCY_TRANSPORT,
+    ) -> None:
+        if source not in ("emulator", "own", "fixed"):
+            raise ValueError(f"wbc.latency_source must be emulator, own or fixed, got {source!r}")
+        if not (max_s >= 0.0 and 0.0 < weight <= 1.0 and transport >= 0.0):
+            raise ValueError("need wbc.latency_max >= 0, 0 < latency_filter <= 1, transport >= 0")
+        self.fallback = min(max(float(fallback), 0.0), max_s)
+        self.max_s = float(max_s)
+        self.weight = float(weight)
+        self.source = source
+        self.transport = float(transport)
+        self.filtered: float | None = None
+        self.samples = 0
+
+    @classmethod
+    def from_config(cls, wcfg: dict[str, Any]) -> LatencyEstimator:
+        """The estimator of the ``wbc`` config section (realtime)."""
+        return cls(
+            float(wcfg.get("state_prediction_realtime", 0.0)),
+            float(wcfg.get("latency_max", LATENCY_MAX)),
+            float(wcfg.get("latency_filter", LATENCY_FILTER)),
+            str(wcfg.get("latency_source", LATENCY_SOURCE)),
+            float(wcfg.get("latency_transport", LATENCY_TRANSPORT)),
+        )
+
+    def _add(self, sample: float) -> None:
+        if not (math.isfinite(sample) and sample > 0.0):
+            return
+        self.samples += 1
+        f = self.filtered
+        self.filtered = sample if f is None else f + self.weight * (sample - f)
+
+    def add_emulator(self, latency_s: float) -> None:
+        """A measured state->command latency of the emulator [s]."""
+        if self.source == "emulator":
+            self._add(latency_s)
+
+    def add_own(self, receive_to_publish_s: float) -> None:
+        """The WBC's own time from state receive to command publish [s]."""
+        if self.source == "own":
+            self._add(receive_to_publish_s + self.transport)
+
+    @property
+    def value(self) -> float:
+        """The prediction horizon [s]."""
+        if self.filtered is None:
+            return self.fallback
+        return min(max(self.filtered, 0.0), self.max_s)
 
 
 class WbcTicker:
@@ -52,8 +129,15 @@ class WbcTicker:
         rejected: states that did not fit the model (wrong robot or sizes).
     """
 
-    def __init__(self, cfg: dict[str, Any], robot: RobotModel | None = None) -> None:
+    def __init__(
+        self, cfg: dict[str, Any], robot: RobotModel | None = None, reference: bool = False
+    ) -> None:
         self.cfg = cfg
+        # The original per-tick path (WholeBodyController.step_reference, a second forward
+        # kinematics, uncached plan interpolation): the oracle of the tests and the "before"
+        # of ``sbip bench wbc``.
+        self.reference_path = bool(reference)
+        self._cursor = PlanCursor()
         self.robot = robot or build_robot_model(cfg["robot"])
         self.wbc = WholeBodyController(cfg, cfg["wbc"]["kind"], self.robot)
         self.dt = 1.0 / cfg["rates"]["control_hz"]
@@ -73,8 +157,14 @@ class WbcTicker:
         self.early = np.zeros(4, dtype=bool)
         # [s] latency compensation: none in lockstep (commands act at once), the measured
         # state-to-actuation delay in realtime.
-        key = "state_prediction_realtime" if cfg["mode"] == "realtime" else "state_prediction"
-        self.predict = float(cfg["wbc"].get(key, 0.0))
+        # Realtime: the measured delay (LatencyEstimator), fed by the node; lockstep: the
+        # fixed wbc.state_prediction (0: byte-identical runs).
+        self.latency: LatencyEstimator | None = None
+        if cfg["mode"] == "realtime":
+            self.latency = LatencyEstimator.from_config(cfg["wbc"])
+            self.predict = self.latency.value
+        else:
+            self.predict = float(cfg["wbc"].get("state_prediction", 0.0))
         self.nq, self.nv = self.robot.model.nq, self.robot.model.nv
         self.ticks = 0
         self.failures = 0
@@ -86,12 +176,86 @@ class WbcTicker:
 
     def tick(self, t_ns: int, state: dict, plan: dict | None, terrain: dict | None) -> dict:
         """Command fields for the state at ``t_ns`` [ns] with the due plan and terrain."""
+        if self.reference_path:
+            return self.tick_reference(t_ns, state, plan, terrain)
         t = t_ns / 1e9
         q, v = np.asarray(state["q"]), np.asarray(state["v"])
         name = state.get("robot", self.cfg["robot"]["name"])
         if name != self.cfg["robot"]["name"] or q.shape != (self.nq,) or v.shape != (self.nv,):
             self.rejected += 1
             return {"tau": self.tau.copy()}
+        if self.latency is not None:
+            self.predict = self.latency.value
+        if self.predict > 0.0 and self.last is not None:
+            # Latency compensation: the command acts `predict` seconds after the state was
+            # measured, so plan it for the state predicted that far with the last solved
+            # accelerations.
+            h, a = self.predict, self.last.v_dot
+            q = pin.integrate(self.robot.model, q, v * h + 0.5 * a * h * h)
+            v = v + a * h
+            t = t + h
+        terms = False
+        if self.ground is None:
+            self.ground = ground_under_spheres(self.wbc.foot_positions(q), self.foot_radius)
+        if plan is None or len(plan["t"]) == 0:
+            if self._stand_ref is None:  # hold the pose of the first tick
+                self._stand_ref = self.wbc.standing_reference(q)
+            ref, contact, scale = self._stand_ref, np.ones(4, bool), None
+        else:
+            cur = self._cursor
+            cur.at(plan, t)
+            ref = cur.reference()
+            contact = contact_flags_at(plan, t)
+            if self.early_phase < 1.0:
+                # The step's own model terms give the foot positions (no second FK).
+                feet = self.wbc.model_terms(q, v)
+                terms = True
+                depth = sphere_depth(self.ground, feet, self.foot_radius)
+                contact = with_early_touchdowns(
+                    contact,
+                    cur.phase(),
+                    depth,
+                    self.early,
+                    self.early_phase,
+                    self.early_depth,
+                )
+            scale = cur.force_scale(contact, self.fade, self.swing)
+        if terrain is not None and self.source == "estimate":
+            kp, kd, normal = terrain["kp_est"], terrain["kd_est"], terrain["normal"]
+        else:
+            kp, kd = self.cfg["terrain"]["kp"], self.cfg["terrain"]["kd"]
+            normal = terrain["normal"] if terrain is not None else np.array([0.0, 0.0, 1.0])
+        out = self.wbc.step(
+            q, v, ref, contact, normal, kp, kd, self.dt, normal_force_scale=scale, terms_ready=terms
+        )
+        return self._finish(out, t)
+
+    def _finish(self, out: WbcOutput, t: float) -> dict:
+        self.last = out
+        self.ticks += 1
+        self._solve_us.append(out.solve_time * 1e6)
+        if out.found:
+            self.tau = out.tau
+        else:
+            self.failures += 1
+            if self.failures <= 3 or self.failures % 100 == 0:
+                log.warning(
+                    "wbc: QP failed at t = %.3f s (#%d): last safe command kept", t, self.failures
+                )
+        return {"tau": np.ascontiguousarray(self.tau, dtype=np.float64)}
+
+    def tick_reference(
+        self, t_ns: int, state: dict, plan: dict | None, terrain: dict | None
+    ) -> dict:
+        """The original :meth:`tick` (its oracle): same command, bit for bit."""
+        t = t_ns / 1e9
+        q, v = np.asarray(state["q"]), np.asarray(state["v"])
+        name = state.get("robot", self.cfg["robot"]["name"])
+        if name != self.cfg["robot"]["name"] or q.shape != (self.nq,) or v.shape != (self.nv,):
+            self.rejected += 1
+            return {"tau": self.tau.copy()}
+        if self.latency is not None:
+            self.predict = self.latency.value
         if self.predict > 0.0 and self.last is not None:
             # Latency compensation: the command acts `predict` seconds after the state was
             # measured, so plan it for the state predicted that far with the last solved
@@ -128,7 +292,9 @@ class WbcTicker:
         else:
             kp, kd = self.cfg["terrain"]["kp"], self.cfg["terrain"]["kd"]
             normal = terrain["normal"] if terrain is not None else np.array([0.0, 0.0, 1.0])
-        out = self.wbc.step(q, v, ref, contact, normal, kp, kd, self.dt, normal_force_scale=scale)
+        out = self.wbc.step_reference(
+            q, v, ref, contact, normal, kp, kd, self.dt, normal_force_scale=scale
+        )
         self.last = out
         self.ticks += 1
         self._solve_us.append(out.solve_time * 1e6)
@@ -162,6 +328,8 @@ def main(argv: list[str] | None = None) -> int:
     node.add_input("planner/plan", 1.0 / cfg["rates"]["mpc_hz"], cfg["latency"]["plan"])
     node.add_input("estimator/terrain", 1.0 / cfg["rates"]["control_hz"], cfg["latency"]["terrain"])
     node.note = ticker.note()
+    if ticker.latency is not None:
+        _follow_emulator_latency(node, ticker.latency)
     log.info(
         "wbc: %s, %s contact, %.0f Hz, sigma %g (%s regularisation), terrain from %s",
         cfg["robot"]["name"],
@@ -175,6 +343,8 @@ def main(argv: list[str] | None = None) -> int:
     def tick(t_ns: int, state: dict, inputs: dict) -> dict:
         rejected, failures = ticker.rejected, ticker.failures
         fields = ticker.tick(t_ns, state, inputs["planner/plan"], inputs["estimator/terrain"])
+        if ticker.latency is not None and "_recv_ns" in state:
+            ticker.latency.add_own((time.time_ns() - state["_recv_ns"]) / 1e9)
         if ticker.rejected != rejected:
             node.reject("robot/state", f"state of robot {state['robot']!r} does not fit the model")
         if ticker.ticks % 100 == 1 or ticker.failures != failures:
@@ -184,3 +354,19 @@ def main(argv: list[str] | None = None) -> int:
     code = node.run_ticks(1.0 / cfg["rates"]["control_hz"], tick)
     log.info("wbc: %s", ticker.note())
     return code
+
+
+def _follow_emulator_latency(node: ServiceNode, latency: LatencyEstimator) -> None:
+    """Feed ``sim/status`` latency_p50_us (the emulator's measured state->command delay)
+    into ``latency`` (realtime). Runs on a bus thread: one float per status message."""
+
+    def _on(rel: str, payload: bytes, t_recv: int) -> None:
+        try:
+            msg = decode("status", payload)
+        except MessageError:
+            return
+        value = msg.get("latency_p50_us")
+        if isinstance(value, int | float):
+            latency.add_emulator(float(value) / 1e6)
+
+    node.bus.subscribe("sim/status", _on)

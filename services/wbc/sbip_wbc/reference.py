@@ -117,3 +117,87 @@ def reference_at(plan: dict[str, Any], t: float) -> Reference:
         foot_velocities=_lerp(plan["foot_velocities"], i, a),
         foot_accelerations=_lerp(plan["foot_accelerations"], i, a),
     )
+
+
+# Plan fields interpolated linearly by reference_at, in the order packed by PlanCursor.
+_PACKED = (
+    "base_position",
+    "base_velocity",
+    "base_acceleration",
+    "base_angular_velocity",
+    "foot_positions",
+    "foot_velocities",
+    "foot_accelerations",
+)
+
+
+class PlanCursor:
+    """:func:`reference_at`, :func:`phase_at` and :func:`force_scale` of one plan at one
+    time, with the per-plan work done once per plan (the WBC ticks a plan several times):
+    the linearly interpolated fields packed into one [k, 48] array (one interpolation
+    instead of nine; each element is computed as in ``_lerp``, so the values are the same
+    bit for bit), the bracket found once per tick, and whether the plan walks.
+    """
+
+    def __init__(self) -> None:
+        self._plan: dict[str, Any] | None = None
+        self._packed = np.zeros((0, 0))
+        self._walking = False
+        self._t = 0.0
+        self._i = 0
+        self._a = 0.0
+
+    def at(self, plan: dict[str, Any], t: float) -> None:
+        """Point the cursor at ``plan`` (packed on its first use) and time ``t`` [s]."""
+        if plan is not self._plan:
+            ts = plan["t"]
+            self._packed = np.concatenate(
+                [np.reshape(plan[f], (len(ts), -1)) for f in _PACKED], axis=1
+            )
+            self._walking = not np.all(plan["contact"])
+            self._plan = plan
+        self._t = t
+        self._i, self._a = _bracket(plan["t"], t)
+
+    def reference(self) -> Reference:
+        """:func:`reference_at` of the plan at the cursor's time."""
+        plan, i, a = self._plan, self._i, self._a
+        row = _lerp(self._packed, i, a)
+        quats = plan["base_orientation"]
+        if len(quats) > 1 and quats[i] @ quats[i + 1] < 0.0:
+            quat = (1.0 - a) * quats[i] - a * quats[i + 1]
+        else:
+            quat = _lerp(quats, i, a)
+        w = plan["base_angular_velocity"]
+        ts = plan["t"]
+        if len(ts) > 1 and ts[i + 1] > ts[i]:
+            w_dot = (w[i + 1] - w[i]) / (ts[i + 1] - ts[i])
+        else:
+            w_dot = np.zeros(3)
+        return Reference(
+            base_position=row[0:3],
+            base_velocity=row[3:6],
+            base_acceleration=row[6:9],
+            base_orientation=quat / np.linalg.norm(quat),
+            base_angular_velocity=row[9:12],
+            base_angular_acceleration=np.asarray(w_dot, dtype=float),
+            foot_positions=row[12:24].reshape(4, 3),
+            foot_velocities=row[24:36].reshape(4, 3),
+            foot_accelerations=row[36:48].reshape(4, 3),
+        )
+
+    def phase(self) -> float:
+        """:func:`phase_at` of the plan at the cursor's time."""
+        return float(_lerp(self._plan["phase"], self._i, self._a))
+
+    def force_scale(
+        self, contact: np.ndarray, fade_time: float, swing_duration: float
+    ) -> np.ndarray | None:
+        """:func:`force_scale` of the plan at the cursor's time."""
+        if fade_time <= 0.0:
+            return None
+        phase = self.phase()
+        since = phase * swing_duration
+        until = (1.0 - phase) * swing_duration
+        s = min(since, until) / fade_time if self._walking else 1.0
+        return np.where(contact, np.clip(s, 0.0, 1.0), 0.0)

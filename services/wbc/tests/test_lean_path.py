@@ -1,0 +1,104 @@
+"""The lean per-tick path against the original one (its oracle), bit for bit, and the
+realtime latency estimate."""
+
+import math
+
+import numpy as np
+import pinocchio as pin
+import pytest
+from sbip_wbc.bench import ScriptedTrot
+from sbip_wbc.node import LatencyEstimator, WbcTicker
+from sbip_wbc.reference import PlanCursor, force_scale, phase_at, reference_at
+
+from sbip.config import resolve
+from sbip.robot_model import build_robot_model
+
+
+def _trot_run(robot_name: str, kind: str, ticks: int, early: float):
+    """Lean and reference tickers side by side on a scripted trot of the controller's own
+    model (the plant follows the lean ticker; both see the same states)."""
+    cfg = resolve(robot_name, overrides={"wbc": {"kind": kind, "early_contact_phase": early}})
+    robot = build_robot_model(cfg["robot"])
+    lean, ref = WbcTicker(cfg, robot), WbcTicker(cfg, robot, reference=True)
+    dt = 1.0 / cfg["rates"]["control_hz"]
+    q, v = robot.q_standing.copy(), np.zeros(robot.model.nv)
+    script = ScriptedTrot(cfg, q, lean.wbc.foot_positions(q), 0.15, standing=False)
+    for k in range(ticks):
+        plan = script.sample(k * dt + dt * np.arange(script.n))
+        state = {"robot": robot_name, "q": q, "v": v}
+        a = lean.tick(int(k * dt * 1e9), state, plan, None)
+        b = ref.tick(int(k * dt * 1e9), state, plan, None)
+        yield lean, ref, a, b
+        if lean.last.found:
+            v = v + lean.last.v_dot * dt
+            q = pin.integrate(robot.model, q, v * dt)
+
+
+@pytest.mark.parametrize(
+    ("robot_name", "kind", "early"),
+    [("anymal_c", "soft", 0.5), ("anymal_c", "rigid", 1.0), ("solo12", "soft", 0.5)],
+)
+def test_lean_tick_equals_the_reference_bit_for_bit(robot_name, kind, early):
+    for lean, ref, a, b in _trot_run(robot_name, kind, 120, early):
+        assert a["tau"].tobytes() == b["tau"].tobytes()
+        for field in ("v_dot", "f_c", "delta_d", "level_residuals"):
+            assert getattr(lean.last, field).tobytes() == getattr(ref.last, field).tobytes()
+        assert [lv.mode for lv in lean.last.levels] == [lv.mode for lv in ref.last.levels]
+        assert (lean.early == ref.early).all()
+
+
+def test_plan_cursor_equals_reference_at():
+    cfg = resolve("anymal_c")
+    robot = build_robot_model(cfg["robot"])
+    q = robot.q_standing
+    feet = WbcTicker(cfg, robot).wbc.foot_positions(q)
+    plan = ScriptedTrot(cfg, q, feet, 0.3, standing=False).sample(0.005 * np.arange(80))
+    cur = PlanCursor()
+    for t in (-0.01, 0.0, 0.0123, 0.2, 0.39, 0.5):
+        cur.at(plan, t)
+        a, b = cur.reference(), reference_at(plan, t)
+        for name in vars(b):
+            assert getattr(a, name).tobytes() == getattr(b, name).tobytes(), name
+        assert cur.phase() == phase_at(plan, t)
+        contact = np.array([True, False, False, True])
+        np.testing.assert_array_equal(
+            cur.force_scale(contact, 0.05, 0.2), force_scale(plan, t, contact, 0.05, 0.2)
+        )
+
+
+def test_latency_estimator_filters_clamps_and_falls_back():
+    est = LatencyEstimator(fallback=0.01, max_s=0.02, weight=0.5, source="emulator")
+    assert est.value == 0.01  # nothing measured yet
+    est.add_emulator(0.0)  # an emulator that does not measure reports 0
+    est.add_emulator(math.nan)
+    assert est.value == 0.01 and est.samples == 0
+    est.add_own(0.004)  # not the selected source
+    assert est.samples == 0
+    est.add_emulator(0.004)  # the first sample is taken as is
+    assert est.value == pytest.approx(0.004)
+    est.add_emulator(0.008)  # then filtered: 0.004 + 0.5 (0.008 - 0.004)
+    assert est.value == pytest.approx(0.006)
+    for _ in range(60):
+        est.add_emulator(0.5)  # far above the clamp
+    assert est.value == 0.02
+    own = LatencyEstimator(fallback=0.05, max_s=0.03, weight=1.0, source="own", transport=0.001)
+    assert own.value == 0.03  # the fallback is clamped too
+    own.add_own(0.002)
+    assert own.value == pytest.approx(0.003)  # own delay + transport
+    fixed = LatencyEstimator(fallback=0.01, source="fixed")
+    fixed.add_emulator(0.002)
+    fixed.add_own(0.002)
+    assert fixed.value == 0.01
+    with pytest.raises(ValueError):
+        LatencyEstimator(0.01, source="guess")
+
+
+def test_realtime_ticker_predicts_by_the_measured_latency_lockstep_by_none():
+    rt = WbcTicker(resolve("anymal_c", overrides={"mode": "realtime"}))
+    assert rt.latency is not None and rt.latency.value == 0.01  # fallback
+    rt.latency.add_emulator(0.0042)
+    q, v = rt.robot.q_standing.copy(), np.zeros(rt.nv)
+    rt.tick(0, {"robot": "anymal_c", "q": q, "v": v}, None, None)
+    assert rt.predict == pytest.approx(0.0042)
+    lock = WbcTicker(resolve("anymal_c"))
+    assert lock.latency is None and lock.predict == 0.0
