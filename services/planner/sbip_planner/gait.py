@@ -72,6 +72,7 @@ class TrotGait:
         self.n_feet = n_feet
         self.start_index: int | None = None  # grid index of the first footstep
         self.stop_index: int | None = None  # grid index of the first standing interval
+        self._contact_rows: np.ndarray | None = None
 
     def grid_index(self, t: float) -> int:
         """Index k of the grid interval [k T_s, (k+1) T_s) holding ``t``."""
@@ -133,6 +134,32 @@ class TrotGait:
         if pair is not None:
             c[list(pair)] = False
         return c
+
+    def schedule(self, ts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The schedule at every time of ``ts`` at once (the plan's samples).
+
+        Returns:
+            grid indices (n,) int, stepping flags (n,), contact flags (n, n_feet), phases
+            (n,): element by element what :meth:`grid_index`, :meth:`stepping_at`,
+            :meth:`contact_at` and :meth:`phase` give (the same float operations).
+        """
+        x = np.asarray(ts, dtype=float) / self.swing_duration
+        fl = np.floor(x + _GRID_EPS)
+        k = fl.astype(np.int64)
+        phase = np.minimum(np.maximum(x - fl, 0.0), 1.0 - 1e-12)
+        n = k.shape[0]
+        if self.start_index is None:
+            return k, np.zeros(n, dtype=bool), np.ones((n, self.n_feet), dtype=bool), phase
+        stepping = k >= self.start_index
+        if self.stop_index is not None:
+            stepping &= k < self.stop_index
+        if self._contact_rows is None:  # row i: contact while pairs[i] swings
+            self._contact_rows = np.ones((2, self.n_feet), dtype=bool)
+            for i, pair in enumerate(self.pairs):
+                self._contact_rows[i, list(pair)] = False
+        contact = self._contact_rows[(k - self.start_index) % 2]
+        contact[~stepping] = True
+        return k, stepping, contact, phase
 
     @property
     def stepping(self) -> bool:

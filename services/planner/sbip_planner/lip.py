@@ -118,11 +118,14 @@ class StepModel:
         self.constant = self.omega2.size == 1
         n = self.omega2.size
         self.dt = self.duration / n
-        # Cumulative flows at the interval boundaries, so that any tau costs one product.
-        self._cum = np.empty((n + 1, 2, 2))
-        self._cum[0] = np.eye(2)
-        for i in range(n):
-            self._cum[i + 1] = _pendulum_flow(self.omega2[i], self.dt) @ self._cum[i]
+        self._end: tuple[np.ndarray, np.ndarray] | None = None
+        self._cum: np.ndarray | None = None
+        if not self.constant:  # (a constant model's flow is one closed form)
+            # Cumulative flows at the interval boundaries, so that any tau costs one product.
+            self._cum = np.empty((n + 1, 2, 2))
+            self._cum[0] = np.eye(2)
+            for i in range(n):
+                self._cum[i + 1] = _pendulum_flow(self.omega2[i], self.dt) @ self._cum[i]
 
     @classmethod
     def linear(cls, duration: float, height: float, gravity: float = GRAVITY) -> StepModel:
@@ -159,9 +162,55 @@ class StepModel:
         return _pendulum_flow(self.omega2[i], tau - i * self.dt) @ self._cum[i]
 
     def matrices(self, tau: float | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """``A(tau)``, ``B(tau)`` with ``s(tau) = A s(0) + B u`` (tau defaults to the end)."""
-        phi = self.flow(self.duration if tau is None else tau)
+        """``A(tau)``, ``B(tau)`` with ``s(tau) = A s(0) + B u`` (tau defaults to the end).
+
+        The end-of-step pair is computed once per model and returned read-only (the MPC,
+        the orbit ratio and the plan sampling all ask for it every tick).
+        """
+        if tau is None:
+            if self._end is None:
+                phi = self.flow(self.duration)
+                b = np.array([1.0 - phi[0, 0], -phi[1, 0]])
+                phi.flags.writeable = False
+                b.flags.writeable = False
+                self._end = (phi, b)
+            return self._end
+        phi = self.flow(tau)
         return phi, np.array([1.0 - phi[0, 0], -phi[1, 0]])
+
+    def flows(self, taus: list[float]) -> tuple[np.ndarray, list[float]]:
+        """``A(tau)`` (len, 2, 2) of each ``tau`` and omega^2 at it.
+
+        The same arithmetic as :meth:`matrices` and :meth:`omega2_at` (scalar ``math``, so
+        the values are bit-identical), without two small arrays per sample; the
+        time-varying products are done in one stacked ``matmul``.
+        """
+        duration = self.duration
+        if self.constant or self.dt <= 0.0:
+            w2 = float(self.omega2[0])
+            if not self.constant:  # dt <= 0: identity flow
+                return np.array([np.eye(2)] * len(taus)).reshape(-1, 2, 2), [w2] * len(taus)
+            w = math.sqrt(max(self.omega2[0], 0.0))
+            rows = []
+            for tau in taus:
+                tau = min(max(float(tau), 0.0), duration)
+                ch = math.cosh(w * tau)
+                sh = math.sinh(w * tau)
+                rows.append(((ch, sh / w if w > 1e-12 else tau), (w * sh, ch)))
+            return np.array(rows).reshape(-1, 2, 2), [w2] * len(taus)
+        n = self.omega2.size
+        rows, js, w2s = [], [], []
+        for tau in taus:
+            w2s.append(float(self.omega2[min(max(int(tau / self.dt), 0), n - 1)]))
+            tau = min(max(float(tau), 0.0), duration)
+            j = min(int(tau / self.dt), n - 1)
+            w = math.sqrt(max(self.omega2[j], 0.0))
+            dt = tau - j * self.dt
+            ch = math.cosh(w * dt)
+            sh = math.sinh(w * dt)
+            rows.append(((ch, sh / w if w > 1e-12 else dt), (w * sh, ch)))
+            js.append(j)
+        return np.matmul(np.array(rows).reshape(-1, 2, 2), self._cum[js]), w2s
 
     def omega2_at(self, tau: float) -> float:
         """omega^2 at ``tau`` (for the acceleration ``xddot = omega^2 (x - u)``)."""

@@ -34,6 +34,8 @@ import piqp
 from sbip_planner.lip import StepModel
 
 DYNAMICS_MODES = ("hard", "soft")
+_SOLVED = int(piqp.PIQP_SOLVED)
+_STATUS_NAMES: dict[int, str] = {}
 VELOCITY_MODES = ("end_of_step", "orbit_mean")
 
 
@@ -157,7 +159,8 @@ class AxisMpc:
         self._hu = np.zeros(n)
         self._p = np.zeros((self.nz, self.nz), order="F")
         self._c = np.zeros(self.nz)
-        self._last_ab: list[tuple[np.ndarray, np.ndarray]] | None = None
+        self._last_key: np.ndarray | None = None
+        self._neg_rw_t: np.ndarray | None = None
         self._fill_constant_rows()
 
     # Index helpers into z.
@@ -225,22 +228,35 @@ class AxisMpc:
         Returns:
             The solution (ZMPs and states including the known ``u_0``, ``s_0``).
         """
-        n, s = self.n, self.s
-        a0, b0 = current_step.matrices()
-        s0 = a0 @ np.asarray(state_now, dtype=float) + b0 * zmp_now
-        mats = [m.matrices() for m in future_steps]
-        if len(mats) != n:
-            raise ValueError(f"expected {n} future step models, got {len(mats)}")
-        matrices_changed = self._last_ab is None or any(
-            not (np.array_equal(a, a_old) and np.array_equal(b, b_old))
-            for (a, b), (a_old, b_old) in zip(mats, self._last_ab, strict=True)
+        return self.solve_prepared(
+            state_now, zmp_now, StepBatch(current_step, future_steps, self.s), v_des, zmp1_fixed
         )
+
+    def solve_prepared(
+        self,
+        state_now: np.ndarray,
+        zmp_now: float,
+        steps: StepBatch,
+        v_des: np.ndarray,
+        zmp1_fixed: float | None = None,
+    ) -> AxisSolution:
+        """:meth:`solve` with the step matrices already gathered (shared by both axes)."""
+        n, s = self.n, self.s
+        if len(steps.mats) != n:
+            raise ValueError(f"expected {n} future step models, got {len(steps.mats)}")
+        a0, b0 = steps.current
+        s0 = a0 @ np.asarray(state_now, dtype=float) + b0 * zmp_now
+        # The QP's matrices depend only on the future steps' A, B: rebuild P (and A_eq)
+        # only when those values change.
+        # (The keys always have the same shape: array_equal's element test, NaN unequal.)
+        matrices_changed = self._last_key is None or not (steps.key == self._last_key).all()
+        mats = steps.mats
         # Known right-hand sides.
         self._b[:n] = 0.0
         self._b[0] = zmp_now
         self._b[n : 2 * n] = v_des
         if s.velocity_tracking == "orbit_mean":
-            self._b[n : 2 * n] *= [orbit_velocity_ratio(m) for m in future_steps]
+            self._b[n : 2 * n] *= steps.ratios
         a1 = mats[0][0]
         dyn_rhs = np.zeros(2 * n)
         dyn_rhs[0:2] = a1 @ s0
@@ -254,10 +270,11 @@ class AxisMpc:
             self._b[2 * n :] = dyn_rhs
         else:
             self._beq[:] = dyn_rhs
-        rw = self._r * self._w[:, None]
-        if matrices_changed:
+        if matrices_changed or self._neg_rw_t is None:
+            rw = self._r * self._w[:, None]
             self._p[:] = self._r.T @ rw
-        np.matmul(-rw.T, self._b, out=self._c)
+            self._neg_rw_t = -rw.T
+        np.matmul(self._neg_rw_t, self._b, out=self._c)
         d = s.max_step_length
         self._hl[:] = -d
         self._hu[:] = d
@@ -292,11 +309,12 @@ class AxisMpc:
             self._solver.update(
                 c=self._c, b=self._beq if hard else None, h_l=self._hl, h_u=self._hu
             )
-        self._last_ab = [(a.copy(), b.copy()) for a, b in mats]
+        self._last_key = steps.key
         t0 = time.perf_counter()
         status = self._solver.solve()
         elapsed = time.perf_counter() - t0
-        z = np.array(self._solver.result.x)
+        result = self._solver.result
+        z = np.array(result.x)
         zmp = np.empty(n + 1)
         zmp[0] = zmp_now
         zmp[1:] = z[0::3]
@@ -304,15 +322,50 @@ class AxisMpc:
         states[0] = s0
         states[1:, 0] = z[1::3]
         states[1:, 1] = z[2::3]
-        found = status == piqp.PIQP_SOLVED and bool(np.all(np.isfinite(z)))
+        code = int(status)
+        found = code == _SOLVED and bool(np.isfinite(z).all())
+        name = _STATUS_NAMES.get(code)
+        if name is None:  # the pybind11 enum's str() is slow: once per status
+            name = _STATUS_NAMES[code] = str(status)
         return AxisSolution(
             found=found,
             zmp=zmp,
             states=states,
-            iterations=int(self._solver.result.info.iter),
+            iterations=result.info.iter,
             solve_time=elapsed,
-            status=str(status),
+            status=name,
         )
+
+
+class StepBatch:
+    """The step matrices one MPC tick needs, gathered once for both axes.
+
+    ``current`` is ``(A, B)`` of the rest of the current step, ``mats`` those of the N
+    future steps, ``key`` their values in one array (to detect a change), ``ratios`` the
+    orbit velocity ratios (``orbit_mean`` only), ``models`` the model objects.
+    """
+
+    __slots__ = ("current", "key", "mats", "models", "ratios")
+
+    def __init__(
+        self, current_step: StepModel, future_steps: list[StepModel], settings: MpcSettings
+    ) -> None:
+        self.current = current_step.matrices()
+        self.models = tuple(future_steps)
+        self.mats = [m.matrices() for m in self.models]
+        self.key = np.concatenate([np.concatenate((a.ravel(), b)) for a, b in self.mats])
+        self.ratios = None
+        if settings.velocity_tracking == "orbit_mean":
+            self.ratios = np.array([_orbit_ratio_cached(m) for m in self.models])
+
+
+def _orbit_ratio_cached(step: StepModel) -> float:
+    """:func:`orbit_velocity_ratio` once per model object."""
+    ratio = getattr(step, "_orbit_ratio", None)
+    if ratio is None:
+        ratio = orbit_velocity_ratio(step)
+        step._orbit_ratio = ratio
+    return ratio
 
 
 @dataclass
@@ -330,7 +383,10 @@ class MpcSolution:
     @property
     def zmp(self) -> np.ndarray:
         """Planned ZMPs (N+1, 2): current, then N footsteps."""
-        return np.stack([self.x.zmp, self.y.zmp], axis=1)
+        out = np.empty((self.x.zmp.shape[0], 2))
+        out[:, 0] = self.x.zmp
+        out[:, 1] = self.y.zmp
+        return out
 
 
 class FootstepMpc:
@@ -362,10 +418,7 @@ class FootstepMpc:
         t0 = time.perf_counter()
         fx = None if zmp1_fixed_xy is None else float(zmp1_fixed_xy[0])
         fy = None if zmp1_fixed_xy is None else float(zmp1_fixed_xy[1])
-        sx = self.x.solve(
-            state_now_xy[0], float(zmp_now_xy[0]), current_step, future_steps, v_des_xy[:, 0], fx
-        )
-        sy = self.y.solve(
-            state_now_xy[1], float(zmp_now_xy[1]), current_step, future_steps, v_des_xy[:, 1], fy
-        )
+        steps = StepBatch(current_step, future_steps, self.settings)
+        sx = self.x.solve_prepared(state_now_xy[0], float(zmp_now_xy[0]), steps, v_des_xy[:, 0], fx)
+        sy = self.y.solve_prepared(state_now_xy[1], float(zmp_now_xy[1]), steps, v_des_xy[:, 1], fy)
         return MpcSolution(sx, sy, time.perf_counter() - t0)

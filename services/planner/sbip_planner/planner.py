@@ -31,25 +31,26 @@ foot-sphere centres, ``foot_radius`` above it along the normal.
 from __future__ import annotations
 
 import math
+import struct
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 import pinocchio as pin
 
-from sbip.plane import ground_under_spheres, plane_height, plane_normal
+from sbip.plane import ground_under_spheres, plane_height
 from sbip.robot_model import build_robot_model
+from sbip_planner import kernels
 from sbip_planner.gait import TrotGait, pair_indices
 from sbip_planner.lip import GRAVITY, StepModel
 from sbip_planner.mpc import FootstepMpc, MpcSettings, MpcSolution
 from sbip_planner.trajectory import (
+    SWING_SIZE,
     SwingTrajectory,
     base_height,
     base_rotation,
     foot_angles,
-    footholds_xy,
     quaternion_from_matrix,
-    rotate_heading,
     step_height,
     yaw_of,
 )
@@ -205,6 +206,16 @@ class MotionPlanner:
         nominal = np.array([base0.actInv(self.data.oMf[f]).translation[:2] for f in self.foot_ids])
         self.foot_angles = foot_angles(nominal, self.p.foothold_angle)
         self.info = StepInfo(vertical_model=self.p.vertical_model)
+        # Workspaces reused every tick (nothing returned or kept refers to them).
+        nf = self.n_feet
+        self._feet = np.empty((nf, 3))
+        self._feet_vel = np.empty((nf, 3))
+        self._swing_table = np.zeros((nf, SWING_SIZE))  # the swings under way, packed
+        self._next_table = np.zeros((nf, SWING_SIZE))  # the next footstep's, per plan
+        self._stance_later = np.empty((nf, 3))
+        self._sample_steps = np.arange(self.p.n_samples)
+        self._future: tuple[tuple, StepModel] | None = None
+        kernels.warm_up(self.p.n_samples, nf)
         self.reset()
 
     def reset(self) -> None:
@@ -229,15 +240,20 @@ class MotionPlanner:
     def _kinematics(
         self, q: np.ndarray, v: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Base rotation, foot centres and foot velocities (world) by forward kinematics."""
-        pin.forwardKinematics(self.model, self.data, q, v)
-        pin.updateFramePlacements(self.model, self.data)
-        rot = self.data.oMi[1].rotation.copy()
-        feet = np.empty((self.n_feet, 3))
-        vel = np.empty((self.n_feet, 3))
+        """Base rotation, foot centres and foot velocities (world) by forward kinematics.
+
+        Only the foot frames are placed (the same product per frame as
+        ``updateFramePlacements``); the foot arrays are workspaces, valid until the next
+        call.
+        """
+        model, data = self.model, self.data
+        pin.forwardKinematics(model, data, q, v)
+        rot = data.oMi[1].rotation.copy()
+        feet, vel = self._feet, self._feet_vel
+        lwa = pin.LOCAL_WORLD_ALIGNED
         for i, f in enumerate(self.foot_ids):
-            feet[i] = self.data.oMf[f].translation
-            vel[i] = pin.getFrameVelocity(self.model, self.data, f, pin.LOCAL_WORLD_ALIGNED).linear
+            feet[i] = pin.updateFramePlacement(model, data, f).translation
+            vel[i] = pin.getFrameVelocity(model, data, f, lwa).linear
         return rot, feet, vel
 
     def _centre_plane(self, ground: np.ndarray) -> np.ndarray:
@@ -286,7 +302,7 @@ class MotionPlanner:
                 self._rigid_plane = np.zeros(3)
             self._stance_latch[:] = feet
         # Gait and yaw command.
-        moving = bool(np.max(np.abs(cmd)) > p.command_deadband)
+        moving = bool(np.abs(cmd).max() > p.command_deadband)
         self.gait.update(t, moving)
         if self._t_prev is not None and self.gait.stepping_at(t):
             # Only the part of the tick since the first footstep turns the heading.
@@ -305,7 +321,7 @@ class MotionPlanner:
         else:
             ground = self._rigid_plane
         centres = self._centre_plane(ground)
-        normal = plane_normal(ground)
+        normal = _plane_normal(ground)
 
         if self.kind == "soft":
             h_com = base_height(
@@ -362,7 +378,7 @@ class MotionPlanner:
                 )
 
         if p.zmp0_source == "stance_feet":
-            zmp0 = feet[contact_now, :2].mean(axis=0)
+            zmp0 = _mean_rows(feet[contact_now, :2])
         else:
             g_eff = GRAVITY + (self._acc_filtered[2] if time_varying else 0.0)
             zmp0 = base_pos[:2] - h_pend * self._acc_filtered[:2] / max(g_eff, 0.1 * GRAVITY)
@@ -381,31 +397,32 @@ class MotionPlanner:
                 td = (self.mass * GRAVITY / (n_step * kp), 0.0)  # equilibrium until seen
             else:
                 td = self._touchdown_vertical
-            future = StepModel.time_varying(
-                p.swing_duration,
-                h_pend,
-                n_step * kp,
-                n_step * kd,
-                self.mass,
-                td[0],
-                td[1],
-                p.vertical_substeps,
+            future = self._future_model(
+                (
+                    p.swing_duration,
+                    h_pend,
+                    n_step * kp,
+                    n_step * kd,
+                    self.mass,
+                    td[0],
+                    td[1],
+                    p.vertical_substeps,
+                )
             )
         else:
             current = StepModel.linear(t_rem, h_pend)
-            future = StepModel.linear(p.swing_duration, h_pend)
+            future = self._future_model((p.swing_duration, h_pend))
         futures = [future] * p.horizon
 
         # Desired velocity per footstep: the heading-frame command rotated by the yaw
-        # command at the end of that footstep.
-        v_des = np.array(
-            [
-                rotate_heading(cmd[:2], self._yaw_cmd + yaw_rate * (t_rem + i * p.swing_duration))
-                for i in range(1, p.horizon + 1)
-            ]
-        )
-        if not moving:
-            v_des[:] = 0.0
+        # command at the end of that footstep (rotate_heading, inlined).
+        v_des = np.zeros((p.horizon, 2))
+        if moving:
+            c0, c1 = cmd[0], cmd[1]
+            for i in range(1, p.horizon + 1):
+                yaw = self._yaw_cmd + yaw_rate * (t_rem + i * p.swing_duration)
+                c, s = math.cos(yaw), math.sin(yaw)
+                v_des[i - 1] = (c * c0 - s * c1, s * c0 + c * c1)
         state_now = np.array([[base_pos[0], base_vel[0]], [base_pos[1], base_vel[1]]])
         # First footstep from standing: its stance pair is already down, so its ZMP is
         # their midpoint rather than a free variable.
@@ -414,7 +431,7 @@ class MotionPlanner:
         first_pair = self.gait.swing_pair_at(t0 + 1.5 * p.swing_duration)
         if not self.gait.stepping_at(t) and first_pair is not None:
             support = [f for f in range(self.n_feet) if f not in first_pair]
-            zmp1_fixed = feet[support, :2].mean(axis=0)
+            zmp1_fixed = _mean_rows(feet[support, :2])
         sol = self.mpc.solve(state_now, zmp0, current, futures, v_des, zmp1_fixed)
         if sol.found:
             zmp = sol.zmp
@@ -432,8 +449,9 @@ class MotionPlanner:
         self.info.future_model = future
 
         # Footholds (20): each foot lands at the end of the footstep in which it next
-        # swings, around the ZMP of the footstep after it.
-        next_swing = np.full(self.n_feet, -1)
+        # swings, around the ZMP of the footstep after it (footholds_xy, for all feet).
+        nf = self.n_feet
+        next_swing = [-1] * nf
         for j in range(p.horizon + 1):
             pair = self.gait.swing_pair_at(t0 + (j + 0.5) * p.swing_duration)
             if pair is None:
@@ -441,19 +459,25 @@ class MotionPlanner:
             for f in pair:
                 if next_swing[f] < 0:
                     next_swing[f] = j
-        footholds = np.empty((self.n_feet, 3))
-        for f in range(self.n_feet):
-            j = int(next_swing[f])
+        i_zmp = [1] * nf
+        yaw_land = np.empty(nf)
+        for f in range(nf):
+            j = next_swing[f]
             if j < 0:  # standing with no step scheduled: the stance (20) around u_1
-                i_zmp, t_land = 1, t
+                t_land = t
             else:
-                i_zmp, t_land = min(j + 1, p.horizon), t0 + (j + 1) * p.swing_duration
-            yaw_land = self._yaw_cmd + yaw_rate * (t_land - t)
-            xy = footholds_xy(zmp[i_zmp], yaw_land, p.foothold_radius, self.foot_angles[f : f + 1])[
-                0
-            ]
-            footholds[f, :2] = xy
-            footholds[f, 2] = plane_height(centres, xy[0], xy[1]) - p.touchdown_depth
+                i_zmp[f], t_land = min(j + 1, p.horizon), t0 + (j + 1) * p.swing_duration
+            yaw_land[f] = self._yaw_cmd + yaw_rate * (t_land - t)
+        ang = yaw_land + self.foot_angles
+        circle = np.empty((nf, 2))
+        circle[:, 0] = np.cos(ang)
+        circle[:, 1] = np.sin(ang)
+        xy = zmp[i_zmp] + p.foothold_radius * circle
+        footholds = np.empty((nf, 3))
+        footholds[:, :2] = xy
+        footholds[:, 2] = (
+            centres[0] * xy[:, 0] + centres[1] * xy[:, 1] + centres[2] - p.touchdown_depth
+        )
         phase_now = self.gait.phase(t)
         swing_now = self.gait.swing_pair_at(t) or ()
         for f in swing_now:
@@ -466,10 +490,13 @@ class MotionPlanner:
         t_end = t0 + p.swing_duration
         for f in swing_now:
             if f in self._swing:
-                pos, vel, _ = self._swing[f].evaluate(t)
+                pos, vel = np.empty(3), np.empty(3)
+                kernels.evaluate_swing_compiled(self._swing_table[f], t, pos, vel, np.empty(3))
             else:
                 pos, vel = self._lift_off[f], np.zeros(3)
-            self._swing[f] = self._make_swing(t, t0, pos, vel, footholds[f], centres, h_step)
+            self._swing[f] = self._make_swing(
+                t, t0, pos, vel, footholds[f], centres, h_step, self._swing_table[f]
+            )
 
         out = self._sample(
             t,
@@ -486,7 +513,6 @@ class MotionPlanner:
             normal,
             h_com,
             h_step,
-            feet,
             yaw_rate,
         )
         out.update(
@@ -498,6 +524,21 @@ class MotionPlanner:
             kind=self.kind,
         )
         return out
+
+    def _future_model(self, args: tuple) -> StepModel:
+        """The future footsteps' model, rebuilt only when its arguments change.
+
+        ``(duration, height)`` is the linearised model, a longer tuple the time-varying
+        one; the cache compares the arguments bit for bit, so a hit is the same model.
+        """
+        key = struct.pack(f"{len(args)}d", *args)
+        if self._future is None or self._future[0] != key:
+            if len(args) == 2:
+                model = StepModel.linear(*args)
+            else:
+                model = StepModel.time_varying(*args[:-1], int(args[-1]))
+            self._future = (key, model)
+        return self._future[1]
 
     # ------------------------------------------------------------------ helpers
     def _vertical_state(
@@ -533,10 +574,12 @@ class MotionPlanner:
         foothold: np.ndarray,
         centres: np.ndarray,
         h_step: float,
+        params: np.ndarray | None = None,
     ) -> SwingTrajectory:
         p = self.p
-        mid = 0.5 * (np.asarray(pos[:2]) + foothold[:2])
-        z_apex = plane_height(centres, mid[0], mid[1]) + h_step
+        mid_x = 0.5 * (pos[0] + foothold[0])
+        mid_y = 0.5 * (pos[1] + foothold[1])
+        z_apex = centres[0] * mid_x + centres[1] * mid_y + centres[2] + h_step
         return SwingTrajectory(
             t,
             t_lift,
@@ -548,6 +591,7 @@ class MotionPlanner:
             foothold[2],
             -p.touchdown_velocity,
             p.swing_horizontal_fraction,
+            params,
         )
 
     def _sample(
@@ -566,85 +610,122 @@ class MotionPlanner:
         normal: np.ndarray,
         h_com: float,
         h_step: float,
-        feet: np.ndarray,
         yaw_rate: float,
     ) -> dict[str, Any]:
-        """Sample the generalized trajectory at 1/control_hz from ``t``."""
+        """Sample the generalized trajectory at 1/control_hz from ``t``.
+
+        Vectorised over the samples (feet by the compiled kernel, base by stacked numpy);
+        element by element the same operations as the per-sample loop it replaces.
+        """
         p = self.p
         n, nf = p.n_samples, self.n_feet
-        ts = t + p.control_dt * np.arange(n)
+        ts = t + p.control_dt * self._sample_steps
+        k_idx, stepping, contact, phase = self.gait.schedule(ts)
+        j = k_idx - self.gait.grid_index(t)
+        later = j != 0
+        s_now = np.array([[base_pos[0], base_vel[0]], [base_pos[1], base_vel[1]]])
+
+        # Feet. A foot swinging now stands on its foothold in later footsteps; the next
+        # swing of a foot lifts off at the start of the first later footstep it swings in.
+        stance_later = self._stance_later
+        swinging = self._swing
+        for f in range(nf):
+            stance_later[f] = footholds[f] if f in swinging else self._stance_latch[f]
+        if later.any():
+            swing_later = later[:, None] & ~contact
+            for f in range(nf):
+                ks = np.flatnonzero(swing_later[:, f])
+                if ks.size:
+                    t_lift = t0 + int(j[ks[0]]) * p.swing_duration
+                    self._make_swing(
+                        t_lift,
+                        t_lift,
+                        stance_later[f],
+                        np.zeros(3),
+                        footholds[f],
+                        centres,
+                        h_step,
+                        self._next_table[f],
+                    )
+        fp = np.empty((n, nf, 3))
+        fv = np.empty((n, nf, 3))
+        fa = np.empty((n, nf, 3))
+        kernels.sample_feet(
+            ts,
+            later,
+            contact,
+            self._stance_latch,
+            stance_later,
+            self._swing_table,
+            self._next_table,
+            fp,
+            fv,
+            fa,
+        )
+
+        # Base.
         bp = np.empty((n, 3))
         bv = np.empty((n, 3))
         ba = np.empty((n, 3))
         quat = np.empty((n, 4))
         omega = np.zeros((n, 3))
-        fp = np.empty((n, nf, 3))
-        fv = np.zeros((n, nf, 3))
-        fa = np.zeros((n, nf, 3))
-        contact = np.empty((n, nf), dtype=bool)
-        phase = np.empty(n)
-        s_now = np.array([[base_pos[0], base_vel[0]], [base_pos[1], base_vel[1]]])
-        # CoM state at the end of the current footstep and after each later one.
-        ends = [None] * (p.horizon + 1)
-        a0, b0 = current.matrices()
-        ends[0] = s_now @ a0.T + np.outer(zmp[0], b0)
-        af, bf = future.matrices()
-        for j in range(1, p.horizon + 1):
-            ends[j] = ends[j - 1] @ af.T + np.outer(zmp[j], bf)
-        next_swings: dict[int, SwingTrajectory] = {}
-        orient = self.kind == "soft" and p.orient_to_terrain
-        z_axis = normal if orient else np.array([0.0, 0.0, 1.0])
-        for k, tk in enumerate(ts):
-            j = self.gait.grid_index(tk) - self.gait.grid_index(t)
-            c = self.gait.contact_at(tk)
-            contact[k] = c
-            phase[k] = self.gait.phase(tk)
-            stepping = self.gait.stepping_at(tk)
-            # Feet.
-            for f in range(nf):
-                if j == 0:
-                    if c[f]:
-                        fp[k, f] = self._stance_latch[f]
-                    else:
-                        fp[k, f], fv[k, f], fa[k, f] = self._swing[f].evaluate(tk)
-                else:
-                    landed = f in self._swing  # swinging now: on its foothold afterwards
-                    if c[f]:
-                        fp[k, f] = footholds[f] if landed else self._stance_latch[f]
-                    else:
-                        if f not in next_swings:
-                            start = footholds[f] if landed else self._stance_latch[f]
-                            t_lift = t0 + j * p.swing_duration
-                            next_swings[f] = self._make_swing(
-                                t_lift, t_lift, start, np.zeros(3), footholds[f], centres, h_step
-                            )
-                        fp[k, f], fv[k, f], fa[k, f] = next_swings[f].evaluate(tk)
-            # Base.
-            if stepping:
-                jj = min(j, p.horizon)
-                if jj == 0:
-                    model, tau, s_start = current, tk - t, s_now
-                else:
-                    model, tau, s_start = future, tk - (t0 + jj * p.swing_duration), ends[jj - 1]
-                am, bm = model.matrices(tau)
-                s = s_start @ am.T + np.outer(zmp[jj], bm)
-                bp[k, :2] = s[:, 0]
-                bv[k, :2] = s[:, 1]
-                ba[k, :2] = model.omega2_at(tau) * (s[:, 0] - zmp[jj])
-                yaw = self._yaw_cmd + yaw_rate * (tk - t)
-                omega[k] = yaw_rate * z_axis
+        yaw = np.empty(n)
+        st = np.flatnonzero(stepping)
+        if st.size:
+            jj = np.minimum(j[st], p.horizon)
+            jj_list = jj.tolist()
+            # CoM state at the end of the current footstep and after each later one (as
+            # far as the samples reach).
+            ends: list[np.ndarray] = []
+            if jj_list[-1] > 0:
+                a0, b0 = current.matrices()
+                ends.append(s_now @ a0.T + np.outer(zmp[0], b0))
+                af, bf = future.matrices()
+                for jx in range(1, jj_list[-1]):
+                    ends.append(ends[jx - 1] @ af.T + np.outer(zmp[jx], bf))
+            tk = ts[st]
+            # The samples in the current footstep come first (jj is non-decreasing).
+            n_cur = jj_list.count(0)
+            taus = (tk[:n_cur] - t).tolist()
+            taus_later = (tk[n_cur:] - (t0 + jj[n_cur:] * p.swing_duration)).tolist()
+            if n_cur and taus_later:
+                flows, w2 = current.flows(taus)
+                flows_later, w2_later = future.flows(taus_later)
+                flows = np.concatenate((flows, flows_later))
+                w2 += w2_later
+            elif n_cur:
+                flows, w2 = current.flows(taus)
             else:
-                bp[k, :2] = fp[k, c, :2].mean(axis=0)
-                bv[k, :2] = 0.0
-                ba[k, :2] = 0.0
-                yaw = self._yaw_cmd + yaw_rate * max(min(tk, t_end) - t, 0.0)
-            bp[k, 2] = plane_height(ground, bp[k, 0], bp[k, 1]) + h_com
-            bv[k, 2] = ground[0] * bv[k, 0] + ground[1] * bv[k, 1]
-            ba[k, 2] = ground[0] * ba[k, 0] + ground[1] * ba[k, 1]
-            if orient:
-                quat[k] = quaternion_from_matrix(base_rotation(yaw, normal))
-            else:  # level base: a rotation about world z
-                quat[k] = (0.0, 0.0, math.sin(0.5 * yaw), math.cos(0.5 * yaw))
+                flows, w2 = future.flows(taus_later)
+            s_start = np.array([s_now if jx == 0 else ends[jx - 1] for jx in jj_list])
+            b = np.empty((st.size, 2))
+            b[:, 0] = 1.0 - flows[:, 0, 0]
+            b[:, 1] = -flows[:, 1, 0]
+            u = zmp[jj]
+            s = np.matmul(s_start, flows.transpose(0, 2, 1)) + u[:, :, None] * b[:, None, :]
+            bp[st, :2] = s[:, :, 0]
+            bv[st, :2] = s[:, :, 1]
+            ba[st, :2] = np.array(w2)[:, None] * (s[:, :, 0] - u)
+            yaw[st] = self._yaw_cmd + yaw_rate * (tk - t)
+            orient = self.kind == "soft" and p.orient_to_terrain
+            omega[st] = yaw_rate * (normal if orient else np.array([0.0, 0.0, 1.0]))
+        if st.size < n:
+            ns = np.flatnonzero(~stepping)
+            bp[ns, :2] = fp[ns][:, :, :2].mean(axis=1)  # standing: all feet in contact
+            bv[ns, :2] = 0.0
+            ba[ns, :2] = 0.0
+            yaw[ns] = self._yaw_cmd + yaw_rate * np.maximum(np.minimum(ts[ns], t_end) - t, 0.0)
+        bp[:, 2] = ground[0] * bp[:, 0] + ground[1] * bp[:, 1] + ground[2] + h_com
+        bv[:, 2] = ground[0] * bv[:, 0] + ground[1] * bv[:, 1]
+        ba[:, 2] = ground[0] * ba[:, 0] + ground[1] * ba[:, 1]
+        if self.kind == "soft" and p.orient_to_terrain:
+            for k, yk in enumerate(yaw):
+                quat[k] = quaternion_from_matrix(base_rotation(yk, normal))
+        else:  # level base: a rotation about world z
+            quat[:, :2] = 0.0
+            half = (0.5 * yaw).tolist()
+            quat[:, 2] = [math.sin(h) for h in half]
+            quat[:, 3] = [math.cos(h) for h in half]
         return {
             "t": ts,
             "base_position": bp,
@@ -658,3 +739,15 @@ class MotionPlanner:
             "contact": contact,
             "phase": phase,
         }
+
+
+def _plane_normal(plane: np.ndarray) -> np.ndarray:
+    """``sbip.plane.plane_normal`` without ``np.linalg.norm``'s checks (the same dot and
+    square root, so the same value)."""
+    n = np.array([-plane[0], -plane[1], 1.0])
+    return n / math.sqrt(n.dot(n))
+
+
+def _mean_rows(rows: np.ndarray) -> np.ndarray:
+    """``rows.mean(axis=0)`` without its Python wrapper: the same sum, divided by the count."""
+    return np.add.reduce(rows, axis=0) / rows.shape[0]

@@ -88,6 +88,25 @@ def cubic_evaluate(coef: np.ndarray, s: float) -> tuple[np.ndarray, np.ndarray, 
     )
 
 
+# Layout of a swing's packed parameters (one float64 row, read by the sampling kernel):
+# times, foothold xy, horizontal cubic x and y, start of the second vertical piece (inf if
+# none), the two vertical cubics.
+SWING_T_NOW, SWING_T_END, SWING_T_H_END, SWING_FX, SWING_FY = range(5)
+SWING_HX, SWING_HY, SWING_T_V1, SWING_V0, SWING_V1 = 5, 9, 13, 14, 18
+SWING_SIZE = 22
+
+
+def _cubic(p0: float, v0: float, p1: float, v1: float, duration: float) -> tuple:
+    """:func:`cubic_coefficients` of one coordinate, on scalars (the same arithmetic)."""
+    if duration <= 1e-9:
+        return p1, v1, 0.0, 0.0
+    t = duration
+    dp = p1 - p0
+    c2 = (3.0 * dp - (2.0 * v0 + v1) * t) / t**2
+    c3 = (-2.0 * dp + (v0 + v1) * t) / t**3
+    return p0, v0, c2, c3
+
+
 class SwingTrajectory:
     """Swing-foot trajectory of one footstep, re-planned from the current reference state.
 
@@ -97,6 +116,9 @@ class SwingTrajectory:
     velocity at mid-swing, then touchdown over the second half; the piece under way starts
     from the current reference, so position and velocity stay continuous across
     re-plans.
+
+    The coefficients live in one packed row (``params``, layout ``SWING_*``) that
+    :func:`sbip_planner.kernels.sample_feet` evaluates for a whole plan at once.
     """
 
     def __init__(
@@ -111,6 +133,7 @@ class SwingTrajectory:
         z_touchdown: float,
         vz_touchdown: float = 0.0,
         horizontal_fraction: float = 1.0,
+        params: np.ndarray | None = None,
     ) -> None:
         """Args:
         t_now: time of the re-plan [s] (in [t_lift, t_lift + duration]).
@@ -123,60 +146,92 @@ class SwingTrajectory:
         vz_touchdown: vertical velocity at touchdown [m/s].
         horizontal_fraction: part of the swing in which the foot reaches the foothold
             horizontally, in (0, 1].
+        params: a (SWING_SIZE,) row to fill (a view into the planner's table), or None.
         """
         self.t_lift = t_lift
         self.t_mid = t_lift + 0.5 * duration
         self.t_end = t_lift + duration
         self.t_now = t_now
-        self.foothold = np.array([foothold_xy[0], foothold_xy[1], z_touchdown])
         self.z_apex = z_apex
         self.t_h_end = max(t_lift + horizontal_fraction * duration, t_now)
-        self.h_coef = cubic_coefficients(
-            position[:2], velocity[:2], foothold_xy, np.zeros(2), self.t_h_end - t_now
-        )
+        # Python floats: the same IEEE arithmetic as on numpy scalars, several times faster.
+        fx, fy = float(foothold_xy[0]), float(foothold_xy[1])
+        px, py, pz = (float(x) for x in position[:3])
+        vx, vy, vz = (float(x) for x in velocity[:3])
+        t_h = self.t_h_end - t_now
+        hx = _cubic(px, vx, fx, 0.0, t_h)
+        hy = _cubic(py, vy, fy, 0.0, t_h)
         # Vertical pieces: (start time, coefficients), last piece ends at t_end.
-        self.v_pieces: list[tuple[float, np.ndarray]] = []
         if t_now < self.t_mid:
-            self.v_pieces.append(
-                (
-                    t_now,
-                    cubic_coefficients(position[2], velocity[2], z_apex, 0.0, self.t_mid - t_now),
-                )
-            )
-            self.v_pieces.append(
-                (
-                    self.t_mid,
-                    cubic_coefficients(
-                        z_apex, 0.0, z_touchdown, vz_touchdown, self.t_end - self.t_mid
-                    ),
-                )
-            )
+            v0 = _cubic(pz, vz, z_apex, 0.0, self.t_mid - t_now)
+            v1 = _cubic(z_apex, 0.0, z_touchdown, vz_touchdown, self.t_end - self.t_mid)
+            t_v1 = self.t_mid
         else:
-            self.v_pieces.append(
-                (
-                    t_now,
-                    cubic_coefficients(
-                        position[2], velocity[2], z_touchdown, vz_touchdown, self.t_end - t_now
-                    ),
-                )
-            )
+            v0 = _cubic(pz, vz, z_touchdown, vz_touchdown, self.t_end - t_now)
+            v1 = (0.0, 0.0, 0.0, 0.0)
+            t_v1 = math.inf
+        row = np.empty(SWING_SIZE) if params is None else params
+        row[:] = (t_now, self.t_end, self.t_h_end, fx, fy, *hx, *hy, t_v1, *v0, *v1)
+        self.params = row
+        self._z_touchdown = z_touchdown
+
+    @property
+    def foothold(self) -> np.ndarray:
+        """Touchdown target (3,) [m]."""
+        r = self.params
+        return np.array([r[SWING_FX], r[SWING_FY], self._z_touchdown])
+
+    @property
+    def h_coef(self) -> np.ndarray:
+        """Horizontal cubic coefficients (4, 2), in the time since ``t_now``."""
+        r = self.params
+        return np.column_stack((r[SWING_HX : SWING_HX + 4], r[SWING_HY : SWING_HY + 4]))
+
+    @property
+    def v_pieces(self) -> list[tuple[float, np.ndarray]]:
+        """Vertical pieces: (start time, coefficients (4,))."""
+        r = self.params
+        pieces = [(self.t_now, r[SWING_V0 : SWING_V0 + 4].copy())]
+        if r[SWING_T_V1] != math.inf:
+            pieces.append((float(r[SWING_T_V1]), r[SWING_V1 : SWING_V1 + 4].copy()))
+        return pieces
 
     def evaluate(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Foot position, velocity, acceleration (world) at ``t`` (clamped to the swing)."""
-        t = min(max(t, self.t_now), self.t_end)
-        if t >= self.t_h_end:  # at the foothold horizontally: hold it
-            ph, vh, ah = self.foothold[:2], np.zeros(2), np.zeros(2)
-        else:
-            ph, vh, ah = cubic_evaluate(self.h_coef, t - self.t_now)
-        t0, coef = self.v_pieces[0]
-        if len(self.v_pieces) > 1 and t >= self.v_pieces[1][0]:
-            t0, coef = self.v_pieces[1]
-        pz, vz, az = cubic_evaluate(coef, t - t0)
-        return (
-            np.array([ph[0], ph[1], pz]),
-            np.array([vh[0], vh[1], vz]),
-            np.array([ah[0], ah[1], az]),
-        )
+        pos, vel, acc = np.empty(3), np.empty(3), np.empty(3)
+        evaluate_swing(self.params.tolist(), t, pos, vel, acc)
+        return pos, vel, acc
+
+
+def evaluate_swing(
+    r: np.ndarray | list[float], t: float, pos: np.ndarray, vel: np.ndarray, acc: np.ndarray
+) -> None:
+    """Evaluate the packed swing ``r`` at ``t`` into ``pos``, ``vel``, ``acc`` (3,).
+
+    The reference the compiled kernel is tested against: clamp to the swing, hold the
+    foothold after ``t_h_end``, otherwise the cubic of :func:`cubic_evaluate` (same
+    operation order).
+    """
+    t_now = r[SWING_T_NOW]
+    t = min(max(t, t_now), r[SWING_T_END])
+    if t >= r[SWING_T_H_END]:  # at the foothold horizontally: hold it
+        pos[0], pos[1] = r[SWING_FX], r[SWING_FY]
+        vel[0] = vel[1] = acc[0] = acc[1] = 0.0
+    else:
+        s = t - t_now
+        for i, o in ((0, SWING_HX), (1, SWING_HY)):
+            c0, c1, c2, c3 = r[o], r[o + 1], r[o + 2], r[o + 3]
+            pos[i] = c0 + s * (c1 + s * (c2 + s * c3))
+            vel[i] = c1 + s * (2.0 * c2 + 3.0 * s * c3)
+            acc[i] = 2.0 * c2 + 6.0 * s * c3
+    if t >= r[SWING_T_V1]:
+        o, s = SWING_V1, t - r[SWING_T_V1]
+    else:
+        o, s = SWING_V0, t - t_now
+    c0, c1, c2, c3 = r[o], r[o + 1], r[o + 2], r[o + 3]
+    pos[2] = c0 + s * (c1 + s * (c2 + s * c3))
+    vel[2] = c1 + s * (2.0 * c2 + 3.0 * s * c3)
+    acc[2] = 2.0 * c2 + 6.0 * s * c3
 
 
 def quaternion_from_matrix(r: np.ndarray) -> np.ndarray:

@@ -1,0 +1,371 @@
+"""The footstep MPC of Section IV-B: one QP per horizontal axis, solved with piqp (dense).
+
+Decision vector (11) per axis: ``z = [u_1, x_1, xd_1, ..., u_N, x_N, xd_N]`` with ``u_i``
+the ZMP of footstep ``i`` and ``s_i = [x_i, xd_i]`` the CoM state at the end of footstep
+``i``. The state at the end of the current footstep, ``s_0 = A(t_rem) s(0) + B(t_rem) u_0``
+(12), is known from the measurement, as is the current ZMP ``u_0``.
+
+Tasks (16), as weighted least squares ``1/2 sum w (r . z - b)^2``:
+
+- dynamics (12): ``s_i = A_i s_{i-1} + B_i u_i`` (footstep ``i`` is walked on ZMP ``u_i``;
+  the paper's (12) writes ``u_{i-1}``, its cost (16) ``u_i``: the latter is the one
+  consistent with ``s_0`` using ``u_0``), weight ``q_dyn`` or a hard equality;
+- velocity tracking (14): ``xd_i = v_des,i`` (``end_of_step``, the paper), weight
+  ``q_des``. On a pendulum the velocity at the footstep ends is the largest of the step, so
+  the mean speed of the periodic gait is below ``v_des`` (by 6 % for ANYmal C, 13 % for
+  SOLO12 at T_s = 0.2 s). ``orbit_mean`` tracks instead the end-of-step velocity of the
+  periodic orbit whose mean velocity is ``v_des``: ``kappa v_des`` with ``kappa`` from
+  the step's flow (:func:`orbit_velocity_ratio`; for the LIP
+  ``kappa = (w T / 2) / tanh(w T / 2)``). (Tracking the mean velocity directly leaves an
+  undamped alternating mode in the ZMP sequence, so it is not offered.)
+- step-length minimisation (15): ``u_i - u_{i-1} = 0``, weight ``q_min``;
+- kinematic limit (13): ``|u_i - u_{i-1}| <= d`` (two-sided so that backward and lateral
+  commands are limited too).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import piqp
+
+from planner_reference.lip import StepModel
+
+DYNAMICS_MODES = ("hard", "soft")
+VELOCITY_MODES = ("end_of_step", "orbit_mean")
+
+
+def orbit_velocity_ratio(step: StepModel) -> float:
+    """End-of-step over mean velocity of the periodic gait on ``step`` (kappa >= 1).
+
+    In coordinates relative to the footstep's ZMP, a periodic gait of step length ``l``
+    starts every footstep in the same state ``e0``: ``Phi e0 = e0 + [l, 0]``, so
+    ``e0 = (Phi - I)^-1 [l, 0]``; its end-of-step velocity is ``e0[1]`` and its mean
+    velocity ``l / T``. For the LIP this is ``(w T / 2) / tanh(w T / 2)``.
+    """
+    phi = step.flow(step.duration)
+    m = phi - np.eye(2)
+    det = m[0, 0] * m[1, 1] - m[0, 1] * m[1, 0]
+    return step.duration * (-m[1, 0] / det)
+
+
+@dataclass
+class AxisSolution:
+    """Result of one axis QP.
+
+    Attributes:
+        found: the solver reported PIQP_SOLVED.
+        zmp: ZMPs ``[u_0, u_1, ..., u_N]`` [m].
+        states: CoM states ``[s_0, s_1, ..., s_N]`` (N+1, 2) at the footstep ends.
+        iterations: interior-point iterations.
+        solve_time: wall time of ``solve()`` [s].
+        status: solver status name.
+    """
+
+    found: bool
+    zmp: np.ndarray
+    states: np.ndarray
+    iterations: int = 0
+    solve_time: float = 0.0
+    status: str = ""
+
+
+@dataclass
+class MpcSettings:
+    """Weights and options of the footstep MPC (the ``[planner]`` and ``[gait]`` keys)."""
+
+    horizon: int
+    step_duration: float
+    q_dyn: float
+    q_des: float
+    q_min: float
+    max_step_length: float
+    dynamics: str = "hard"
+    velocity_tracking: str = "end_of_step"
+    eps_abs: float = 1e-9
+    eps_rel: float = 1e-10
+    max_iter: int = 100
+
+    def __post_init__(self) -> None:
+        if self.dynamics not in DYNAMICS_MODES:
+            raise ValueError(
+                f"planner.mpc_dynamics must be one of {DYNAMICS_MODES}, got {self.dynamics!r}"
+            )
+        if self.velocity_tracking not in VELOCITY_MODES:
+            raise ValueError(
+                f"planner.velocity_tracking must be one of {VELOCITY_MODES}, "
+                f"got {self.velocity_tracking!r}"
+            )
+        if self.horizon < 1:
+            raise ValueError(f"gait.horizon_steps must be >= 1, got {self.horizon}")
+        if not self.q_dyn > self.q_des > self.q_min > 0:
+            raise ValueError(
+                "weights must be ordered q_dyn > q_des > q_min > 0 (16), got "
+                f"{self.q_dyn}, {self.q_des}, {self.q_min}"
+            )
+
+    @classmethod
+    def from_config(cls, cfg: dict) -> MpcSettings:
+        """Build from the resolved config (sections ``gait`` and ``planner``)."""
+        p = cfg["planner"]
+        return cls(
+            horizon=int(cfg["gait"]["horizon_steps"]),
+            step_duration=float(cfg["gait"]["swing_duration"]),
+            q_dyn=float(p["q_dyn"]),
+            q_des=float(p["q_des"]),
+            q_min=float(p["q_min"]),
+            max_step_length=float(p["max_step_length"]),
+            dynamics=p.get("mpc_dynamics", "hard"),
+            velocity_tracking=p.get("velocity_tracking", "end_of_step"),
+        )
+
+
+class AxisMpc:
+    """One axis of the footstep MPC. Matrices are preallocated; piqp is set up on the first
+    solve and updated afterwards."""
+
+    def __init__(self, settings: MpcSettings) -> None:
+        self.s = settings
+        n = settings.horizon
+        self.n = n
+        self.nz = 3 * n
+        self._solver = piqp.DenseSolver()
+        st = self._solver.settings
+        st.verbose = False
+        st.compute_timings = False
+        st.eps_abs = settings.eps_abs
+        st.eps_rel = settings.eps_rel
+        st.max_iter = settings.max_iter
+        self._is_setup = False
+        # Least-squares rows: N step-min + N velocity (+ 2N soft dynamics).
+        n_dyn_rows = 2 * n
+        n_rows = 2 * n + (n_dyn_rows if settings.dynamics == "soft" else 0)
+        self._r = np.zeros((n_rows, self.nz))
+        self._b = np.zeros(n_rows)
+        self._w = np.zeros(n_rows)
+        self._aeq = np.zeros((n_dyn_rows, self.nz))
+        self._beq = np.zeros(n_dyn_rows)
+        g = np.zeros((n, self.nz))
+        for i in range(n):
+            g[i, 3 * i] = 1.0
+            if i > 0:
+                g[i, 3 * (i - 1)] = -1.0
+        self._g = np.asfortranarray(g)
+        self._hl = np.zeros(n)
+        self._hu = np.zeros(n)
+        self._p = np.zeros((self.nz, self.nz), order="F")
+        self._c = np.zeros(self.nz)
+        self._last_ab: list[tuple[np.ndarray, np.ndarray]] | None = None
+        self._fill_constant_rows()
+
+    # Index helpers into z.
+    @staticmethod
+    def _u(i: int) -> int:
+        return 3 * (i - 1)
+
+    @staticmethod
+    def _x(i: int) -> int:
+        return 3 * (i - 1) + 1
+
+    @staticmethod
+    def _v(i: int) -> int:
+        return 3 * (i - 1) + 2
+
+    def _fill_constant_rows(self) -> None:
+        n, s = self.n, self.s
+        r, w = self._r, self._w
+        for i in range(1, n + 1):
+            row = i - 1  # step-length minimisation (15)
+            r[row, self._u(i)] = 1.0
+            if i > 1:
+                r[row, self._u(i - 1)] = -1.0
+            w[row] = s.q_min
+            row = n + i - 1  # velocity tracking (14)
+            r[row, self._v(i)] = 1.0
+            w[row] = s.q_des
+        if s.dynamics == "soft":
+            w[2 * n :] = s.q_dyn
+
+    def _dynamics_rows(self, mats: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
+        """Rows of ``s_i - A_i s_{i-1} - B_i u_i`` (2N, nz), without the known s_0 part."""
+        rows = np.zeros((2 * self.n, self.nz))
+        for i in range(1, self.n + 1):
+            a, b = mats[i - 1]
+            k = 2 * (i - 1)
+            rows[k, self._x(i)] = 1.0
+            rows[k + 1, self._v(i)] = 1.0
+            rows[k : k + 2, self._u(i)] = -b
+            if i > 1:
+                rows[k : k + 2, self._x(i - 1)] = -a[:, 0]
+                rows[k : k + 2, self._v(i - 1)] = -a[:, 1]
+        return rows
+
+    def solve(
+        self,
+        state_now: np.ndarray,
+        zmp_now: float,
+        current_step: StepModel,
+        future_steps: list[StepModel],
+        v_des: np.ndarray,
+        zmp1_fixed: float | None = None,
+    ) -> AxisSolution:
+        """Solve the QP for one axis.
+
+        Args:
+            state_now: measured ``[x, xdot]`` of the CoM now.
+            zmp_now: current ZMP ``u_0`` [m], held for the rest of the current step.
+            current_step: model of the rest of the current step (duration t_rem).
+            future_steps: models of footsteps 1..N.
+            v_des: desired velocity [m/s] per footstep (N,).
+            zmp1_fixed: if given, ``u_1`` is pinned to it (the first footstep from standing
+                is walked on feet that are already down), within the step limit.
+
+        Returns:
+            The solution (ZMPs and states including the known ``u_0``, ``s_0``).
+        """
+        n, s = self.n, self.s
+        a0, b0 = current_step.matrices()
+        s0 = a0 @ np.asarray(state_now, dtype=float) + b0 * zmp_now
+        mats = [m.matrices() for m in future_steps]
+        if len(mats) != n:
+            raise ValueError(f"expected {n} future step models, got {len(mats)}")
+        matrices_changed = self._last_ab is None or any(
+            not (np.array_equal(a, a_old) and np.array_equal(b, b_old))
+            for (a, b), (a_old, b_old) in zip(mats, self._last_ab, strict=True)
+        )
+        # Known right-hand sides.
+        self._b[:n] = 0.0
+        self._b[0] = zmp_now
+        self._b[n : 2 * n] = v_des
+        if s.velocity_tracking == "orbit_mean":
+            self._b[n : 2 * n] *= [orbit_velocity_ratio(m) for m in future_steps]
+        a1 = mats[0][0]
+        dyn_rhs = np.zeros(2 * n)
+        dyn_rhs[0:2] = a1 @ s0
+        if matrices_changed:
+            dyn = self._dynamics_rows(mats)
+            if s.dynamics == "soft":
+                self._r[2 * n :] = dyn
+            else:
+                self._aeq[:] = dyn
+        if s.dynamics == "soft":
+            self._b[2 * n :] = dyn_rhs
+        else:
+            self._beq[:] = dyn_rhs
+        rw = self._r * self._w[:, None]
+        if matrices_changed:
+            self._p[:] = self._r.T @ rw
+        np.matmul(-rw.T, self._b, out=self._c)
+        d = s.max_step_length
+        self._hl[:] = -d
+        self._hu[:] = d
+        self._hl[0] += zmp_now
+        self._hu[0] += zmp_now
+        if zmp1_fixed is not None:
+            pinned = min(max(zmp1_fixed, self._hl[0]), self._hu[0])
+            self._hl[0] = self._hu[0] = pinned
+
+        hard = s.dynamics == "hard"
+        if not self._is_setup:
+            self._solver.setup(
+                self._p,
+                self._c,
+                np.asfortranarray(self._aeq) if hard else None,
+                self._beq if hard else None,
+                self._g,
+                self._hl,
+                self._hu,
+            )
+            self._is_setup = True
+        elif matrices_changed:
+            self._solver.update(
+                P=self._p,
+                c=self._c,
+                A=np.asfortranarray(self._aeq) if hard else None,
+                b=self._beq if hard else None,
+                h_l=self._hl,
+                h_u=self._hu,
+            )
+        else:
+            self._solver.update(
+                c=self._c, b=self._beq if hard else None, h_l=self._hl, h_u=self._hu
+            )
+        self._last_ab = [(a.copy(), b.copy()) for a, b in mats]
+        t0 = time.perf_counter()
+        status = self._solver.solve()
+        elapsed = time.perf_counter() - t0
+        z = np.array(self._solver.result.x)
+        zmp = np.empty(n + 1)
+        zmp[0] = zmp_now
+        zmp[1:] = z[0::3]
+        states = np.empty((n + 1, 2))
+        states[0] = s0
+        states[1:, 0] = z[1::3]
+        states[1:, 1] = z[2::3]
+        found = status == piqp.PIQP_SOLVED and bool(np.all(np.isfinite(z)))
+        return AxisSolution(
+            found=found,
+            zmp=zmp,
+            states=states,
+            iterations=int(self._solver.result.info.iter),
+            solve_time=elapsed,
+            status=str(status),
+        )
+
+
+@dataclass
+class MpcSolution:
+    """Both axes of one MPC solve."""
+
+    x: AxisSolution
+    y: AxisSolution
+    solve_time: float = 0.0
+    found: bool = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.found = self.x.found and self.y.found
+
+    @property
+    def zmp(self) -> np.ndarray:
+        """Planned ZMPs (N+1, 2): current, then N footsteps."""
+        return np.stack([self.x.zmp, self.y.zmp], axis=1)
+
+
+class FootstepMpc:
+    """The x and y QPs of the footstep MPC (two separate solvers, same models)."""
+
+    def __init__(self, settings: MpcSettings) -> None:
+        self.settings = settings
+        self.x = AxisMpc(settings)
+        self.y = AxisMpc(settings)
+
+    def solve(
+        self,
+        state_now_xy: np.ndarray,
+        zmp_now_xy: np.ndarray,
+        current_step: StepModel,
+        future_steps: list[StepModel],
+        v_des_xy: np.ndarray,
+        zmp1_fixed_xy: np.ndarray | None = None,
+    ) -> MpcSolution:
+        """Solve both axes.
+
+        Args:
+            state_now_xy: (2, 2) rows ``[x, xdot]`` and ``[y, ydot]``.
+            zmp_now_xy: current ZMP (2,).
+            current_step, future_steps: step models (shared by both axes).
+            v_des_xy: (N, 2) desired world velocity per footstep.
+            zmp1_fixed_xy: optional pinned ``u_1`` (2,).
+        """
+        t0 = time.perf_counter()
+        fx = None if zmp1_fixed_xy is None else float(zmp1_fixed_xy[0])
+        fy = None if zmp1_fixed_xy is None else float(zmp1_fixed_xy[1])
+        sx = self.x.solve(
+            state_now_xy[0], float(zmp_now_xy[0]), current_step, future_steps, v_des_xy[:, 0], fx
+        )
+        sy = self.y.solve(
+            state_now_xy[1], float(zmp_now_xy[1]), current_step, future_steps, v_des_xy[:, 1], fy
+        )
+        return MpcSolution(sx, sy, time.perf_counter() - t0)
