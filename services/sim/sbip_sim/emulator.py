@@ -12,17 +12,23 @@ conventions; ``truth()`` is the ground truth for KPIs (never read by controllers
 
 from __future__ import annotations
 
+import logging
 import math
+import time
 from typing import Any
 
 import mujoco
 import numpy as np
 
+from sbip_sim import kernels
 from sbip_sim.contact import TerrainContact
 from sbip_sim.model import SimModel, build_sim_model, incline_quat_wxyz
 from sbip_sim.terrain import Terrain, TerrainParams
 
 JOINT_FIELDS = ("q_des", "v_des", "kp", "kd")
+KERNELS = ("compiled", "reference")
+
+log = logging.getLogger("sbip")
 
 
 class SimulationDivergedError(RuntimeError):
@@ -106,8 +112,46 @@ class Emulator:
         self._kd = np.zeros(self.n_joints)
         self._q_des = np.zeros(self.n_joints)
         self._v_des = np.zeros(self.n_joints)
+        self.tau_applied = np.zeros(self.n_joints)
         self._rotation = np.zeros(9)
+        self._setup_kernel(str(sim.get("physics_kernel", "compiled")))
         self.reset()
+
+    def _setup_kernel(self, kernel: str) -> None:
+        """Bind the compiled physics step (or keep the numpy reference, see ``kernels``).
+
+        The compiled step shares the drive arrays and the terrain and contact state, so
+        both paths step the same emulator; it is loaded (or compiled) here, never in a
+        control tick.
+        """
+        if kernel not in KERNELS:
+            raise ValueError(f"sim.physics_kernel must be one of {KERNELS}, got {kernel!r}")
+        self.kernel = "reference"
+        self.kernel_note = ""
+        self.kernel_load_s = 0.0
+        self._fast = None
+        if kernel == "reference":
+            return
+        reason = kernels.load_error()
+        if reason is not None:
+            self.kernel_note = f"compiled physics step unavailable ({reason}): numpy reference"
+            log.warning("sim: %s", self.kernel_note)
+            return
+        from sbip_sim.fastpath import FastContact
+
+        sm = self.sim_model
+        t0 = time.perf_counter()
+        fast = FastContact(
+            self.model, self.data, self.contact, sm.qpos_index, sm.dof_index, self.torque_limit
+        )
+        drive = fast.drive
+        self._q_des, self._v_des, self._kp, self._kd = drive.q_des, drive.v_des, drive.kp, drive.kd
+        self._tau_ff, self.tau_applied = drive.tau_ff, drive.tau_applied
+        fast.steps(0)  # load the cached machine code (or compile it) now
+        fast.kinematics()
+        self.kernel_load_s = time.perf_counter() - t0
+        self._fast = fast
+        self.kernel = "compiled"
 
     # ------------------------------------------------------------------ setup
 
@@ -177,7 +221,7 @@ class Emulator:
         mujoco.mj_forward(self.model, self.data)
         self.terrain.reset()
         self.step_count = 0
-        self.tau_applied = np.zeros(self.n_joints)
+        self.tau_applied[:] = 0.0
         self.tau_clamped = False
         self.base_contact = False
         self.leg_contact = False
@@ -266,15 +310,33 @@ class Emulator:
             self.tau_clamped = False
             self.base_contact = False
             self.leg_contact = False
-        for _ in range(steps):
-            self.physics_step()
+        self.physics_steps(steps)
         base, leg = self._body_contacts()
         self.base_contact |= base
         self.leg_contact |= leg
         return {"safe_mode": self.safe_mode, "reason": reason, "steps": steps}
 
+    def physics_steps(self, count: int) -> None:
+        """``count`` physics steps with the loaded drive command (compiled or reference)."""
+        fast = self._fast
+        if fast is None:
+            for _ in range(count):
+                self.physics_step()
+            return
+        flags = fast.steps(count)
+        self.step_count += int(flags[kernels.F_STEPS])
+        if flags[kernels.F_CLAMPED]:
+            self.tau_clamped = True
+        if flags[kernels.F_NCON]:
+            self.base_contact = True
+        status = flags[kernels.F_STATUS]
+        if status == kernels.STATUS_DIVERGED:
+            raise SimulationDivergedError(f"non-finite state at t = {self.time:.4f} s")
+        if status == kernels.STATUS_SINGULAR:
+            raise np.linalg.LinAlgError("Singular matrix")
+
     def physics_step(self) -> None:
-        """One physics step with the loaded drive command."""
+        """One physics step with the loaded drive command: the numpy reference."""
         m, d, sm = self.model, self.data, self.sim_model
         q = d.qpos[sm.qpos_index]
         v = d.qvel[sm.dof_index]
@@ -359,7 +421,10 @@ class Emulator:
         """
         d = self.data
         rotation = self._base_rotation()
-        self.contact.update_kinematics(d)
+        if self._fast is not None:
+            self._fast.kinematics()
+        else:
+            self.contact.update_kinematics(d)
         positions = self.contact.positions.copy()
         forces = self.terrain.forces.copy()
         return {

@@ -279,4 +279,4 @@ class Terrain:
             # e_t = (p - anchor)_t = -f_t / k_t  ->  anchor = p + f_t / k_t (in the plane).
             along = (centers[slipping] - self.anchor[slipping]) @ self._tangent
             self.anchor[slipping] += along + offset
-        self.anchored = loaded
+        self.anchored[:] = loaded  # in place: the compiled path shares this array

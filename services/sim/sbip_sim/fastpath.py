@@ -1,0 +1,302 @@
+"""The compiled physics step bound to one emulator (or test block): workspaces and calls.
+
+``FastContact`` owns the preallocated workspaces of ``kernels`` for one MuJoCo model and
+one ``TerrainContact``; it shares the terrain's and the contact's arrays (anchors,
+forces, Jacobian, foot positions) so that the reference path and the compiled path read
+and write the same state, and either can take over between steps.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import mujoco
+import numpy as np
+
+from sbip_sim import kernels
+from sbip_sim.contact import TerrainContact
+
+
+class TerrainConst(NamedTuple):
+    """Terrain constants (kernels read them by name)."""
+
+    normal: np.ndarray
+    origin: np.ndarray
+    radius: float
+    mu: float
+    dt: float
+    implicit: bool
+    tangent: np.ndarray
+    stiffness: np.ndarray
+    damping: np.ndarray
+    bmat: np.ndarray
+    friction_stiffness: float
+
+
+class TerrainState(NamedTuple):
+    """Views of ``Terrain``'s state arrays (flat)."""
+
+    anchor: np.ndarray
+    anchored: np.ndarray
+    forces: np.ndarray
+    slipping: np.ndarray
+
+
+class ContactArrays(NamedTuple):
+    """Views of ``TerrainContact``'s kinematics and output arrays (flat)."""
+
+    jacobian: np.ndarray
+    positions: np.ndarray
+    velocities: np.ndarray
+    qfrc_terrain: np.ndarray
+
+
+class MjArrays(NamedTuple):
+    """Views of the mjData arrays the kernels read or write."""
+
+    qpos: np.ndarray
+    qvel: np.ndarray
+    qfrc_applied: np.ndarray
+    qfrc_passive: np.ndarray
+    qfrc_bias: np.ndarray
+    site_xpos: np.ndarray
+
+
+class Indices(NamedTuple):
+    """Joint and foot indices of the plant."""
+
+    qpos_index: np.ndarray
+    dof_index: np.ndarray
+    sites: np.ndarray
+
+
+class Drive(NamedTuple):
+    """The loaded drive command and the drive workspaces."""
+
+    q_des: np.ndarray
+    v_des: np.ndarray
+    kp: np.ndarray
+    kd: np.ndarray
+    tau_ff: np.ndarray
+    tau: np.ndarray
+    qfrc: np.ndarray
+    tau_applied: np.ndarray
+    limit: np.ndarray
+
+
+class Work(NamedTuple):
+    """Scratch arrays of the terrain solve (sizes for n feet, nv dofs)."""
+
+    t1: np.ndarray
+    t2: np.ndarray
+    neg: np.ndarray
+    tang: np.ndarray
+    e: np.ndarray
+    x: np.ndarray
+    fn: np.ndarray
+    dist: np.ndarray
+    active: np.ndarray
+    stick: np.ndarray
+    slip: np.ndarray
+    either: np.ndarray
+    slip_dir: np.ndarray
+    rows: np.ndarray
+    S: np.ndarray
+    rhs: np.ndarray
+    sub: np.ndarray
+    colmajor: np.ndarray
+    ipiv: np.ndarray
+    ints: np.ndarray
+    cols: np.ndarray
+    tests: np.ndarray
+    wts: np.ndarray
+    qsmooth: np.ndarray
+    acc: np.ndarray
+    free: np.ndarray
+    minv_jt: np.ndarray
+    delassus: np.ndarray
+
+
+def _work(n: int, nv: int) -> Work:
+    m3 = 3 * n
+    f = np.zeros
+    return Work(
+        t1=f(m3),
+        t2=f(m3),
+        neg=f(m3),
+        tang=f(m3),
+        e=f(m3),
+        x=f(m3),
+        fn=f(n),
+        dist=f(n),
+        active=np.zeros(n, dtype=bool),
+        stick=np.zeros(n, dtype=bool),
+        slip=np.zeros(n, dtype=bool),
+        either=np.zeros(n, dtype=bool),
+        slip_dir=f(m3),
+        rows=np.zeros(m3, dtype=np.int64),
+        S=f(m3 * m3),
+        rhs=f(m3),
+        sub=f(m3 * m3),
+        colmajor=f(m3 * m3),
+        ipiv=np.zeros(m3, dtype=np.int64),
+        ints=np.zeros(4, dtype=np.int64),
+        cols=f(m3 * m3),
+        tests=f(m3 * m3),
+        wts=f(m3 * m3),
+        qsmooth=f(nv),
+        acc=f(nv),
+        free=f(m3),
+        minv_jt=f(m3 * nv),
+        delassus=f(m3 * m3),
+    )
+
+
+def terrain_const(contact: TerrainContact) -> TerrainConst:
+    """The constants of ``contact.terrain`` at the contact's time step."""
+    terrain = contact.terrain
+    p = terrain.params
+    dt = contact.dt
+    return TerrainConst(
+        normal=np.ascontiguousarray(terrain.normal, dtype=float),
+        origin=np.ascontiguousarray(terrain.origin, dtype=float),
+        radius=float(terrain.radius),
+        mu=float(p.mu),
+        dt=float(dt),
+        implicit=p.scheme == "implicit",
+        tangent=np.ascontiguousarray(terrain._tangent).reshape(-1),
+        stiffness=np.ascontiguousarray(terrain._stiffness).reshape(-1),
+        damping=np.ascontiguousarray(terrain._damping).reshape(-1),
+        # Terrain._solve_implicit's B, same expression (3 x 3, flat)
+        bmat=np.ascontiguousarray(terrain._stiffness * dt + terrain._damping).reshape(-1),
+        friction_stiffness=float(p.friction_stiffness),
+    )
+
+
+class FastContact:
+    """Compiled ``TerrainContact.apply`` and physics steps for one model and data.
+
+    Args:
+        model, data: the MuJoCo plant (Euler integrator, as ``TerrainContact`` expects).
+        contact: the reference contact (its terrain's and its own arrays are shared).
+        qpos_index, dof_index: joint coordinates driven by ``Drive`` (may be empty).
+        torque_limit: drive clamp [N m].
+    """
+
+    def __init__(
+        self,
+        model: mujoco.MjModel,
+        data: mujoco.MjData,
+        contact: TerrainContact,
+        qpos_index: np.ndarray,
+        dof_index: np.ndarray,
+        torque_limit: float,
+    ) -> None:
+        reason = kernels.load_error()
+        if reason is not None:
+            raise RuntimeError(f"compiled physics step unavailable: {reason}")
+        self.model, self.data, self.contact = model, data, contact
+        terrain = contact.terrain
+        n, nv, nj = len(contact.sites), model.nv, len(qpos_index)
+        self._mp, self._dp = int(model._address), int(data._address)
+        self.tp = terrain_const(contact)
+        self.st = TerrainState(
+            terrain.anchor.reshape(-1),
+            terrain.anchored,
+            terrain.forces.reshape(-1),
+            terrain.slipping,
+        )
+        self.ct = ContactArrays(
+            contact.jacobian.reshape(-1),
+            contact.positions.reshape(-1),
+            contact.velocities.reshape(-1),
+            contact.qfrc_terrain,
+        )
+        sources = (terrain.anchor, terrain.forces, contact.jacobian, contact.positions,
+                   contact.velocities)  # fmt: skip
+        views = (self.st.anchor, self.st.forces, *self.ct[:3])
+        for view, source in zip(views, sources, strict=True):
+            if not np.shares_memory(view, source):  # reshape copied: not C-contiguous
+                raise RuntimeError("terrain/contact arrays are not C-contiguous")
+        self.mjd = MjArrays(
+            data.qpos, data.qvel, data.qfrc_applied, data.qfrc_passive, data.qfrc_bias,
+            data.site_xpos,
+        )  # fmt: skip
+        self.ncon = kernels.ncon_view(data)
+        self.idx = Indices(
+            np.asarray(qpos_index, dtype=np.int64),
+            np.asarray(dof_index, dtype=np.int64),
+            np.asarray(contact.sites, dtype=np.int64),
+        )
+        z = np.zeros
+        self.drive = Drive(
+            z(nj), z(nj), z(nj), z(nj), z(nj), z(nj), z(nv), z(nj), np.array([torque_limit])
+        )
+        self.ws = _work(n, nv)
+        self.flags = np.zeros(4, dtype=np.int64)
+        self.qfrc_other = np.zeros(nv)
+
+    def check_terrain(self) -> None:
+        """The terrain state arrays must still be the ones the kernels write."""
+        t = self.contact.terrain
+        if t.anchored is not self.st.anchored or t.slipping is not self.st.slipping:
+            raise RuntimeError("terrain state arrays were replaced")
+
+    def steps(self, count: int) -> np.ndarray:
+        """``count`` emulator physics steps with ``drive``; returns the flags array.
+
+        flags: [steps done, status, tau clamped, ncon > 0 seen] (see ``kernels``).
+        """
+        flags = self.flags
+        flags[:] = 0
+        kernels.physics_steps(
+            self._mp, self._dp, count, self.mjd, self.ncon, self.idx, self.drive,
+            self.tp, self.st, self.ct, self.ws, flags,
+        )  # fmt: skip
+        return flags
+
+    def apply(self, qfrc_other: np.ndarray) -> np.ndarray:
+        """Compiled ``TerrainContact.apply(data, qfrc_other)``; returns the forces (n, 3)."""
+        self.qfrc_other[:] = qfrc_other
+        ok = kernels.contact_apply(
+            self._mp, self._dp, self.mjd, self.idx.sites, self.qfrc_other,
+            self.tp, self.st, self.ct, self.ws,
+        )  # fmt: skip
+        if not ok:
+            raise np.linalg.LinAlgError("Singular matrix")
+        return self.contact.terrain.forces
+
+    def kinematics(self) -> None:
+        """Compiled ``TerrainContact.update_kinematics`` at the current state."""
+        kernels.kinematics(self._mp, self._dp, self.idx.sites, self.data.qvel,
+                           self.data.site_xpos, self.ct)  # fmt: skip
+
+
+def warm_up_block() -> None:
+    """Compile or load every kernel once, on a one-foot block standing on soft ground."""
+    from sbip_sim.terrain import Terrain, TerrainParams
+
+    spec = mujoco.MjSpec()
+    spec.option.timestep = 5e-4
+    spec.option.integrator = mujoco.mjtIntegrator.mjINT_EULER
+    body = spec.worldbody.add_body()
+    body.add_freejoint()
+    geom = body.add_geom()
+    geom.type = mujoco.mjtGeom.mjGEOM_SPHERE
+    geom.size = np.array([0.05, 0.0, 0.0])
+    geom.contype = geom.conaffinity = 0
+    body.add_site()
+    model = spec.compile()
+    data = mujoco.MjData(model)
+    data.qpos[2] = 0.049
+    mujoco.mj_forward(model, data)
+    terrain = Terrain(TerrainParams(kp=1000.0, kd=10.0, mu=1.0), 1, 0.05)
+    contact = TerrainContact(model, np.arange(1), terrain)
+    fast = FastContact(model, data, contact, np.zeros(0, int), np.zeros(0, int), 1.0)
+    fast.steps(2)
+    fast.apply(np.zeros(model.nv))
+    fast.kinematics()
+    kernels.terrain_step(
+        fast.ct.positions, fast.ct.velocities, fast.ws.free, fast.ws.delassus, True,
+        fast.tp, fast.st, fast.ws,
+    )  # fmt: skip
