@@ -1,14 +1,12 @@
 """The whole stack as real processes over real Zenoh, recorded to real MCAP files."""
 
 import json
-import subprocess
-import time
 from collections import Counter
 
 from mcap.reader import make_reader
 
 from sbip.mcap_io import read_messages, read_metadata
-from sbip.testing import run_sbip, sbip_cmd
+from sbip.testing import run_sbip
 
 STACK_KEYS = {
     "robot/state",
@@ -98,41 +96,3 @@ def test_lockstep_runs_are_identical(tmp_path, base_port):
     for key in a:
         assert len(a[key]) == len(b[key]), key
         assert a[key] == b[key], f"{key} differs between two lockstep runs"
-
-
-def test_a_dying_service_stops_the_stack_and_is_named(tmp_path, base_port):
-    path = tmp_path / "dies.mcap"
-    proc = subprocess.Popen(
-        sbip_cmd(
-            "up",
-            "--duration",
-            "60",
-            "--record",
-            str(path),
-            "--base-port",
-            str(base_port),
-            "--no-kpi",
-            "--mode",
-            "realtime",
-        ),
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    try:
-        time.sleep(12)
-        pids = subprocess.run(
-            ["pgrep", "-f", f"service planner.*--base-port {base_port}"],
-            capture_output=True,
-            text=True,
-        ).stdout.split()
-        assert pids, "planner process not found"
-        for pid in pids:
-            subprocess.run(["kill", "-9", pid])
-        out, err = proc.communicate(timeout=60)
-    finally:
-        proc.kill()
-    assert proc.returncode != 0
-    assert "planner" in err
-    # What was recorded before is intact and readable.
-    assert sum(1 for m in read_messages(path) if m.key == "robot/state") > 0

@@ -100,12 +100,19 @@ def service_command(name: str, flags: list[str]) -> list[str]:
     return [sys.executable, "-m", "sbip", "service", name, *flags]
 
 
+def recorder_command(
+    flags: list[str], record: str, cfg: dict[str, Any], standby: bool = False
+) -> list[str]:
+    """The recorder's command line; ``standby``: the warm spare that takes over the next
+    segment (told which on its stdin) when the recorder dies."""
+    expect = ",".join((*CONTROLLERS, backend_service(cfg)))
+    extra = ["--standby"] if standby else []
+    return service_command("recorder", [*flags, "--record", record, "--expect", expect, *extra])
+
+
 def stack_commands(cfg: dict[str, Any], flags: list[str], record: str) -> dict[str, list[str]]:
     """Every service of the stack and its command line, in start order."""
-    expect = ",".join((*CONTROLLERS, backend_service(cfg)))
-    cmds = {
-        "recorder": service_command("recorder", [*flags, "--record", record, "--expect", expect])
-    }
+    cmds = {"recorder": recorder_command(flags, record, cfg)}
     for name in CONTROLLERS:
         cmds[name] = service_command(name, flags)
     # The "sim" slot runs whichever backend the config selects.
@@ -129,6 +136,44 @@ def _stop(procs: list[Proc], sig: int, timeout: float) -> None:
             p.popen.wait()
 
 
+def segment_path(record: str | Path, index: int) -> Path:
+    """The file of recording segment ``index``: run.mcap, run.1.mcap, run.2.mcap, ..."""
+    record = Path(record)
+    return record if index == 0 else record.with_name(f"{record.stem}.{index}{record.suffix}")
+
+
+def _last_line(log_dir: Path | None, name: str) -> str:
+    """The last line a service wrote to its log (its one-line reason, if it gave one)."""
+    if log_dir is None or not (log_dir / f"{name}.log").is_file():
+        return ""
+    lines = [ln for ln in (log_dir / f"{name}.log").read_text().splitlines() if ln.strip()]
+    return lines[-1].strip()[:300] if lines else ""
+
+
+def recording_gaps(segments: list[Path]) -> list[str]:
+    """Mend cut segments in place (``sbip recover``) and describe the gap between each
+    segment and the next (wall time between their last and first recorded messages)."""
+    from sbip.mcap_io import read_messages
+    from sbip.mcap_recover import recover
+
+    spans = []
+    for path in segments:
+        times = [m.log_time for m in read_messages(path)] if path.is_file() else []
+        spans.append((min(times), max(times)) if times else None)
+        if path.is_file() and path != segments[-1]:
+            mended = path.with_name(path.name + ".recovering")
+            recover(path, mended)
+            os.replace(mended, path)
+    gaps = []
+    for i in range(len(segments) - 1):
+        prev, nxt, a, b = spans[i], spans[i + 1], segments[i], segments[i + 1]
+        if prev is not None and nxt is not None:
+            gaps.append(f"{(nxt[0] - prev[1]) / 1e6:.0f} ms between {a.name} and {b.name}")
+        else:
+            gaps.append(f"between {a.name} and {b.name} (a segment is empty)")
+    return gaps
+
+
 def run_stack(
     cfg: dict[str, Any],
     flags: list[str],
@@ -136,60 +181,126 @@ def run_stack(
     log_dir: Path | None = None,
     quiet: bool = False,
 ) -> int:
-    """Run the stack until the backend exits; return 0 if every service ended cleanly."""
+    """Run the stack until the backend exits; return 0 if every service ended cleanly.
+
+    Supervision: a recorder that dies is restarted into the next segment
+    (``segment_path``) and the robot goes on; the gap is reported at the end and makes the
+    exit code non-zero. A controller that dies is named once; in lockstep the run ends
+    (the clock cannot advance without it), in realtime the backend stays up in its safe
+    mode (its command watchdog) until ``--duration`` or Ctrl-C, as a robot must.
+    """
     cmds = stack_commands(cfg, flags, record)
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     procs: list[Proc] = []
     logs = []
     interrupted = False
+    realtime = cfg["mode"] == "realtime"
+    max_restarts = int(cfg.get("supervision", {}).get("recorder_restarts", 5))
 
     def _on_sigint(signum: int, frame: Any) -> None:
         nonlocal interrupted
         interrupted = True
 
+    def _spawn(name: str, cmd: list[str], log_name: str, stdin: Any = None) -> Proc:
+        out = None
+        if log_dir is not None:
+            log_dir.mkdir(parents=True, exist_ok=True)
+            out = (log_dir / f"{log_name}.log").open("w")
+            logs.append(out)
+        return Proc(
+            name,
+            subprocess.Popen(
+                cmd,
+                env=env,
+                stdin=stdin,
+                stdout=out,
+                stderr=subprocess.STDOUT if out else None,
+                start_new_session=True,
+            ),
+        )
+
+    def _spare(index: int) -> Proc:
+        cmd = recorder_command(flags, record, cfg, standby=True)
+        return _spawn("recorder", cmd, f"recorder.{index}", stdin=subprocess.PIPE)
+
     old = signal.signal(signal.SIGINT, _on_sigint)
+    spare: Proc | None = None
     try:
         for name, cmd in cmds.items():
-            out = None
-            if log_dir is not None:
-                log_dir.mkdir(parents=True, exist_ok=True)
-                out = (log_dir / f"{name}.log").open("w")
-                logs.append(out)
-            procs.append(
-                Proc(
-                    name,
-                    subprocess.Popen(
-                        cmd,
-                        env=env,
-                        stdout=out,
-                        stderr=subprocess.STDOUT if out else None,
-                        start_new_session=True,
-                    ),
-                )
-            )
+            procs.append(_spawn(name, cmd, name))
         by_name = {p.name: p for p in procs}
         failed: list[str] = []
+        reported: set[str] = set()
+        segments = [Path(record)]
+        spare = _spare(1)
         while not interrupted:
             time.sleep(0.05)
             sim_code = by_name["sim"].popen.poll()
-            dead = [p.name for p in procs if p.name != "sim" and p.popen.poll() is not None]
-            if dead:
-                failed += [f"{n} (exit {by_name[n].popen.returncode})" for n in dead]
+            rec = by_name["recorder"]
+            if rec.popen.poll() is not None and sim_code is None:
+                if len(segments) > max_restarts:
+                    failed.append(
+                        f"recorder (exit {rec.popen.returncode}, {max_restarts} restarts)"
+                    )
+                    break
+                segment = segment_path(record, len(segments))
+                print(
+                    f"sbip up: recorder died (exit {rec.popen.returncode}); recording goes on "
+                    f"in {segment}",
+                    file=sys.stderr,
+                    flush=True,
+                )
+                try:
+                    spare.popen.stdin.write(f"{len(segments)} {segment}\n".encode())
+                    spare.popen.stdin.close()
+                except BrokenPipeError:  # the spare itself is gone: start a cold one
+                    spare = _spare(len(segments))
+                    spare.popen.stdin.write(f"{len(segments)} {segment}\n".encode())
+                    spare.popen.stdin.close()
+                rec = by_name["recorder"] = spare
+                procs.append(rec)
+                segments.append(segment)
+                spare = _spare(len(segments))
+            dead = [
+                n for n in CONTROLLERS if by_name[n].popen.poll() is not None and n not in reported
+            ]
+            for name in dead:
+                reported.add(name)
+                reason = _last_line(log_dir, name)
+                failed.append(f"{name} (exit {by_name[name].popen.returncode})")
+                print(
+                    f"sbip up: {name} died (exit {by_name[name].popen.returncode})"
+                    + (f": {reason}" if reason else "")
+                    + ("; the robot stays in its safe mode until the run ends" if realtime else ""),
+                    file=sys.stderr,
+                    flush=True,
+                )
+            if dead and not realtime:
                 break
             if sim_code is not None:
                 if sim_code != 0:
-                    failed.append(f"sim (exit {sim_code})")
+                    reason = _last_line(log_dir, "sim")
+                    failed.append(f"sim (exit {sim_code}{': ' + reason if reason else ''})")
                 break
         _stop([by_name[n] for n in CONTROLLERS] + [by_name["sim"]], signal.SIGINT, 10.0)
         for name in CONTROLLERS:
             code = by_name[name].popen.returncode
-            if code not in (0, -signal.SIGINT) and not any(f.startswith(name) for f in failed):
+            if code not in (0, -signal.SIGINT) and name not in reported:
                 failed.append(f"{name} (exit {code})")
         time.sleep(0.5)  # let the last messages reach the recorder
         _stop([by_name["recorder"]], signal.SIGINT, 20.0)
+        try:
+            spare.popen.stdin.close()  # end of input: the spare exits without recording
+        except BrokenPipeError:
+            pass
+        _stop([spare], signal.SIGINT, 10.0)
         rec_code = by_name["recorder"].popen.returncode
         if rec_code != 0:
             failed.append(f"recorder (exit {rec_code}{': lockstep gap' if rec_code == 4 else ''})")
+        if len(segments) > 1:
+            gaps = recording_gaps(segments)
+            print("sbip up: recording gaps: " + "; ".join(gaps), file=sys.stderr)
+            failed.append(f"recorder (restarted {len(segments) - 1}x: {'; '.join(gaps)})")
         if failed:
             print("sbip up: failed: " + ", ".join(failed), file=sys.stderr)
             if log_dir is not None:
@@ -200,6 +311,8 @@ def run_stack(
         return 130 if interrupted else 0
     finally:
         signal.signal(signal.SIGINT, old)
+        if spare is not None:
+            procs.append(spare)
         for p in procs:
             if p.popen.poll() is None:
                 p.popen.kill()

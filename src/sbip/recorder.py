@@ -16,6 +16,7 @@ import json
 import logging
 import queue
 import signal
+import sys
 import threading
 import time
 from pathlib import Path
@@ -171,8 +172,12 @@ def run(
     connect: list[str] | None = None,
     flush_period: float = 0.25,
     expect: list[str] | None = None,
+    segment: int = 0,
 ) -> int:
-    """Record until SIGINT/SIGTERM. Returns 0, or 4 if a lockstep gap was found."""
+    """Record until SIGINT/SIGTERM. Returns 0, or 4 if a lockstep gap was found.
+
+    A later ``segment`` (> 0: restarted after a crash) records the same way but makes no
+    gap check: what it missed is the launcher's to report."""
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
@@ -180,7 +185,10 @@ def run(
     # Topics are keys relative to the namespace, so a recording replays into any stack.
     sink = McapSink(
         path,
-        metadata={"config": {"json": json.dumps(cfg, sort_keys=True)}},
+        metadata={
+            "config": {"json": json.dumps(cfg, sort_keys=True)},
+            "segment": {"index": str(segment)},
+        },
         namespace=bus.settings.namespace,
     )
     inbox: queue.Queue = queue.Queue()
@@ -209,7 +217,7 @@ def run(
                 sink.flush()
                 last_flush = time.monotonic()
         gaps = check_counts(sink.counts, {k: v for k, v in statuses.items() if not v.get("alive")})
-        if cfg["mode"] == "lockstep" and gaps:
+        if cfg["mode"] == "lockstep" and gaps and not segment:
             for gap in gaps:
                 log.error("recorder: lockstep gap: %s", gap)
             code = 4
@@ -250,14 +258,31 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--expect", default="", help="comma-separated services whose final status must be seen"
     )
+    parser.add_argument(
+        "--segment", type=int, default=0, help="segment index after a restart (no gap check)"
+    )
+    parser.add_argument(
+        "--standby",
+        action="store_true",
+        help="start up, then wait for a line 'INDEX PATH' on stdin and record segment INDEX "
+        "to PATH (the launcher's warm spare: taking over costs no interpreter start-up); "
+        "end of input: exit 0",
+    )
     args = parser.parse_args(argv)
     setup_logging(args.verbose)
     cfg = config_from_args(args)
+    record, segment = args.record, args.segment
+    if args.standby:
+        line = sys.stdin.readline().split(maxsplit=1)
+        if len(line) != 2:
+            return 0
+        segment, record = int(line[0]), line[1].strip()
     return run(
         cfg,
-        args.record,
+        record,
         args.namespace,
         endpoint_list(args.listen),
         endpoint_list(args.connect),
         expect=endpoint_list(args.expect),
+        segment=segment,
     )

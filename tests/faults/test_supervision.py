@@ -1,0 +1,131 @@
+"""Faults of whole stacks (real processes, real Zenoh, real MCAP): what dies, what goes on.
+
+- a controller killed in realtime: the robot stays in its safe mode until the run ends,
+  ``sbip up`` names the dead service once and exits non-zero;
+- a controller killed in lockstep: the run ends (the clock needs it), named;
+- the recorder killed: restarted into the next segment, the robot goes on, the gap is
+  reported, and every segment reads with the standard indexed reader;
+- a busy port: one line naming the port and ``--base-port``.
+"""
+
+import socket
+import subprocess
+import time
+
+from mcap.reader import make_reader
+
+from sbip.launcher import segment_path
+from sbip.mcap_io import read_messages
+from sbip.messages import MessageError
+from sbip.testing import sbip_cmd
+
+
+def _up(path, base_port, *flags):
+    return subprocess.Popen(
+        sbip_cmd("up", "--record", str(path), "--base-port", str(base_port), "--no-kpi", *flags),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+
+def _wait_states(path, n, timeout=120.0):
+    """Block until the recording being written holds ``n`` robot/state messages."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if path.is_file() and sum(1 for m in read_messages(path, {"robot/state"})) >= n:
+            return
+        time.sleep(0.2)
+    raise AssertionError(f"fewer than {n} states recorded in {timeout} s")
+
+
+def _kill(pattern):
+    pids = subprocess.run(["pgrep", "-f", pattern], capture_output=True, text=True).stdout.split()
+    assert pids, f"no process matches {pattern!r}"
+    for pid in pids:
+        subprocess.run(["kill", "-9", pid], check=True)
+    return time.time_ns()
+
+
+def _decoded(path, key):
+    out = []
+    for m in read_messages(path, {key}):
+        try:
+            out.append((m.log_time, m.decode()))
+        except MessageError:
+            pass
+    return out
+
+
+def test_realtime_dead_wbc_leaves_the_robot_in_safe_mode_until_the_end(tmp_path, base_port):
+    path = tmp_path / "rt.mcap"
+    proc = _up(path, base_port, "--mode", "realtime", "--duration", "8")
+    try:
+        _wait_states(path, 400)  # 2 s of robot time at 200 Hz
+        killed = _kill(f"service wbc.*--base-port {base_port}")
+        out, err = proc.communicate(timeout=120)
+    finally:
+        proc.kill()
+    assert proc.returncode != 0
+    assert err.count("wbc died") == 1, err
+    states = [m.stamp for m in read_messages(path, {"robot/state"})]
+    assert states[-1] >= 7.9e9  # the backend ran to --duration without its controller
+    status = _decoded(path, "sim/status")
+    late = [msg for t, msg in status if t > killed + 300_000_000 and msg["alive"]]
+    assert late and all(msg["state"] == "safe_mode" for msg in late), [m["state"] for m in late]
+    truth = _decoded(path, "sim/truth")
+    assert truth[-1][1]["safe_mode"]
+
+
+def test_lockstep_dead_controller_ends_the_run_and_is_named(tmp_path, base_port):
+    path = tmp_path / "ls.mcap"
+    proc = _up(path, base_port, "--duration", "60")
+    try:
+        _wait_states(path, 200)
+        _kill(f"service planner.*--base-port {base_port}")
+        out, err = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert proc.returncode != 0
+    assert err.count("planner died") == 1, err
+    assert sum(1 for _ in read_messages(path, {"robot/state"})) >= 200  # kept, readable
+
+
+def test_dead_recorder_restarts_into_a_segment_and_the_robot_goes_on(tmp_path, base_port):
+    path = tmp_path / "seg.mcap"
+    proc = _up(path, base_port, "--mode", "realtime", "--duration", "8")
+    try:
+        _wait_states(path, 400)
+        # The recording one, not its warm spare (whose command line ends in --standby).
+        _kill(f"service recorder .*--base-port {base_port} .*--expect [^ ]*$")
+        out, err = proc.communicate(timeout=120)
+    finally:
+        proc.kill()
+    assert proc.returncode != 0
+    assert "recorder died" in err and "recording gaps:" in err, err
+    first, second = path, segment_path(path, 1)
+    assert second.is_file()
+    for segment in (first, second):  # both complete files after the launcher's recover
+        with segment.open("rb") as f:
+            reader = make_reader(f, validate_crcs=True)
+            assert sum(1 for _ in reader.iter_messages(topics=["robot/state"])) > 0
+    after = [m for m in read_messages(second, {"robot/state"})]
+    assert after[-1].stamp >= 7.9e9  # the robot never stopped
+    # The gap: nothing recorded between the last message of one segment and the first of
+    # the next (the spare takes over without an interpreter start-up).
+    last = max(m.log_time for m in read_messages(first))
+    gap_ms = (min(m.log_time for m in read_messages(second)) - last) / 1e6
+    assert 0 < gap_ms < 5000, gap_ms
+    assert f"{gap_ms:.0f} ms" in err
+
+
+def test_busy_port_is_one_line_naming_it_and_the_flag(tmp_path, base_port):
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", base_port))  # the sim's port of this stack
+        s.listen()
+        proc = _up(tmp_path / "busy.mcap", base_port, "--duration", "1")
+        out, err = proc.communicate(timeout=120)
+    assert proc.returncode != 0
+    lines = [ln for ln in err.splitlines() if f"port {base_port}" in ln]
+    assert lines and "--base-port" in lines[0], err
+    assert "Traceback" not in err
