@@ -57,14 +57,17 @@ def stack_figures(record: str | Path, cfg: dict[str, Any], launched_ns: int) -> 
     """The figures of one recorded run (see the module doc)."""
     state_recv: dict[int, int] = {}
     first_state = last_state = None
-    latencies = []
+    commands = []
     for rec in read_messages(record, {"robot/state", "robot/command"}):
-        if rec.key == "robot/state":
-            state_recv[rec.stamp] = rec.log_time
-            if first_state is None:
-                first_state = rec
-            last_state = rec
+        if rec.key == "robot/command":
+            commands.append(rec)  # matched after: the recorder may hear it before its state
             continue
+        state_recv[rec.stamp] = rec.log_time
+        if first_state is None:
+            first_state = rec
+        last_state = rec
+    latencies = []
+    for rec in commands:
         try:
             answered = rec.decode()["header"].get("input_stamp")
         except MessageError:
