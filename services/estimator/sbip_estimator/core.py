@@ -113,14 +113,31 @@ class FadingMemoryFilter:
         self.beta = float(beta)
         self.state = np.zeros((n, d))
         self.initialised = np.zeros(n, dtype=bool)
+        self._all_initialised = False
+
+    def update_scalar(self, x: float) -> float:
+        """:meth:`update` of a 1 x 1 filter with the mask set, on a scalar (same arithmetic)."""
+        if self.initialised[0]:
+            value = self.beta * self.state[0, 0] + (1.0 - self.beta) * x
+        else:
+            value = x
+            self.initialised[0] = True
+            self._all_initialised = True
+        self.state[0, 0] = value
+        return float(self.state[0, 0])
 
     def update(self, x: np.ndarray, mask: np.ndarray) -> np.ndarray:
         """Filter the rows of ``x`` where ``mask``; return the state (a view, not a copy)."""
+        if self._all_initialised:  # every tick after the first: no first measurements
+            blend = self.beta * self.state + (1.0 - self.beta) * x
+            np.copyto(self.state, blend, where=mask[:, None])
+            return self.state
         new = mask & ~self.initialised
         self.state[new] = x[new]
         self.initialised |= new
         old = mask & ~new
         self.state[old] = self.beta * self.state[old] + (1.0 - self.beta) * x[old]
+        self._all_initialised = bool(self.initialised.all())
         return self.state
 
 
@@ -174,6 +191,7 @@ class TerrainRLS:
         self.theta = self.prior.copy()
         self.residual_var = self.noise_var
         self.n_updates = 0
+        self._std: np.ndarray | None = None
 
     def update(self, phi: np.ndarray, y: float) -> None:
         """Add one measurement ``y = phi . theta + noise``."""
@@ -188,6 +206,7 @@ class TerrainRLS:
         w = max(1.0 - lam, 1e-3)
         self.residual_var = (1.0 - w) * self.residual_var + w * residual * residual
         self.n_updates += 1
+        self._std = None
 
     def covariance(self) -> np.ndarray:
         """Covariance of the estimate, inflated when residuals exceed the assumed noise."""
@@ -197,8 +216,12 @@ class TerrainRLS:
         return np.array([[r11, -r01], [-r10, r00]]) * (scale / det)
 
     def std(self) -> np.ndarray:
-        """Standard deviations of the estimates (kp, kd)."""
-        return np.sqrt(np.diag(self.covariance()))
+        """Standard deviations of the estimates (kp, kd); computed once per update (the
+        estimator asks every tick, the RLS changes only when excited). Read-only."""
+        if self._std is None:
+            self._std = np.sqrt(np.diag(self.covariance()))
+            self._std.flags.writeable = False
+        return self._std
 
 
 # --------------------------------------------------------------------------------------
@@ -362,25 +385,27 @@ class FootKinematics:
             ValueError: ``q`` or ``v`` has the wrong size, or a zero quaternion.
         """
         pin = self._pin
-        if np.shape(q) != (self.model.nq,) or np.shape(v) != (self.model.nv,):
+        model, data = self.model, self.data
+        if np.shape(q) != (model.nq,) or np.shape(v) != (model.nv,):
             raise ValueError(
                 f"state sizes q {np.shape(q)}, v {np.shape(v)}; the model needs "
-                f"q ({self.model.nq},), v ({self.model.nv},)"
+                f"q ({model.nq},), v ({model.nv},)"
             )
-        if not np.linalg.norm(q[3:7]) > 0.0:
-            raise ValueError("base quaternion is zero")
         self._q[:] = q
         quat = self._q[3:7]
-        quat /= np.linalg.norm(quat)  # tolerate slightly non-unit quaternions
-        pin.forwardKinematics(self.model, self.data, self._q, v)
+        norm = np.linalg.norm(quat)  # the same value for q[3:7] and its copy
+        if not norm > 0.0:
+            raise ValueError("base quaternion is zero")
+        quat /= norm  # tolerate slightly non-unit quaternions
+        pin.forwardKinematics(model, data, self._q, v)
+        lwa = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
         for i, fid in enumerate(self.frame_ids):
-            self.positions[i] = pin.updateFramePlacement(self.model, self.data, fid).translation
-            self.velocities[i] = pin.getFrameVelocity(
-                self.model, self.data, fid, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
-            ).linear
+            self.positions[i] = pin.updateFramePlacement(model, data, fid).translation
+            self.velocities[i] = pin.getFrameVelocity(model, data, fid, lwa).linear
         if with_com:
-            pin.centerOfMass(self.model, self.data, self._q, v)
-            self.com_velocity[:] = self.data.vcom[0]
+            # From the kinematics just computed (centerOfMass(q, v) would redo them).
+            pin.centerOfMass(model, data, pin.KinematicLevel.VELOCITY, True)
+            self.com_velocity[:] = data.vcom[0]
         return self.positions, self.velocities
 
 
@@ -479,9 +504,11 @@ class TerrainEstimator:
         self.penetration[:] = np.where(contact, np.maximum(sink, 0.0), 0.0)
         rate = -(velocities @ self.normal)
         self.penetration_rate[:] = np.where(self.penetration > 0.0, rate, 0.0)
-        if contact.any():
-            mean_sink = np.array([[self.penetration[contact].mean()]])
-            self._delta_filter.update(mean_sink, np.ones(1, dtype=bool))
+        n_contact = int(np.count_nonzero(contact))
+        if n_contact:
+            # The mean of the stance penetrations (the same sum and division as .mean()).
+            mean_sink = np.add.reduce(self.penetration[contact]) / n_contact
+            self._delta_filter.update_scalar(mean_sink)
         delta_avg = float(self._delta_filter.state[0, 0])
 
         self.normal_force = float(self.normal @ self.total_force(q, v, imu_linear_acceleration))
@@ -513,7 +540,16 @@ class TerrainEstimator:
         kinematic velocities (zero on the first tick). Call after ``kin.compute``.
         """
         p = self.params
-        rot = quaternion_to_matrix(q[3:7])
+        # quaternion_to_matrix(q[3:7]), on Python floats (the same arithmetic, faster).
+        quat = np.asarray(q[3:7], dtype=float)
+        x, y, z, w = (quat / np.linalg.norm(quat)).tolist()
+        rot = np.array(
+            [
+                [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+            ]
+        )
         accel = rot @ imu
         if p.force_com_correction:
             offset = self.kin.com_velocity - rot @ v[:3]

@@ -1,10 +1,15 @@
-"""Planner benchmark: ``sbip bench mpc [--robot R] [--ticks N] [--json]``.
+"""Planner benchmark: ``sbip bench mpc [--robot R] [--ticks N] [--json] [--compare]``.
 
 Walks the planner in closed loop on its own model (a LIP plant whose ZMP is the planned
 one of each footstep, as in the tests) and times, per MPC tick, the footstep QPs of both
 axes together (``FootstepMpc.solve``, matrix updates included) and the full
-``MotionPlanner.step`` (kinematics, MPC, footholds, splines, sampling). Prints p50, p99
-and max in microseconds, per planner kind and MPC dynamics mode.
+``MotionPlanner.step`` (kinematics, MPC, footholds, splines, sampling), in wall time and
+in thread CPU time (which a loaded machine inflates less). Prints p50, p99 and max in
+microseconds, per planner kind and MPC dynamics mode.
+
+``--compare`` is before/after in one run: the frozen pre-optimisation planner
+(``services/planner/tests/planner_reference``, source checkout only) and the current one
+step alternately on the same states (A B, B A, ...).
 """
 
 from __future__ import annotations
@@ -12,7 +17,10 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 import time
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -20,6 +28,13 @@ from sbip.config import resolve
 from sbip.robot_model import build_robot_model
 from sbip_planner.lip import GRAVITY, lip_matrices
 from sbip_planner.planner import MotionPlanner
+
+CASES = [
+    ("rigid", "hard", "linearised"),
+    ("soft", "hard", "linearised"),
+    ("soft", "soft", "linearised"),
+    ("soft", "hard", "time_varying"),
+]
 
 
 def _quantiles(values: list[float]) -> dict[str, float]:
@@ -31,9 +46,29 @@ def _quantiles(values: list[float]) -> dict[str, float]:
     }
 
 
-def run_case(cfg: dict, robot, kind: str, ticks: int) -> dict:
-    """Time ``ticks`` planner steps walking at the configured command."""
-    planner = MotionPlanner(cfg, kind, robot)
+def reference_planner_class() -> type:
+    """The frozen reference planner of the source checkout's tests."""
+    tests = Path(__file__).resolve().parents[1] / "tests"
+    if not (tests / "planner_reference").is_dir():
+        raise SystemExit("--compare needs the source checkout (services/planner/tests)")
+    sys.path.insert(0, str(tests))
+    from planner_reference.planner import MotionPlanner as ReferencePlanner
+
+    return ReferencePlanner
+
+
+def run_case(
+    cfg: dict, robot, kind: str, ticks: int, planner_classes: dict[str, type] | None = None
+) -> dict[str, Any]:
+    """Time ``ticks`` planner steps walking at the configured command.
+
+    With several ``planner_classes`` (label -> class), each steps on the same states, in
+    alternating order; the plant follows the first one's plans. Returns per label.
+    """
+    classes = planner_classes or {"": MotionPlanner}
+    planners = {label: cls(cfg, kind, robot) for label, cls in classes.items()}
+    lead = next(iter(planners))
+    times = {label: {"mpc": [], "wall": [], "cpu": []} for label in planners}
     mpc_dt = 1.0 / cfg["rates"]["mpc_hz"]
     h = cfg["robot"]["base_height"]
     w = math.sqrt(GRAVITY / h)
@@ -50,30 +85,39 @@ def run_case(cfg: dict, robot, kind: str, ticks: int) -> dict:
             "kp_est": float(cfg["terrain"]["kp"]),
             "kd_est": float(cfg["terrain"]["kd"]),
         }
-    mpc_times, step_times = [], []
     interval = None
     last = None
+    labels = list(planners)
     for i in range(ticks):
         t = i * mpc_dt
         q[:2] = s[:, 0]
         v = np.zeros(18)
         v[:2] = s[:, 1]
         imu = np.array([*(w * w * (s[:, 0] - u)), GRAVITY])
-        k = planner.gait.grid_index(t)
+        k = planners[lead].gait.grid_index(t)
         if k != interval and last is not None:
             u = last["zmp"][1].copy()
         interval = k
-        t0 = time.perf_counter()
-        last = planner.step(t, q, v, imu, terrain, cmd)
-        step_times.append(time.perf_counter() - t0)
-        mpc_times.append(planner.info.mpc.solve_time)
+        for label in labels if i % 2 == 0 else labels[::-1]:
+            planner = planners[label]
+            c0, t0 = time.thread_time(), time.perf_counter()
+            out = planner.step(t, q, v, imu, terrain, cmd)
+            times[label]["wall"].append(time.perf_counter() - t0)
+            times[label]["cpu"].append(time.thread_time() - c0)
+            times[label]["mpc"].append(planner.info.mpc.solve_time)
+            if label == lead:
+                last = out
         a, b = lip_matrices(w, mpc_dt)
         s = s @ a.T + np.outer(u, b)
     return {
-        "mpc_both_axes": _quantiles(mpc_times[10:]),
-        "planner_step": _quantiles(step_times[10:]),
-        "ticks": ticks,
-        "mpc_failures": planner.info.mpc_failures,
+        label: {
+            "mpc_both_axes": _quantiles(times[label]["mpc"][10:]),
+            "planner_step": _quantiles(times[label]["wall"][10:]),
+            "planner_step_cpu": _quantiles(times[label]["cpu"][10:]),
+            "ticks": ticks,
+            "mpc_failures": planners[label].info.mpc_failures,
+        }
+        for label in planners
     }
 
 
@@ -83,36 +127,39 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--robot", default="anymal_c", help="robot config name")
     parser.add_argument("--ticks", type=int, default=500, help="MPC ticks per case")
     parser.add_argument("--json", action="store_true", help="print JSON")
+    parser.add_argument(
+        "--compare",
+        action="store_true",
+        help="before/after in one run: the frozen reference and the current planner, A B A B",
+    )
     args = parser.parse_args(argv)
+    classes = {"": MotionPlanner}
+    if args.compare:
+        classes = {" before": reference_planner_class(), " after": MotionPlanner}
     results = {}
     robot = None
-    cases = [
-        ("rigid", "hard", "linearised"),
-        ("soft", "hard", "linearised"),
-        ("soft", "soft", "linearised"),
-        ("soft", "hard", "time_varying"),
-    ]
-    for kind, dynamics, vertical in cases:
+    for kind, dynamics, vertical in CASES:
         cfg = resolve(
             args.robot,
             overrides={"planner": {"mpc_dynamics": dynamics, "vertical_model": vertical}},
         )
         if robot is None:
             robot = build_robot_model(cfg["robot"])
-        name = f"{kind}/{dynamics}/{vertical}"
-        results[name] = run_case(cfg, robot, kind, args.ticks)
+        for label, r in run_case(cfg, robot, kind, args.ticks, classes).items():
+            results[f"{kind}/{dynamics}/{vertical}{label}"] = r
     if args.json:
         print(json.dumps({"robot": args.robot, "cases": results}, indent=2))
         return 0
     print(f"planner benchmark, {args.robot}, {args.ticks} MPC ticks per case [us]")
     print(
-        f"{'planner/dynamics/vertical':34s} {'MPC p50':>8s} {'p99':>8s} {'max':>8s}"
-        f" {'step p50':>9s} {'p99':>8s} {'max':>8s}"
+        f"{'planner/dynamics/vertical':41s} {'MPC p50':>8s} {'p99':>7s} {'max':>7s}"
+        f" {'step p50':>9s} {'p99':>7s} {'max':>7s} {'cpu p50':>8s} {'p99':>7s} {'max':>7s}"
     )
     for name, r in results.items():
-        m, s = r["mpc_both_axes"], r["planner_step"]
+        m, s, c = r["mpc_both_axes"], r["planner_step"], r["planner_step_cpu"]
         print(
-            f"{name:34s} {m['p50_us']:8.0f} {m['p99_us']:8.0f} {m['max_us']:8.0f}"
-            f" {s['p50_us']:9.0f} {s['p99_us']:8.0f} {s['max_us']:8.0f}"
+            f"{name:41s} {m['p50_us']:8.0f} {m['p99_us']:7.0f} {m['max_us']:7.0f}"
+            f" {s['p50_us']:9.0f} {s['p99_us']:7.0f} {s['max_us']:7.0f}"
+            f" {c['p50_us']:8.0f} {c['p99_us']:7.0f} {c['max_us']:7.0f}"
         )
     return 0
