@@ -42,9 +42,22 @@ from typing import Any
 
 import numpy as np
 
-from sbip.plane import fit_plane, plane_normal  # the contact plane (22)
+from sbip.plane import fit_plane  # the contact plane (22)
 
 GRAVITY = 9.81  # [m/s^2] world z is up, gravity is -GRAVITY along z
+
+
+def _norm(x: np.ndarray) -> float:
+    """``np.linalg.norm`` of a real vector without its wrapper: the same dot, the same
+    square root."""
+    return math.sqrt(x.dot(x))
+
+
+def _plane_normal(plane: np.ndarray) -> np.ndarray:
+    """``sbip.plane.plane_normal`` (the same arithmetic) without ``np.linalg.norm``'s
+    checks."""
+    n = np.array([-plane[0], -plane[1], 1.0])
+    return n / _norm(n)
 
 
 class EstimatorConfigError(ValueError):
@@ -334,7 +347,7 @@ def contact_at(plan_t: np.ndarray, plan_contact: np.ndarray, t: float) -> np.nda
     The latest sample with ``plan_t <= t``; before the first sample the first one, after
     the last the last one.
     """
-    k = int(np.searchsorted(plan_t, t, side="right")) - 1
+    k = int(np.asarray(plan_t).searchsorted(t, side="right")) - 1
     k = min(max(k, 0), len(plan_t) - 1)
     return np.asarray(plan_contact[k], dtype=bool).copy()
 
@@ -393,7 +406,7 @@ class FootKinematics:
             )
         self._q[:] = q
         quat = self._q[3:7]
-        norm = np.linalg.norm(quat)  # the same value for q[3:7] and its copy
+        norm = _norm(quat)  # the same value for q[3:7] and its copy
         if not norm > 0.0:
             raise ValueError("base quaternion is zero")
         quat /= norm  # tolerate slightly non-unit quaternions
@@ -498,7 +511,7 @@ class TerrainEstimator:
         mask = contact | ~self.filter.initialised
         filtered = self.filter.update(self.contact_points, mask)
         self.plane = fit_plane(filtered)
-        self.normal = plane_normal(self.plane)
+        self.normal = _plane_normal(self.plane)
 
         sink = (self.touchdown - centres) @ self.normal
         self.penetration[:] = np.where(contact, np.maximum(sink, 0.0), 0.0)
@@ -542,7 +555,7 @@ class TerrainEstimator:
         p = self.params
         # quaternion_to_matrix(q[3:7]), on Python floats (the same arithmetic, faster).
         quat = np.asarray(q[3:7], dtype=float)
-        x, y, z, w = (quat / np.linalg.norm(quat)).tolist()
+        x, y, z, w = (quat / _norm(quat)).tolist()
         rot = np.array(
             [
                 [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],

@@ -11,6 +11,7 @@ Run: ``sbip service estimator --robot anymal_c`` (``--help`` for the flags).
 from __future__ import annotations
 
 import logging
+import math
 from typing import Any
 
 import numpy as np
@@ -19,6 +20,23 @@ from sbip.args import config_from_args, service_args
 from sbip.node import NS_PER_S, ServiceNode, setup_logging
 from sbip.robot_model import build_robot_model
 from sbip_estimator.core import EstimatorParams, TerrainEstimator, contact_at
+
+_FLOATS = (float, np.floating)
+
+
+def all_finite(fields: dict[str, Any], skip: tuple[str, ...] = ()) -> bool:
+    """Every number in ``fields`` (but the ``skip`` keys) is finite: the check of
+    ``np.all(np.isfinite(v))`` per field, with math.isfinite for scalars."""
+    for key, value in fields.items():
+        if key in skip:
+            continue
+        if isinstance(value, _FLOATS):
+            if not math.isfinite(value):
+                return False
+        elif not np.isfinite(value).all():
+            return False
+    return True
+
 
 log = logging.getLogger("sbip")
 
@@ -70,7 +88,7 @@ class EstimatorTick:
         except (ValueError, np.linalg.LinAlgError) as exc:
             self._fail("robot/state", f"estimator step failed: {exc}")
             return self._fallback(contact)
-        if not all(np.all(np.isfinite(v)) for k, v in out.items() if k != "contact"):
+        if not all_finite(out, skip=("contact",)):
             self._fail("robot/state", "estimate not finite")
             return self._fallback(contact)
         self.last = out
