@@ -168,15 +168,17 @@ def recorder_figures(n: int) -> dict[str, float]:
             bus.close()
             rec.send_signal(signal.SIGINT)
             rec.wait(30)
-        from sbip.mcap_io import read_messages
+        from sbip.mcap_io import read_messages, read_metadata
 
         recorded = [m.log_time for m in read_messages(path)]
+        cpu_s = float(read_metadata(path).get("recording", {}).get("cpu_s", "nan"))
     span = (max(recorded) - min(recorded)) / 1e9 if len(recorded) > 1 else float("nan")
     return {
         "published": n,
         "recorded": len(recorded),
         "publish_rate_hz": n / t_pub,
         "recorded_rate_hz": len(recorded) / span if span > 0 else float("nan"),
+        "cpu_per_message_us": cpu_s / len(recorded) * 1e6 if recorded else float("nan"),
     }
 
 
@@ -208,6 +210,7 @@ def main(argv: list[str] | None = None) -> int:
     rec = figures["recorder"]
     print(
         f"recorder: {rec['recorded']}/{rec['published']} recorded at "
-        f"{rec['recorded_rate_hz']:.0f} msg/s (publisher {rec['publish_rate_hz']:.0f} msg/s)"
+        f"{rec['recorded_rate_hz']:.0f} msg/s (publisher {rec['publish_rate_hz']:.0f} msg/s), "
+        f"recorder CPU {rec['cpu_per_message_us']:.0f} us per message"
     )
     return 0

@@ -31,7 +31,7 @@ import numpy as np
 from sbip.args import add_common_args, config_from_args
 from sbip.config import ConfigError
 from sbip.kpi_mcap import kpis_from_mcap, service_stats
-from sbip.mcap_io import read_messages
+from sbip.mcap_io import read_messages, read_metadata
 from sbip.messages import MessageError
 
 # Which rate each service ticks at (the sim's figures are per control period).
@@ -97,7 +97,11 @@ def stack_figures(record: str | Path, cfg: dict[str, Any], launched_ns: int) -> 
                 "max": st["tick_max_us"],
             },
             "note": st.get("note", ""),
+            "cpu_s": st.get("cpu_s"),
         }
+    recording = read_metadata(record).get("recording", {})
+    if "cpu_s" in recording:
+        services["recorder"] = {"cpu_s": float(recording["cpu_s"])}
     kpis = kpis_from_mcap(record)
     return {
         "mode": cfg["mode"],
@@ -125,13 +129,17 @@ def format_figures(f: dict[str, Any]) -> str:
         f"  state->command [us]: p50 {lat['p50']:.0f}  p99 {lat['p99']:.0f}  max {lat['max']:.0f}"
         f"  ({f['commands_matched']} commands)",
         f"  {'service':<10} {'ticks/expected':>15} {'ticked':>8} {'missed':>8} "
-        f"{'tick p50/p99/max [us]':>24}",
+        f"{'tick p50/p99/max [us]':>24} {'cpu [s]':>8}",
     ]
     for name, s in f["services"].items():
+        if "tick_us" not in s:
+            lines.append(f"  {name:<10} {'':>56} {s['cpu_s']:>8.2f}")
+            continue
         t = s["tick_us"]
         lines.append(
             f"  {name:<10} {s['ticks']:>7}/{s['expected']:<7} {s['ticked_pct']:>7.1f}% "
-            f"{s['missed_pct']:>7.2f}% {t['p50']:>8.0f}/{t['p99']:.0f}/{t['max']:.0f}"
+            f"{s['missed_pct']:>7.2f}% {t['p50']:>8.0f}/{t['p99']:.0f}/{t['max']:.0f}".ljust(64)
+            + (f" {s['cpu_s']:>8.2f}" if s["cpu_s"] is not None else "")
         )
     return "\n".join(lines)
 

@@ -164,7 +164,7 @@ def service_stats(path: str | Path) -> dict[str, dict[str, Any]]:
                 msg = rec.decode()
             except MessageError:
                 continue
-            last[msg["service"]] = {
+            last[msg["service"]] = {"cpu_s": msg.get("cpu_s")} | {
                 k: msg[k]
                 for k in (
                     "mode",

@@ -152,6 +152,7 @@ class ServiceNode:
             int(rt_cfg.get("gc_every_ticks", 0)), float(rt_cfg.get("gc_idle_budget", 0.0))
         )
         self.rt_note = ""
+        self._cpu_start = 0.0
         # Keys whose first message was validated: later ones are encoded trusted.
         self._checked: set[str] = set()
         self._status_thread = threading.Thread(target=self._status_loop, daemon=True)
@@ -283,6 +284,7 @@ class ServiceNode:
             "rejected": dict(self.rejected),
             "published": dict(self.bus.published),
             "note": "; ".join(n for n in (self.note, self.rt_note) if n),
+            "cpu_s": time.process_time() - self._cpu_start,
             **self.stats.summary(),
         }
 
@@ -319,6 +321,7 @@ class ServiceNode:
         self.bus.announce()
         self._status_thread.start()
         self.gc.start()
+        self._cpu_start = time.process_time()
 
     def close(self) -> None:
         """Publish the final status (alive = False) and close the bus session."""

@@ -173,6 +173,7 @@ def run(
     flush_period: float = 0.25,
     expect: list[str] | None = None,
     segment: int = 0,
+    queue_limit: int = 100_000,
 ) -> int:
     """Record until SIGINT/SIGTERM. Returns 0, or 4 if a lockstep gap was found.
 
@@ -191,12 +192,24 @@ def run(
         },
         namespace=bus.settings.namespace,
     )
-    inbox: queue.Queue = queue.Queue()
+    # The callback never blocks Zenoh (a slow recorder must not stall the robot's
+    # publishers); past ``queue_limit`` waiting messages it drops and counts instead, so
+    # memory stays bounded.
+    inbox: queue.Queue = queue.Queue(maxsize=queue_limit)
     statuses: dict[str, dict] = {}
-    bus.subscribe("**", lambda key, payload, t: inbox.put((key, payload, t)))
+    dropped = [0]
+
+    def _on(key: str, payload: bytes, t: int) -> None:
+        try:
+            inbox.put_nowait((key, payload, t))
+        except queue.Full:
+            dropped[0] += 1
+
+    bus.subscribe("**", _on)
     bus.announce()
     log.info("recording %s/** to %s", bus.settings.namespace, path)
     last_flush = time.monotonic()
+    cpu_start = time.process_time()
     code = 0
     try:
         while True:
@@ -229,6 +242,8 @@ def run(
                 "rejected": str(sink.rejected),
                 "oversize": str(sink.oversize),
                 "bad_stamps": str(sink.bad_stamps),
+                "cpu_s": f"{time.process_time() - cpu_start:.3f}",
+                "dropped_queue_full": str(dropped[0]),
                 "gaps": json.dumps(gaps),
                 "final_status_missing": json.dumps(missing),
             },
