@@ -45,6 +45,9 @@ def validate_command(command: Any, n_joints: int) -> str | None:
         return "no command"
     if not isinstance(command, dict) or "tau" not in command:
         return "command has no tau"
+    if _valid_float_arrays(command, n_joints):
+        return None
+    # The reference checks, which also word the reason.
     for key in ("tau", *JOINT_FIELDS):
         value = command.get(key)
         if value is None:
@@ -57,6 +60,32 @@ def validate_command(command: Any, n_joints: int) -> str | None:
         if key in ("kp", "kd") and np.any(array < 0.0):
             return f"command {key} has negative gains"
     return None
+
+
+_ABSENT: dict[int, np.ndarray] = {}
+
+
+def _valid_float_arrays(command: dict[str, Any], n_joints: int) -> bool:
+    """True if every field is a float64 array of n_joints finite values (gains >= 0): one
+    compiled check. False also for anything else (lists, other dtypes), which
+    the reference checks then accept or reject."""
+    if kernels.load_error() is not None:
+        return False
+    # One buffer, one compiled signature (decoded arrays are read-only views).
+    buffer = _ABSENT.get(n_joints)
+    if buffer is None:
+        buffer = _ABSENT[n_joints] = np.zeros((5, n_joints))
+    for row, key in enumerate(("tau", *JOINT_FIELDS)):
+        value = command.get(key)
+        if value is None:
+            buffer[row] = 0.0
+        elif type(value) is np.ndarray and value.dtype == np.float64 and value.ndim == 1:
+            if value.shape[0] != n_joints:
+                return False
+            buffer[row] = value
+        else:
+            return False
+    return bool(kernels.command_finite(buffer))
 
 
 class Emulator:
@@ -149,8 +178,10 @@ class Emulator:
         self._tau_ff, self.tau_applied = drive.tau_ff, drive.tau_applied
         fast.steps(0)  # load the cached machine code (or compile it) now
         fast.kinematics()
-        self.kernel_load_s = time.perf_counter() - t0
         self._fast = fast
+        self._body_contacts()
+        validate_command(self.hold_command(), self.n_joints)
+        self.kernel_load_s = time.perf_counter() - t0
         self.kernel = "compiled"
 
     # ------------------------------------------------------------------ setup
@@ -177,6 +208,9 @@ class Emulator:
         self._coll_points = np.array(points, dtype=float)
         self._coll_radii = np.array(radii, dtype=float)
         self._coll_is_base = self._coll_geoms == sm.base_geom
+        self._coll_points_flat = self._coll_points.reshape(-1)
+        self._coll_world = np.zeros(3 * len(geoms))
+        self._coll_dist = np.zeros(len(geoms))
 
     def standing_state(self) -> tuple[np.ndarray, np.ndarray]:
         """SRDF standing pose aligned with the terrain, feet just touching it (q, v)."""
@@ -366,6 +400,13 @@ class Emulator:
     def _body_contacts(self) -> tuple[bool, bool]:
         """Whether the base box or a leg capsule touches the undeformed terrain plane."""
         d = self.data
+        if self._fast is not None:
+            base, leg = kernels.body_contacts(
+                d.geom_xpos, d.geom_xmat, self._coll_geoms, self._coll_points_flat,
+                self._coll_radii, self._coll_is_base, self.normal, self._coll_world,
+                self._coll_dist,
+            )  # fmt: skip
+            return bool(base), bool(leg)
         rotation = d.geom_xmat[self._coll_geoms].reshape(-1, 3, 3)
         world = d.geom_xpos[self._coll_geoms] + np.einsum("kij,kj->ki", rotation, self._coll_points)
         touching = world @ self.normal - self._coll_radii <= 0.0

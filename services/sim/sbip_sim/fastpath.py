@@ -8,113 +8,20 @@ and write the same state, and either can take over between steps.
 
 from __future__ import annotations
 
-from typing import NamedTuple
-
 import mujoco
 import numpy as np
 
 from sbip_sim import kernels
 from sbip_sim.contact import TerrainContact
-
-
-class TerrainConst(NamedTuple):
-    """Terrain constants (kernels read them by name)."""
-
-    normal: np.ndarray
-    origin: np.ndarray
-    radius: float
-    mu: float
-    dt: float
-    implicit: bool
-    tangent: np.ndarray
-    stiffness: np.ndarray
-    damping: np.ndarray
-    bmat: np.ndarray
-    friction_stiffness: float
-
-
-class TerrainState(NamedTuple):
-    """Views of ``Terrain``'s state arrays (flat)."""
-
-    anchor: np.ndarray
-    anchored: np.ndarray
-    forces: np.ndarray
-    slipping: np.ndarray
-
-
-class ContactArrays(NamedTuple):
-    """Views of ``TerrainContact``'s kinematics and output arrays (flat)."""
-
-    jacobian: np.ndarray
-    positions: np.ndarray
-    velocities: np.ndarray
-    qfrc_terrain: np.ndarray
-
-
-class MjArrays(NamedTuple):
-    """Views of the mjData arrays the kernels read or write."""
-
-    qpos: np.ndarray
-    qvel: np.ndarray
-    qfrc_applied: np.ndarray
-    qfrc_passive: np.ndarray
-    qfrc_bias: np.ndarray
-    site_xpos: np.ndarray
-
-
-class Indices(NamedTuple):
-    """Joint and foot indices of the plant."""
-
-    qpos_index: np.ndarray
-    dof_index: np.ndarray
-    sites: np.ndarray
-
-
-class Drive(NamedTuple):
-    """The loaded drive command and the drive workspaces."""
-
-    q_des: np.ndarray
-    v_des: np.ndarray
-    kp: np.ndarray
-    kd: np.ndarray
-    tau_ff: np.ndarray
-    tau: np.ndarray
-    qfrc: np.ndarray
-    tau_applied: np.ndarray
-    limit: np.ndarray
-
-
-class Work(NamedTuple):
-    """Scratch arrays of the terrain solve (sizes for n feet, nv dofs)."""
-
-    t1: np.ndarray
-    t2: np.ndarray
-    neg: np.ndarray
-    tang: np.ndarray
-    e: np.ndarray
-    x: np.ndarray
-    fn: np.ndarray
-    dist: np.ndarray
-    active: np.ndarray
-    stick: np.ndarray
-    slip: np.ndarray
-    either: np.ndarray
-    slip_dir: np.ndarray
-    rows: np.ndarray
-    S: np.ndarray
-    rhs: np.ndarray
-    sub: np.ndarray
-    colmajor: np.ndarray
-    ipiv: np.ndarray
-    ints: np.ndarray
-    cols: np.ndarray
-    tests: np.ndarray
-    wts: np.ndarray
-    qsmooth: np.ndarray
-    acc: np.ndarray
-    free: np.ndarray
-    minv_jt: np.ndarray
-    delassus: np.ndarray
+from sbip_sim.kernels import (
+    ContactArrays,
+    Drive,
+    Indices,
+    MjArrays,
+    TerrainConst,
+    TerrainState,
+    Work,
+)
 
 
 def _work(n: int, nv: int) -> Work:
@@ -235,6 +142,28 @@ class FastContact:
         self.ws = _work(n, nv)
         self.flags = np.zeros(4, dtype=np.int64)
         self.qfrc_other = np.zeros(nv)
+        self.table, self.scalars = self._table(n, nv, model.nq, nj, model.nsite)
+
+    def _table(self, n: int, nv: int, nq: int, nj: int, nsite: int) -> tuple[np.ndarray, ...]:
+        """Sizes and array addresses in ``kernels.run_table``'s order."""
+        tp = self.tp
+        arrays = [
+            *self.mjd, self.ncon, *self.idx, *self.drive,
+            tp.normal, tp.origin, tp.tangent, tp.stiffness, tp.damping, tp.bmat,
+            *self.st, *self.ct, *self.ws,
+        ]  # fmt: skip
+        head = [n, nv, nq, nj, nsite, self._mp, self._dp]
+        if len(head) + len(arrays) != kernels.TABLE_SIZE:
+            raise RuntimeError("kernel table layout mismatch")
+        for array in arrays:
+            if not array.flags.c_contiguous or array.dtype not in (
+                np.float64, np.int64, np.int32, np.bool_
+            ):  # fmt: skip
+                raise RuntimeError("kernel arrays must be C-contiguous float64/int/bool")
+        self._keep = arrays  # the table holds raw addresses: keep the arrays alive
+        table = np.array(head + [a.ctypes.data for a in arrays], dtype=np.int64)
+        scalars = np.array([tp.radius, tp.mu, tp.dt, float(tp.implicit), tp.friction_stiffness])
+        return table, scalars
 
     def check_terrain(self) -> None:
         """The terrain state arrays must still be the ones the kernels write."""
@@ -249,10 +178,7 @@ class FastContact:
         """
         flags = self.flags
         flags[:] = 0
-        kernels.physics_steps(
-            self._mp, self._dp, count, self.mjd, self.ncon, self.idx, self.drive,
-            self.tp, self.st, self.ct, self.ws, flags,
-        )  # fmt: skip
+        kernels.run_table(self.table, self.scalars, count, flags)
         return flags
 
     def apply(self, qfrc_other: np.ndarray) -> np.ndarray:

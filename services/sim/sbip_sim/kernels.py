@@ -23,6 +23,7 @@ import ctypes
 import glob
 import os
 import time
+from typing import NamedTuple
 
 import mujoco
 import numpy as np
@@ -48,7 +49,9 @@ def _find_libraries() -> tuple[str, str]:
 
 try:
     import llvmlite.binding as _llvm
-    from numba import njit, types
+    from numba import carray, njit, types
+    from numba.core import cgutils
+    from numba.extending import intrinsic
 
     _BLAS_PATH, _MJ_PATH = _find_libraries()
     for _path, _names in (
@@ -97,10 +100,124 @@ if _LOAD_ERROR is None:
     _mj_step2 = types.ExternalFunction("mj_step2", types.void(_P, _P))
     _mj_jac_site = types.ExternalFunction("mj_jacSite", types.void(_P, _P, _P, _P, _I32))
     _mj_solve_m = types.ExternalFunction("mj_solveM", types.void(_P, _P, _P, _P, _I32))
+
+    @intrinsic
+    def _voidptr(typingctx, addr):
+        """The integer ``addr`` as a void pointer (for ``carray``)."""
+        if not isinstance(addr, types.Integer):
+            return None
+
+        def codegen(context, builder, signature, args):
+            return builder.inttoptr(args[0], cgutils.voidptr_t)
+
+        return types.voidptr(addr), codegen
 else:  # pragma: no cover - only without the libraries
 
     def njit(*args, **kwargs):  # type: ignore[no-redef]
         return lambda f: f
+
+
+# ---------------------------------------------------------------- array bundles
+
+
+class TerrainConst(NamedTuple):
+    """Terrain constants (kernels read them by name)."""
+
+    normal: np.ndarray
+    origin: np.ndarray
+    radius: float
+    mu: float
+    dt: float
+    implicit: bool
+    tangent: np.ndarray
+    stiffness: np.ndarray
+    damping: np.ndarray
+    bmat: np.ndarray
+    friction_stiffness: float
+
+
+class TerrainState(NamedTuple):
+    """Views of ``Terrain``'s state arrays (flat)."""
+
+    anchor: np.ndarray
+    anchored: np.ndarray
+    forces: np.ndarray
+    slipping: np.ndarray
+
+
+class ContactArrays(NamedTuple):
+    """Views of ``TerrainContact``'s kinematics and output arrays (flat)."""
+
+    jacobian: np.ndarray
+    positions: np.ndarray
+    velocities: np.ndarray
+    qfrc_terrain: np.ndarray
+
+
+class MjArrays(NamedTuple):
+    """Views of the mjData arrays the kernels read or write."""
+
+    qpos: np.ndarray
+    qvel: np.ndarray
+    qfrc_applied: np.ndarray
+    qfrc_passive: np.ndarray
+    qfrc_bias: np.ndarray
+    site_xpos: np.ndarray
+
+
+class Indices(NamedTuple):
+    """Joint and foot indices of the plant."""
+
+    qpos_index: np.ndarray
+    dof_index: np.ndarray
+    sites: np.ndarray
+
+
+class Drive(NamedTuple):
+    """The loaded drive command and the drive workspaces."""
+
+    q_des: np.ndarray
+    v_des: np.ndarray
+    kp: np.ndarray
+    kd: np.ndarray
+    tau_ff: np.ndarray
+    tau: np.ndarray
+    qfrc: np.ndarray
+    tau_applied: np.ndarray
+    limit: np.ndarray
+
+
+class Work(NamedTuple):
+    """Scratch arrays of the terrain solve (sizes for n feet, nv dofs)."""
+
+    t1: np.ndarray
+    t2: np.ndarray
+    neg: np.ndarray
+    tang: np.ndarray
+    e: np.ndarray
+    x: np.ndarray
+    fn: np.ndarray
+    dist: np.ndarray
+    active: np.ndarray
+    stick: np.ndarray
+    slip: np.ndarray
+    either: np.ndarray
+    slip_dir: np.ndarray
+    rows: np.ndarray
+    S: np.ndarray
+    rhs: np.ndarray
+    sub: np.ndarray
+    colmajor: np.ndarray
+    ipiv: np.ndarray
+    ints: np.ndarray
+    cols: np.ndarray
+    tests: np.ndarray
+    wts: np.ndarray
+    qsmooth: np.ndarray
+    acc: np.ndarray
+    free: np.ndarray
+    minv_jt: np.ndarray
+    delassus: np.ndarray
 
 
 # CBLAS enums (C int)
@@ -566,6 +683,153 @@ def physics_steps(mp, dp, steps, mjd, ncon, em, drive, tp, st, ct, ws, flags):  
         if ncon[0]:
             flags[F_NCON] = 1
     flags[F_STEPS] += steps
+
+
+# ---------------------------------------------------------------- once per control period
+
+
+@njit(cache=True)
+def body_contacts(geom_xpos, geom_xmat, geoms, points, radii, is_base, normal, world, dist):
+    """Emulator._body_contacts: (base touches, a leg touches) the undeformed plane.
+
+    world = geom_xpos + einsum("kij,kj->ki", R, p): numpy's SIMD einsum sums the three
+    products as (0 + 2) + 1; then world @ normal through numpy's gemv.
+    """
+    count = geoms.shape[0]
+    for k in range(count):
+        g = geoms[k]
+        for i in range(3):
+            r0 = geom_xmat[g, 3 * i] * points[3 * k]
+            r1 = geom_xmat[g, 3 * i + 1] * points[3 * k + 1]
+            r2 = geom_xmat[g, 3 * i + 2] * points[3 * k + 2]
+            world[3 * k + i] = geom_xpos[g, i] + ((r0 + r2) + r1)
+    _mm(world, 0, 3, 1, normal, 0, 1, 1, dist, 0, count, 3, 1)
+    base = False
+    leg = False
+    for k in range(count):
+        if dist[k] - radii[k] <= 0.0:
+            if is_base[k]:
+                base = True
+            else:
+                leg = True
+    return base, leg
+
+
+@njit(cache=True)
+def command_finite(fields):
+    """validate_command's numeric checks on the rows tau, q_des, v_des, kp, kd (5 x nj):
+    all finite, gains (rows 3, 4) >= 0."""
+    for r in range(fields.shape[0]):
+        for j in range(fields.shape[1]):
+            x = fields[r, j]
+            if not np.isfinite(x) or (r >= 3 and x < 0.0):
+                return False
+    return True
+
+
+# ---------------------------------------------------------------- one call per batch of steps
+
+
+@njit(cache=True, inline="always")
+def _f64(table, i, size):
+    return carray(_voidptr(table[i]), size, np.float64)
+
+
+@njit(cache=True, inline="always")
+def _i64(table, i, size):
+    return carray(_voidptr(table[i]), size, np.int64)
+
+
+@njit(cache=True, inline="always")
+def _bool(table, i, size):
+    return carray(_voidptr(table[i]), size, np.bool_)
+
+
+@njit(cache=True)
+def run_table(table, scalars, steps, flags):
+    """``physics_steps`` on arrays given by address (``table``, see ``fastpath.table``).
+
+    Unboxing the workspaces' ~70 arrays at every call costs ~30 us; their addresses in
+    one int64 array cost one argument. ``fastpath.FastContact`` writes the table.
+    """
+    n, nv, nq, nj, nsite = table[0], table[1], table[2], table[3], table[4]
+    mp, dp = np.uint64(table[5]), np.uint64(table[6])
+    m3 = 3 * n
+    mjd = MjArrays(
+        _f64(table, 7, nq),
+        _f64(table, 8, nv),
+        _f64(table, 9, nv),
+        _f64(table, 10, nv),
+        _f64(table, 11, nv),
+        carray(_voidptr(table[12]), (nsite, 3), np.float64),
+    )
+    ncon = carray(_voidptr(table[13]), 1, np.int32)
+    idx = Indices(_i64(table, 14, nj), _i64(table, 15, nj), _i64(table, 16, n))
+    drive = Drive(
+        _f64(table, 17, nj),
+        _f64(table, 18, nj),
+        _f64(table, 19, nj),
+        _f64(table, 20, nj),
+        _f64(table, 21, nj),
+        _f64(table, 22, nj),
+        _f64(table, 23, nv),
+        _f64(table, 24, nj),
+        _f64(table, 25, 1),
+    )
+    tp = TerrainConst(
+        _f64(table, 26, 3),
+        _f64(table, 27, 3),
+        scalars[0],
+        scalars[1],
+        scalars[2],
+        scalars[3] != 0.0,
+        _f64(table, 28, 9),
+        _f64(table, 29, 9),
+        _f64(table, 30, 9),
+        _f64(table, 31, 9),
+        scalars[4],
+    )
+    st = TerrainState(
+        _f64(table, 32, m3), _bool(table, 33, n), _f64(table, 34, m3), _bool(table, 35, n)
+    )
+    ct = ContactArrays(
+        _f64(table, 36, m3 * nv), _f64(table, 37, m3), _f64(table, 38, m3), _f64(table, 39, nv)
+    )
+    q = m3 * m3
+    ws = Work(
+        _f64(table, 40, m3),
+        _f64(table, 41, m3),
+        _f64(table, 42, m3),
+        _f64(table, 43, m3),
+        _f64(table, 44, m3),
+        _f64(table, 45, m3),
+        _f64(table, 46, n),
+        _f64(table, 47, n),
+        _bool(table, 48, n),
+        _bool(table, 49, n),
+        _bool(table, 50, n),
+        _bool(table, 51, n),
+        _f64(table, 52, m3),
+        _i64(table, 53, m3),
+        _f64(table, 54, q),
+        _f64(table, 55, m3),
+        _f64(table, 56, q),
+        _f64(table, 57, q),
+        _i64(table, 58, m3),
+        _i64(table, 59, 4),
+        _f64(table, 60, q),
+        _f64(table, 61, q),
+        _f64(table, 62, q),
+        _f64(table, 63, nv),
+        _f64(table, 64, nv),
+        _f64(table, 65, m3),
+        _f64(table, 66, m3 * nv),
+        _f64(table, 67, q),
+    )
+    physics_steps(mp, dp, steps, mjd, ncon, idx, drive, tp, st, ct, ws, flags)
+
+
+TABLE_SIZE = 68
 
 
 # ---------------------------------------------------------------- Python side

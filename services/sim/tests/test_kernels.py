@@ -233,3 +233,45 @@ def test_compiled_emulator_reproduces_golden_lockstep_run(name):
         if stamp == max(states) or em.base_contact and cfg["sim"].get("stop_on_fall"):
             break
         em.step_control(command_fields(commands.get(stamp)))
+
+
+@pytest.mark.parametrize("robot", ["anymal_c", "solo12"])
+def test_body_contact_points_equal_numpy(robot):
+    """The collision points' plane distances, bit for bit, at random configurations."""
+    em = Emulator(resolve(robot, "rigid", overrides={"terrain": {"incline_deg": 5.0}}))
+    rng = np.random.default_rng(5)
+    d = em.data
+    for _ in range(200):
+        d.qpos[:3] = rng.normal(0.0, 0.3, 3)
+        quat = rng.normal(size=4)
+        d.qpos[3:7] = quat / np.linalg.norm(quat)
+        d.qpos[7:] = rng.normal(0.0, 1.0, em.model.nq - 7)
+        mujoco.mj_kinematics(em.model, d)
+        rotation = d.geom_xmat[em._coll_geoms].reshape(-1, 3, 3)
+        points = em._coll_points
+        world = d.geom_xpos[em._coll_geoms] + np.einsum("kij,kj->ki", rotation, points)
+        dist = world @ em.normal - em._coll_radii
+        base, leg = em._body_contacts()
+        assert np.array_equal(em._coll_world, world.ravel())
+        assert np.array_equal(em._coll_dist - em._coll_radii, dist)
+        touching = dist <= 0.0
+        assert (base, leg) == (touching[em._coll_is_base].any(), touching[~em._coll_is_base].any())
+
+
+def test_command_validation_fast_check_agrees_with_reference():
+    from sbip_sim.emulator import validate_command
+
+    n = 12
+    good = {"tau": np.zeros(n), "q_des": np.ones(n), "kp": np.ones(n), "kd": np.ones(n)}
+    assert validate_command(good, n) is None
+    cases = [
+        ({**good, "tau": np.full(n, np.inf)}, "command tau is not finite"),
+        ({**good, "kd": -np.ones(n)}, "command kd has negative gains"),
+        ({**good, "q_des": np.zeros(3)}, "command q_des has shape (3,), expected (12,)"),
+        ({**good, "v_des": [0.0] * n}, None),
+        ({**good, "kp": np.ones(n, dtype=np.float32)}, None),
+        ({**good, "q_des": np.ones(2 * n)[::2]}, None),
+        ({**good, "v_des": [np.nan] * n}, "command v_des is not finite"),
+    ]
+    for command, reason in cases:
+        assert validate_command(command, n) == reason
