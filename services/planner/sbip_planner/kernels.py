@@ -11,6 +11,8 @@ that the first control tick does not pay it.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numba import njit
 
@@ -85,6 +87,69 @@ def sample_feet(
 
 
 @njit(cache=True)
+def fill_base(
+    ts,
+    stepping,
+    s,
+    u,
+    w2,
+    fp,
+    t,
+    t_end,
+    yaw_cmd,
+    yaw_rate,
+    ground,
+    h_com,
+    z_axis,
+    level,
+    bp,
+    bv,
+    ba,
+    quat,
+    omega,
+    yaw,
+):  # pragma: no cover - compiled
+    """Base samples from the pendulum states ``s`` (m, 2, 2) of the stepping samples.
+
+    Stepping sample ``i`` (in order): position and velocity from ``s[i]``, acceleration
+    ``omega^2 (x - u)``, yaw turning at ``yaw_rate``. Standing samples: over the mean of the
+    feet, at rest, yaw held after ``t_end``. Heights follow the plane ``ground``; with
+    ``level`` the orientation is the yaw about world z (else left to the caller).
+    """
+    n, nf = fp.shape[0], fp.shape[1]
+    i = 0
+    for k in range(n):
+        if stepping[k]:
+            for a in range(2):
+                bp[k, a] = s[i, a, 0]
+                bv[k, a] = s[i, a, 1]
+                ba[k, a] = w2[i] * (s[i, a, 0] - u[i, a])
+            yaw[k] = yaw_cmd + yaw_rate * (ts[k] - t)
+            for a in range(3):
+                omega[k, a] = yaw_rate * z_axis[a]
+            i += 1
+        else:
+            for a in range(2):
+                acc = fp[k, 0, a]
+                for f in range(1, nf):
+                    acc += fp[k, f, a]
+                bp[k, a] = acc / nf
+                bv[k, a] = 0.0
+                ba[k, a] = 0.0
+            yaw[k] = yaw_cmd + yaw_rate * max(min(ts[k], t_end) - t, 0.0)
+            for a in range(3):
+                omega[k, a] = 0.0
+        bp[k, 2] = ground[0] * bp[k, 0] + ground[1] * bp[k, 1] + ground[2] + h_com
+        bv[k, 2] = ground[0] * bv[k, 0] + ground[1] * bv[k, 1]
+        ba[k, 2] = ground[0] * ba[k, 0] + ground[1] * ba[k, 1]
+        if level:
+            quat[k, 0] = 0.0
+            quat[k, 1] = 0.0
+            quat[k, 2] = math.sin(0.5 * yaw[k])
+            quat[k, 3] = math.cos(0.5 * yaw[k])
+
+
+@njit(cache=True)
 def evaluate_swing_compiled(r, t, pos, vel, acc):  # pragma: no cover - compiled
     """:func:`sbip_planner.trajectory.evaluate_swing`, compiled."""
     _evaluate(r, t, pos, vel, acc)
@@ -102,3 +167,10 @@ def warm_up(n_samples: int = 2, n_feet: int = 4) -> None:
     sample_feet(ts, later, contact, stance, stance, swing, swing, out, out.copy(), out.copy())
     v = np.zeros(3)
     evaluate_swing_compiled(swing[0], 0.0, v, v.copy(), v.copy())
+    m = n_samples
+    fill_base(
+        ts, later, np.zeros((m, 2, 2)), np.zeros((m, 2)), np.zeros(m), out,
+        0.0, 0.0, 0.0, 0.0, np.zeros(3), 0.0, np.zeros(3), True,
+        np.zeros((m, 3)), np.zeros((m, 3)), np.zeros((m, 3)), np.zeros((m, 4)),
+        np.zeros((m, 3)), np.zeros(m),
+    )  # fmt: skip

@@ -155,8 +155,8 @@ class AxisMpc:
             if i > 0:
                 g[i, 3 * (i - 1)] = -1.0
         self._g = np.asfortranarray(g)
-        self._hl = np.zeros(n)
-        self._hu = np.zeros(n)
+        self._hl = np.full(n, -settings.max_step_length)
+        self._hu = np.full(n, settings.max_step_length)
         self._p = np.zeros((self.nz, self.nz), order="F")
         self._c = np.zeros(self.nz)
         self._last_key: np.ndarray | None = None
@@ -252,14 +252,13 @@ class AxisMpc:
         matrices_changed = self._last_key is None or not (steps.key == self._last_key).all()
         mats = steps.mats
         # Known right-hand sides.
-        self._b[:n] = 0.0
+        # Only these entries change: b[1:n] (step-length targets) and the dynamics
+        # right-hand side past its first state stay zero from construction.
         self._b[0] = zmp_now
         self._b[n : 2 * n] = v_des
         if s.velocity_tracking == "orbit_mean":
             self._b[n : 2 * n] *= steps.ratios
         a1 = mats[0][0]
-        dyn_rhs = np.zeros(2 * n)
-        dyn_rhs[0:2] = a1 @ s0
         if matrices_changed:
             dyn = self._dynamics_rows(mats)
             if s.dynamics == "soft":
@@ -267,19 +266,18 @@ class AxisMpc:
             else:
                 self._aeq[:] = dyn
         if s.dynamics == "soft":
-            self._b[2 * n :] = dyn_rhs
+            self._b[2 * n : 2 * n + 2] = a1 @ s0
         else:
-            self._beq[:] = dyn_rhs
+            self._beq[0:2] = a1 @ s0
         if matrices_changed or self._neg_rw_t is None:
             rw = self._r * self._w[:, None]
             self._p[:] = self._r.T @ rw
             self._neg_rw_t = -rw.T
         np.matmul(self._neg_rw_t, self._b, out=self._c)
+        # The step limits around u_0 (the others were set at construction).
         d = s.max_step_length
-        self._hl[:] = -d
-        self._hu[:] = d
-        self._hl[0] += zmp_now
-        self._hu[0] += zmp_now
+        self._hl[0] = -d + zmp_now
+        self._hu[0] = d + zmp_now
         if zmp1_fixed is not None:
             pinned = min(max(zmp1_fixed, self._hl[0]), self._hu[0])
             self._hl[0] = self._hu[0] = pinned

@@ -15,6 +15,7 @@ Run: ``sbip service planner --robot anymal_c --planner soft`` (``--help`` for th
 from __future__ import annotations
 
 import logging
+import math
 import threading
 from typing import Any
 
@@ -28,6 +29,22 @@ from sbip_planner.command import command_profile
 from sbip_planner.planner import MotionPlanner
 
 log = logging.getLogger("sbip")
+
+_FLOATS = (float, np.floating)
+
+
+def all_finite(fields: dict[str, Any], skip: tuple[str, ...] = ()) -> bool:
+    """Every number in ``fields`` (but the ``skip`` keys) is finite: the check of
+    ``np.all(np.isfinite(v))`` per field, with math.isfinite for scalars."""
+    for key, value in fields.items():
+        if key in skip:
+            continue
+        if isinstance(value, _FLOATS):
+            if not math.isfinite(value):
+                return False
+        elif not np.isfinite(value).all():
+            return False
+    return True
 
 
 class PlannerTick:
@@ -93,8 +110,7 @@ class PlannerTick:
         except (ValueError, np.linalg.LinAlgError) as exc:
             self._fail("robot/state", f"planner step failed: {exc}")
             return self._fallback(t_s, state, cmd)
-        finite = all(np.all(np.isfinite(v)) for k, v in out.items() if k not in ("kind", "contact"))
-        if not finite:
+        if not all_finite(out, skip=("kind", "contact")):
             self._fail("robot/state", "plan not finite")
             return self._fallback(t_s, state, cmd)
         if self.node is not None and self.core.info.mpc_failures:

@@ -215,6 +215,9 @@ class MotionPlanner:
         self._stance_later = np.empty((nf, 3))
         self._sample_steps = np.arange(self.p.n_samples)
         self._future: tuple[tuple, StepModel] | None = None
+        self._z_axis = np.array([0.0, 0.0, 1.0])
+        self._no_states = np.zeros((0, 2, 2))
+        self._no_zmp = np.zeros((0, 2))
         kernels.warm_up(self.p.n_samples, nf)
         self.reset()
 
@@ -314,7 +317,7 @@ class MotionPlanner:
         # Terrain this planner believes in.
         delta = 0.0
         if self.kind == "soft" and terrain is not None:
-            ground = np.asarray(terrain["plane"], dtype=float)
+            ground = np.ascontiguousarray(terrain["plane"], dtype=float)
             delta = max(float(terrain["delta_avg"]), 0.0)
         elif p.rigid_ground == "stance_feet":
             ground = ground_under_spheres(self._stance_latch, p.foot_radius)
@@ -491,7 +494,9 @@ class MotionPlanner:
         for f in swing_now:
             if f in self._swing:
                 pos, vel = np.empty(3), np.empty(3)
-                kernels.evaluate_swing_compiled(self._swing_table[f], t, pos, vel, np.empty(3))
+                kernels.evaluate_swing_compiled(
+                    self._swing_table[f], float(t), pos, vel, np.empty(3)
+                )
             else:
                 pos, vel = self._lift_off[f], np.zeros(3)
             self._swing[f] = self._make_swing(
@@ -663,15 +668,13 @@ class MotionPlanner:
             fa,
         )
 
-        # Base.
-        bp = np.empty((n, 3))
-        bv = np.empty((n, 3))
-        ba = np.empty((n, 3))
-        quat = np.empty((n, 4))
-        omega = np.zeros((n, 3))
-        yaw = np.empty(n)
+        # Base: the pendulum states of the stepping samples by stacked numpy (BLAS products
+        # as in the per-sample code), the rest by the compiled kernel.
         st = np.flatnonzero(stepping)
-        if st.size:
+        m = st.size
+        s = u = None
+        w2: list[float] = []
+        if m:
             jj = np.minimum(j[st], p.horizon)
             jj_list = jj.tolist()
             # CoM state at the end of the current footstep and after each later one (as
@@ -698,34 +701,45 @@ class MotionPlanner:
             else:
                 flows, w2 = future.flows(taus_later)
             s_start = np.array([s_now if jx == 0 else ends[jx - 1] for jx in jj_list])
-            b = np.empty((st.size, 2))
+            b = np.empty((m, 2))
             b[:, 0] = 1.0 - flows[:, 0, 0]
             b[:, 1] = -flows[:, 1, 0]
             u = zmp[jj]
             s = np.matmul(s_start, flows.transpose(0, 2, 1)) + u[:, :, None] * b[:, None, :]
-            bp[st, :2] = s[:, :, 0]
-            bv[st, :2] = s[:, :, 1]
-            ba[st, :2] = np.array(w2)[:, None] * (s[:, :, 0] - u)
-            yaw[st] = self._yaw_cmd + yaw_rate * (tk - t)
-            orient = self.kind == "soft" and p.orient_to_terrain
-            omega[st] = yaw_rate * (normal if orient else np.array([0.0, 0.0, 1.0]))
-        if st.size < n:
-            ns = np.flatnonzero(~stepping)
-            bp[ns, :2] = fp[ns][:, :, :2].mean(axis=1)  # standing: all feet in contact
-            bv[ns, :2] = 0.0
-            ba[ns, :2] = 0.0
-            yaw[ns] = self._yaw_cmd + yaw_rate * np.maximum(np.minimum(ts[ns], t_end) - t, 0.0)
-        bp[:, 2] = ground[0] * bp[:, 0] + ground[1] * bp[:, 1] + ground[2] + h_com
-        bv[:, 2] = ground[0] * bv[:, 0] + ground[1] * bv[:, 1]
-        ba[:, 2] = ground[0] * ba[:, 0] + ground[1] * ba[:, 1]
-        if self.kind == "soft" and p.orient_to_terrain:
+        else:
+            s, u = self._no_states, self._no_zmp
+        bp = np.empty((n, 3))
+        bv = np.empty((n, 3))
+        ba = np.empty((n, 3))
+        quat = np.empty((n, 4))
+        omega = np.empty((n, 3))
+        yaw = np.empty(n)
+        orient = self.kind == "soft" and p.orient_to_terrain
+        kernels.fill_base(
+            ts,
+            stepping,
+            s,
+            u,
+            np.array(w2, dtype=float),
+            fp,
+            float(t),
+            float(t_end),
+            float(self._yaw_cmd),
+            float(yaw_rate),
+            ground,
+            float(h_com),
+            normal if orient else self._z_axis,
+            not orient,
+            bp,
+            bv,
+            ba,
+            quat,
+            omega,
+            yaw,
+        )
+        if orient:
             for k, yk in enumerate(yaw):
                 quat[k] = quaternion_from_matrix(base_rotation(yk, normal))
-        else:  # level base: a rotation about world z
-            quat[:, :2] = 0.0
-            half = (0.5 * yaw).tolist()
-            quat[:, 2] = [math.sin(h) for h in half]
-            quat[:, 3] = [math.cos(h) for h in half]
         return {
             "t": ts,
             "base_position": bp,
