@@ -7,15 +7,13 @@ import sys
 import threading
 import time
 
-import numpy as np
 import pytest
 
 from sbip.bus import Bus, BusSettings
 from sbip.config import resolve
-from sbip.messages import encode, make_header
 from sbip.node import ServiceNode
 from sbip.realtime import GcScheduler
-from sbip.testing import free_port_block
+from sbip.testing import free_port_block, standing_state_payload
 
 
 @pytest.fixture
@@ -60,22 +58,6 @@ def test_rt_applies_what_the_os_allows_and_says_what_it_refused():
     assert "refused" in bad["note"] and bad["cpus"] == sorted(__import__("os").sched_getaffinity(0))
 
 
-def _state(stamp: int) -> bytes:
-    return encode(
-        "robot_state",
-        {
-            "header": make_header("robot_state", stamp, stamp // 5_000_000),
-            "robot": "anymal_c",
-            "q": np.r_[np.zeros(6), 1.0, np.zeros(12)],
-            "v": np.zeros(18),
-            "imu_angular_velocity": np.zeros(3),
-            "imu_linear_acceleration": np.array([0.0, 0.0, 9.81]),
-            "imu_orientation": np.array([0.0, 0.0, 0.0, 1.0]),
-            "tau_measured": np.zeros(12),
-        },
-    )
-
-
 def _run_node(tick_sleep: float, stamps: list[int], gap_s: float) -> tuple[list[int], int]:
     """A realtime node at 100 Hz fed states at ``stamps`` over real Zenoh; returns the
     stamps it ticked on and its missed-period count."""
@@ -97,7 +79,7 @@ def _run_node(tick_sleep: float, stamps: list[int], gap_s: float) -> tuple[list[
         assert pub.wait_for_peers(["estimator"], 30.0)
         time.sleep(0.3)
         for stamp in stamps:
-            pub.publish("robot/state", _state(stamp))
+            pub.publish("robot/state", standing_state_payload(stamp))
             time.sleep(gap_s)
         time.sleep(0.5)
     finally:

@@ -38,6 +38,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+import zenoh
 
 from sbip.bus import Bus, bus_settings
 from sbip.messages import MessageError, decode, encode, make_header, type_for_key
@@ -146,6 +147,8 @@ class ServiceNode:
         self._states: queue.Queue = queue.Queue()
         self._wait_s = float(cfg.get("timeouts", {}).get("lockstep_wait", 30.0))
         self._status_period = 0.5
+        # After the backend left, a state queue empty this long [s] ends the run.
+        self._drain_s = 0.5
         rt_cfg = cfg.get("realtime", {})
         self.rt_cfg = rt_cfg
         self.gc = GcScheduler(
@@ -153,6 +156,8 @@ class ServiceNode:
         )
         self.rt_note = ""
         self._cpu_start = 0.0
+        self._backend_gone = threading.Event()
+        self._watch = None
         # Keys whose first message was validated: later ones are encoded trusted.
         self._checked: set[str] = set()
         self._status_thread = threading.Thread(target=self._status_loop, daemon=True)
@@ -231,10 +236,15 @@ class ServiceNode:
         stamp = due_stamp(t_ns, entry.period_ns, entry.latency_ns)
         if stamp is None:
             return None
-        deadline = time.monotonic() + self._wait_s
+        started = time.monotonic()
+        deadline = started + self._wait_s
         with self._cond:
             while stamp not in entry.history:
                 if self.stop_event.is_set():
+                    return None
+                if self._backend_gone.is_set() and time.monotonic() - started > self._drain_s:
+                    log.info("%s: run over while waiting for %s at %d ns", self.name, key, stamp)
+                    self.stop_event.set()
                     return None
                 newer = [s for s in entry.history if s > stamp]
                 if newer and stamp < next(iter(entry.history)):
@@ -332,6 +342,27 @@ class ServiceNode:
         finally:
             self.bus.close()
 
+    def watch_backend(self) -> None:
+        """Stop this node when the robot backend's liveliness token goes away after it was
+        seen (the run is over), once the states already received are ticked: a service
+        started by hand exits with its run instead of waiting forever."""
+        backend = str(self.cfg.get("backend", {}).get("service", "sim"))
+        if backend == self.name:
+            return
+
+        def _on(sample: Any) -> None:
+            if sample.kind == zenoh.SampleKind.DELETE:
+                log.info(
+                    "%s: the backend '%s' has left: stopping after the last state",
+                    self.name,
+                    backend,
+                )
+                self._backend_gone.set()
+
+        self._watch = self.bus.session.liveliness().declare_subscriber(
+            self.bus.key(f"alive/{backend}"), _on
+        )
+
     def run_ticks(
         self,
         period: float,
@@ -345,6 +376,7 @@ class ServiceNode:
         """
         period_ns = seconds_to_ns(period)
         self.subscribe_state()
+        self.watch_backend()
         self.start()
         try:
             if self.mode == "lockstep":
@@ -374,8 +406,10 @@ class ServiceNode:
     def _run_lockstep(self, period: float, period_ns: int, tick: Callable) -> None:
         while not self.stop_event.is_set():
             try:
-                state = self._states.get(timeout=0.1)
+                state = self._states.get(timeout=self._drain_s)
             except queue.Empty:
+                if self._backend_gone.is_set():
+                    break  # every state the backend sent has been ticked
                 continue
             t_ns = state["header"]["stamp"]
             if t_ns % period_ns:
@@ -392,8 +426,10 @@ class ServiceNode:
         last_due: int | None = None
         while not self.stop_event.is_set():
             try:
-                state = self._states.get(timeout=0.1)
+                state = self._states.get(timeout=self._drain_s)
             except queue.Empty:
+                if self._backend_gone.is_set():
+                    break
                 continue
             while True:  # keep only the newest state
                 try:

@@ -98,3 +98,24 @@ def stop_process(proc: subprocess.Popen, timeout: float = 20.0) -> str:
         proc.kill()
         out, _ = proc.communicate()
     return out or ""
+
+
+def standing_state_payload(stamp: int, n_joints: int = 12, robot: str = "anymal_c") -> bytes:
+    """An encoded ``robot_state`` at ``stamp`` [ns]: base at the origin, level, at rest."""
+    import numpy as np
+
+    from sbip.messages import encode, make_header
+
+    return encode(
+        "robot_state",
+        {
+            "header": make_header("robot_state", stamp, stamp // 5_000_000),
+            "robot": robot,
+            "q": np.r_[np.zeros(6), 1.0, np.zeros(n_joints)],
+            "v": np.zeros(6 + n_joints),
+            "imu_angular_velocity": np.zeros(3),
+            "imu_linear_acceleration": np.array([0.0, 0.0, 9.81]),
+            "imu_orientation": np.array([0.0, 0.0, 0.0, 1.0]),
+            "tau_measured": np.zeros(n_joints),
+        },
+    )

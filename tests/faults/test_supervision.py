@@ -129,3 +129,37 @@ def test_busy_port_is_one_line_naming_it_and_the_flag(tmp_path, base_port):
     lines = [ln for ln in err.splitlines() if f"port {base_port}" in ln]
     assert lines and "--base-port" in lines[0], err
     assert "Traceback" not in err
+
+
+def test_hand_started_service_exits_when_the_backend_leaves(tmp_path, base_port):
+    # A planner started by hand (lockstep) waits for the estimator, which never comes; the
+    # backend publishes a few states and leaves: the planner ends with the run, exit 0.
+    from sbip.bus import Bus, BusSettings
+    from sbip.testing import standing_state_payload, stop_process
+
+    planner = subprocess.Popen(
+        sbip_cmd("service", "planner", "--base-port", str(base_port)),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    sim = Bus(
+        BusSettings("sbip", (f"tcp/127.0.0.1:{base_port}",), (f"tcp/127.0.0.1:{base_port + 2}",)),
+        "sim",
+    )
+    try:
+        assert sim.wait_for_peers(["planner"], 60.0)
+        sim.announce()
+        time.sleep(0.5)
+        for k in range(5):
+            sim.publish("robot/state", standing_state_payload(k * 5_000_000))
+        time.sleep(0.5)
+        sim.close()  # the backend leaves: its liveliness token goes with its session
+        code = planner.wait(timeout=30)
+        out = planner.stdout.read()
+    finally:
+        if planner.poll() is None:
+            out = stop_process(planner)
+        sim.close()
+    assert code == 0, out
+    assert "the backend 'sim' has left" in out and "estimator/terrain" in out
