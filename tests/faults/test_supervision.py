@@ -57,7 +57,9 @@ def _decoded(path, key):
     return out
 
 
-def test_realtime_dead_wbc_leaves_the_robot_in_safe_mode_until_the_end(tmp_path, base_port):
+def test_realtime_dead_wbc_leaves_the_robot_in_safe_mode_until_the_end(
+    tmp_path, base_port, fault_report
+):
     path = tmp_path / "rt.mcap"
     proc = _up(path, base_port, "--mode", "realtime", "--duration", "8")
     try:
@@ -75,9 +77,17 @@ def test_realtime_dead_wbc_leaves_the_robot_in_safe_mode_until_the_end(tmp_path,
     assert late and all(msg["state"] == "safe_mode" for msg in late), [m["state"] for m in late]
     truth = _decoded(path, "sim/truth")
     assert truth[-1][1]["safe_mode"]
+    first_safe = next(t for t, m in truth if t > killed and m["safe_mode"])
+    fault_report(
+        "WBC SIGKILLed mid-run (realtime)",
+        "robot damped within the command timeout, backend runs to --duration, named once, exit != 0",
+        f"safe mode {(first_safe - killed) / 1e6:.0f} ms after the kill (sim/truth receive time), "
+        f"states to t = {states[-1] / 1e9:.2f} s, 'wbc died' x{err.count('wbc died')}, "
+        f"exit {proc.returncode}",
+    )
 
 
-def test_lockstep_dead_controller_ends_the_run_and_is_named(tmp_path, base_port):
+def test_lockstep_dead_controller_ends_the_run_and_is_named(tmp_path, base_port, fault_report):
     path = tmp_path / "ls.mcap"
     proc = _up(path, base_port, "--duration", "60")
     try:
@@ -88,10 +98,18 @@ def test_lockstep_dead_controller_ends_the_run_and_is_named(tmp_path, base_port)
         proc.kill()
     assert proc.returncode != 0
     assert err.count("planner died") == 1, err
-    assert sum(1 for _ in read_messages(path, {"robot/state"})) >= 200  # kept, readable
+    kept = sum(1 for _ in read_messages(path, {"robot/state"}))
+    assert kept >= 200  # kept, readable
+    fault_report(
+        "planner SIGKILLed mid-run (lockstep)",
+        "run ends (the clock needs every controller), named once, exit != 0, recording readable",
+        f"'planner died' x{err.count('planner died')}, exit {proc.returncode}, {kept} states kept",
+    )
 
 
-def test_dead_recorder_restarts_into_a_segment_and_the_robot_goes_on(tmp_path, base_port):
+def test_dead_recorder_restarts_into_a_segment_and_the_robot_goes_on(
+    tmp_path, base_port, fault_report
+):
     path = tmp_path / "seg.mcap"
     proc = _up(path, base_port, "--mode", "realtime", "--duration", "8")
     try:
@@ -117,9 +135,15 @@ def test_dead_recorder_restarts_into_a_segment_and_the_robot_goes_on(tmp_path, b
     gap_ms = (min(m.log_time for m in read_messages(second)) - last) / 1e6
     assert 0 < gap_ms < 5000, gap_ms
     assert f"{gap_ms:.0f} ms" in err
+    fault_report(
+        "recorder SIGKILLed mid-run (realtime)",
+        "spare records the next segment within 1 s, robot goes on, gap reported, exit != 0",
+        f"gap {gap_ms:.0f} ms, states to t = {after[-1].stamp / 1e9:.2f} s in {second.name}, "
+        f"both segments read by the indexed reader, exit {proc.returncode}",
+    )
 
 
-def test_busy_port_is_one_line_naming_it_and_the_flag(tmp_path, base_port):
+def test_busy_port_is_one_line_naming_it_and_the_flag(tmp_path, base_port, fault_report):
     with socket.socket() as s:
         s.bind(("127.0.0.1", base_port))  # the sim's port of this stack
         s.listen()
@@ -129,9 +153,14 @@ def test_busy_port_is_one_line_naming_it_and_the_flag(tmp_path, base_port):
     lines = [ln for ln in err.splitlines() if f"port {base_port}" in ln]
     assert lines and "--base-port" in lines[0], err
     assert "Traceback" not in err
+    fault_report(
+        "the sim's port already taken",
+        "one line naming the port and --base-port, no traceback, exit != 0",
+        f"exit {proc.returncode}: {lines[0][:120]}",
+    )
 
 
-def test_hand_started_service_exits_when_the_backend_leaves(tmp_path, base_port):
+def test_hand_started_service_exits_when_the_backend_leaves(tmp_path, base_port, fault_report):
     # A planner started by hand (lockstep) waits for the estimator, which never comes; the
     # backend publishes a few states and leaves: the planner ends with the run, exit 0.
     from sbip.bus import Bus, BusSettings
@@ -163,3 +192,8 @@ def test_hand_started_service_exits_when_the_backend_leaves(tmp_path, base_port)
         sim.close()
     assert code == 0, out
     assert "the backend 'sim' has left" in out and "estimator/terrain" in out
+    fault_report(
+        "hand-started planner, estimator never started, backend leaves",
+        "planner names the input it waits for and exits with the run",
+        f"exit {code}, log names estimator/terrain",
+    )
