@@ -73,6 +73,8 @@ class TrotGait:
         self.start_index: int | None = None  # grid index of the first footstep
         self.stop_index: int | None = None  # grid index of the first standing interval
         self._contact_rows: np.ndarray | None = None
+        # Optional compiled schedule (sbip_planner.kernels.schedule); None: numpy.
+        self.compiled = None
 
     def grid_index(self, t: float) -> int:
         """Index k of the grid interval [k T_s, (k+1) T_s) holding ``t``."""
@@ -143,6 +145,32 @@ class TrotGait:
             (n,): element by element what :meth:`grid_index`, :meth:`stepping_at`,
             :meth:`contact_at` and :meth:`phase` give (the same float operations).
         """
+        if self._contact_rows is None:  # row i: contact while pairs[i] swings
+            self._contact_rows = np.ones((2, self.n_feet), dtype=bool)
+            for i, pair in enumerate(self.pairs):
+                self._contact_rows[i, list(pair)] = False
+        if self.compiled is not None:
+            ts = np.ascontiguousarray(ts, dtype=float)
+            n = ts.shape[0]
+            k = np.empty(n, dtype=np.int64)
+            stepping = np.empty(n, dtype=bool)
+            contact = np.empty((n, self.n_feet), dtype=bool)
+            phase = np.empty(n)
+            self.compiled(
+                ts,
+                self.swing_duration,
+                _GRID_EPS,
+                self.start_index is not None,
+                self.start_index or 0,
+                self.stop_index is not None,
+                self.stop_index or 0,
+                self._contact_rows,
+                k,
+                stepping,
+                contact,
+                phase,
+            )
+            return k, stepping, contact, phase
         x = np.asarray(ts, dtype=float) / self.swing_duration
         fl = np.floor(x + _GRID_EPS)
         k = fl.astype(np.int64)
@@ -153,10 +181,6 @@ class TrotGait:
         stepping = k >= self.start_index
         if self.stop_index is not None:
             stepping &= k < self.stop_index
-        if self._contact_rows is None:  # row i: contact while pairs[i] swings
-            self._contact_rows = np.ones((2, self.n_feet), dtype=bool)
-            for i, pair in enumerate(self.pairs):
-                self._contact_rows[i, list(pair)] = False
         contact = self._contact_rows[(k - self.start_index) % 2]
         contact[~stepping] = True
         return k, stepping, contact, phase

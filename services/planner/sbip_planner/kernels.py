@@ -87,6 +87,39 @@ def sample_feet(
 
 
 @njit(cache=True)
+def schedule(
+    ts,
+    swing_duration,
+    eps,
+    has_start,
+    start,
+    has_stop,
+    stop,
+    contact_rows,
+    k,
+    stepping,
+    contact,
+    phase,
+):  # pragma: no cover - compiled
+    """:meth:`sbip_planner.gait.TrotGait.schedule` compiled (the same float operations).
+
+    ``has_start`` / ``has_stop``: the gait's start / stop index is set (``start``,
+    ``stop``); ``contact_rows[i]``: the contact flags while ``pairs[i]`` swings.
+    """
+    n, nf = contact.shape
+    for i in range(n):
+        x = ts[i] / swing_duration
+        fl = math.floor(x + eps)
+        k[i] = fl
+        phase[i] = min(max(x - fl, 0.0), 1.0 - 1e-12)
+        on = has_start and fl >= start and (not has_stop or fl < stop)
+        stepping[i] = on
+        row = (fl - start) % 2 if on else 0
+        for f in range(nf):
+            contact[i, f] = contact_rows[row, f] if on else True
+
+
+@njit(cache=True)
 def fill_base(
     ts,
     stepping,
@@ -167,6 +200,10 @@ def warm_up(n_samples: int = 2, n_feet: int = 4) -> None:
     sample_feet(ts, later, contact, stance, stance, swing, swing, out, out.copy(), out.copy())
     v = np.zeros(3)
     evaluate_swing_compiled(swing[0], 0.0, v, v.copy(), v.copy())
+    schedule(
+        ts, 0.2, 1e-9, True, 0, False, 0, np.ones((2, n_feet), dtype=np.bool_),
+        np.empty(n_samples, dtype=np.int64), later.copy(), contact.copy(), ts.copy(),
+    )  # fmt: skip
     m = n_samples
     fill_base(
         ts, later, np.zeros((m, 2, 2)), np.zeros((m, 2)), np.zeros(m), out,

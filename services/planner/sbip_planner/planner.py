@@ -198,6 +198,7 @@ class MotionPlanner:
         self.mass = float(self.robot.mass)
         self.pairs = pair_indices(self.robot.foot_names, cfg["robot"]["diagonal_pairs"])
         self.gait = TrotGait(self.p.swing_duration, self.pairs, self.n_feet)
+        self.gait.compiled = kernels.schedule
         self.mpc = FootstepMpc(MpcSettings.from_config(cfg))
         # Foot angles of (20) from the standing pose, so names and order do not matter.
         q0 = self.robot.q_standing

@@ -156,8 +156,8 @@ class SwingTrajectory:
         self.t_h_end = max(t_lift + horizontal_fraction * duration, t_now)
         # Python floats: the same IEEE arithmetic as on numpy scalars, several times faster.
         fx, fy = float(foothold_xy[0]), float(foothold_xy[1])
-        px, py, pz = (float(x) for x in position[:3])
-        vx, vy, vz = (float(x) for x in velocity[:3])
+        px, py, pz = np.asarray(position, dtype=float)[:3].tolist()
+        vx, vy, vz = np.asarray(velocity, dtype=float)[:3].tolist()
         t_h = self.t_h_end - t_now
         hx = _cubic(px, vx, fx, 0.0, t_h)
         hy = _cubic(py, vy, fy, 0.0, t_h)

@@ -212,17 +212,19 @@ def test_gait_schedule_matches_the_per_time_queries() -> None:
     pairs = [(0, 3), (1, 2)]
     rng = np.random.default_rng(1)
     for _ in range(20):
-        gait, ref = TrotGait(0.2, pairs), RefGait(0.2, pairs)
+        gait, compiled, ref = TrotGait(0.2, pairs), TrotGait(0.2, pairs), RefGait(0.2, pairs)
+        compiled.compiled = kernels.schedule
         for t in np.round(np.arange(0.0, 3.0, 0.01), 10):
             moving = bool(rng.random() < 0.8)
-            gait.update(t, moving)
-            ref.update(t, moving)
+            for g in (gait, compiled, ref):
+                g.update(t, moving)
             ts = t + 0.005 * np.arange(41)
-            k, stepping, contact, phase = gait.schedule(ts)
-            assert k.tolist() == [ref.grid_index(x) for x in ts]
-            assert stepping.tolist() == [ref.stepping_at(x) for x in ts]
-            assert np.array_equal(contact, [ref.contact_at(x) for x in ts])
-            assert phase.tobytes() == np.array([ref.phase(x) for x in ts]).tobytes()
+            for g in (gait, compiled):
+                k, stepping, contact, phase = g.schedule(ts)
+                assert k.tolist() == [ref.grid_index(x) for x in ts]
+                assert stepping.tolist() == [ref.stepping_at(x) for x in ts]
+                assert np.array_equal(contact, [ref.contact_at(x) for x in ts])
+                assert phase.tobytes() == np.array([ref.phase(x) for x in ts]).tobytes()
 
 
 def test_step_model_flows_match_matrices() -> None:
