@@ -10,10 +10,18 @@ rejected at decoding (NaN, wrong shape, wrong version) still answers its tick, i
 mode. No command within ``timeouts.lockstep_wait`` seconds (wall) ends the run with exit
 code 3. The run stops after the state at ``duration`` has been published.
 
-Realtime: physics paced by the wall clock, one physics step at a time; the latest
-command is held (zero-order hold). A command older than ``timeouts.command`` (sim time
-since the state it was computed from) or none at all sends the drives to safe mode
-(joint damping), reported on ``sim/status`` (state ``safe_mode`` and the reason).
+Realtime: physics steps on its own schedule of absolute deadlines (step k starts at
+start + k dt, wall); the latest command is held (zero-order hold). The node sleeps to
+``sim.realtime_spin_s`` before a deadline and spins the rest. After a late wake-up it
+catches up by running the due steps in one batch, at most ``sim.realtime_max_catchup``
+steps per wake-up; steps beyond that are dropped (the schedule shifts, sim time falls
+behind wall time) and counted. ``deadline_misses`` on ``sim/status`` counts the control
+periods with late steps plus the periods dropped; the note has both counts. The latency
+of every command applied (wall time from publishing the ``robot/state`` stamped S to
+receiving the command whose input_stamp is S) goes into the status' latency figures;
+the note has its maximum. A command older than ``timeouts.command`` (sim time since the
+state it was computed from) or none at all sends the drives to safe mode (joint damping),
+reported on ``sim/status`` (state ``safe_mode`` and the reason).
 
 Run: ``sbip service sim --robot anymal_c --terrain soft_anymal`` (``--help`` for flags).
 """
@@ -68,6 +76,7 @@ class CommandBox:
         )
         self.latest: dict | None = None
         self.latest_stamp: int | None = None
+        self.latest_recv_ns = 0
         self.received = 0
 
     def on_payload(self, rel: str, payload: bytes, t_recv: int) -> None:
@@ -83,9 +92,9 @@ class CommandBox:
             return
         header = msg["header"]
         stamp = header["input_stamp"] if header.get("input_stamp") is not None else header["stamp"]
-        self._store(stamp, msg, None)
+        self._store(stamp, msg, None, t_recv)
 
-    def _store(self, stamp: int, msg: dict | None, reason: str | None) -> None:
+    def _store(self, stamp: int, msg: dict | None, reason: str | None, t_recv: int = 0) -> None:
         with self.cond:
             if stamp in self.by_stamp and self.by_stamp[stamp][0] is not None and msg is None:
                 return  # a valid answer to this tick already arrived
@@ -96,6 +105,7 @@ class CommandBox:
                 self.received += 1
                 if self.latest_stamp is None or stamp >= self.latest_stamp:
                     self.latest, self.latest_stamp = msg, stamp
+                    self.latest_recv_ns = t_recv
             self.cond.notify_all()
 
     def wait(
@@ -154,6 +164,19 @@ class SimNode:
         self.wait_s = float(cfg["timeouts"].get("lockstep_wait", 30.0))
         self.commands = CommandBox(node, self.em.n_joints)
         self.safe_ticks = 0
+        sim = cfg["sim"]
+        self.max_catchup = int(sim.get("realtime_max_catchup", 20))
+        self.spin_s = float(sim.get("realtime_spin_s", 0.0003))
+        if self.max_catchup < 1:
+            raise ValueError("sim.realtime_max_catchup must be >= 1")
+        # Realtime bookkeeping: publish wall time [ns, time.time_ns like the bus's receive
+        # stamps] of the last states by stamp, and the overrun counters.
+        self.published_ns: collections.OrderedDict[int, int] = collections.OrderedDict()
+        self.late_steps = 0
+        self.late_periods = 0
+        self.dropped_steps = 0
+        self.latency_max_s = 0.0
+        self._applied_stamp: int | None = None
         node.bus.subscribe("robot/command", self.commands.on_payload)
 
     # ---- outputs --------------------------------------------------------------------
@@ -161,19 +184,32 @@ class SimNode:
         """Publish clock, state and truth stamped ``t_ns``."""
         node = self.node
         node.publish("clock", {"dt": self.period_ns / NS_PER_S}, t_ns)
-        node.publish("robot/state", self.em.state(), t_ns)
+        state = self.em.state()
+        if node.mode == "realtime":
+            self.published_ns[t_ns] = time.time_ns()
+            while len(self.published_ns) > 256:
+                self.published_ns.popitem(last=False)
+        node.publish("robot/state", state, t_ns)
         node.publish("sim/truth", self.em.truth(), t_ns)
         if self.render is not None:
             self.render.capture(self.em)
 
     def _report(self, safe: bool, reason: str | None) -> None:
         node = self.node
+        rt = ""
+        if node.mode == "realtime":
+            rt = (
+                f"realtime: {self.late_steps} late steps in {self.late_periods} periods, "
+                f"{self.dropped_steps} steps dropped, state->command max "
+                f"{1e3 * self.latency_max_s:.2f} ms"
+            )
         if safe:
             self.safe_ticks += 1
             node.state_note = "safe_mode"
-            node.note = f"safe mode ({self.safe_ticks} ticks): {reason}"
+            node.note = f"safe mode ({self.safe_ticks} ticks): {reason}" + (f"; {rt}" if rt else "")
         else:
             node.state_note = "running"
+            node.note = rt
 
     # ---- loops ----------------------------------------------------------------------
     def run(self) -> int:
@@ -222,34 +258,78 @@ class SimNode:
     def run_realtime(self) -> None:
         em, node = self.em, self.node
         period_s = self.period_ns / NS_PER_S
-        start = time.monotonic()
+        steps_per_period = self.period_ns // em.dt_ns
+        clock = time.perf_counter
+        start = clock()  # wall time at which step k starts: start + k dt
         start_ns = em.time_ns
         busy = 0.0  # compute time of the current control period (sleeps excluded) [s]
+        latency: float | None = None
+        late_in_period = False
+        last_tick: int | None = None
         while not node.stop_event.is_set():
             t_ns = em.time_ns
+            t0 = clock()
             at_tick = (t_ns % self.period_ns) == 0
-            t0 = time.perf_counter()
-            if at_tick:
+            if at_tick and t_ns != last_tick:
+                last_tick = t_ns
                 if t_ns > start_ns:
-                    node.stats.add(busy, period_s)
-                busy = 0.0
+                    node.stats.add(busy, period_s, latency)  # counts busy > period
+                    if late_in_period:
+                        self.late_periods += 1
+                        if busy <= period_s:
+                            node.stats.deadline_misses += 1
+                busy, latency, late_in_period = 0.0, None, False
                 self.publish_tick(t_ns)
                 if t_ns >= self.duration_ns or self._fell():
                     break
-            msg, reason = self._fresh_command(t_ns)
-            info = em.step_control(command_fields(msg), em.dt, clear_flags=at_tick)
-            if at_tick:
-                self._report(info["safe_mode"], reason or info["reason"])
-            busy += time.perf_counter() - t0
-            # Pace: physics step k ends at start + k dt (wall). More than a control period
-            # behind: count a deadline miss and resync instead of running in a burst.
-            target = start + (em.time_ns - start_ns) / NS_PER_S
-            ahead = target - time.monotonic()
-            if ahead > 0:
-                time.sleep(ahead)
-            elif ahead < -period_s:
-                node.stats.deadline_misses += 1
-                start = time.monotonic() - (em.time_ns - start_ns) / NS_PER_S
+            done = (t_ns - start_ns) // em.dt_ns
+            due = int((t0 - start) / em.dt) + 1 - done  # steps whose start time has passed
+            if due > self.max_catchup:
+                # Beyond the budget: drop the excess, the schedule shifts (counted, in
+                # whole control periods, on deadline_misses).
+                dropped = due - self.max_catchup
+                before = self.dropped_steps // steps_per_period
+                self.dropped_steps += dropped
+                node.stats.deadline_misses += self.dropped_steps // steps_per_period - before
+                start += dropped * em.dt
+                due = self.max_catchup
+            if due >= 1:
+                to_tick = steps_per_period - (done % steps_per_period)
+                batch = min(due, to_tick)
+                if due > 1:  # steps starting more than a step after their start time
+                    self.late_steps += min(batch, due - 1)
+                    late_in_period = True
+                msg, reason = self._fresh_command(t_ns)
+                if msg is not None and self.commands.latest_stamp != self._applied_stamp:
+                    latency = self._command_latency()
+                first = done % steps_per_period == 0
+                info = em.step_control(command_fields(msg), batch * em.dt, clear_flags=first)
+                if first:
+                    self._report(info["safe_mode"], reason or info["reason"])
+                busy += clock() - t0
+                continue
+            busy += clock() - t0
+            self._sleep_until(start + done * em.dt)
+
+    def _command_latency(self) -> float | None:
+        """Latency of the newest command (first application): receive - state publish."""
+        with self.commands.cond:
+            stamp, recv_ns = self.commands.latest_stamp, self.commands.latest_recv_ns
+        self._applied_stamp = stamp
+        published = self.published_ns.get(stamp) if stamp is not None else None
+        if published is None or recv_ns <= 0:
+            return None
+        latency = (recv_ns - published) / NS_PER_S
+        self.latency_max_s = max(self.latency_max_s, latency)
+        return latency
+
+    def _sleep_until(self, deadline: float) -> None:
+        """Sleep to ``spin_s`` before ``deadline`` (perf_counter), then spin."""
+        left = deadline - time.perf_counter() - self.spin_s
+        if left > 0:
+            time.sleep(left)
+        while time.perf_counter() < deadline:
+            pass
 
     def _fresh_command(self, t_ns: int) -> tuple[dict | None, str | None]:
         with self.commands.cond:
