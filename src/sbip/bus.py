@@ -21,6 +21,8 @@ from typing import Any
 
 import zenoh
 
+from sbip.security import Identity, SecurityError, secure_endpoints, session_identity
+
 # Services in a stack, in the order that gives their port offset from bus.base_port.
 SERVICES = ("sim", "estimator", "planner", "wbc", "recorder")
 
@@ -103,16 +105,26 @@ def bus_settings(
     return BusSettings(ns, tuple(listen), tuple(connect))
 
 
-def zenoh_config(settings: BusSettings) -> zenoh.Config:
-    """Peer-mode Zenoh config with explicit endpoints and no multicast scouting."""
+def zenoh_config(settings: BusSettings, identity: Identity | None = None) -> zenoh.Config:
+    """Peer-mode Zenoh config with explicit endpoints and no multicast scouting.
+
+    With an ``identity`` (a secured stack, ``sbip.security``): TLS endpoints with mutual
+    authentication by the stack's CA, and the stack's access rules, deny by default.
+    """
+    listen, connect = list(settings.listen), list(settings.connect)
+    if identity is not None:
+        listen, connect = secure_endpoints(listen), secure_endpoints(connect)
     cfg = zenoh.Config()
     cfg.insert_json5("mode", json.dumps("peer"))
-    cfg.insert_json5("listen/endpoints", json.dumps(list(settings.listen)))
-    cfg.insert_json5("connect/endpoints", json.dumps(list(settings.connect)))
+    cfg.insert_json5("listen/endpoints", json.dumps(listen))
+    cfg.insert_json5("connect/endpoints", json.dumps(connect))
     # Peers that are not up yet are retried in the background instead of failing.
     cfg.insert_json5("connect/exit_on_failure", "false")
     cfg.insert_json5("scouting/multicast/enabled", "false")
     cfg.insert_json5("scouting/gossip/enabled", "true")
+    if identity is not None:
+        cfg.insert_json5("transport/link/tls", json.dumps(identity.tls()))
+        cfg.insert_json5("access_control", json.dumps(identity.access))
     return cfg
 
 
@@ -123,10 +135,10 @@ class BusError(RuntimeError):
 EXIT_BUS = 6  # exit code of a service whose session could not be opened
 
 
-def open_session(settings: BusSettings) -> zenoh.Session:
+def open_session(settings: BusSettings, identity: Identity | None = None) -> zenoh.Session:
     """Open the session; BusError with a one-line reason (and the fix) if it fails."""
     try:
-        return zenoh.open(zenoh_config(settings))
+        return zenoh.open(zenoh_config(settings, identity))
     except zenoh.ZError as exc:
         text = str(exc)
         if "Address already in use" in text:
@@ -152,7 +164,12 @@ class Bus:
     def __init__(self, settings: BusSettings, name: str) -> None:
         self.settings = settings
         self.name = name
-        self.session = open_session(settings)
+        # SBIP_CREDENTIALS (a secured stack) gives the session its identity.
+        try:
+            self.identity = session_identity(settings.namespace, name, settings.listen)
+        except SecurityError as exc:
+            raise BusError(str(exc)) from None
+        self.session = open_session(settings, self.identity)
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._subscribers: list[zenoh.Subscriber] = []
         self._token = None

@@ -190,7 +190,10 @@ def run_stack(
     mode (its command watchdog) until ``--duration`` or Ctrl-C, as a robot must.
     """
     cmds = stack_commands(cfg, flags, record)
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    from sbip.security import stack_environment
+
+    # [security] enabled: this run's credentials (SBIP_CREDENTIALS) for every process.
+    env = stack_environment(cfg, dict(os.environ, PYTHONUNBUFFERED="1"), log_dir, quiet)
     procs: list[Proc] = []
     logs = []
     interrupted = False
