@@ -122,10 +122,20 @@ class StepModel:
         self._cum: np.ndarray | None = None
         if not self.constant:  # (a constant model's flow is one closed form)
             # Cumulative flows at the interval boundaries, so that any tau costs one product.
+            # (_pendulum_flow of each interval built in one array; the chained products
+            # are the same BLAS calls as before, into place.)
+            dt = self.dt
+            steps = []
+            for w2 in self.omega2.tolist():
+                w = math.sqrt(max(w2, 0.0))
+                ch = math.cosh(w * dt)
+                sh = math.sinh(w * dt)
+                steps.append(((ch, sh / w if w > 1e-12 else dt), (w * sh, ch)))
+            flows = np.array(steps)
             self._cum = np.empty((n + 1, 2, 2))
             self._cum[0] = np.eye(2)
             for i in range(n):
-                self._cum[i + 1] = _pendulum_flow(self.omega2[i], self.dt) @ self._cum[i]
+                np.matmul(flows[i], self._cum[i], out=self._cum[i + 1])
 
     @classmethod
     def linear(cls, duration: float, height: float, gravity: float = GRAVITY) -> StepModel:

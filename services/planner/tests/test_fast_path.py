@@ -301,3 +301,28 @@ def test_only_the_foot_frames_are_placed_the_same_way() -> None:
         lin = pin.getFrameVelocity(robot.model, data, f, pin.LOCAL_WORLD_ALIGNED).linear
         assert vel[i].tobytes() == lin.tobytes()
     assert rot.tobytes() == data.oMi[1].rotation.tobytes()
+
+
+def test_time_varying_models_match_the_reference() -> None:
+    rng = np.random.default_rng(5)
+    for _ in range(500):
+        args = (
+            float(rng.uniform(0.0, 0.3)),
+            0.5,
+            float(rng.uniform(100.0, 1e5)),
+            float(rng.uniform(0.0, 500.0)),
+            50.0,
+            float(rng.uniform(-0.01, 0.05)),
+            float(0.1 * rng.normal()),
+            int(rng.integers(1, 40)),
+        )
+        new, ref = StepModel.time_varying(*args), RefStepModel.time_varying(*args)
+        assert new.omega2.tobytes() == ref.omega2.tobytes()
+        for x, y in zip(new.matrices(), ref.matrices(), strict=True):
+            assert x.tobytes() == y.tobytes()
+        taus = rng.uniform(-0.05, 0.35, 6).tolist()
+        flows, w2 = new.flows(taus)
+        for i, tau in enumerate(taus):
+            assert new.flow(tau).tobytes() == ref.flow(tau).tobytes()
+            assert flows[i].tobytes() == ref.matrices(tau)[0].tobytes()
+            assert w2[i] == ref.omega2_at(tau)
