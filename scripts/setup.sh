@@ -27,3 +27,5 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
     || { echo "setup: install failed" >&2; exit 1; }
   echo "$want" > "$stamp"
 fi
+# Compiled kernels: built once per install (tens of seconds), loaded from the cache after.
+.venv/bin/python -m sbip warmup >/dev/null || { echo "setup: kernel warm-up failed" >&2; exit 1; }

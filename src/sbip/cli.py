@@ -250,6 +250,7 @@ COMMANDS = {
     "regress": (_delegate("sbip.regress:main"), "check a service against a recording"),
     "compare": (_delegate("sbip.compare:main"), "compare two recordings"),
     "recover": (_delegate("sbip.mcap_recover:main"), "make a cut recording readable"),
+    "warmup": (_delegate("sbip.warmup:main"), "compile the services' numba kernels once"),
     "certs": (_delegate("sbip.security:main"), "make a stack's credentials (docs/security.md)"),
 }
 
