@@ -134,11 +134,14 @@ CMD ["service", "estimator"]
 FROM runtime AS planner
 COPY --from=deps-qp /opt/sbip /opt/sbip
 COPY --from=build-planner /opt/sbip-local /opt/sbip-local
+# Compiled kernels built into the image (numba's cache beside the sources), not at start.
+RUN sbip warmup
 CMD ["service", "planner"]
 
 FROM runtime AS wbc
 COPY --from=deps-qp /opt/sbip /opt/sbip
 COPY --from=build-wbc /opt/sbip-local /opt/sbip-local
+RUN sbip warmup
 CMD ["service", "wbc"]
 
 # The "sim" slot of the stack runs the backend that config [backend] selects (the MuJoCo
@@ -150,4 +153,5 @@ COPY --from=build-sim /opt/sbip-local /opt/sbip-local
 # whose missing library makes `import mujoco` fail). --render needs EGL: install libegl1
 # and a Mesa driver in an image of your own and set MUJOCO_GL=egl.
 ENV MUJOCO_GL=disable
+RUN sbip warmup
 CMD ["service", "robot"]
