@@ -98,6 +98,11 @@ def stack_figures(record: str | Path, cfg: dict[str, Any], launched_ns: int) -> 
             },
             "note": st.get("note", ""),
             "cpu_s": st.get("cpu_s"),
+            "latency_us": {
+                "p50": st["latency_p50_us"],
+                "p99": st["latency_p99_us"],
+                "max": st.get("latency_max_us"),
+            },
         }
     recording = read_metadata(record).get("recording", {})
     if "cpu_s" in recording:
@@ -127,7 +132,16 @@ def format_figures(f: dict[str, Any]) -> str:
         f"  start-up {f['startup_s']:.2f} s, real-time factor {f['real_time_factor']:.2f}, "
         f"fell: {'yes' if f['fell'] else 'no'}",
         f"  state->command [us]: p50 {lat['p50']:.0f}  p99 {lat['p99']:.0f}  max {lat['max']:.0f}"
-        f"  ({f['commands_matched']} commands)",
+        f"  ({f['commands_matched']} commands, recorder's receive times)",
+        *(
+            [
+                f"  state->command applied, measured by the backend [us]: p50 "
+                f"{sim['latency_us']['p50']:.0f}  p99 {sim['latency_us']['p99']:.0f}  max "
+                f"{sim['latency_us']['max'] or float('nan'):.0f}"
+            ]
+            if (sim := f["services"].get("sim")) and sim["latency_us"]["p50"]
+            else []
+        ),
         f"  {'service':<10} {'ticks/expected':>15} {'ticked':>8} {'missed':>8} "
         f"{'tick p50/p99/max [us]':>24} {'cpu [s]':>8}",
     ]

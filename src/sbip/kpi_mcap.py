@@ -164,7 +164,8 @@ def service_stats(path: str | Path) -> dict[str, dict[str, Any]]:
                 msg = rec.decode()
             except MessageError:
                 continue
-            last[msg["service"]] = {"cpu_s": msg.get("cpu_s")} | {
+            optional = ("cpu_s", "latency_max_us")
+            last[msg["service"]] = {k: msg.get(k) for k in optional} | {
                 k: msg[k]
                 for k in (
                     "mode",

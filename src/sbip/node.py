@@ -112,6 +112,7 @@ class TickStats:
             "tick_max_us": max(self._tick_us, default=0.0),
             "latency_p50_us": self._pct(self._lat_us, 50),
             "latency_p99_us": self._pct(self._lat_us, 99),
+            "latency_max_us": max(self._lat_us, default=0.0),
         }
 
 
