@@ -13,8 +13,8 @@ tools, operator, replay)::
     key = "robot/command"
     rate = "rates.control_hz"      # optional
 
-Every process with ``status = true`` (the default) also writes ``<name>/status`` and
-its liveliness token ``alive/<name>``. The access rules of a secured stack
+Every process also writes ``<name>/status`` unless ``status = false``, and declares its
+liveliness token ``alive/<name>`` unless ``liveliness = false``. The access rules of a secured stack
 (``sbip.security``) are generated from these declarations; a test checks them against
 the keys the running services really subscribe to and publish.
 """
@@ -54,6 +54,7 @@ class Manifest:
     outputs: tuple[Port, ...]
     rate: str | None = None
     status: bool = True
+    liveliness: bool = True
 
     @property
     def reads(self) -> tuple[str, ...]:
@@ -68,7 +69,7 @@ class Manifest:
 
     def renamed(self, name: str) -> Manifest:
         """The same contract under another name (a backend announcing its own name)."""
-        return Manifest(name, self.inputs, self.outputs, self.rate, self.status)
+        return Manifest(name, self.inputs, self.outputs, self.rate, self.status, self.liveliness)
 
 
 def _ports(raw: object, path: Path, what: str) -> tuple[Port, ...]:
@@ -99,7 +100,7 @@ def load_manifest(path: Path) -> Manifest:
         raise ManifestError(f"manifest not found: {path}") from None
     except tomllib.TOMLDecodeError as exc:
         raise ManifestError(f"{path}: not valid TOML: {exc}") from exc
-    unknown = set(raw) - {"name", "rate", "status", "inputs", "outputs"}
+    unknown = set(raw) - {"name", "rate", "status", "liveliness", "inputs", "outputs"}
     if unknown:
         raise ManifestError(f"{path}: unknown field(s) {sorted(unknown)}")
     name = raw.get("name")
@@ -111,6 +112,7 @@ def load_manifest(path: Path) -> Manifest:
         outputs=_ports(raw.get("outputs"), path, "outputs"),
         rate=raw.get("rate"),
         status=bool(raw.get("status", True)),
+        liveliness=bool(raw.get("liveliness", True)),
     )
 
 

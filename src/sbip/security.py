@@ -113,7 +113,7 @@ def access_control(namespace: str, manifests: dict[str, Manifest]) -> dict[str, 
                 )
             )
             own += [f"{name}-put-out", f"{name}-sub-in"]
-        if m.status:
+        if m.liveliness:
             rules.append(
                 _rule(
                     f"{name}-token-in",
