@@ -3,7 +3,8 @@
 - encode / decode: time per message of ``robot_state``, ``robot_command`` and a full
   ``plan`` (validation included), in this process.
 - one hop: a child process echoes ``bench/ping`` back on ``bench/pong`` over real Zenoh
-  (loopback TCP); one hop = round trip / 2.
+  (loopback TCP); one hop = round trip / 2. ``--secure``: the same hop open and secured
+  (mutual TLS and access rules, as ``sbip up`` runs by default), interleaved A B A B.
 - recorder: a real recorder process; messages are published as fast as the BLOCK QoS
   allows and the recorder's own final counts give the rate it recorded at.
 """
@@ -94,13 +95,40 @@ def _echo(ep_self: str, ep_other: str) -> None:
     bus.close()
 
 
-def latency_figures(n: int) -> dict[str, float]:
+def _bench_credentials(directory: Path) -> Path:
+    """Credentials of the two bench identities (``bench`` pings, ``echo`` pongs)."""
+    from sbip.manifest import Manifest, Port
+    from sbip.security import create_credentials
+
+    manifests = {
+        "bench": Manifest("bench", (Port("bench/pong"),), (Port("bench/ping"),)),
+        "echo": Manifest("echo", (Port("bench/ping"),), (Port("bench/pong"),)),
+    }
+    return create_credentials(directory, "bench", manifests)
+
+
+def latency_figures(n: int, credentials: Path | None = None) -> dict[str, float]:
+    """One-hop latency; with ``credentials`` both processes run secured."""
+    from sbip.security import CREDENTIALS_ENV
+
     port = free_port_block()
     ep_a, ep_b = f"tcp/127.0.0.1:{port}", f"tcp/127.0.0.1:{port + 1}"
+    env = {k: v for k, v in os.environ.items() if k != CREDENTIALS_ENV}
+    if credentials is not None:
+        env[CREDENTIALS_ENV] = str(credentials)
     child = subprocess.Popen(
-        [sys.executable, "-c", f"from sbip.bench_bus import _echo; _echo({ep_b!r}, {ep_a!r})"]
+        [sys.executable, "-c", f"from sbip.bench_bus import _echo; _echo({ep_b!r}, {ep_a!r})"],
+        env=env,
     )
-    bus = Bus(BusSettings("bench", (ep_a,), (ep_b,)), "bench")
+    saved = os.environ.pop(CREDENTIALS_ENV, None)
+    try:
+        if credentials is not None:
+            os.environ[CREDENTIALS_ENV] = str(credentials)
+        bus = Bus(BusSettings("bench", (ep_a,), (ep_b,)), "bench")
+    finally:
+        os.environ.pop(CREDENTIALS_ENV, None)
+        if saved is not None:
+            os.environ[CREDENTIALS_ENV] = saved
     got = threading.Event()
     bus.subscribe("bench/pong", lambda k, p, t: got.set())
     try:
@@ -121,12 +149,32 @@ def latency_figures(n: int) -> dict[str, float]:
         child.send_signal(signal.SIGTERM)
         child.wait(10)
         bus.close()
+    return {**_hop_summary(hop), "_hops": hop.tolist()}
+
+
+def _hop_summary(hop: np.ndarray) -> dict[str, float]:
     return {
         "samples": len(hop),
         "one_hop_p50_us": float(np.percentile(hop, 50)),
         "one_hop_p99_us": float(np.percentile(hop, 99)),
         "one_hop_max_us": float(hop.max()),
     }
+
+
+def secure_latency_figures(n: int, rounds: int = 4) -> dict[str, dict[str, float]]:
+    """One hop open and secured, in alternating rounds (A B A B) so that the machine's
+    load falls on both alike; figures over all rounds of each."""
+    hops: dict[str, list[float]] = {"open": [], "secured": []}
+    with tempfile.TemporaryDirectory() as tmp:
+        credentials = _bench_credentials(Path(tmp) / "credentials")
+        for _ in range(rounds):
+            for name, creds in (("open", None), ("secured", credentials)):
+                fig = latency_figures(max(1, n // rounds), creds)
+                hops[name] += fig.pop("_hops")
+    out = {name: _hop_summary(np.array(values)) for name, values in hops.items()}
+    out["cost_p50_us"] = out["secured"]["one_hop_p50_us"] - out["open"]["one_hop_p50_us"]
+    out["cost_p99_us"] = out["secured"]["one_hop_p99_us"] - out["open"]["one_hop_p99_us"]
+    return out
 
 
 def recorder_figures(n: int) -> dict[str, float]:
@@ -186,10 +234,34 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="sbip bench bus", description=__doc__.split("\n\n")[0])
     p.add_argument("--n", type=int, default=2000, help="messages per figure")
     p.add_argument("--json", action="store_true")
+    p.add_argument(
+        "--secure",
+        action="store_true",
+        help="one hop open vs secured (mutual TLS + access rules), interleaved; nothing else",
+    )
     args = p.parse_args(argv)
+    if args.secure:
+        figures = {"secure": secure_latency_figures(args.n), "cpus": os.cpu_count()}
+        if args.json:
+            print(json.dumps(figures, indent=1))
+            return 0
+        sec = figures["secure"]
+        for name in ("open", "secured"):
+            f = sec[name]
+            print(
+                f"one hop {name:<8} p50 {f['one_hop_p50_us']:6.0f} us, p99 "
+                f"{f['one_hop_p99_us']:6.0f} us, max {f['one_hop_max_us']:6.0f} us "
+                f"({f['samples']} samples)"
+            )
+        print(
+            f"cost of mutual TLS + access rules: p50 {sec['cost_p50_us']:+.0f} us, "
+            f"p99 {sec['cost_p99_us']:+.0f} us per hop (interleaved rounds; load "
+            f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs)"
+        )
+        return 0
     figures = {
         "codec": codec_figures(args.n),
-        "latency": latency_figures(args.n // 2),
+        "latency": {k: v for k, v in latency_figures(args.n // 2).items() if not k.startswith("_")},
         "recorder": recorder_figures(args.n * 5),
         "cpus": os.cpu_count(),
     }
