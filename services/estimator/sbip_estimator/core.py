@@ -128,6 +128,11 @@ class FadingMemoryFilter:
         self.initialised = np.zeros(n, dtype=bool)
         self._all_initialised = False
 
+    @property
+    def all_initialised(self) -> bool:
+        """Every point has had its first measurement."""
+        return self._all_initialised
+
     def update_scalar(self, x: float) -> float:
         """:meth:`update` of a 1 x 1 filter with the mask set, on a scalar (same arithmetic)."""
         if self.initialised[0]:
@@ -421,6 +426,11 @@ class FootKinematics:
             self.com_velocity[:] = data.vcom[0]
         return self.positions, self.velocities
 
+    @property
+    def unit_quaternion(self) -> np.ndarray:
+        """The base quaternion (x y z w) of the last :meth:`compute`, normalised (a view)."""
+        return self._q[3:7]
+
 
 def quaternion_to_matrix(quat_xyzw: np.ndarray) -> np.ndarray:
     """Rotation matrix of a unit quaternion in x y z w order."""
@@ -501,14 +511,15 @@ class TerrainEstimator:
         # same for the centre as for the lowest point (both shift by r n), and it does not
         # jump when the estimated normal turns.
         touched = contact & ~self.prev_contact
-        self.touchdown[touched] = centres[touched]
+        if touched.any():
+            self.touchdown[touched] = centres[touched]
         if p.start_settled and not self.filter.initialised.any() and contact.any():
             sink = p.mass * GRAVITY / (contact.sum() * p.kp_prior)
             self.touchdown[touched] += sink * self.normal
         self.prev_contact[:] = contact
 
         # Every foot gets a first point, so the plane exists from the first tick.
-        mask = contact | ~self.filter.initialised
+        mask = contact if self.filter.all_initialised else contact | ~self.filter.initialised
         filtered = self.filter.update(self.contact_points, mask)
         self.plane = fit_plane(filtered)
         self.normal = _plane_normal(self.plane)
@@ -524,7 +535,9 @@ class TerrainEstimator:
             self._delta_filter.update_scalar(mean_sink)
         delta_avg = float(self._delta_filter.state[0, 0])
 
-        self.normal_force = float(self.normal @ self.total_force(q, v, imu_linear_acceleration))
+        # kin.compute normalised q[3:7] the way total_force does (the same division).
+        force = self._total_force(self.kin.unit_quaternion, v, imu_linear_acceleration)
+        self.normal_force = float(self.normal @ force)
         self._phi[0] = self.penetration.sum()
         self._phi[1] = self.penetration_rate.sum()
         if self._phi[0] >= p.min_penetration:
@@ -552,10 +565,14 @@ class TerrainEstimator:
         d/dt (v_com - v_base)``, the derivative by a backward difference of the
         kinematic velocities (zero on the first tick). Call after ``kin.compute``.
         """
-        p = self.params
-        # quaternion_to_matrix(q[3:7]), on Python floats (the same arithmetic, faster).
         quat = np.asarray(q[3:7], dtype=float)
-        x, y, z, w = (quat / _norm(quat)).tolist()
+        return self._total_force(quat / _norm(quat), v, imu)
+
+    def _total_force(self, unit_quat: np.ndarray, v: np.ndarray, imu: np.ndarray) -> np.ndarray:
+        """:meth:`total_force` from the normalised base quaternion."""
+        p = self.params
+        # quaternion_to_matrix, on Python floats (the same arithmetic, faster).
+        x, y, z, w = unit_quat.tolist()
         rot = np.array(
             [
                 [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
