@@ -53,6 +53,22 @@ def _norm(x: np.ndarray) -> float:
     return math.sqrt(x.dot(x))
 
 
+def _fit_plane(points: np.ndarray) -> np.ndarray:
+    """``sbip.plane.fit_plane`` of n >= 1 points [n, 3], the same arithmetic without the
+    ``mean`` wrapper (its sum and division, then the same dot products and Cramer's rule);
+    a degenerate set goes to ``fit_plane`` itself. Tested bit-identical against it."""
+    mean = np.add.reduce(points, axis=0) / points.shape[0]
+    d = points - mean
+    sxx, syy, sxy = d[:, 0] @ d[:, 0], d[:, 1] @ d[:, 1], d[:, 0] @ d[:, 1]
+    sxz, syz = d[:, 0] @ d[:, 2], d[:, 1] @ d[:, 2]
+    det = sxx * syy - sxy * sxy
+    if not det > 1e-12 * max(sxx * syy, 1e-300):
+        return fit_plane(points)
+    a = (syy * sxz - sxy * syz) / det
+    b = (sxx * syz - sxy * sxz) / det
+    return np.array([a, b, mean[2] - a * mean[0] - b * mean[1]])
+
+
 def _plane_normal(plane: np.ndarray) -> np.ndarray:
     """``sbip.plane.plane_normal`` (the same arithmetic) without ``np.linalg.norm``'s
     checks."""
@@ -521,7 +537,7 @@ class TerrainEstimator:
         # Every foot gets a first point, so the plane exists from the first tick.
         mask = contact if self.filter.all_initialised else contact | ~self.filter.initialised
         filtered = self.filter.update(self.contact_points, mask)
-        self.plane = fit_plane(filtered)
+        self.plane = _fit_plane(filtered)
         self.normal = _plane_normal(self.plane)
 
         sink = (self.touchdown - centres) @ self.normal

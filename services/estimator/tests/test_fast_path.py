@@ -82,3 +82,19 @@ def test_fast_estimator_step_is_bit_identical_to_the_reference(name: str) -> Non
             assert _same(out_new[key], out_ref[key]), f"tick {k}: {key}"
         updates = ref.rls.n_updates
     assert new.rls.n_updates == updates > 100
+
+
+def test_plane_helpers_match_sbip_plane() -> None:
+    from sbip_estimator.core import _fit_plane, _plane_normal
+
+    from sbip.plane import fit_plane, plane_normal
+
+    rng = np.random.default_rng(7)
+    sets = [rng.normal(size=(4, 3)) * rng.uniform(0.01, 10.0) + rng.normal(size=3) * 100.0]
+    sets += [rng.normal(size=(4, 3)) for _ in range(2000)]
+    sets += [np.array([[0.0, 0.0, 1.0], [1.0, 1.0, 2.0], [2.0, 2.0, 3.0], [3.0, 3.0, 4.0]])]
+    sets += [np.zeros((4, 3)), np.ones((4, 3)), np.array([[0.3, 0.2, -0.01]] * 4)]
+    for pts in sets:
+        assert _fit_plane(pts).tobytes() == fit_plane(pts).tobytes()
+        plane = fit_plane(pts)
+        assert _plane_normal(plane).tobytes() == plane_normal(plane).tobytes()
