@@ -24,6 +24,13 @@
 #   SBIP_TAG          tag of the built images                            default latest
 # A TOML file of your own goes in ./config/ and in: SBIP_ARGS="--config /sbip/config/my.toml".
 # More in docker/README.md.
+#
+# Security (docs/security.md): the recorder, which starts first, makes this run's
+# credentials in SBIP_RUNS/credentials (a CA, one key per service, the access rules; 0600)
+# before it records; every other container mounts only its own sub-folder, read-only, as
+# SBIP_CREDENTIALS. The bus then talks mutual TLS, and each service may publish only what
+# its manifest declares. With a non-root SBIP_USER, create the sub-folders owned by it
+# first: mkdir -p runs/credentials/{recorder,estimator,planner,wbc,sim} && chown -R ...
 
 x-build: &build
   context: .
@@ -33,11 +40,14 @@ x-build: &build
     BASE_IMAGE: "${SBIP_BASE_IMAGE:-python:3.11-slim}"
     SBIP_PIP_NO_INDEX: "${SBIP_PIP_NO_INDEX:-0}"
 
+x-env: &env
+  SBIP_DATA_DIR: /sbip
+  SBIP_NAMESPACE: "${SBIP_NAMESPACE:-}"
+  SBIP_CREDENTIALS: /credentials
+
 x-service: &service
   network_mode: host
-  environment:
-    SBIP_DATA_DIR: /sbip
-    SBIP_NAMESPACE: "${SBIP_NAMESPACE:-}"
+  environment: *env
   volumes:
     - ./config:/sbip/config:ro
   restart: "no"
@@ -56,9 +66,19 @@ services:
       target: recorder
     image: "sbip-recorder:${SBIP_TAG:-latest}"
     user: "${SBIP_USER:-0:0}"
+    environment:
+      <<: *env
+      SBIP_CREDENTIALS: /runs/credentials/recorder
     volumes:
       - ./config:/sbip/config:ro
       - "${SBIP_RUNS:-./runs}:/runs"
+    # This run's credentials first (the stack's flags select the namespace), then the
+    # recorder itself with the same command line.
+    entrypoint:
+      - sh
+      - -c
+      - 'sbip certs /runs/credentials --split --quiet "$$@" && exec sbip "$$@"'
+      - sbip
     command: >-
       service recorder --robot ${SBIP_ROBOT:-anymal_c} ${SBIP_ARGS:-}
       --record /runs/${SBIP_RECORD:-run.mcap} --expect estimator,planner,wbc,sim
@@ -72,6 +92,9 @@ services:
       <<: *build
       target: estimator
     image: "sbip-estimator:${SBIP_TAG:-latest}"
+    volumes:
+      - ./config:/sbip/config:ro
+      - "${SBIP_RUNS:-./runs}/credentials/estimator:/credentials:ro"
     command: service estimator --robot ${SBIP_ROBOT:-anymal_c} ${SBIP_ARGS:-}
     healthcheck:
       <<: *healthcheck
@@ -86,6 +109,9 @@ services:
       <<: *build
       target: planner
     image: "sbip-planner:${SBIP_TAG:-latest}"
+    volumes:
+      - ./config:/sbip/config:ro
+      - "${SBIP_RUNS:-./runs}/credentials/planner:/credentials:ro"
     command: service planner --robot ${SBIP_ROBOT:-anymal_c} ${SBIP_ARGS:-}
     healthcheck:
       <<: *healthcheck
@@ -100,6 +126,9 @@ services:
       <<: *build
       target: wbc
     image: "sbip-wbc:${SBIP_TAG:-latest}"
+    volumes:
+      - ./config:/sbip/config:ro
+      - "${SBIP_RUNS:-./runs}/credentials/wbc:/credentials:ro"
     command: service wbc --robot ${SBIP_ROBOT:-anymal_c} ${SBIP_ARGS:-}
     healthcheck:
       <<: *healthcheck
@@ -116,6 +145,9 @@ services:
       <<: *build
       target: sim
     image: "sbip-sim:${SBIP_TAG:-latest}"
+    volumes:
+      - ./config:/sbip/config:ro
+      - "${SBIP_RUNS:-./runs}/credentials/sim:/credentials:ro"
     command: >-
       service robot --robot ${SBIP_ROBOT:-anymal_c} ${SBIP_ARGS:-}
       --wait-for recorder,estimator,planner,wbc

@@ -463,7 +463,7 @@ def stack_environment(
 
 def main(argv: list[str] | None = None) -> int:
     """``sbip certs DIR``: credentials for a stack (for hosts or containers)."""
-    from sbip.config import resolve
+    from sbip.args import add_common_args, config_from_args
     from sbip.launcher import backend_service
 
     p = argparse.ArgumentParser(
@@ -471,11 +471,11 @@ def main(argv: list[str] | None = None) -> int:
         description="Make a stack's credentials: a CA, one key and certificate per identity "
         "(mutual TLS) and the access rules generated from the manifests (docs/security.md).",
         epilog="example: sbip certs /etc/sbip/robot1 --namespace sbip/robot1 --keep-ca-key; "
-        "then SBIP_CREDENTIALS=/etc/sbip/robot1 sbip up ...",
+        "then SBIP_CREDENTIALS=/etc/sbip/robot1 sbip up ... The stack's flags (--namespace, "
+        "--config, ...) select it as for sbip up; other flags are ignored, so a container "
+        "can pass its service's command line.",
     )
     p.add_argument("dir", help="output folder (created 0700, files 0600)")
-    p.add_argument("--namespace", default=None, help="the stack's namespace (default config)")
-    p.add_argument("--config", default=None, help="TOML file merged over the defaults")
     p.add_argument(
         "--identity",
         action="append",
@@ -492,8 +492,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--days", type=float, default=None, help="validity (default config)")
     p.add_argument("--keep-ca-key", action="store_true", help="keep ca.key to add identities")
     p.add_argument("--split", action="store_true", help="one sub-folder per identity")
-    args = p.parse_args(argv)
-    cfg = resolve("anymal_c", None, args.config)
+    p.add_argument("--quiet", action="store_true", help="no summary line")
+    add_common_args(p)
+    args, _ = p.parse_known_args(argv)
+    cfg = config_from_args(args)
     namespace = args.namespace or os.environ.get("SBIP_NAMESPACE") or cfg["bus"]["namespace"]
     manifests = stack_manifests(backend_service(cfg))
     directory = Path(args.dir)
@@ -523,7 +525,7 @@ def main(argv: list[str] | None = None) -> int:
         keep_ca_key=args.keep_ca_key or bool(args.identity),
         split=args.split,
     )
-    print(
-        f"sbip certs: {directory}: namespace {namespace!r}, identities {', '.join(sorted(args.identity or manifests))}"
-    )
+    if not args.quiet:
+        names = ", ".join(sorted(args.identity or manifests))
+        print(f"sbip certs: {directory}: namespace {namespace!r}, identities {names}")
     return 0

@@ -325,3 +325,18 @@ def test_credentials_of_another_stack_are_refused(tmp_path, monkeypatch):
 
     with pytest.raises(BusError, match="namespace 'other'"):
         Bus(BusSettings(NS, (), ()), "wbc")
+
+
+def test_split_credentials_give_each_container_its_own_identity(tmp_path):
+    """``sbip certs DIR --split`` (compose): a container's folder holds only its own key,
+    and any session in it (its health check too) takes that identity."""
+    creds = create_credentials(tmp_path / "c", NS, stack_manifests("sim"), split=True)
+    assert sorted(p.name for p in (creds / "wbc").iterdir()) == [
+        "access.json",
+        "ca.pem",
+        "stack.json",
+        "wbc.key",
+        "wbc.pem",
+    ]
+    assert load_identity(creds / "wbc", "healthcheck", NS).name == "wbc"
+    assert load_identity(creds, "sbip-echo", NS).name == "observer"
