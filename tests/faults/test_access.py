@@ -339,4 +339,4 @@ def test_split_credentials_give_each_container_its_own_identity(tmp_path):
         "wbc.pem",
     ]
     assert load_identity(creds / "wbc", "healthcheck", NS).name == "wbc"
-    assert load_identity(creds, "sbip-echo", NS).name == "observer"
+    assert load_identity(creds / "observer", "sbip-echo", NS).name == "observer"
