@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from conformance_harness import Peer, Received, Setup, drive_law, hold_policy, nan_policy, stop
 
-from sbip.messages import make_header
+from sbip.messages import encode, make_header
 from sbip.node import seconds_to_ns
 
 pytestmark = pytest.mark.timeout(120)
@@ -424,6 +424,60 @@ def test_garbage_commands_are_counted_and_change_nothing(realtime: Peer, setup: 
     # The valid command stream around them was applied as before.
     residual = _law_residual(realtime, states)
     assert np.median(residual) < 0.01 * setup.torque_limit
+
+
+def _command_payload(setup: Setup, answers: int, seq: int, **fields: np.ndarray) -> bytes:
+    msg = {"header": make_header("robot_command", answers, seq, answers), **fields}
+    return encode("robot_command", msg, {"nj": setup.nj})
+
+
+def _refusals(status: dict) -> dict[str, int]:
+    return {k: v for k, v in status["rejected"].items() if k.startswith("robot/command:")}
+
+
+def test_commands_the_contract_refuses_are_counted_and_never_applied(
+    realtime: Peer, setup: Setup
+) -> None:
+    # Valid-looking commands that a backend must refuse: answering a state it has not
+    # published (one far ahead, as an attacker would, to stay fresh forever), gains beyond
+    # the robot's range, torques beyond the refusal bound. Each is counted by reason.
+    _ensure_running(realtime)
+    first = realtime.wait_status(lambda s: True)
+    before = realtime.wait_status(lambda s: s["header"]["seq"] > first["header"]["seq"])
+    now = realtime.latest_state()["header"]["stamp"]
+    zero = np.zeros(setup.nj)
+    big = np.full(setup.nj, 1e6)
+    bad = {
+        "ahead_of_robot_time": [
+            _command_payload(setup, now + 10**9, 1, tau=zero),
+            _command_payload(setup, 2**62, 2, tau=zero),
+        ],
+        "gain_range": [_command_payload(setup, now, 3, tau=zero, q_des=zero, kp=big, kd=zero)],
+        "torque_range": [_command_payload(setup, now, 4, tau=big)],
+    }
+    start = len(realtime.states)
+    for payloads in bad.values():
+        for payload in payloads:
+            realtime.send_raw(payload)
+    want = {
+        f"robot/command:{r}": _refusals(before).get(f"robot/command:{r}", 0) + len(p)
+        for r, p in bad.items()
+    }
+    after = realtime.wait_status(
+        lambda s: all(_refusals(s).get(k, 0) >= n for k, n in want.items())
+    )
+    assert {k: _refusals(after)[k] for k in want} == want
+    realtime.wait_states(20)
+    with realtime.cond:
+        states = realtime.states[start:]
+    residual = _law_residual(realtime, states)  # the valid hold stream kept driving
+    assert np.median(residual) < 0.01 * setup.torque_limit
+    # The far-future command cannot keep the robot out of safe mode: stop the valid ones.
+    last_valid = realtime.policy(None)[1]
+    hold = realtime.wait_states(20)
+    start = len(realtime.states)
+    realtime.policy = None
+    _check_safe_mode(realtime, setup, hold, start, last_valid)
 
 
 def test_status_and_clean_shutdown(realtime: Peer, setup: Setup) -> None:

@@ -40,6 +40,7 @@ import msgpack
 from sbip.args import add_common_args, config_from_args, endpoint_list
 from sbip.messages import MessageError, decode
 from sbip.node import NS_PER_S, LockstepTimeoutError, ServiceNode, seconds_to_ns, setup_logging
+from sbip_sim.command_guard import CommandLimits, refusal
 from sbip_sim.emulator import Emulator, SimulationDivergedError
 
 log = logging.getLogger("sbip")
@@ -66,8 +67,16 @@ class CommandBox:
     Decoding runs on Zenoh's thread; the node loop waits on the condition.
     """
 
-    def __init__(self, node: ServiceNode | None, n_joints: int, history: int = 256) -> None:
+    def __init__(
+        self,
+        node: ServiceNode | None,
+        n_joints: int,
+        history: int = 256,
+        limits: CommandLimits | None = None,
+    ) -> None:
         self.node = node
+        self.limits = limits
+        self.now_ns: int | None = None  # stamp of the newest state published
         self.dims = {"nj": n_joints}
         self.history = history
         self.cond = threading.Condition()
@@ -92,6 +101,15 @@ class CommandBox:
             return
         header = msg["header"]
         stamp = header["input_stamp"] if header.get("input_stamp") is not None else header["stamp"]
+        if self.limits is not None:
+            refused = refusal(msg, stamp, self.now_ns, self.limits)
+            if refused is not None:
+                reason, detail = refused
+                if self.node is not None:
+                    self.node.reject(f"{rel}:{reason}", detail)
+                if reason != "ahead_of_robot_time":  # a future tick is never answered early
+                    self._store(stamp, None, f"refused command: {detail}")
+                return
         self._store(stamp, msg, None, t_recv)
 
     def _store(self, stamp: int, msg: dict | None, reason: str | None, t_recv: int = 0) -> None:
@@ -162,7 +180,9 @@ class SimNode:
         self.duration_ns = seconds_to_ns(float(cfg["duration"]))
         self.timeout_ns = seconds_to_ns(float(cfg["timeouts"]["command"]))
         self.wait_s = float(cfg["timeouts"].get("lockstep_wait", 30.0))
-        self.commands = CommandBox(node, self.em.n_joints)
+        self.commands = CommandBox(
+            node, self.em.n_joints, limits=CommandLimits.from_config(cfg, self.timeout_ns)
+        )
         self.safe_ticks = 0
         sim = cfg["sim"]
         self.max_catchup = int(sim.get("realtime_max_catchup", 20))
@@ -185,6 +205,8 @@ class SimNode:
         node = self.node
         node.publish("clock", {"dt": self.period_ns / NS_PER_S}, t_ns)
         state = self.em.state()
+        with self.commands.cond:
+            self.commands.now_ns = t_ns  # commands may answer this state from now on
         if node.mode == "realtime":
             self.published_ns[t_ns] = time.time_ns()
             while len(self.published_ns) > 256:
@@ -337,7 +359,7 @@ class SimNode:
         if msg is None:
             return None, "no command received yet"
         age = t_ns - stamp
-        if age > self.timeout_ns:
+        if age < 0 or age > self.timeout_ns:  # (ahead of robot time is refused on arrival)
             return None, f"latest command is {age / 1e6:.0f} ms old (> {self.timeout_ns / 1e6:.0f})"
         return msg, None
 
