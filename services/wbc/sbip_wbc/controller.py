@@ -37,6 +37,7 @@ Sign of (55): the text says ``delta_d <= 0`` but C_4 = [0 0 -I], d_4 = 0 means
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -44,9 +45,16 @@ import numpy as np
 import pinocchio as pin
 
 from sbip.robot_model import RobotModel, build_robot_model
-from sbip_wbc.hqp import HierarchicalQP, Level, LevelSolution
+from sbip_wbc import hqp_kernel as _k
+from sbip_wbc.hqp import HierarchicalQP, LevelSolution, PackedLevels
 
 LEVEL_NAMES = ("consistency", "limits", "contact", "tracking", "minimisation")
+
+
+def _f64(a: Any) -> np.ndarray:
+    """A writable C-ordered float64 copy (the array type the compiled kernels are compiled
+    for: a read-only input, e.g. a decoded message, would compile another version)."""
+    return np.array(a, dtype=np.float64, order="C")
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -129,38 +137,25 @@ class _Workspace:
         self.f0 = nv  # first force column
         self.d0 = nv + 3 * nc  # first delta column
         nsw = 4 - nc
-        # 1: physical consistency (41)
-        self.A1 = np.zeros((6, n))
-        self.b1 = np.zeros(6)
-        # 2: torque limits (43), friction pyramid (45), force modulation (50)
-        m2 = nj + sides * nc + nc
-        self.C2 = np.zeros((m2, n))
-        self.lo2 = np.full(m2, -np.inf)
-        self.hi2 = np.zeros(m2)
-        # 3: soft contact (55) or rigid contact (3)
-        m3 = 4 * nc if soft else 3 * nc
-        self.A3 = np.zeros((m3, n))
-        self.b3 = np.zeros(m3)
-        self.C3 = np.zeros((nd, n))
-        self.lo3 = np.zeros(nd)
-        self.hi3 = np.full(nd, np.inf)
+        m2 = nj + sides * nc + nc  # 2: torque limits (43), friction (45), modulation (50)
+        m3 = 4 * nc if soft else 3 * nc  # 3: soft contact (55) or rigid contact (3)
+        m4 = 6 + 3 * nsw  # 4: base linear (51), base angular (52), swing feet (53)
+        m5 = nj + 3 * nc  # 5: energy (58), contact forces (59)
+        # The level matrices are views into one packed copy (the compiled HQP's input).
+        self.packed = PackedLevels(n, (6, 0, m3, m4, m5), (0, m2, nd, 0, 0), LEVEL_NAMES)
+        self.levels = self.packed.levels
+        L1, L2, L3, L4, L5 = self.levels
+        self.A1, self.b1 = L1.A, L1.b
+        self.C2, self.lo2, self.hi2 = L2.C, L2.lower, L2.upper
+        self.hi2[:] = 0.0  # friction rows: -inf <= . <= 0 (the others are set each tick)
+        self.A3, self.b3 = L3.A, L3.b
+        self.C3, self.lo3, self.hi3 = L3.C, L3.lower, L3.upper
+        self.lo3[:] = 0.0
         if soft:
             self.C3[:, self.d0 :] = np.eye(nd)  # delta_d >= 0
-        # 4: base linear (51), base angular (52), swing feet (53)
-        self.A4 = np.zeros((6 + 3 * nsw, n))
-        self.b4 = np.zeros(6 + 3 * nsw)
-        # 5: energy (58), contact forces (59)
-        self.A5 = np.zeros((nj + 3 * nc, n))
-        self.b5 = np.zeros(nj + 3 * nc)
-        empty_C, empty = np.zeros((0, n)), np.zeros(0)
+        self.A4, self.b4 = L4.A, L4.b
+        self.A5, self.b5 = L5.A, L5.b
         self.force_weight = None  # weight written into A5's force block
-        self.levels = [
-            Level(self.A1, self.b1, empty_C, empty, empty, LEVEL_NAMES[0]),
-            Level(np.zeros((0, n)), empty, self.C2, self.hi2, self.lo2, LEVEL_NAMES[1]),
-            Level(self.A3, self.b3, self.C3, self.hi3, self.lo3, LEVEL_NAMES[2]),
-            Level(self.A4, self.b4, empty_C, empty, empty, LEVEL_NAMES[3]),
-            Level(self.A5, self.b5, empty_C, empty, empty, LEVEL_NAMES[4]),
-        ]
         self.Jc = np.zeros((3 * nc, nv))  # stacked stance-foot Jacobians
         self.Jcdv = np.zeros(3 * nc)  # stacked J_c_dot v
         # Index patterns of the per-foot blocks, for one fancy-indexed write per block.
@@ -236,6 +231,8 @@ class WholeBodyController:
             sigma=float(wcfg["sigma"]),
             max_iter=int(wcfg.get("qp_max_iter", 200)),
             regularization=str(wcfg.get("regularization", "null")),
+            backend=str(wcfg.get("qp_backend", "compiled")),
+            active_set_max_iter=int(wcfg.get("active_set_max_iter", 500)),
         )
 
         self._ws: dict[int, _Workspace] = {}
@@ -257,6 +254,8 @@ class WholeBodyController:
         self._cos3 = self._cos[:, None].copy()
         self._sin3 = self._sin[:, None].copy()
         self._T2 = np.zeros((2, 3))  # heading and lateral rows of one terrain plane
+        self._compiled = self.hqp.backend == "compiled"  # compiled levels and HQP
+        self._ones4 = np.ones(4)
 
     def reset(self) -> None:
         """Forget the penetration history and the last torques."""
@@ -264,6 +263,21 @@ class WholeBodyController:
         self.delta_prev2[:] = 0.0
         self._prev_contact[:] = False
         self.last_tau[:] = 0.0
+
+    def warm_up(self) -> float:
+        """Compile (or load from numba's cache) the compiled kernels with the types of a
+        control tick: one standing and one trotting step at the standing pose, then
+        :meth:`reset` (the controller's state is as before). Returns the time taken [s]."""
+        t0 = time.perf_counter()
+        if self._compiled:
+            q = self.robot.q_standing.copy()
+            v = np.zeros(self.nv)
+            ref = self.standing_reference(q)
+            for contact in ([True] * 4, [True, False, False, True]):
+                self.step(q, v, ref, np.array(contact), np.array([0.0, 0.0, 1.0]), 1e4, 1e2, 0.005)
+            self.reset()
+            self.hqp.fallbacks = 0
+        return time.perf_counter() - t0
 
     def workspace(self, nc: int) -> _Workspace:
         ws = self._ws.get(nc)
@@ -384,139 +398,146 @@ class WholeBodyController:
         Jv = (J.reshape(12, nv) @ v).reshape(4, 3)  # foot velocities (world)
 
         N, Hd, Ld = self._terrain_frames(terrain_normal, R[:, 0], single)
-        Jc, Jcdv = ws.Jc, ws.Jcdv
-        Ns = N[stance]
-        if nc:
-            Jc[:] = J[stance].reshape(3 * nc, nv)
-            Jcdv[:] = Jdv[stance].reshape(3 * nc)
-        JcT = Jc.T
-        M6, h6 = M[6:], h[6:]
-        mJcT = -JcT
-
-        # -- level 1: physical consistency (41) -------------------------------------------
-        ws.A1[:, :nv] = M[:6]
-        ws.A1[:, f0:d0] = mJcT[:6]
-        np.negative(h[:6], out=ws.b1)
-
-        # -- level 2: torque limits (43), friction pyramid (45), force modulation (50) -----
-        C2, lo2, hi2 = ws.C2, ws.lo2, ws.hi2
-        C2[:nj, :nv] = M6
-        C2[:nj, f0:d0] = mJcT[6:]
-        np.subtract(self._neg_tau_max, h6, out=lo2[:nj])
-        np.subtract(self.tau_max, h6, out=hi2[:nj])
-        if nc:
-            # side j of foot k: (cos t_j h_k + sin t_j l_k - mu n_k)' f_k <= 0
-            if single:  # the same sides at every foot
-                D = self._cos3 * Hd[0] + self._sin3 * Ld[0] - self.mu * N[0]
-                C2[ws.fr_rows, ws.fr_cols] = np.tile(D.ravel(), nc)
-            else:
-                D = (
-                    self._cos[None, :, None] * Hd[stance, None, :]
-                    + self._sin[None, :, None] * Ld[stance, None, :]
-                    - self.mu * Ns[:, None, :]
-                )
-                C2[ws.fr_rows, ws.fr_cols] = D.ravel()
-            C2[ws.fm_rows, ws.force_cols] = Ns.ravel()
-            r_fm = nj + self.sides * nc
-            if normal_force_scale is None:
-                lo2[r_fm:] = self.f_min  # scale 1
-                hi2[r_fm:] = np.maximum(self.f_max, self.f_min) if self.fade_max else self.f_max
-            else:
-                scale = np.asarray(normal_force_scale, dtype=float)[stance]
-                scale = np.minimum(np.maximum(scale, 0.0), 1.0)
-                lo2[r_fm:] = scale * self.f_min
-                hi2[r_fm:] = (
-                    np.maximum(scale * self.f_max, scale * self.f_min)
-                    if self.fade_max
-                    else self.f_max
-                )
-            # friction rows keep lo = -inf, hi = 0 from the allocation
-
-        # -- level 3: soft contact (55) / rigid contact (3) ------------------------------
-        A3, b3 = ws.A3, ws.b3
-        if self.soft and nc:
-            d1, d2 = self.delta_prev1[stance], self.delta_prev2[stance]
-            inv_dt, inv_dt2 = 1.0 / dt, 1.0 / (dt * dt)
-            kp_s = kp if np.ndim(kp) == 0 else np.asarray(kp, dtype=float)[stance]
-            kd_s = kd if np.ndim(kd) == 0 else np.asarray(kd, dtype=float)[stance]
-            kds = kd_s * inv_dt
-            # force rows: n'f - (kp + kd/dt) delta = -kd/dt delta_{k-1}
-            A3[ws.row_k, ws.force_cols] = Ns.ravel()
-            A3[k, ws.delta_cols] = -(kp_s + kds)
-            b3[:nc] = -kds * d1
-            # normal kinematics: n'J v_dot + delta/dt^2 = -n'J_dot v + (2 d1 - d2)/dt^2
-            # tangential: [h; l]' (J v_dot + J_dot v) = 0
-            Js = J[stance]
-            Jdvs = Jdv[stance]
-            if single:
-                T2 = self._T2
-                T2[0] = Hd[0]
-                T2[1] = Ld[0]
-                nJ = N[0] @ Js  # (nc, nv)
-                tJ = T2 @ Js  # (nc, 2, nv)
-                nJdv = Jdvs @ N[0]
-                tJdv = Jdvs @ T2.T  # (nc, 2)
-            else:
-                T = np.stack([Hd[stance], Ld[stance]], axis=1)  # (nc, 2, 3)
-                nJ = np.einsum("kc,kcn->kn", Ns, Js)
-                tJ = T @ Js
-                nJdv = np.einsum("kc,kc->k", Ns, Jdvs)
-                tJdv = np.einsum("kjc,kc->kj", T, Jdvs)
-            A3[nc : 2 * nc, :nv] = nJ
-            A3[nc + k, ws.delta_cols] = inv_dt2
-            b3[nc : 2 * nc] = (2.0 * d1 - d2) * inv_dt2 - nJdv
-            A3[2 * nc :, :nv] = tJ.reshape(2 * nc, nv)
-            np.negative(tJdv.ravel(), out=b3[2 * nc :])
-        elif nc:
-            A3[:, :nv] = Jc
-            np.negative(Jcdv, out=b3)
-
-        # -- level 4: base linear (51), base angular (52), swing feet (53) ---------------
-        A4, b4 = ws.A4, ws.b4
-        ref = reference
-        A4[0:3, 0:3] = R
-        b4[0:3] = (
-            ref.base_acceleration
-            + self.kd_lin * (ref.base_velocity - R @ vB)
-            + self.kp_lin * (ref.base_position - q[:3])
-            - R @ _cross(wB, vB)
-        )
-        A4[3:6, 3:6] = R
-        R_des = pin.Quaternion(np.asarray(ref.base_orientation, dtype=float)).toRotationMatrix()
-        b4[3:6] = (
-            ref.base_angular_acceleration
-            + self.kd_ang * (ref.base_angular_velocity - R @ wB)
-            + self.kp_ang * pin.log3(R_des @ R.T)
-        )
-        if swing.size:
-            A4[6:, :nv] = J[swing].reshape(3 * swing.size, nv)
-            b4[6:] = (
-                ref.foot_accelerations[swing]
-                + self.kd_sw * (ref.foot_velocities[swing] - Jv[swing])
-                + self.kp_sw * (ref.foot_positions[swing] - p[swing])
-                - Jdv[swing]
-            ).ravel()
-
-        # -- level 5: energy (58) and contact forces (59) -------------------------------
-        A5, b5 = ws.A5, ws.b5
-        we, wf = self.w_energy, self.w_force
-        if we == 1.0:  # 1 x = x, -1 x = -x
-            A5[:nj, :nv] = M6
-            A5[:nj, f0:d0] = mJcT[6:]
-            np.negative(h6, out=b5[:nj])
+        if self._compiled:
+            M6, h6, Jc = M[6:], h[6:], ws.Jc
+            self._assemble_compiled(
+                ws, q, v, reference, contact, stance, swing, N, Hd, Ld, single, kp, kd, dt,
+                normal_force_scale, R,
+            )  # fmt: skip
         else:
-            A5[:nj, :nv] = we * M6
-            A5[:nj, f0:d0] = -we * JcT[6:]
-            b5[:nj] = -we * h6
-        if nc and ws.force_weight != wf:
-            A5[nj:, f0:d0] = wf * np.eye(3 * nc)
-            ws.force_weight = wf
+            Jc, Jcdv = ws.Jc, ws.Jcdv
+            Ns = N[stance]
+            if nc:
+                Jc[:] = J[stance].reshape(3 * nc, nv)
+                Jcdv[:] = Jdv[stance].reshape(3 * nc)
+            JcT = Jc.T
+            M6, h6 = M[6:], h[6:]
+            mJcT = -JcT
+
+            # -- level 1: physical consistency (41) -------------------------------------------
+            ws.A1[:, :nv] = M[:6]
+            ws.A1[:, f0:d0] = mJcT[:6]
+            np.negative(h[:6], out=ws.b1)
+
+            # -- level 2: torque limits (43), friction pyramid (45), force modulation (50) -----
+            C2, lo2, hi2 = ws.C2, ws.lo2, ws.hi2
+            C2[:nj, :nv] = M6
+            C2[:nj, f0:d0] = mJcT[6:]
+            np.subtract(self._neg_tau_max, h6, out=lo2[:nj])
+            np.subtract(self.tau_max, h6, out=hi2[:nj])
+            if nc:
+                # side j of foot k: (cos t_j h_k + sin t_j l_k - mu n_k)' f_k <= 0
+                if single:  # the same sides at every foot
+                    D = self._cos3 * Hd[0] + self._sin3 * Ld[0] - self.mu * N[0]
+                    C2[ws.fr_rows, ws.fr_cols] = np.tile(D.ravel(), nc)
+                else:
+                    D = (
+                        self._cos[None, :, None] * Hd[stance, None, :]
+                        + self._sin[None, :, None] * Ld[stance, None, :]
+                        - self.mu * Ns[:, None, :]
+                    )
+                    C2[ws.fr_rows, ws.fr_cols] = D.ravel()
+                C2[ws.fm_rows, ws.force_cols] = Ns.ravel()
+                r_fm = nj + self.sides * nc
+                if normal_force_scale is None:
+                    lo2[r_fm:] = self.f_min  # scale 1
+                    hi2[r_fm:] = np.maximum(self.f_max, self.f_min) if self.fade_max else self.f_max
+                else:
+                    scale = np.asarray(normal_force_scale, dtype=float)[stance]
+                    scale = np.minimum(np.maximum(scale, 0.0), 1.0)
+                    lo2[r_fm:] = scale * self.f_min
+                    hi2[r_fm:] = (
+                        np.maximum(scale * self.f_max, scale * self.f_min)
+                        if self.fade_max
+                        else self.f_max
+                    )
+                # friction rows keep lo = -inf, hi = 0 from the allocation
+
+            # -- level 3: soft contact (55) / rigid contact (3) ------------------------------
+            A3, b3 = ws.A3, ws.b3
+            if self.soft and nc:
+                d1, d2 = self.delta_prev1[stance], self.delta_prev2[stance]
+                inv_dt, inv_dt2 = 1.0 / dt, 1.0 / (dt * dt)
+                kp_s = kp if np.ndim(kp) == 0 else np.asarray(kp, dtype=float)[stance]
+                kd_s = kd if np.ndim(kd) == 0 else np.asarray(kd, dtype=float)[stance]
+                kds = kd_s * inv_dt
+                # force rows: n'f - (kp + kd/dt) delta = -kd/dt delta_{k-1}
+                A3[ws.row_k, ws.force_cols] = Ns.ravel()
+                A3[k, ws.delta_cols] = -(kp_s + kds)
+                b3[:nc] = -kds * d1
+                # normal kinematics: n'J v_dot + delta/dt^2 = -n'J_dot v + (2 d1 - d2)/dt^2
+                # tangential: [h; l]' (J v_dot + J_dot v) = 0
+                Js = J[stance]
+                Jdvs = Jdv[stance]
+                if single:
+                    T2 = self._T2
+                    T2[0] = Hd[0]
+                    T2[1] = Ld[0]
+                    nJ = N[0] @ Js  # (nc, nv)
+                    tJ = T2 @ Js  # (nc, 2, nv)
+                    nJdv = Jdvs @ N[0]
+                    tJdv = Jdvs @ T2.T  # (nc, 2)
+                else:
+                    T = np.stack([Hd[stance], Ld[stance]], axis=1)  # (nc, 2, 3)
+                    nJ = np.einsum("kc,kcn->kn", Ns, Js)
+                    tJ = T @ Js
+                    nJdv = np.einsum("kc,kc->k", Ns, Jdvs)
+                    tJdv = np.einsum("kjc,kc->kj", T, Jdvs)
+                A3[nc : 2 * nc, :nv] = nJ
+                A3[nc + k, ws.delta_cols] = inv_dt2
+                b3[nc : 2 * nc] = (2.0 * d1 - d2) * inv_dt2 - nJdv
+                A3[2 * nc :, :nv] = tJ.reshape(2 * nc, nv)
+                np.negative(tJdv.ravel(), out=b3[2 * nc :])
+            elif nc:
+                A3[:, :nv] = Jc
+                np.negative(Jcdv, out=b3)
+
+            # -- level 4: base linear (51), base angular (52), swing feet (53) ---------------
+            A4, b4 = ws.A4, ws.b4
+            ref = reference
+            A4[0:3, 0:3] = R
+            b4[0:3] = (
+                ref.base_acceleration
+                + self.kd_lin * (ref.base_velocity - R @ vB)
+                + self.kp_lin * (ref.base_position - q[:3])
+                - R @ _cross(wB, vB)
+            )
+            A4[3:6, 3:6] = R
+            R_des = pin.Quaternion(np.asarray(ref.base_orientation, dtype=float)).toRotationMatrix()
+            b4[3:6] = (
+                ref.base_angular_acceleration
+                + self.kd_ang * (ref.base_angular_velocity - R @ wB)
+                + self.kp_ang * pin.log3(R_des @ R.T)
+            )
+            if swing.size:
+                A4[6:, :nv] = J[swing].reshape(3 * swing.size, nv)
+                b4[6:] = (
+                    ref.foot_accelerations[swing]
+                    + self.kd_sw * (ref.foot_velocities[swing] - Jv[swing])
+                    + self.kp_sw * (ref.foot_positions[swing] - p[swing])
+                    - Jdv[swing]
+                ).ravel()
+
+            # -- level 5: energy (58) and contact forces (59) -------------------------------
+            A5, b5 = ws.A5, ws.b5
+            we, wf = self.w_energy, self.w_force
+            if we == 1.0:  # 1 x = x, -1 x = -x
+                A5[:nj, :nv] = M6
+                A5[:nj, f0:d0] = mJcT[6:]
+                np.negative(h6, out=b5[:nj])
+            else:
+                A5[:nj, :nv] = we * M6
+                A5[:nj, f0:d0] = -we * JcT[6:]
+                b5[:nj] = -we * h6
+            if nc and ws.force_weight != wf:
+                A5[nj:, f0:d0] = wf * np.eye(3 * nc)
+                ws.force_weight = wf
 
         # -- solve ----------------------------------------------------------------------
         try:
             # Inputs were checked above; a non-finite reference or terrain value still
             # fails the solve (or its result) below, never the control loop.
-            sol = self.hqp.solve(ws.levels, ws.n, check=False)
+            sol = self.hqp.solve(ws.levels, ws.n, check=False, packed=ws.packed)
         except np.linalg.LinAlgError:
             return self._failure(nc)
         x = sol.x
@@ -781,6 +802,37 @@ class WholeBodyController:
             solve_time=sol.solve_time,
             torque_saturated=saturated,
         )
+
+    def _assemble_compiled(
+        self, ws, q, v, ref, contact, stance, swing, N, Hd, Ld, single, kp, kd, dt, scale, R
+    ) -> None:  # fmt: skip
+        """The five levels of :meth:`step` by the compiled kernel (the numerics of the numpy
+        assembly, to rounding: the loops sum in another order)."""
+        nc = stance.size
+        data = self.data
+        if scale is None:
+            sc = self._ones4[:nc]
+        else:
+            sc = np.minimum(np.maximum(np.asarray(scale, dtype=float)[stance], 0.0), 1.0)
+        kp4 = np.broadcast_to(np.asarray(kp, dtype=float), (4,))
+        kd4 = np.broadcast_to(np.asarray(kd, dtype=float), (4,))
+        R_des = pin.Quaternion(np.asarray(ref.base_orientation, dtype=float)).toRotationMatrix()
+        _k.assemble_levels(
+            data.M, data.nle, self._J, self._Jdv, self._p, _f64(v), _f64(q[:3]), R, stance, swing,
+            N, Hd, Ld, single, self.tau_max, self.mu, self._cos, self._sin, self.f_min,
+            self.f_max, self.fade_max, sc, self.soft, self.delta_prev1[stance],
+            self.delta_prev2[stance], kp4[stance], kd4[stance], float(dt),
+            _f64(ref.base_acceleration), _f64(ref.base_velocity), _f64(ref.base_position),
+            _f64(ref.base_angular_acceleration), _f64(ref.base_angular_velocity),
+            pin.log3(R_des @ R.T), _f64(ref.foot_accelerations), _f64(ref.foot_velocities),
+            _f64(ref.foot_positions), self.kp_lin, self.kd_lin, self.kp_ang, self.kd_ang,
+            self.kp_sw, self.kd_sw, self.w_energy,
+            ws.A1, ws.b1, ws.C2, ws.lo2, ws.hi2, ws.A3, ws.b3, ws.A4, ws.b4, ws.A5, ws.b5,
+            ws.Jc,
+        )  # fmt: skip
+        if nc and ws.force_weight != self.w_force:
+            ws.A5[self.nj :, ws.f0 : ws.d0] = self.w_force * np.eye(3 * nc)
+            ws.force_weight = self.w_force
 
     def _terrain_frames(
         self, terrain_normal: np.ndarray, x_axis: np.ndarray, single: bool

@@ -56,6 +56,8 @@ import numpy as np
 import piqp
 from numpy.linalg import _umath_linalg
 
+from sbip_wbc import hqp_kernel as _k
+
 # numpy's LAPACK gufuncs, called without the Python wrappers of np.linalg (the same C
 # kernels, so the same bits; failures come back as NaN and are checked by the caller).
 _svd_full = _umath_linalg.svd_f
@@ -65,6 +67,19 @@ _now = time.perf_counter
 
 _SOLVED = piqp.PIQP_SOLVED
 _INFEASIBLE = piqp.PIQP_PRIMAL_INFEASIBLE
+
+# level modes of the compiled solve (hqp_kernel.M_*)
+_MODE_NAMES = (
+    "",
+    "unconstrained",
+    "hard_qp",
+    "slack_qp",
+    "qp",
+    "no_freedom",
+    "deferred",
+    "failed",
+)
+BACKENDS = ("compiled", "piqp")
 
 
 @dataclass
@@ -180,6 +195,69 @@ def level_residuals(level: Level, x: np.ndarray) -> tuple[float, float]:
     return eq, float(np.linalg.norm(viol))
 
 
+class PackedLevels:
+    """Levels stored in four stacked arrays, the input of the compiled solve.
+
+    ``levels`` are views into the stacked arrays (row blocks), so a caller that writes
+    its level matrices in place (the WBC's workspaces) fills the packed form at the same
+    time. Build with :meth:`from_levels` (copies) or :meth:`allocate` (zeros).
+
+    Attributes:
+        A, b: stacked equalities; level i owns rows ea[i]:ea[i + 1].
+        C, lower, upper: stacked inequalities; level i owns rows ca[i]:ca[i + 1].
+        levels: the Level views.
+    """
+
+    def __init__(self, n: int, me: Sequence[int], mi: Sequence[int], names: Sequence[str]) -> None:
+        self.n = int(n)
+        self.ea = np.concatenate([[0], np.cumsum(me)]).astype(np.int64)
+        self.ca = np.concatenate([[0], np.cumsum(mi)]).astype(np.int64)
+        self.A = np.zeros((int(self.ea[-1]), self.n))
+        self.b = np.zeros(int(self.ea[-1]))
+        self.C = np.zeros((int(self.ca[-1]), self.n))
+        self.lower = np.full(int(self.ca[-1]), -np.inf)
+        self.upper = np.full(int(self.ca[-1]), np.inf)
+        self.levels = []
+        for i, name in enumerate(names):
+            ea, eb, ca, cb = self.ea[i], self.ea[i + 1], self.ca[i], self.ca[i + 1]
+            self.levels.append(
+                Level(
+                    self.A[ea:eb],
+                    self.b[ea:eb],
+                    self.C[ca:cb],
+                    self.upper[ca:cb],
+                    self.lower[ca:cb],
+                    name,
+                )
+            )
+        k = len(names)
+        self.out = (np.zeros(self.n), np.zeros(k, np.int64), np.zeros(k), np.zeros(k))
+        self.out_int = (np.zeros(k, np.int64), np.zeros(k, np.int64))
+
+    @classmethod
+    def from_levels(cls, levels: Sequence[Level], n: int) -> PackedLevels:
+        """A packed copy of ``levels``."""
+        pk = cls(
+            n,
+            [lv.A.shape[0] for lv in levels],
+            [lv.C.shape[0] for lv in levels],
+            [lv.name for lv in levels],
+        )
+        for dst, src in zip(pk.levels, levels, strict=True):
+            dst.A[:] = src.A
+            dst.b[:] = src.b
+            dst.C[:] = src.C
+            dst.lower[:] = src.lower
+            dst.upper[:] = src.upper
+        return pk
+
+    def holds(self, levels: Sequence[Level]) -> bool:
+        """``levels`` are this pack's own views."""
+        return len(levels) == len(self.levels) and all(
+            a is b for a, b in zip(levels, self.levels, strict=False)
+        )
+
+
 class HierarchicalQP:
     """Strict-priority solver of a list of Levels with piqp's dense interface.
 
@@ -209,6 +287,12 @@ class HierarchicalQP:
         defer: defer inequality-only levels to the next level (see ``_defer_rule``).
         accept_tol: largest row violation of an unconverged piqp iterate accepted as an
             inexact level solution (see ``_qp``).
+        backend: "compiled" (default): the whole solve in one numba call
+            (:mod:`sbip_wbc.hqp_kernel`: QR null spaces, dual active-set QPs; results equal
+            the piqp path's to the QPs' tolerance, not bit for bit), falling back to the
+            piqp path for a tick whose QP it cannot finish; "piqp": the piqp path, bit for
+            bit the arithmetic of :meth:`solve_reference`.
+        active_set_max_iter: iteration cap of one compiled QP (then the piqp fallback).
     """
 
     def __init__(
@@ -227,7 +311,14 @@ class HierarchicalQP:
         active_tol: float = 1e-6,
         accept_tol: float = 1e-7,
         defer: bool = True,
+        backend: str = "compiled",
+        active_set_max_iter: int = 500,
     ) -> None:
+        if backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+        self.backend = backend
+        self.active_set_max_iter = int(active_set_max_iter)
+        self.fallbacks = 0  # compiled solves redone with piqp
         if method not in ("nullspace", "projector"):
             raise ValueError(f"method must be 'nullspace' or 'projector', got {method!r}")
         if regularization not in ("null", "full"):
@@ -252,6 +343,21 @@ class HierarchicalQP:
         # carried-row buffers per (rows, variables), reused by solve
         self._bufs: dict[tuple[int, int], tuple[np.ndarray, ...]] = {}
         self._eye: dict[int, np.ndarray] = {}
+        self._packs: dict[tuple, PackedLevels] = {}
+
+    def warm_up(self) -> float:
+        """Compile (or load from numba's cache) the compiled solve with a small problem,
+        so that the first control tick does not pay it. Returns the time taken [s]."""
+        t0 = _now()
+        if self.backend == "compiled":
+            n = 3
+            levels = [
+                Level.make(n, A=np.eye(1, n), b=np.ones(1)),
+                Level.make(n, C=np.eye(n), d=np.full(n, 0.5)),
+                Level.make(n, A=np.ones((1, n)), b=np.full(1, 3.0)),
+            ]
+            self.solve(levels, n)
+        return _now() - t0
 
     # -- helpers -------------------------------------------------------------------------
 
@@ -309,10 +415,18 @@ class HierarchicalQP:
 
     # -- main ----------------------------------------------------------------------------
 
-    def solve(self, levels: Sequence[Level], n: int | None = None, check: bool = True) -> Solution:
+    def solve(
+        self,
+        levels: Sequence[Level],
+        n: int | None = None,
+        check: bool = True,
+        packed: PackedLevels | None = None,
+    ) -> Solution:
         """Solve ``levels`` (highest priority first).
 
-        The same arithmetic as :meth:`solve_reference` (bit for bit), without its per-tick
+        With the compiled backend, one numba call (see ``backend``); ``packed``: the
+        levels are ``packed.levels`` (a caller that keeps a PackedLevels saves the copy).
+        With the piqp backend, the same arithmetic as :meth:`solve_reference` (bit for bit), without its per-tick
         overhead: the first level's identity basis and zero start are not multiplied out,
         the carried-row buffers are reused across solves, and the LAPACK kernels are called
         without numpy's per-call wrappers. The projector method and full regularisation
@@ -338,8 +452,81 @@ class HierarchicalQP:
                 if not _finite_level(lv, n):
                     bad = LevelSolution(found=False, mode="invalid")
                     return Solution(np.zeros(n), False, [bad], _now() - t_start)
+        if self.backend == "compiled" and levels:
+            sol = self._solve_compiled(levels, n, packed, t_start)
+            if sol is not None:
+                return sol
+            self.fallbacks += 1
         with np.errstate(all="ignore"):  # LAPACK failures are checked, as numpy would
             return self._solve(levels, n, t_start)
+
+    def _solve_compiled(
+        self, levels: Sequence[Level], n: int, packed: PackedLevels | None, t_start: float
+    ) -> Solution | None:
+        """The compiled solve; None when the kernel asks for the piqp fallback."""
+        if packed is None or not packed.holds(levels):
+            key = (n, *((lv.A.shape[0], lv.C.shape[0]) for lv in levels))
+            packed = self._packs.get(key)
+            if packed is None:
+                packed = self._packs[key] = PackedLevels.from_levels(levels, n)
+            else:
+                for dst, src in zip(packed.levels, levels, strict=True):
+                    dst.A[:] = src.A
+                    dst.b[:] = src.b
+                    dst.C[:] = src.C
+                    dst.lower[:] = src.lower
+                    dst.upper[:] = src.upper
+        x, modes, eqs, viols = packed.out
+        ndims, iters = packed.out_int
+        status = _k.hqp_solve(
+            n,
+            packed.A,
+            packed.b,
+            packed.ea,
+            packed.C,
+            packed.lower,
+            packed.upper,
+            packed.ca,
+            self.sigma,
+            self.feas_tol,
+            self.rank_tol,
+            self.active_tol,
+            self.hard_first,
+            self.defer,
+            self.active_set_max_iter,
+            x,
+            modes,
+            eqs,
+            viols,
+            ndims,
+            iters,
+        )
+        if status == _k.FALLBACK:
+            return None
+        if status == _k.INVALID:
+            bad = LevelSolution(found=False, mode="invalid")
+            return Solution(np.zeros(n), False, [bad], _now() - t_start)
+        out = [
+            LevelSolution(
+                m != _k.M_FAILED,
+                _MODE_NAMES[m],
+                float(e),
+                float(v),
+                int(d),
+                0.0,
+                int(it),
+            )
+            for m, e, v, d, it in zip(
+                modes.tolist(),
+                eqs.tolist(),
+                viols.tolist(),
+                ndims.tolist(),
+                iters.tolist(),
+                strict=True,
+            )
+            if m != _k.M_NONE
+        ]
+        return Solution(x.copy(), status == _k.OK, out, _now() - t_start)
 
     def _solve(self, levels: Sequence[Level], n: int, t_start: float) -> Solution:
         sigma = self.sigma

@@ -40,12 +40,6 @@ from sbip_wbc.reference import (
 
 log = logging.getLogger("sbip")
 
-# Defaults of the realtime latency estimate (wbc.latency_* in the config override them).
-LATENCY_SOURCE = "emulator"  # emulator: sim/status latency_p50_us; own: own delay + transport
-LATENCY_MAX = 0.03  # [s] clamp of the prediction horizon
-LATENCY_FILTER = 0.2  # weight of a new sample in the exponential filter
-LATENCY_TRANSPORT = 0.0005  # [s] state + command transport, added to the own measurement
-
 
 class LatencyEstimator:
     """State-to-actuation delay for the realtime state prediction.
@@ -61,10 +55,10 @@ class LatencyEstimator:
     def __init__(
         self,
         fallback: float,
-        max_s: float = LATENCY_MAX,
-        weight: float = LATENCY_FILTER,
-        source: str = LATENCY_SOURCE,
-        transport: float = LATENCY_TRANSPORT,
+        max_s: float,
+        weight: float,
+        source: str,
+        transport: float = 0.0,
     ) -> None:
         if source not in ("emulator", "own", "fixed"):
             raise ValueError(f"wbc.latency_source must be emulator, own or fixed, got {source!r}")
@@ -80,13 +74,14 @@ class LatencyEstimator:
 
     @classmethod
     def from_config(cls, wcfg: dict[str, Any]) -> LatencyEstimator:
-        """The estimator of the ``wbc`` config section (realtime)."""
+        """The estimator of the ``wbc`` config section (realtime; the defaults are in
+        config/stack.toml)."""
         return cls(
-            float(wcfg.get("state_prediction_realtime", 0.0)),
-            float(wcfg.get("latency_max", LATENCY_MAX)),
-            float(wcfg.get("latency_filter", LATENCY_FILTER)),
-            str(wcfg.get("latency_source", LATENCY_SOURCE)),
-            float(wcfg.get("latency_transport", LATENCY_TRANSPORT)),
+            float(wcfg["state_prediction_realtime"]),
+            float(wcfg["latency_max"]),
+            float(wcfg["latency_filter"]),
+            str(wcfg["latency_source"]),
+            float(wcfg["latency_transport"]),
         )
 
     def _add(self, sample: float) -> None:
@@ -324,6 +319,9 @@ def main(argv: list[str] | None = None) -> int:
     setup_logging(args.verbose)
     cfg = config_from_args(args)
     ticker = WbcTicker(cfg)
+    # Compile or load the numba HQP now, not inside the first control tick.
+    warm = ticker.wbc.warm_up()
+    log.info("wbc: compiled HQP ready in %.2f s", warm)
     node = ServiceNode.from_args("wbc", cfg, args)
     node.add_input("planner/plan", 1.0 / cfg["rates"]["mpc_hz"], cfg["latency"]["plan"])
     node.add_input("estimator/terrain", 1.0 / cfg["rates"]["control_hz"], cfg["latency"]["terrain"])

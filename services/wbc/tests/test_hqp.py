@@ -230,7 +230,7 @@ def test_nan_input_reports_failure_without_nan():
 
 def test_qp_solvers_are_reused_across_solves():
     levels = random_levels(7, 6, 3)
-    hqp = HierarchicalQP()
+    hqp = HierarchicalQP(backend="piqp")
     first = hqp.solve(levels, 6)
     n_solvers = len(hqp._solvers)
     second = hqp.solve(levels, 6)
@@ -288,5 +288,88 @@ def test_fast_solve_equals_the_reference_bit_for_bit(seed, defer):
     if seed % 3 == 0:  # a level with a violated row fixed below it, an equality-free top
         levels.insert(0, Level.make(n, C=np.ones((1, n)), d=np.array([-1.0])))
     # Separate instances: a piqp solver that is updated rounds differently from a fresh one.
-    fast = HierarchicalQP(defer=defer).solve(levels, n)
+    fast = HierarchicalQP(defer=defer, backend="piqp").solve(levels, n)
     assert _outcome(fast) == _outcome(HierarchicalQP(defer=defer).solve_reference(levels, n))
+
+
+def tight_reference(**kw) -> HierarchicalQP:
+    """The reference solve with piqp's tolerances 1000x tighter than the defaults (the
+    oracle of the compiled solve: piqp's 1e-8 leaves that much slack in each level)."""
+    return HierarchicalQP(
+        eps_abs=1e-11, eps_rel=1e-12, eps_gap_abs=1e-11, eps_gap_rel=1e-12, max_iter=400, **kw
+    )
+
+
+def lexicographically_no_worse(a: np.ndarray, b: np.ndarray, tol: float) -> bool:
+    """Per-level [eq, viol] residuals ``a`` are the same as ``b`` (to ``tol``, absolute and
+    relative) up to the first level where they differ, and smaller there: the optimum is
+    lexicographic, and a level whose optimum is not unique (or that a 1e-9 widening of a
+    carried bound moves) may change everything below it."""
+    for va, vb in zip(np.ravel(a), np.ravel(b), strict=True):
+        if abs(va - vb) > tol * (1.0 + abs(vb)):
+            return va < vb
+    return True
+
+
+@pytest.mark.parametrize("defer", [True, False])
+@pytest.mark.parametrize("seed", range(60))
+def test_compiled_solve_is_lexicographically_optimal_against_piqp(seed, defer):
+    """The compiled solve (QR null spaces, dual active-set QPs) against the piqp solve with
+    tight tolerances: the same per-level residuals, or better at the first level where they
+    differ (by more than piqp's tolerance); the solution itself where every level agrees."""
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(3, 9))
+    levels = random_levels(seed, n, int(rng.integers(1, 5)))
+    if seed % 3 == 0:
+        levels.insert(0, Level.make(n, C=np.ones((1, n)), d=np.array([-1.0])))
+    hqp = HierarchicalQP(defer=defer)
+    fast = hqp.solve(levels, n)
+    ref = tight_reference(defer=defer).solve_reference(levels, n)
+    assert hqp.fallbacks == 0 and fast.found == ref.found
+    assert np.isfinite(fast.x).all()
+    if fast.residuals.shape != ref.residuals.shape:
+        return  # a failed level: both stop there
+    assert lexicographically_no_worse(fast.residuals, ref.residuals, 1e-7)
+    if np.allclose(fast.residuals, ref.residuals, rtol=1e-9, atol=1e-9) and all(
+        lv.mode.startswith(m)
+        for lv, m in zip(ref.levels, [v.mode for v in fast.levels], strict=True)
+    ):
+        # every level agrees: a unique lexicographic optimum, to the QPs' tolerance
+        np.testing.assert_allclose(fast.x, ref.x, rtol=1e-6, atol=1e-6)
+
+
+def test_dual_active_set_matches_the_kkt_conditions():
+    """The compiled QP: primal feasible, multipliers of the right sign, stationary."""
+    from sbip_wbc.hqp_kernel import QP_SOLVED, dual_active_set
+
+    rng = np.random.default_rng(5)
+    for _ in range(30):
+        n, m = 8, 14
+        M = rng.standard_normal((n, n))
+        P = M @ M.T + 0.1 * np.eye(n)
+        c = rng.standard_normal(n)
+        G = rng.standard_normal((m, n))
+        lo = np.where(rng.uniform(size=m) < 0.5, -np.inf, -rng.uniform(0.1, 1.0, m))
+        hi = rng.uniform(0.1, 1.0, m)
+        st, x, _ = dual_active_set(P, c, G, lo, hi, False, 500)
+        assert st == QP_SOLVED
+        g = G @ x
+        assert (g <= hi + 1e-10).all() and (g >= lo - 1e-10).all()
+        # stationarity with the active rows: P x + c = G_a' lam, least squares
+        act = (np.abs(g - hi) < 1e-9) | (np.abs(g - lo) < 1e-9)
+        grad = P @ x + c
+        lam = np.linalg.lstsq(G[act].T, -grad, rcond=None)[0] if act.any() else np.zeros(0)
+        np.testing.assert_allclose(G[act].T @ lam, -grad, atol=1e-8)
+        side = np.where(np.abs(g[act] - hi[act]) < 1e-9, 1.0, -1.0)
+        assert (side * lam >= -1e-8).all()  # an upper bound pushes down, a lower one up
+    # an infeasible pair of rows
+    st, _, _ = dual_active_set(
+        np.eye(2),
+        np.zeros(2),
+        np.array([[1.0, 0.0], [1.0, 0.0]]),
+        np.array([1.0, -np.inf]),
+        np.array([np.inf, -1.0]),
+        True,
+        100,
+    )
+    assert st != QP_SOLVED

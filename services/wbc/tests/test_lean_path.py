@@ -1,5 +1,5 @@
-"""The lean per-tick path against the original one (its oracle), bit for bit, and the
-realtime latency estimate."""
+"""The lean per-tick path against the original one (its oracle): bit for bit with the piqp
+backend, to the QPs' tolerance with the compiled one; and the realtime latency estimate."""
 
 import math
 
@@ -14,12 +14,21 @@ from sbip.config import resolve
 from sbip.robot_model import build_robot_model
 
 
-def _trot_run(robot_name: str, kind: str, ticks: int, early: float):
+def _trot_run(
+    robot_name: str, kind: str, ticks: int, early: float, backend: str = "piqp", tight=False
+):
     """Lean and reference tickers side by side on a scripted trot of the controller's own
-    model (the plant follows the lean ticker; both see the same states)."""
-    cfg = resolve(robot_name, overrides={"wbc": {"kind": kind, "early_contact_phase": early}})
+    model (the plant follows the lean ticker; both see the same states). ``tight``: the
+    reference's piqp tolerances 1000x tighter than the defaults."""
+    over = {"kind": kind, "early_contact_phase": early, "qp_backend": backend}
+    cfg = resolve(robot_name, overrides={"wbc": over})
     robot = build_robot_model(cfg["robot"])
     lean, ref = WbcTicker(cfg, robot), WbcTicker(cfg, robot, reference=True)
+    if tight:
+        h = ref.wbc.hqp
+        h.eps_abs = h.eps_gap_abs = 1e-11
+        h.eps_rel = h.eps_gap_rel = 1e-12
+        h.max_iter = 400
     dt = 1.0 / cfg["rates"]["control_hz"]
     q, v = robot.q_standing.copy(), np.zeros(robot.model.nv)
     script = ScriptedTrot(cfg, q, lean.wbc.foot_positions(q), 0.15, standing=False)
@@ -47,6 +56,35 @@ def test_lean_tick_equals_the_reference_bit_for_bit(robot_name, kind, early):
         assert (lean.early == ref.early).all()
 
 
+@pytest.mark.parametrize(
+    ("robot_name", "kind", "early"),
+    [("anymal_c", "soft", 0.5), ("anymal_c", "rigid", 1.0), ("solo12", "soft", 0.5)],
+)
+def test_compiled_tick_agrees_with_the_reference(robot_name, kind, early):
+    """Compiled HQP against the reference with tight piqp tolerances, 120 closed-loop trot
+    ticks. Levels 1-4 reach the same residuals or smaller ones (piqp stops a little short
+    of each level's optimum); level 5 (energy and force norms) then moves with the last
+    ~1e-9 of room the carried rows leave, and the torques agree to piqp's accuracy."""
+    rel = []
+    for lean, ref, a, b in _trot_run(robot_name, kind, 120, early, "compiled", tight=True):
+        assert lean.last.found and ref.last.found
+        assert (lean.early == ref.early).all()
+        ra, rb = lean.last.level_residuals, ref.last.level_residuals
+        # (residuals below 1e-8 are the 1e-9 widenings of the carried bounds)
+        assert (ra[:4] <= rb[:4] + 1e-8 + 1e-8 * np.abs(rb[:4])).all()
+        if not ref.last.levels[4].mode.endswith("_inexact"):
+            # (an inexact piqp iterate may violate the scaled carried rows by accept_tol
+            # and so reach a lower level-5 objective than the feasible optimum)
+            np.testing.assert_allclose(ra[4], rb[4], rtol=1e-5, atol=1e-9)
+        rel.append(np.abs(a["tau"] - b["tau"]).max() / np.abs(b["tau"]).max())
+    assert lean.wbc.hqp.fallbacks == 0
+    # measured: median 2e-10..4e-10, 90 % below 2e-8, the worst tick 1e-3 (rigid: a
+    # carried row with 1e-9 of room and a small reduced norm)
+    assert np.median(rel) < 1e-8
+    assert np.percentile(rel, 90) < 1e-6
+    assert max(rel) < 1e-2
+
+
 def test_plan_cursor_equals_reference_at():
     cfg = resolve("anymal_c")
     robot = build_robot_model(cfg["robot"])
@@ -68,6 +106,8 @@ def test_plan_cursor_equals_reference_at():
 
 def test_latency_estimator_filters_clamps_and_falls_back():
     est = LatencyEstimator(fallback=0.01, max_s=0.02, weight=0.5, source="emulator")
+    cfg = resolve("anymal_c")["wbc"]
+    assert LatencyEstimator.from_config(cfg).max_s == cfg["latency_max"]  # config/stack.toml
     assert est.value == 0.01  # nothing measured yet
     est.add_emulator(0.0)  # an emulator that does not measure reports 0
     est.add_emulator(math.nan)
@@ -85,12 +125,12 @@ def test_latency_estimator_filters_clamps_and_falls_back():
     assert own.value == 0.03  # the fallback is clamped too
     own.add_own(0.002)
     assert own.value == pytest.approx(0.003)  # own delay + transport
-    fixed = LatencyEstimator(fallback=0.01, source="fixed")
+    fixed = LatencyEstimator(fallback=0.01, max_s=0.03, weight=0.2, source="fixed")
     fixed.add_emulator(0.002)
     fixed.add_own(0.002)
     assert fixed.value == 0.01
     with pytest.raises(ValueError):
-        LatencyEstimator(0.01, source="guess")
+        LatencyEstimator(0.01, 0.03, 0.2, source="guess")
 
 
 def test_realtime_ticker_predicts_by_the_measured_latency_lockstep_by_none():
