@@ -185,10 +185,14 @@ class SimNode:
         )
         self.safe_ticks = 0
         sim = cfg["sim"]
-        self.max_catchup = int(sim.get("realtime_max_catchup", 20))
-        self.spin_s = float(sim.get("realtime_spin_s", 0.0003))
+        self.max_catchup = int(sim["realtime_max_catchup"])
+        self.spin_s = float(sim["realtime_spin_s"])
+        self.batch_steps = int(sim["realtime_batch_steps"])
+        self.publish_tolerance = float(sim["realtime_publish_tolerance"])
         if self.max_catchup < 1:
             raise ValueError("sim.realtime_max_catchup must be >= 1")
+        if not 1 <= self.batch_steps <= self.max_catchup:
+            raise ValueError("sim.realtime_batch_steps must be in [1, realtime_max_catchup]")
         # Realtime bookkeeping: publish wall time [ns, time.time_ns like the bus's receive
         # stamps] of the last states by stamp, and the overrun counters.
         self.published_ns: collections.OrderedDict[int, int] = collections.OrderedDict()
@@ -286,7 +290,6 @@ class SimNode:
         start_ns = em.time_ns
         busy = 0.0  # compute time of the current control period (sleeps excluded) [s]
         latency: float | None = None
-        late_in_period = False
         last_tick: int | None = None
         while not node.stop_event.is_set():
             t_ns = em.time_ns
@@ -295,12 +298,14 @@ class SimNode:
             if at_tick and t_ns != last_tick:
                 last_tick = t_ns
                 if t_ns > start_ns:
-                    node.stats.add(busy, period_s, latency)  # counts busy > period
-                    if late_in_period:
+                    # A period is missed when its state goes out later than the tolerance
+                    # after its wall deadline, or its physics took longer than the period.
+                    late = t0 - (start + (t_ns - start_ns) / NS_PER_S) > self.publish_tolerance
+                    node.stats.add(busy, period_s, latency, count_overrun=False)
+                    if late or busy > period_s:
                         self.late_periods += 1
-                        if busy <= period_s:
-                            node.stats.deadline_misses += 1
-                busy, latency, late_in_period = 0.0, None, False
+                        node.stats.deadline_misses += 1
+                busy, latency = 0.0, None
                 self.publish_tick(t_ns)
                 if t_ns >= self.duration_ns or self._fell():
                     break
@@ -317,10 +322,11 @@ class SimNode:
                 due = self.max_catchup
             if due >= 1:
                 to_tick = steps_per_period - (done % steps_per_period)
-                batch = min(due, to_tick)
+                # At least realtime_batch_steps per wake-up (never past the next state):
+                # fewer wake-ups cost less CPU; physics runs at most that far ahead.
+                batch = min(max(due, self.batch_steps), to_tick)
                 if due > 1:  # steps starting more than a step after their start time
                     self.late_steps += min(batch, due - 1)
-                    late_in_period = True
                 msg, reason = self._fresh_command(t_ns)
                 if msg is not None and self.commands.latest_stamp != self._applied_stamp:
                     latency = self._command_latency()
@@ -428,10 +434,11 @@ def main(argv: list[str] | None = None) -> int:
         )
         code = sim.run()
         log.info(
-            "sim: stopped at t = %.3f s (%d safe-mode ticks), exit %d",
+            "sim: stopped at t = %.3f s (%d safe-mode ticks), exit %d, %.2f s CPU since start-up",
             emulator.time,
             sim.safe_ticks,
             code,
+            node.status_fields()["cpu_s"],
         )
         return code
     finally:
