@@ -49,6 +49,7 @@ _DTYPES = {
 }
 # The wire spelling of each schema dtype (numpy's ``dtype.str``): the only ones accepted.
 _DTYPE_STR = {name: dtype.str for name, dtype in _DTYPES.items()}
+_F8 = _DTYPES["float64"]
 _ARRAY_KEYS = frozenset({"dtype", "shape", "data"})
 _HEADER_KEYS = frozenset({"type", "version", "stamp", "seq", "input_stamp"})
 _MAX_NDIM = 8
@@ -397,7 +398,10 @@ def _from_struct(typed: TypedDecoder, obj: Any, dims: dict[str, int] | None) -> 
         if value is not msgspec.UNSET:
             msg[name] = value
     seen: dict[str, int] = dict(dims or {})
-    floats: list[bytes] = []
+    # float64 arrays become views of one buffer holding all their bytes: one frombuffer
+    # and one finiteness check per message instead of one of each per array.
+    f8_fields: list[tuple[str, Any, int]] = []
+    f8_data: list[bytes] = []
     for field_ in typed.arrays:
         raw = msg.get(field_.name)
         if raw is None:
@@ -413,20 +417,28 @@ def _from_struct(typed: TypedDecoder, obj: Any, dims: dict[str, int] | None) -> 
                 if size != (dim if isinstance(dim, int) else seen.setdefault(dim, size)):
                     return None
         dtype = field_.numpy_dtype
-        if len(raw.data) != dtype.itemsize * math.prod(shape):
+        count = math.prod(shape)
+        if len(raw.data) != dtype.itemsize * count:
             return None
+        if dtype is _F8:
+            f8_fields.append((field_.name, shape, count))
+            f8_data.append(raw.data)
+            continue
         array = np.frombuffer(raw.data, dtype=dtype)
         if len(shape) != 1:
             array = array.reshape(shape)
-        if field_.is_float:
-            if dtype.itemsize == 8:
-                floats.append(raw.data)
-            elif array.size and math.isnan(_zero_dot(array)):
-                return None
+        if field_.is_float and array.size and math.isnan(_zero_dot(array)):
+            return None
         msg[field_.name] = array
-    # One finiteness check over every float array of the message.
-    if floats and math.isnan(_zero_dot(np.frombuffer(b"".join(floats), dtype=np.float64))):
-        return None
+    if f8_fields:
+        values = np.frombuffer(b"".join(f8_data), dtype=_F8)
+        if values.size and math.isnan(_zero_dot(values)):
+            return None
+        offset = 0
+        for name, shape, count in f8_fields:
+            view = values[offset : offset + count]
+            msg[name] = view if len(shape) == 1 else view.reshape(shape)
+            offset += count
     for name in typed.numbers:
         value = msg.get(name)
         if value is not None and not math.isfinite(value):
