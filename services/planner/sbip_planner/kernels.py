@@ -120,6 +120,22 @@ def schedule(
 
 
 @njit(cache=True)
+def pendulum_flows(taus, w, duration, flows, b):  # pragma: no cover - compiled
+    """Constant-omega flows ``A(tau)`` (m, 2, 2) and ``B(tau)`` (m, 2) of each ``tau``: the
+    arithmetic of ``lip._pendulum_flow`` and ``StepModel.matrices`` (libm cosh, sinh)."""
+    for i in range(taus.shape[0]):
+        tau = min(max(taus[i], 0.0), duration)
+        ch = math.cosh(w * tau)
+        sh = math.sinh(w * tau)
+        flows[i, 0, 0] = ch
+        flows[i, 0, 1] = sh / w if w > 1e-12 else tau
+        flows[i, 1, 0] = w * sh
+        flows[i, 1, 1] = ch
+        b[i, 0] = 1.0 - ch
+        b[i, 1] = -(w * sh)
+
+
+@njit(cache=True)
 def fill_base(
     ts,
     stepping,
@@ -204,6 +220,7 @@ def warm_up(n_samples: int = 2, n_feet: int = 4) -> None:
         ts, 0.2, 1e-9, True, 0, False, 0, np.ones((2, n_feet), dtype=np.bool_),
         np.empty(n_samples, dtype=np.int64), later.copy(), contact.copy(), ts.copy(),
     )  # fmt: skip
+    pendulum_flows(ts, 1.0, 1.0, np.empty((n_samples, 2, 2)), np.empty((n_samples, 2)))
     m = n_samples
     fill_base(
         ts, later, np.zeros((m, 2, 2)), np.zeros((m, 2)), np.zeros(m), out,

@@ -346,10 +346,21 @@ class StepBatch:
     __slots__ = ("current", "key", "mats", "models", "ratios")
 
     def __init__(
-        self, current_step: StepModel, future_steps: list[StepModel], settings: MpcSettings
+        self,
+        current_step: StepModel,
+        future_steps: list[StepModel],
+        settings: MpcSettings,
+        previous: StepBatch | None = None,
     ) -> None:
         self.current = current_step.matrices()
         self.models = tuple(future_steps)
+        if (
+            previous is not None
+            and len(previous.models) == len(self.models)
+            and all(a is b for a, b in zip(previous.models, self.models, strict=True))
+        ):  # the same (immutable) model objects: the same values
+            self.mats, self.key, self.ratios = previous.mats, previous.key, previous.ratios
+            return
         self.mats = [m.matrices() for m in self.models]
         self.key = np.concatenate([np.concatenate((a.ravel(), b)) for a, b in self.mats])
         self.ratios = None
@@ -394,6 +405,7 @@ class FootstepMpc:
         self.settings = settings
         self.x = AxisMpc(settings)
         self.y = AxisMpc(settings)
+        self._last_batch: StepBatch | None = None
 
     def solve(
         self,
@@ -416,7 +428,8 @@ class FootstepMpc:
         t0 = time.perf_counter()
         fx = None if zmp1_fixed_xy is None else float(zmp1_fixed_xy[0])
         fy = None if zmp1_fixed_xy is None else float(zmp1_fixed_xy[1])
-        steps = StepBatch(current_step, future_steps, self.settings)
+        steps = StepBatch(current_step, future_steps, self.settings, self._last_batch)
+        self._last_batch = steps
         sx = self.x.solve_prepared(state_now_xy[0], float(zmp_now_xy[0]), steps, v_des_xy[:, 0], fx)
         sy = self.y.solve_prepared(state_now_xy[1], float(zmp_now_xy[1]), steps, v_des_xy[:, 1], fy)
         return MpcSolution(sx, sy, time.perf_counter() - t0)

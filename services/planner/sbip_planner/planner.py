@@ -219,6 +219,7 @@ class MotionPlanner:
         self._z_axis = np.array([0.0, 0.0, 1.0])
         self._no_states = np.zeros((0, 2, 2))
         self._no_zmp = np.zeros((0, 2))
+        self._no_rates = np.zeros(0)
         kernels.warm_up(self.p.n_samples, nf)
         self.reset()
 
@@ -673,8 +674,7 @@ class MotionPlanner:
         # as in the per-sample code), the rest by the compiled kernel.
         st = np.flatnonzero(stepping)
         m = st.size
-        s = u = None
-        w2: list[float] = []
+        w2 = self._no_rates
         if m:
             jj = np.minimum(j[st], p.horizon)
             jj_list = jj.tolist()
@@ -690,21 +690,26 @@ class MotionPlanner:
             tk = ts[st]
             # The samples in the current footstep come first (jj is non-decreasing).
             n_cur = jj_list.count(0)
-            taus = (tk[:n_cur] - t).tolist()
-            taus_later = (tk[n_cur:] - (t0 + jj[n_cur:] * p.swing_duration)).tolist()
-            if n_cur and taus_later:
-                flows, w2 = current.flows(taus)
-                flows_later, w2_later = future.flows(taus_later)
-                flows = np.concatenate((flows, flows_later))
-                w2 += w2_later
-            elif n_cur:
-                flows, w2 = current.flows(taus)
-            else:
-                flows, w2 = future.flows(taus_later)
-            s_start = np.array([s_now if jx == 0 else ends[jx - 1] for jx in jj_list])
+            flows = np.empty((m, 2, 2))
             b = np.empty((m, 2))
-            b[:, 0] = 1.0 - flows[:, 0, 0]
-            b[:, 1] = -flows[:, 1, 0]
+            w2 = np.empty(m)
+            for model, lo, hi, taus in (
+                (current, 0, n_cur, tk[:n_cur] - t),
+                (future, n_cur, m, tk[n_cur:] - (t0 + jj[n_cur:] * p.swing_duration)),
+            ):
+                if hi == lo:
+                    continue
+                if model.constant:  # closed form, compiled (StepModel.flows' arithmetic)
+                    w = math.sqrt(max(model.omega2[0], 0.0))
+                    kernels.pendulum_flows(taus, w, model.duration, flows[lo:hi], b[lo:hi])
+                    w2[lo:hi] = float(model.omega2[0])
+                else:
+                    f, w2_f = model.flows(taus.tolist())
+                    flows[lo:hi] = f
+                    w2[lo:hi] = w2_f
+                    b[lo:hi, 0] = 1.0 - f[:, 0, 0]
+                    b[lo:hi, 1] = -f[:, 1, 0]
+            s_start = np.array([s_now if jx == 0 else ends[jx - 1] for jx in jj_list])
             u = zmp[jj]
             s = np.matmul(s_start, flows.transpose(0, 2, 1)) + u[:, :, None] * b[:, None, :]
         else:
@@ -721,7 +726,7 @@ class MotionPlanner:
             stepping,
             s,
             u,
-            np.array(w2, dtype=float),
+            w2,
             fp,
             float(t),
             float(t_end),

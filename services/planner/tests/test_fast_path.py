@@ -245,6 +245,14 @@ def test_step_model_flows_match_matrices() -> None:
             assert w2[i] == ref.omega2_at(tau)
         for x, y in zip(new.matrices(), ref.matrices(), strict=True):
             assert x.tobytes() == y.tobytes()
+        if new.constant:  # the compiled closed form of the planner's sampling
+            flows, b = np.empty((len(taus), 2, 2)), np.empty((len(taus), 2))
+            w = math.sqrt(max(new.omega2[0], 0.0))
+            kernels.pendulum_flows(np.array(taus), w, new.duration, flows, b)
+            for i, tau in enumerate(taus):
+                a_ref, b_ref = ref.matrices(tau)
+                assert flows[i].tobytes() == a_ref.tobytes()
+                assert b[i].tobytes() == b_ref.tobytes()
 
 
 def test_swing_evaluation_matches_the_reference() -> None:
