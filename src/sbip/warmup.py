@@ -17,7 +17,7 @@ import time
 WARM_UPS = (
     "sbip_sim.kernels:warm_up",
     "sbip_planner.kernels:warm_up",
-    "sbip_wbc.hqp_kernel:warm_up",
+    "sbip_wbc.node:warm_up",
 )
 
 

@@ -313,6 +313,14 @@ class WbcTicker:
         )
 
 
+def warm_up() -> float:
+    """Compile (or load) the WBC's numba kernels once (``sbip warmup``, at install): the
+    kernels' types do not depend on the robot, so ANYmal C's controller warms them all."""
+    from sbip.config import resolve
+
+    return WbcTicker(resolve("anymal_c", None, None, {})).wbc.warm_up()
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the whole-body controller service until stopped; return the exit code."""
     args = service_args("wbc", argv, "Hierarchical-QP whole-body controller (paper V).")
@@ -355,7 +363,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _follow_emulator_latency(node: ServiceNode, latency: LatencyEstimator) -> None:
-    """Feed ``sim/status`` latency_p50_us (the emulator's measured state->command delay)
+    """Feed ``<backend>/status`` latency_p50_us (the backend's measured state->command delay)
     into ``latency`` (realtime). Runs on a bus thread: one float per status message."""
 
     def _on(rel: str, payload: bytes, t_recv: int) -> None:
@@ -367,4 +375,5 @@ def _follow_emulator_latency(node: ServiceNode, latency: LatencyEstimator) -> No
         if isinstance(value, int | float):
             latency.add_emulator(float(value) / 1e6)
 
-    node.bus.subscribe("sim/status", _on)
+    backend = str(node.cfg.get("backend", {}).get("service", "sim"))
+    node.bus.subscribe(f"{backend}/status", _on)
