@@ -35,16 +35,18 @@ _FLOATS = (float, np.floating)
 
 def all_finite(fields: dict[str, Any], skip: tuple[str, ...] = ()) -> bool:
     """Every number in ``fields`` (but the ``skip`` keys) is finite: the check of
-    ``np.all(np.isfinite(v))`` per field, with math.isfinite for scalars."""
+    ``np.all(np.isfinite(v))`` per field, with math.isfinite for scalars and one
+    ``isfinite`` over all the arrays' elements together."""
+    arrays = []
     for key, value in fields.items():
         if key in skip:
             continue
         if isinstance(value, _FLOATS):
             if not math.isfinite(value):
                 return False
-        elif not np.isfinite(value).all():
-            return False
-    return True
+        else:
+            arrays.append(value.ravel() if isinstance(value, np.ndarray) else np.ravel(value))
+    return not arrays or bool(np.isfinite(np.concatenate(arrays)).all())
 
 
 class PlannerTick:
