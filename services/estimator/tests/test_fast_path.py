@@ -98,3 +98,24 @@ def test_plane_helpers_match_sbip_plane() -> None:
         assert _fit_plane(pts).tobytes() == fit_plane(pts).tobytes()
         plane = fit_plane(pts)
         assert _plane_normal(plane).tobytes() == plane_normal(plane).tobytes()
+
+
+def test_node_finite_check_matches_the_per_field_one() -> None:
+    from sbip_estimator.node import all_finite
+
+    base = {
+        "plane": np.zeros(3),
+        "filtered_points": np.ones((4, 3)),
+        "delta_avg": 0.01,
+        "kp_est": 2000.0,
+        "contact": np.ones(4, dtype=bool),
+    }
+    for key in ("plane", "filtered_points", "delta_avg", "kp_est", None):
+        for bad in (np.nan, np.inf):
+            fields = {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in base.items()}
+            if isinstance(fields.get(key), np.ndarray):
+                fields[key].flat[-1] = bad
+            elif key is not None:
+                fields[key] = bad
+            old = all(np.all(np.isfinite(v)) for k, v in fields.items() if k != "contact")
+            assert all_finite(fields, skip=("contact",)) == old == (key is None)

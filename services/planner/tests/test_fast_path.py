@@ -334,3 +334,28 @@ def test_time_varying_models_match_the_reference() -> None:
             assert new.flow(tau).tobytes() == ref.flow(tau).tobytes()
             assert flows[i].tobytes() == ref.matrices(tau)[0].tobytes()
             assert w2[i] == ref.omega2_at(tau)
+
+
+def test_node_finite_check_matches_the_per_field_one() -> None:
+    from sbip_planner.node import all_finite
+
+    rng = np.random.default_rng(6)
+    base = {
+        "t": np.arange(11.0),
+        "base_position": rng.normal(size=(11, 3)),
+        "foot_positions": rng.normal(size=(11, 4, 3)),
+        "step_height": 0.1,
+        "contact": np.ones((11, 4), dtype=bool),
+        "kind": "soft",
+    }
+    for key in ("t", "base_position", "foot_positions", "step_height", None):
+        for bad in (np.nan, np.inf, -np.inf):
+            fields = {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in base.items()}
+            if key == "step_height":
+                fields[key] = bad
+            elif key is not None:
+                fields[key].flat[int(rng.integers(fields[key].size))] = bad
+            old = all(
+                np.all(np.isfinite(v)) for k, v in fields.items() if k not in ("kind", "contact")
+            )
+            assert all_finite(fields, skip=("kind", "contact")) == old == (key is None)
