@@ -13,38 +13,8 @@ from mcap.reader import NonSeekingReader, make_reader
 from sbip.bus import Bus, BusSettings
 from sbip.mcap_io import read_messages
 from sbip.messages import encode, make_header
-from sbip.testing import sbip_cmd
-
-
-def cmd_vel(seq, vx=0.1):
-    return encode(
-        "cmd_vel",
-        {"header": make_header("cmd_vel", seq * 1000, seq), "vx": vx, "vy": 0.0, "yaw_rate": 0.0},
-    )
-
-
-def wait_alive(bus, name, timeout=15.0):
-    assert bus.wait_for_peers([name], timeout), f"{name} never came up"
-
-
-def start_recorder(tmp_path, base_port, ns="sbip"):
-    path = tmp_path / "rec.mcap"
-    proc = subprocess.Popen(
-        sbip_cmd(
-            "service",
-            "recorder",
-            "--record",
-            str(path),
-            "--base-port",
-            str(base_port),
-            "--namespace",
-            ns,
-        ),
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
-    return proc, path
+from sbip.testing import cmd_vel_payload as cmd_vel
+from sbip.testing import sbip_cmd, start_recorder, wait_alive
 
 
 def test_namespaces_do_not_see_each_other(base_port):

@@ -105,6 +105,15 @@ def bus_settings(
     return BusSettings(ns, tuple(listen), tuple(connect))
 
 
+def max_message_bytes() -> int:
+    """The largest payload any message type allows (schemas' ``x-max-bytes``), plus 64 KiB
+    for Zenoh's framing and the key."""
+    from sbip.messages import KEY_TYPES, load_schema
+
+    types = {*KEY_TYPES.values(), "status"}
+    return max(load_schema(t).max_bytes for t in types) + 64 * 1024
+
+
 def zenoh_config(settings: BusSettings, identity: Identity | None = None) -> zenoh.Config:
     """Peer-mode Zenoh config with explicit endpoints and no multicast scouting.
 
@@ -122,6 +131,9 @@ def zenoh_config(settings: BusSettings, identity: Identity | None = None) -> zen
     cfg.insert_json5("connect/exit_on_failure", "false")
     cfg.insert_json5("scouting/multicast/enabled", "false")
     cfg.insert_json5("scouting/gossip/enabled", "true")
+    # Zenoh drops, before reassembly, any message larger than the largest one a schema
+    # allows (plus framing): a 50 MB payload never reaches a callback or the recorder.
+    cfg.insert_json5("transport/link/rx/max_message_size", str(max_message_bytes()))
     if identity is not None:
         cfg.insert_json5("transport/link/tls", json.dumps(identity.tls()))
         cfg.insert_json5("access_control", json.dumps(identity.access))

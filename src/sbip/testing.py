@@ -119,3 +119,39 @@ def standing_state_payload(stamp: int, n_joints: int = 12, robot: str = "anymal_
             "tau_measured": np.zeros(n_joints),
         },
     )
+
+
+def cmd_vel_payload(seq: int, vx: float = 0.1) -> bytes:
+    """An encoded ``cmd_vel`` stamped ``seq`` microseconds, sequence ``seq``."""
+    from sbip.messages import encode, make_header
+
+    return encode(
+        "cmd_vel",
+        {"header": make_header("cmd_vel", seq * 1000, seq), "vx": vx, "vy": 0.0, "yaw_rate": 0.0},
+    )
+
+
+def wait_alive(bus, name: str, timeout: float = 15.0) -> None:
+    """Assert that service ``name``'s liveliness token shows up on ``bus`` in time."""
+    assert bus.wait_for_peers([name], timeout), f"{name} never came up"
+
+
+def start_recorder(tmp_path, base_port: int, ns: str = "sbip"):
+    """A recorder process recording ``ns`` to ``tmp_path/rec.mcap``: (process, path)."""
+    path = tmp_path / "rec.mcap"
+    proc = subprocess.Popen(
+        sbip_cmd(
+            "service",
+            "recorder",
+            "--record",
+            str(path),
+            "--base-port",
+            str(base_port),
+            "--namespace",
+            ns,
+        ),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    return proc, path
