@@ -136,6 +136,13 @@ class ServiceNode:
         self.name = name
         self.cfg = cfg
         self.mode = cfg["mode"]
+        rt_cfg = cfg.get("realtime", {})
+        self.rt_cfg = rt_cfg
+        # Before the session opens: CPU set and scheduling policy are per thread on Linux
+        # and Zenoh's threads inherit them only if they are created after.
+        self.rt_note = apply_rt(name, rt_cfg) if rt_cfg.get("rt") else ""
+        if self.rt_note:
+            log.info("%s: %s", name, self.rt_note)
         self.bus = Bus(bus_settings(cfg["bus"], name, namespace, listen, connect), name)
         self.stats = TickStats()
         self.rejected: dict[str, int] = {}
@@ -150,12 +157,9 @@ class ServiceNode:
         self._status_period = 0.5
         # After the backend left, a state queue empty this long [s] ends the run.
         self._drain_s = 0.5
-        rt_cfg = cfg.get("realtime", {})
-        self.rt_cfg = rt_cfg
         self.gc = GcScheduler(
             int(rt_cfg.get("gc_every_ticks", 0)), float(rt_cfg.get("gc_idle_budget", 0.0))
         )
-        self.rt_note = ""
         self._cpu_start = 0.0
         self._backend_gone = threading.Event()
         self._watch = None
@@ -326,9 +330,6 @@ class ServiceNode:
     def start(self) -> None:
         """Announce liveliness and start the status heartbeat (call once the node's
         inputs are declared, so that a peer that sees it alive can rely on being heard)."""
-        if self.rt_cfg.get("rt"):
-            self.rt_note = apply_rt(self.name, self.rt_cfg)
-            log.info("%s: %s", self.name, self.rt_note)
         self.bus.announce()
         self._status_thread.start()
         self.gc.start()

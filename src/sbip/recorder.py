@@ -28,6 +28,7 @@ from mcap.writer import CompressionType, Writer
 
 from sbip.bus import Bus, bus_settings
 from sbip.messages import MAX_STAMP, MessageError, load_schema, type_for_key
+from sbip.realtime import apply_rt
 
 log = logging.getLogger("sbip.recorder")
 
@@ -182,6 +183,9 @@ def run(
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
+    rt_cfg = cfg.get("realtime", {})
+    if rt_cfg.get("rt"):  # before the session: Zenoh's threads inherit it
+        log.info("recorder: %s", apply_rt("recorder", rt_cfg))
     bus = Bus(bus_settings(cfg["bus"], "recorder", namespace, listen, connect), "recorder")
     # Topics are keys relative to the namespace, so a recording replays into any stack.
     sink = McapSink(
