@@ -195,6 +195,7 @@ def run_case(
             "imu_orientation": q[3:7].copy(),
             "tau_measured": tau,
         }
+        terrain["header"]["stamp"] = k * dt_ns  # a fresh estimate every tick (not stale)
         payload = messages.encode("robot_state", state)  # the robot's side, not timed
         c0 = time.thread_time()
         t0 = time.perf_counter()

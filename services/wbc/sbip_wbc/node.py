@@ -9,6 +9,14 @@ estimator's prior). Before the first plan the robot holds its standing posture: 
 feet in contact, the base where it was at the first tick. A solver failure keeps the last
 safe command. Status: tick times (the node's), QP solve times and failure counts (note).
 
+Stale inputs (robot time: the state's stamp minus the input's header stamp): a plan older
+than ``wbc.plan_max_age`` or a terrain estimate older than ``wbc.terrain_max_age`` makes
+the WBC hold the stance (a standing reference at the feet where they are when it goes
+stale; the terrain keeps its last value); an input older than ``wbc.damp_after`` makes it
+send joint damping (tau = 0, kd = ``sim.damping_gain``). The status says so (state
+"stale_plan", "stale_terrain" or "damping", the ages in the note); fresh inputs resume
+the plan. The rule (:func:`input_mode`) is the same in lockstep and realtime.
+
 Run: ``sbip service wbc --robot anymal_c --wbc soft`` (``--help`` for flags).
 """
 
@@ -18,6 +26,7 @@ import collections
 import logging
 import math
 import time
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -39,6 +48,62 @@ from sbip_wbc.reference import (
 )
 
 log = logging.getLogger("sbip")
+
+# Input modes of the WBC (the node's status state; "running" is the normal one).
+RUNNING, STALE_PLAN, STALE_TERRAIN, DAMPING = "running", "stale_plan", "stale_terrain", "damping"
+
+
+@dataclass(frozen=True)
+class StaleLimits:
+    """Ages [s] past which an input is stale (``wbc.plan_max_age``, ``terrain_max_age``)
+    and past which the WBC damps the joints (``wbc.damp_after``)."""
+
+    plan_max_age: float
+    terrain_max_age: float
+    damp_after: float
+
+    def __post_init__(self) -> None:
+        if not (0.0 < self.plan_max_age <= self.damp_after):
+            raise ValueError("need 0 < wbc.plan_max_age <= wbc.damp_after")
+        if not (0.0 < self.terrain_max_age <= self.damp_after):
+            raise ValueError("need 0 < wbc.terrain_max_age <= wbc.damp_after")
+
+    @classmethod
+    def from_config(cls, wcfg: dict[str, Any]) -> StaleLimits:
+        """The limits of the ``wbc`` config section (config/stack.toml)."""
+        return cls(
+            float(wcfg["plan_max_age"]), float(wcfg["terrain_max_age"]), float(wcfg["damp_after"])
+        )
+
+
+def input_mode(plan_age: float | None, terrain_age: float | None, limits: StaleLimits) -> str:
+    """The WBC's mode for the ages [s] of its plan and terrain estimate (None: none
+    received yet, the start-up stand; not stale). A negative age (the state older than
+    the input: a late state on a loaded host) is fresh, unless the input is stamped more
+    than ``damp_after`` ahead: a wrong clock, which never gets old, so damping. Damping
+    wins over the holds, a stale plan over a stale terrain."""
+
+    def over(age: float | None, limit: float) -> bool:
+        return age is not None and not (-limits.damp_after <= age <= limit)  # NaN: stale
+
+    if over(plan_age, limits.damp_after) or over(terrain_age, limits.damp_after):
+        return DAMPING
+    if over(plan_age, limits.plan_max_age):
+        return STALE_PLAN
+    if over(terrain_age, limits.terrain_max_age):
+        return STALE_TERRAIN
+    return RUNNING
+
+
+def _age(t_ns: int, msg: dict | None) -> float | None:
+    """Robot-time age [s] of a decoded input at the state stamp ``t_ns`` (None: no input or
+    no header, e.g. a plan built in process)."""
+    if msg is None:
+        return None
+    header = msg.get("header")
+    if header is None:
+        return None
+    return (t_ns - int(header["stamp"])) / 1e9
 
 
 class LatencyEstimator:
@@ -168,17 +233,70 @@ class WbcTicker:
         self.tau = np.zeros(self.nv - 6)  # last safe command
         self._stand_ref: Reference | None = None
         self._solve_us: collections.deque = collections.deque(maxlen=2000)
+        # Stale inputs: the mode of the last tick, the inputs' ages [s] then, the stance
+        # held while stale (latched when it goes stale), the damping command.
+        self.stale = StaleLimits.from_config(cfg["wbc"])
+        self.mode = RUNNING
+        self.ages: tuple[float | None, float | None] = (None, None)
+        self.age_max: tuple[float | None, float | None] = (None, None)  # the largest seen
+        self.mode_changes = 0
+        self._hold_ref: Reference | None = None
+        self._damping = {
+            "tau": np.zeros(self.nv - 6),
+            "kd": np.full(self.nv - 6, float(cfg["sim"]["damping_gain"])),
+        }
+        self._fields: dict = {"tau": self.tau}  # the last command sent
+
+    def _update_mode(self, t_ns: int, plan: dict | None, terrain: dict | None) -> str:
+        """The mode for this tick's inputs (:func:`input_mode`); logs each change."""
+        self.ages = (_age(t_ns, plan), _age(t_ns, terrain))
+        self.age_max = tuple(
+            m if a is None or (m is not None and m >= a) else a
+            for a, m in zip(self.ages, self.age_max, strict=True)
+        )
+        mode = input_mode(*self.ages, self.stale)
+        if mode != self.mode:
+            self.mode_changes += 1
+            log_fn = log.info if mode == RUNNING else log.warning
+            log_fn("wbc: %s at t = %.3f s (%s)", mode, t_ns / 1e9, self.ages_note())
+            if self.mode == DAMPING:
+                self.wbc.reset()  # the penetration history is stale after damping
+            if mode not in (STALE_PLAN, STALE_TERRAIN):
+                self._hold_ref = None
+            self.mode = mode
+        return mode
+
+    def ages_note(self) -> str:
+        """The inputs' ages at the last tick, for the status note."""
+
+        def f(a: float | None) -> str:
+            return "none" if a is None else f"{a:.3f}"
+
+        return " ".join(
+            f"{name}_age_s={f(a)} {name}_age_max_s={f(m)}"
+            for name, a, m in zip(("plan", "terrain"), self.ages, self.age_max, strict=True)
+        )
+
+    def _held(self, q: np.ndarray) -> Reference:
+        if self._hold_ref is None:  # the stance where the feet are now
+            self._hold_ref = self.wbc.standing_reference(q)
+        return self._hold_ref
 
     def tick(self, t_ns: int, state: dict, plan: dict | None, terrain: dict | None) -> dict:
         """Command fields for the state at ``t_ns`` [ns] with the due plan and terrain."""
-        if self.reference_path:
-            return self.tick_reference(t_ns, state, plan, terrain)
-        t = t_ns / 1e9
         q, v = np.asarray(state["q"]), np.asarray(state["v"])
         name = state.get("robot", self.cfg["robot"]["name"])
         if name != self.cfg["robot"]["name"] or q.shape != (self.nq,) or v.shape != (self.nv,):
             self.rejected += 1
-            return {"tau": self.tau.copy()}
+            return {k: a.copy() for k, a in self._fields.items()}
+        mode = self._update_mode(t_ns, plan, terrain)
+        if mode == DAMPING:
+            self._fields = self._damping
+            return {k: a.copy() for k, a in self._damping.items()}
+        hold = mode != RUNNING
+        if self.reference_path:
+            return self.tick_reference(t_ns, state, plan, terrain, hold)
+        t = t_ns / 1e9
         if self.latency is not None:
             self.predict = self.latency.value
         if self.predict > 0.0 and self.last is not None:
@@ -192,7 +310,9 @@ class WbcTicker:
         terms = False
         if self.ground is None:
             self.ground = ground_under_spheres(self.wbc.foot_positions(q), self.foot_radius)
-        if plan is None or len(plan["t"]) == 0:
+        if hold:
+            ref, contact, scale = self._held(q), np.ones(4, bool), None
+        elif plan is None or len(plan["t"]) == 0:
             if self._stand_ref is None:  # hold the pose of the first tick
                 self._stand_ref = self.wbc.standing_reference(q)
             ref, contact, scale = self._stand_ref, np.ones(4, bool), None
@@ -237,18 +357,16 @@ class WbcTicker:
                 log.warning(
                     "wbc: QP failed at t = %.3f s (#%d): last safe command kept", t, self.failures
                 )
+        self._fields = {"tau": self.tau}
         return {"tau": np.ascontiguousarray(self.tau, dtype=np.float64)}
 
     def tick_reference(
-        self, t_ns: int, state: dict, plan: dict | None, terrain: dict | None
+        self, t_ns: int, state: dict, plan: dict | None, terrain: dict | None, hold: bool = False
     ) -> dict:
-        """The original :meth:`tick` (its oracle): same command, bit for bit."""
+        """The original :meth:`tick` (its oracle): same command, bit for bit. Called by
+        :meth:`tick` after the state check and the stale-input rule (``hold``: stand)."""
         t = t_ns / 1e9
         q, v = np.asarray(state["q"]), np.asarray(state["v"])
-        name = state.get("robot", self.cfg["robot"]["name"])
-        if name != self.cfg["robot"]["name"] or q.shape != (self.nq,) or v.shape != (self.nv,):
-            self.rejected += 1
-            return {"tau": self.tau.copy()}
         if self.latency is not None:
             self.predict = self.latency.value
         if self.predict > 0.0 and self.last is not None:
@@ -263,7 +381,9 @@ class WbcTicker:
         if self.ground is None:
             feet = self.wbc.foot_positions(q)
             self.ground = ground_under_spheres(feet, self.foot_radius)
-        if plan is None or len(plan["t"]) == 0:
+        if hold:
+            ref, contact, scale = self._held(q), np.ones(4, bool), None
+        elif plan is None or len(plan["t"]) == 0:
             if self._stand_ref is None:  # hold the pose of the first tick
                 self._stand_ref = self.wbc.standing_reference(q)
             ref, contact, scale = self._stand_ref, np.ones(4, bool), None
@@ -301,6 +421,7 @@ class WbcTicker:
                 log.warning(
                     "wbc: QP failed at t = %.3f s (#%d): last safe command kept", t, self.failures
                 )
+        self._fields = {"tau": self.tau}
         return {"tau": np.ascontiguousarray(self.tau, dtype=np.float64)}
 
     def note(self) -> str:
@@ -309,7 +430,7 @@ class WbcTicker:
         return (
             f"kind={self.wbc.kind} qp_p50_us={np.percentile(s, 50):.0f} "
             f"qp_p99_us={np.percentile(s, 99):.0f} solver_failures={self.failures} "
-            f"rejected_states={self.rejected}"
+            f"rejected_states={self.rejected} mode={self.mode} {self.ages_note()}"
         )
 
 
@@ -347,13 +468,19 @@ def main(argv: list[str] | None = None) -> int:
     )
 
     def tick(t_ns: int, state: dict, inputs: dict) -> dict:
-        rejected, failures = ticker.rejected, ticker.failures
+        rejected, failures, changes = ticker.rejected, ticker.failures, ticker.mode_changes
         fields = ticker.tick(t_ns, state, inputs["planner/plan"], inputs["estimator/terrain"])
         if ticker.latency is not None and "_recv_ns" in state:
             ticker.latency.add_own((time.time_ns() - state["_recv_ns"]) / 1e9)
         if ticker.rejected != rejected:
             node.reject("robot/state", f"state of robot {state['robot']!r} does not fit the model")
-        if ticker.ticks % 100 == 1 or ticker.failures != failures:
+        if ticker.mode_changes != changes:
+            node.state_note = ticker.mode  # stale_plan, stale_terrain, damping or running
+        if (
+            node.stats.ticks % 100 == 0
+            or ticker.failures != failures
+            or ticker.mode_changes != changes
+        ):
             node.note = ticker.note()
         return {"robot/command": fields}
 
