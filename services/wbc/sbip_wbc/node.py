@@ -37,6 +37,7 @@ from sbip.messages import MessageError, decode
 from sbip.node import ServiceNode, setup_logging
 from sbip.plane import ground_under_spheres, sphere_depth
 from sbip.robot_model import RobotModel, build_robot_model
+from sbip_wbc import plan_kernel
 from sbip_wbc.controller import Reference, WbcOutput, WholeBodyController
 from sbip_wbc.reference import (
     PlanCursor,
@@ -320,7 +321,7 @@ class WbcTicker:
             cur = self._cursor
             cur.at(plan, t)
             ref = cur.reference()
-            contact = contact_flags_at(plan, t)
+            contact = cur.contact()
             if self.early_phase < 1.0:
                 # The step's own model terms give the foot positions (no second FK).
                 feet = self.wbc.model_terms(q, v)
@@ -424,6 +425,14 @@ class WbcTicker:
         self._fields = {"tau": self.tau}
         return {"tau": np.ascontiguousarray(self.tau, dtype=np.float64)}
 
+    def warm_up(self) -> float:
+        """Compile (or load from numba's cache) every kernel of a tick: the controller's
+        (:meth:`WholeBodyController.warm_up`) and the plan interpolation's. Returns [s]."""
+        t0 = time.perf_counter()
+        plan_kernel.warm_up()
+        self.wbc.warm_up()
+        return time.perf_counter() - t0
+
     def note(self) -> str:
         """One-line status: kind, QP solve times, failure counts."""
         s = np.fromiter(self._solve_us, float) if self._solve_us else np.zeros(1)
@@ -439,7 +448,7 @@ def warm_up() -> float:
     kernels' types do not depend on the robot, so ANYmal C's controller warms them all."""
     from sbip.config import resolve
 
-    return WbcTicker(resolve("anymal_c", None, None, {})).wbc.warm_up()
+    return WbcTicker(resolve("anymal_c", None, None, {})).warm_up()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -449,7 +458,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg = config_from_args(args)
     ticker = WbcTicker(cfg)
     # Compile or load the numba HQP now, not inside the first control tick.
-    warm = ticker.wbc.warm_up()
+    warm = ticker.warm_up()
     log.info("wbc: compiled HQP ready in %.2f s", warm)
     node = ServiceNode.from_args("wbc", cfg, args)
     node.add_input("planner/plan", 1.0 / cfg["rates"]["mpc_hz"], cfg["latency"]["plan"])

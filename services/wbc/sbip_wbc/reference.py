@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from sbip_wbc.controller import Reference
+from sbip_wbc.plan_kernel import plan_sample
 
 
 def _bracket(ts: np.ndarray, t: float) -> tuple[int, float]:
@@ -132,55 +133,60 @@ _PACKED = (
 
 
 class PlanCursor:
-    """:func:`reference_at`, :func:`phase_at` and :func:`force_scale` of one plan at one
-    time, with the per-plan work done once per plan (the WBC ticks a plan several times):
-    the linearly interpolated fields packed into one [k, 48] array (one interpolation
-    instead of nine; each element is computed as in ``_lerp``, so the values are the same
-    bit for bit), the bracket found once per tick, and whether the plan walks.
+    """:func:`reference_at`, :func:`phase_at`, :func:`contact_flags_at` and
+    :func:`force_scale` of one plan at one time, with the per-plan work done once per plan
+    (the WBC ticks a plan several times) and the per-tick work in one compiled call
+    (:func:`sbip_wbc.plan_kernel.plan_sample`): the linearly interpolated fields packed
+    into one [k, 48] array (each element computed as in ``_lerp``: the same bits), the
+    bracket found once per tick, and whether the plan walks. The same values as the
+    functions, bit for bit.
     """
 
     def __init__(self) -> None:
         self._plan: dict[str, Any] | None = None
-        self._packed = np.zeros((0, 0))
         self._walking = False
-        self._t = 0.0
-        self._i = 0
-        self._a = 0.0
+        self._phase = 0.0
+        self._row = np.zeros(48)
+        self._quat = np.zeros(4)
+        self._w_dot = np.zeros(3)
+        self._flags = np.zeros(4, dtype=bool)
 
     def at(self, plan: dict[str, Any], t: float) -> None:
         """Point the cursor at ``plan`` (packed on its first use) and time ``t`` [s]."""
         if plan is not self._plan:
             ts = plan["t"]
-            self._packed = np.concatenate(
-                [np.reshape(plan[f], (len(ts), -1)) for f in _PACKED], axis=1
+            k = len(ts)
+            # Writable C-ordered copies: the types the kernel is compiled for (a decoded
+            # message's arrays are read-only).
+            self._arrays = (
+                np.array(ts, dtype=np.float64),
+                np.concatenate([np.reshape(plan[f], (k, -1)) for f in _PACKED], axis=1),
+                np.array(plan["base_orientation"], dtype=np.float64, order="C"),
+                np.array(plan["base_angular_velocity"], dtype=np.float64, order="C"),
+                np.array(plan["phase"], dtype=np.float64),
+                np.array(plan["contact"], dtype=np.bool_, order="C"),
             )
             self._walking = not np.all(plan["contact"])
             self._plan = plan
-        self._t = t
-        self._i, self._a = _bracket(plan["t"], t)
+        # Fresh outputs per tick: a Reference handed out earlier stays valid.
+        self._row, self._quat, self._w_dot = np.empty(48), np.empty(4), np.empty(3)
+        self._flags = np.empty(4, dtype=np.bool_)
+        self._phase = plan_sample(
+            *self._arrays, float(t), self._row, self._quat, self._w_dot, self._flags
+        )
+        # np.linalg.norm of a vector is sqrt(x . x) (BLAS ddot): the same bits, in place.
+        self._quat /= np.sqrt(self._quat.dot(self._quat))
 
     def reference(self) -> Reference:
         """:func:`reference_at` of the plan at the cursor's time."""
-        plan, i, a = self._plan, self._i, self._a
-        row = _lerp(self._packed, i, a)
-        quats = plan["base_orientation"]
-        if len(quats) > 1 and quats[i] @ quats[i + 1] < 0.0:
-            quat = (1.0 - a) * quats[i] - a * quats[i + 1]
-        else:
-            quat = _lerp(quats, i, a)
-        w = plan["base_angular_velocity"]
-        ts = plan["t"]
-        if len(ts) > 1 and ts[i + 1] > ts[i]:
-            w_dot = (w[i + 1] - w[i]) / (ts[i + 1] - ts[i])
-        else:
-            w_dot = np.zeros(3)
+        row = self._row
         return Reference(
             base_position=row[0:3],
             base_velocity=row[3:6],
             base_acceleration=row[6:9],
-            base_orientation=quat / np.linalg.norm(quat),
+            base_orientation=self._quat,
             base_angular_velocity=row[9:12],
-            base_angular_acceleration=np.asarray(w_dot, dtype=float),
+            base_angular_acceleration=self._w_dot,
             foot_positions=row[12:24].reshape(4, 3),
             foot_velocities=row[24:36].reshape(4, 3),
             foot_accelerations=row[36:48].reshape(4, 3),
@@ -188,7 +194,11 @@ class PlanCursor:
 
     def phase(self) -> float:
         """:func:`phase_at` of the plan at the cursor's time."""
-        return float(_lerp(self._plan["phase"], self._i, self._a))
+        return self._phase
+
+    def contact(self) -> np.ndarray:
+        """:func:`contact_flags_at` of the plan at the cursor's time (a fresh array)."""
+        return self._flags
 
     def force_scale(
         self, contact: np.ndarray, fade_time: float, swing_duration: float
@@ -196,8 +206,8 @@ class PlanCursor:
         """:func:`force_scale` of the plan at the cursor's time."""
         if fade_time <= 0.0:
             return None
-        phase = self.phase()
+        phase = self._phase
         since = phase * swing_duration
         until = (1.0 - phase) * swing_duration
         s = min(since, until) / fade_time if self._walking else 1.0
-        return np.where(contact, np.clip(s, 0.0, 1.0), 0.0)
+        return np.where(contact, min(max(s, 0.0), 1.0), 0.0)

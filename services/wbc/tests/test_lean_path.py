@@ -8,9 +8,16 @@ import pinocchio as pin
 import pytest
 from sbip_wbc.bench import ScriptedTrot
 from sbip_wbc.node import LatencyEstimator, WbcTicker
-from sbip_wbc.reference import PlanCursor, force_scale, phase_at, reference_at
+from sbip_wbc.reference import (
+    PlanCursor,
+    contact_flags_at,
+    force_scale,
+    phase_at,
+    reference_at,
+)
 
 from sbip.config import resolve
+from sbip.messages import decode, encode, make_header
 from sbip.robot_model import build_robot_model
 
 
@@ -91,13 +98,20 @@ def test_plan_cursor_equals_reference_at():
     q = robot.q_standing
     feet = WbcTicker(cfg, robot).wbc.foot_positions(q)
     plan = ScriptedTrot(cfg, q, feet, 0.3, standing=False).sample(0.005 * np.arange(80))
+    # As decoded from the bus (read-only arrays), and a plan with one sample.
+    decoded = decode("plan", encode("plan", {"header": make_header("plan", 0, 0), **plan}))
+    one = {k: (v[:1] if isinstance(v, np.ndarray) and v.ndim and len(v) == 80 else v)
+           for k, v in plan.items()}  # fmt: skip
     cur = PlanCursor()
-    for t in (-0.01, 0.0, 0.0123, 0.2, 0.39, 0.5):
+    cases = [(plan, t) for t in (-0.01, 0.0, 0.0123, 0.2, 0.2000000001, 0.39, 0.395, 0.5)]
+    cases += [(decoded, 0.1234), (one, 0.0), (one, 0.3)]
+    for plan, t in cases:
         cur.at(plan, t)
         a, b = cur.reference(), reference_at(plan, t)
         for name in vars(b):
             assert getattr(a, name).tobytes() == getattr(b, name).tobytes(), name
         assert cur.phase() == phase_at(plan, t)
+        np.testing.assert_array_equal(cur.contact(), contact_flags_at(plan, t))
         contact = np.array([True, False, False, True])
         np.testing.assert_array_equal(
             cur.force_scale(contact, 0.05, 0.2), force_scale(plan, t, contact, 0.05, 0.2)
