@@ -264,8 +264,12 @@ def run_stack(
                 procs.append(rec)
                 segments.append(segment)
                 spare = _spare(len(segments))
+            # Exit 0 is a controller ending with its run (it saw the backend leave);
+            # anything else is a death.
             dead = [
-                n for n in CONTROLLERS if by_name[n].popen.poll() is not None and n not in reported
+                n
+                for n in CONTROLLERS
+                if by_name[n].popen.poll() not in (None, 0) and n not in reported
             ]
             for name in dead:
                 reported.add(name)
