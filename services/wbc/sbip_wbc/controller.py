@@ -46,6 +46,7 @@ import pinocchio as pin
 
 from sbip.robot_model import RobotModel, build_robot_model
 from sbip_wbc import hqp_kernel as _k
+from sbip_wbc import tick_kernel as _tk
 from sbip_wbc.hqp import HierarchicalQP, LevelSolution, PackedLevels
 
 LEVEL_NAMES = ("consistency", "limits", "contact", "tracking", "minimisation")
@@ -55,6 +56,19 @@ def _f64(a: Any) -> np.ndarray:
     """A writable C-ordered float64 copy (the array type the compiled kernels are compiled
     for: a read-only input, e.g. a decoded message, would compile another version)."""
     return np.array(a, dtype=np.float64, order="C")
+
+
+def _c64(a: Any) -> np.ndarray:
+    """``a`` itself if it already is what the kernels take (a writable C-ordered float64
+    array, e.g. the plan cursor's), else :func:`_f64` of it."""
+    if (
+        type(a) is np.ndarray
+        and a.dtype == np.float64
+        and a.flags.c_contiguous
+        and a.flags.writeable
+    ):
+        return a
+    return _f64(a)
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -256,6 +270,10 @@ class WholeBodyController:
         self._T2 = np.zeros((2, 3))  # heading and lateral rows of one terrain plane
         self._compiled = self.hqp.backend == "compiled"  # compiled levels and HQP
         self._ones4 = np.ones(4)
+        # compiled step's buffers
+        self._kp4, self._kd4 = np.zeros(4), np.zeros(4)
+        self._normals = np.zeros((4, 3))
+        self._E = np.zeros((3, 3))
 
     def reset(self) -> None:
         """Forget the penetration history and the last torques."""
@@ -346,9 +364,11 @@ class WholeBodyController:
     ) -> WbcOutput:
         """One control tick.
 
-        The arithmetic of :meth:`step_reference` (its oracle, equal bit for bit) with less
-        per-tick overhead: index patterns per contact set, fewer temporaries, the lean
-        HQP solve.
+        With ``wbc.qp_backend = "piqp"``: the arithmetic of :meth:`step_reference` (its
+        oracle, equal bit for bit) with less per-tick overhead (index patterns per
+        contact set, fewer temporaries, the lean HQP solve). With "compiled" (default):
+        :meth:`_step_compiled`, the same controller in four compiled calls (rounding
+        level and the QPs' tolerance apart).
 
         Args:
             q: [nq] configuration (Pinocchio order, quaternion x y z w).
@@ -367,6 +387,11 @@ class WholeBodyController:
         Returns:
             WbcOutput (never NaN; ``found`` False means: keep the last safe command).
         """
+        if self._compiled:
+            return self._step_compiled(
+                q, v, reference, contact, terrain_normal, kp, kd, dt, normal_force_scale,
+                terms_ready,
+            )  # fmt: skip
         nv, nj = self.nv, self.nj
         contact = np.asarray(contact, dtype=bool)
         stance, swing, nc, ws, k = self._pattern(contact)
@@ -398,140 +423,133 @@ class WholeBodyController:
         Jv = (J.reshape(12, nv) @ v).reshape(4, 3)  # foot velocities (world)
 
         N, Hd, Ld = self._terrain_frames(terrain_normal, R[:, 0], single)
-        if self._compiled:
-            M6, h6, Jc = M[6:], h[6:], ws.Jc
-            self._assemble_compiled(
-                ws, q, v, reference, contact, stance, swing, N, Hd, Ld, single, kp, kd, dt,
-                normal_force_scale, R,
-            )  # fmt: skip
-        else:
-            Jc, Jcdv = ws.Jc, ws.Jcdv
-            Ns = N[stance]
-            if nc:
-                Jc[:] = J[stance].reshape(3 * nc, nv)
-                Jcdv[:] = Jdv[stance].reshape(3 * nc)
-            JcT = Jc.T
-            M6, h6 = M[6:], h[6:]
-            mJcT = -JcT
+        Jc, Jcdv = ws.Jc, ws.Jcdv
+        Ns = N[stance]
+        if nc:
+            Jc[:] = J[stance].reshape(3 * nc, nv)
+            Jcdv[:] = Jdv[stance].reshape(3 * nc)
+        JcT = Jc.T
+        M6, h6 = M[6:], h[6:]
+        mJcT = -JcT
 
-            # -- level 1: physical consistency (41) -------------------------------------------
-            ws.A1[:, :nv] = M[:6]
-            ws.A1[:, f0:d0] = mJcT[:6]
-            np.negative(h[:6], out=ws.b1)
+        # -- level 1: physical consistency (41) -------------------------------------------
+        ws.A1[:, :nv] = M[:6]
+        ws.A1[:, f0:d0] = mJcT[:6]
+        np.negative(h[:6], out=ws.b1)
 
-            # -- level 2: torque limits (43), friction pyramid (45), force modulation (50) -----
-            C2, lo2, hi2 = ws.C2, ws.lo2, ws.hi2
-            C2[:nj, :nv] = M6
-            C2[:nj, f0:d0] = mJcT[6:]
-            np.subtract(self._neg_tau_max, h6, out=lo2[:nj])
-            np.subtract(self.tau_max, h6, out=hi2[:nj])
-            if nc:
-                # side j of foot k: (cos t_j h_k + sin t_j l_k - mu n_k)' f_k <= 0
-                if single:  # the same sides at every foot
-                    D = self._cos3 * Hd[0] + self._sin3 * Ld[0] - self.mu * N[0]
-                    C2[ws.fr_rows, ws.fr_cols] = np.tile(D.ravel(), nc)
-                else:
-                    D = (
-                        self._cos[None, :, None] * Hd[stance, None, :]
-                        + self._sin[None, :, None] * Ld[stance, None, :]
-                        - self.mu * Ns[:, None, :]
-                    )
-                    C2[ws.fr_rows, ws.fr_cols] = D.ravel()
-                C2[ws.fm_rows, ws.force_cols] = Ns.ravel()
-                r_fm = nj + self.sides * nc
-                if normal_force_scale is None:
-                    lo2[r_fm:] = self.f_min  # scale 1
-                    hi2[r_fm:] = np.maximum(self.f_max, self.f_min) if self.fade_max else self.f_max
-                else:
-                    scale = np.asarray(normal_force_scale, dtype=float)[stance]
-                    scale = np.minimum(np.maximum(scale, 0.0), 1.0)
-                    lo2[r_fm:] = scale * self.f_min
-                    hi2[r_fm:] = (
-                        np.maximum(scale * self.f_max, scale * self.f_min)
-                        if self.fade_max
-                        else self.f_max
-                    )
-                # friction rows keep lo = -inf, hi = 0 from the allocation
-
-            # -- level 3: soft contact (55) / rigid contact (3) ------------------------------
-            A3, b3 = ws.A3, ws.b3
-            if self.soft and nc:
-                d1, d2 = self.delta_prev1[stance], self.delta_prev2[stance]
-                inv_dt, inv_dt2 = 1.0 / dt, 1.0 / (dt * dt)
-                kp_s = kp if np.ndim(kp) == 0 else np.asarray(kp, dtype=float)[stance]
-                kd_s = kd if np.ndim(kd) == 0 else np.asarray(kd, dtype=float)[stance]
-                kds = kd_s * inv_dt
-                # force rows: n'f - (kp + kd/dt) delta = -kd/dt delta_{k-1}
-                A3[ws.row_k, ws.force_cols] = Ns.ravel()
-                A3[k, ws.delta_cols] = -(kp_s + kds)
-                b3[:nc] = -kds * d1
-                # normal kinematics: n'J v_dot + delta/dt^2 = -n'J_dot v + (2 d1 - d2)/dt^2
-                # tangential: [h; l]' (J v_dot + J_dot v) = 0
-                Js = J[stance]
-                Jdvs = Jdv[stance]
-                if single:
-                    T2 = self._T2
-                    T2[0] = Hd[0]
-                    T2[1] = Ld[0]
-                    nJ = N[0] @ Js  # (nc, nv)
-                    tJ = T2 @ Js  # (nc, 2, nv)
-                    nJdv = Jdvs @ N[0]
-                    tJdv = Jdvs @ T2.T  # (nc, 2)
-                else:
-                    T = np.stack([Hd[stance], Ld[stance]], axis=1)  # (nc, 2, 3)
-                    nJ = np.einsum("kc,kcn->kn", Ns, Js)
-                    tJ = T @ Js
-                    nJdv = np.einsum("kc,kc->k", Ns, Jdvs)
-                    tJdv = np.einsum("kjc,kc->kj", T, Jdvs)
-                A3[nc : 2 * nc, :nv] = nJ
-                A3[nc + k, ws.delta_cols] = inv_dt2
-                b3[nc : 2 * nc] = (2.0 * d1 - d2) * inv_dt2 - nJdv
-                A3[2 * nc :, :nv] = tJ.reshape(2 * nc, nv)
-                np.negative(tJdv.ravel(), out=b3[2 * nc :])
-            elif nc:
-                A3[:, :nv] = Jc
-                np.negative(Jcdv, out=b3)
-
-            # -- level 4: base linear (51), base angular (52), swing feet (53) ---------------
-            A4, b4 = ws.A4, ws.b4
-            ref = reference
-            A4[0:3, 0:3] = R
-            b4[0:3] = (
-                ref.base_acceleration
-                + self.kd_lin * (ref.base_velocity - R @ vB)
-                + self.kp_lin * (ref.base_position - q[:3])
-                - R @ _cross(wB, vB)
-            )
-            A4[3:6, 3:6] = R
-            R_des = pin.Quaternion(np.asarray(ref.base_orientation, dtype=float)).toRotationMatrix()
-            b4[3:6] = (
-                ref.base_angular_acceleration
-                + self.kd_ang * (ref.base_angular_velocity - R @ wB)
-                + self.kp_ang * pin.log3(R_des @ R.T)
-            )
-            if swing.size:
-                A4[6:, :nv] = J[swing].reshape(3 * swing.size, nv)
-                b4[6:] = (
-                    ref.foot_accelerations[swing]
-                    + self.kd_sw * (ref.foot_velocities[swing] - Jv[swing])
-                    + self.kp_sw * (ref.foot_positions[swing] - p[swing])
-                    - Jdv[swing]
-                ).ravel()
-
-            # -- level 5: energy (58) and contact forces (59) -------------------------------
-            A5, b5 = ws.A5, ws.b5
-            we, wf = self.w_energy, self.w_force
-            if we == 1.0:  # 1 x = x, -1 x = -x
-                A5[:nj, :nv] = M6
-                A5[:nj, f0:d0] = mJcT[6:]
-                np.negative(h6, out=b5[:nj])
+        # -- level 2: torque limits (43), friction pyramid (45), force modulation (50) -----
+        C2, lo2, hi2 = ws.C2, ws.lo2, ws.hi2
+        C2[:nj, :nv] = M6
+        C2[:nj, f0:d0] = mJcT[6:]
+        np.subtract(self._neg_tau_max, h6, out=lo2[:nj])
+        np.subtract(self.tau_max, h6, out=hi2[:nj])
+        if nc:
+            # side j of foot k: (cos t_j h_k + sin t_j l_k - mu n_k)' f_k <= 0
+            if single:  # the same sides at every foot
+                D = self._cos3 * Hd[0] + self._sin3 * Ld[0] - self.mu * N[0]
+                C2[ws.fr_rows, ws.fr_cols] = np.tile(D.ravel(), nc)
             else:
-                A5[:nj, :nv] = we * M6
-                A5[:nj, f0:d0] = -we * JcT[6:]
-                b5[:nj] = -we * h6
-            if nc and ws.force_weight != wf:
-                A5[nj:, f0:d0] = wf * np.eye(3 * nc)
-                ws.force_weight = wf
+                D = (
+                    self._cos[None, :, None] * Hd[stance, None, :]
+                    + self._sin[None, :, None] * Ld[stance, None, :]
+                    - self.mu * Ns[:, None, :]
+                )
+                C2[ws.fr_rows, ws.fr_cols] = D.ravel()
+            C2[ws.fm_rows, ws.force_cols] = Ns.ravel()
+            r_fm = nj + self.sides * nc
+            if normal_force_scale is None:
+                lo2[r_fm:] = self.f_min  # scale 1
+                hi2[r_fm:] = np.maximum(self.f_max, self.f_min) if self.fade_max else self.f_max
+            else:
+                scale = np.asarray(normal_force_scale, dtype=float)[stance]
+                scale = np.minimum(np.maximum(scale, 0.0), 1.0)
+                lo2[r_fm:] = scale * self.f_min
+                hi2[r_fm:] = (
+                    np.maximum(scale * self.f_max, scale * self.f_min)
+                    if self.fade_max
+                    else self.f_max
+                )
+            # friction rows keep lo = -inf, hi = 0 from the allocation
+
+        # -- level 3: soft contact (55) / rigid contact (3) ------------------------------
+        A3, b3 = ws.A3, ws.b3
+        if self.soft and nc:
+            d1, d2 = self.delta_prev1[stance], self.delta_prev2[stance]
+            inv_dt, inv_dt2 = 1.0 / dt, 1.0 / (dt * dt)
+            kp_s = kp if np.ndim(kp) == 0 else np.asarray(kp, dtype=float)[stance]
+            kd_s = kd if np.ndim(kd) == 0 else np.asarray(kd, dtype=float)[stance]
+            kds = kd_s * inv_dt
+            # force rows: n'f - (kp + kd/dt) delta = -kd/dt delta_{k-1}
+            A3[ws.row_k, ws.force_cols] = Ns.ravel()
+            A3[k, ws.delta_cols] = -(kp_s + kds)
+            b3[:nc] = -kds * d1
+            # normal kinematics: n'J v_dot + delta/dt^2 = -n'J_dot v + (2 d1 - d2)/dt^2
+            # tangential: [h; l]' (J v_dot + J_dot v) = 0
+            Js = J[stance]
+            Jdvs = Jdv[stance]
+            if single:
+                T2 = self._T2
+                T2[0] = Hd[0]
+                T2[1] = Ld[0]
+                nJ = N[0] @ Js  # (nc, nv)
+                tJ = T2 @ Js  # (nc, 2, nv)
+                nJdv = Jdvs @ N[0]
+                tJdv = Jdvs @ T2.T  # (nc, 2)
+            else:
+                T = np.stack([Hd[stance], Ld[stance]], axis=1)  # (nc, 2, 3)
+                nJ = np.einsum("kc,kcn->kn", Ns, Js)
+                tJ = T @ Js
+                nJdv = np.einsum("kc,kc->k", Ns, Jdvs)
+                tJdv = np.einsum("kjc,kc->kj", T, Jdvs)
+            A3[nc : 2 * nc, :nv] = nJ
+            A3[nc + k, ws.delta_cols] = inv_dt2
+            b3[nc : 2 * nc] = (2.0 * d1 - d2) * inv_dt2 - nJdv
+            A3[2 * nc :, :nv] = tJ.reshape(2 * nc, nv)
+            np.negative(tJdv.ravel(), out=b3[2 * nc :])
+        elif nc:
+            A3[:, :nv] = Jc
+            np.negative(Jcdv, out=b3)
+
+        # -- level 4: base linear (51), base angular (52), swing feet (53) ---------------
+        A4, b4 = ws.A4, ws.b4
+        ref = reference
+        A4[0:3, 0:3] = R
+        b4[0:3] = (
+            ref.base_acceleration
+            + self.kd_lin * (ref.base_velocity - R @ vB)
+            + self.kp_lin * (ref.base_position - q[:3])
+            - R @ _cross(wB, vB)
+        )
+        A4[3:6, 3:6] = R
+        R_des = pin.Quaternion(np.asarray(ref.base_orientation, dtype=float)).toRotationMatrix()
+        b4[3:6] = (
+            ref.base_angular_acceleration
+            + self.kd_ang * (ref.base_angular_velocity - R @ wB)
+            + self.kp_ang * pin.log3(R_des @ R.T)
+        )
+        if swing.size:
+            A4[6:, :nv] = J[swing].reshape(3 * swing.size, nv)
+            b4[6:] = (
+                ref.foot_accelerations[swing]
+                + self.kd_sw * (ref.foot_velocities[swing] - Jv[swing])
+                + self.kp_sw * (ref.foot_positions[swing] - p[swing])
+                - Jdv[swing]
+            ).ravel()
+
+        # -- level 5: energy (58) and contact forces (59) -------------------------------
+        A5, b5 = ws.A5, ws.b5
+        we, wf = self.w_energy, self.w_force
+        if we == 1.0:  # 1 x = x, -1 x = -x
+            A5[:nj, :nv] = M6
+            A5[:nj, f0:d0] = mJcT[6:]
+            np.negative(h6, out=b5[:nj])
+        else:
+            A5[:nj, :nv] = we * M6
+            A5[:nj, f0:d0] = -we * JcT[6:]
+            b5[:nj] = -we * h6
+        if nc and ws.force_weight != wf:
+            A5[nj:, f0:d0] = wf * np.eye(3 * nc)
+            ws.force_weight = wf
 
         # -- solve ----------------------------------------------------------------------
         try:
@@ -565,6 +583,92 @@ class WholeBodyController:
         return WbcOutput(
             tau=tau,
             v_dot=v_dot.copy(),
+            f_c=f_c,
+            delta_d=delta,
+            found=True,
+            level_residuals=sol.residuals,
+            levels=sol.levels,
+            solve_time=sol.solve_time,
+            torque_saturated=saturated,
+        )
+
+    def _step_compiled(
+        self,
+        q: np.ndarray,
+        v: np.ndarray,
+        ref: Reference,
+        contact: np.ndarray,
+        terrain_normal: np.ndarray,
+        kp: float | np.ndarray,
+        kd: float | np.ndarray,
+        dt: float,
+        scale: np.ndarray | None,
+        terms_ready: bool,
+    ) -> WbcOutput:
+        """:meth:`step` with the compiled backend: the inputs' check, history reset and
+        terrain frames (``tick_kernel.prepare``), the level assembly
+        (``hqp_kernel.assemble_levels``), the HQP and the torques (``tick_kernel.finish``)
+        in four compiled calls (rounding-level differences to the numpy path)."""
+        contact = np.asarray(contact, dtype=bool)
+        stance, swing, nc, ws, _ = self._pattern(contact)
+        single = np.ndim(terrain_normal) == 1
+        q, v = _c64(q), _c64(v)
+        try:
+            self._kp4[:] = kp
+            self._kd4[:] = kd
+            self._normals[:] = terrain_normal
+        except ValueError:  # a shape that does not broadcast: not a valid input
+            return self._failure(nc)
+        if not terms_ready:
+            self.model_terms(q, v)
+        data = self.data
+        M, h = data.M, data.nle
+        R = data.oMi[1].rotation
+        N, Hd, Ld, E = self._N, self._H, self._L, self._E
+        if not _tk.prepare(
+            q, v, self._kp4, self._kd4, self._normals, contact, self._prev_contact,
+            self.delta_prev1, self.delta_prev2, R, _c64(ref.base_orientation), N, Hd, Ld, E,
+        ):  # fmt: skip
+            return self._failure(nc)
+        if scale is None:
+            sc = self._ones4[:nc]
+        else:
+            sc = np.minimum(np.maximum(np.asarray(scale, dtype=float)[stance], 0.0), 1.0)
+        _k.assemble_levels(
+            M, h, self._J, self._Jdv, self._p, v, q[:3], R, stance, swing,
+            N, Hd, Ld, single, self.tau_max, self.mu, self._cos, self._sin, self.f_min,
+            self.f_max, self.fade_max, sc, self.soft, self.delta_prev1[stance],
+            self.delta_prev2[stance], self._kp4[stance], self._kd4[stance], float(dt),
+            _c64(ref.base_acceleration), _c64(ref.base_velocity), _c64(ref.base_position),
+            _c64(ref.base_angular_acceleration), _c64(ref.base_angular_velocity),
+            pin.log3(E), _c64(ref.foot_accelerations), _c64(ref.foot_velocities),
+            _c64(ref.foot_positions), self.kp_lin, self.kd_lin, self.kp_ang, self.kd_ang,
+            self.kp_sw, self.kd_sw, self.w_energy,
+            ws.A1, ws.b1, ws.C2, ws.lo2, ws.hi2, ws.A3, ws.b3, ws.A4, ws.b4, ws.A5, ws.b5,
+            ws.Jc,
+        )  # fmt: skip
+        if nc and ws.force_weight != self.w_force:
+            ws.A5[self.nj :, ws.f0 : ws.d0] = self.w_force * np.eye(3 * nc)
+            ws.force_weight = self.w_force
+        try:
+            sol = self.hqp.solve(ws.levels, ws.n, check=False, packed=ws.packed)
+        except np.linalg.LinAlgError:
+            return self._failure(nc)
+        x = sol.x
+        if not (sol.found and np.isfinite(x).all()):
+            out = self._failure(nc)
+            out.levels = sol.levels
+            out.solve_time = sol.solve_time
+            return out
+        tau, v_dot, f_c, delta = np.empty(self.nj), np.empty(self.nv), np.empty((4, 3)), np.empty(4)
+        saturated = _tk.finish(
+            M, h, ws.Jc, x, stance, self.soft and nc > 0, self.tau_max, self._tau_max_tol,
+            self.delta_prev1, self.delta_prev2, tau, v_dot, f_c, delta,
+        )  # fmt: skip
+        self.last_tau[:] = tau
+        return WbcOutput(
+            tau=tau,
+            v_dot=v_dot,
             f_c=f_c,
             delta_d=delta,
             found=True,
@@ -802,37 +906,6 @@ class WholeBodyController:
             solve_time=sol.solve_time,
             torque_saturated=saturated,
         )
-
-    def _assemble_compiled(
-        self, ws, q, v, ref, contact, stance, swing, N, Hd, Ld, single, kp, kd, dt, scale, R
-    ) -> None:  # fmt: skip
-        """The five levels of :meth:`step` by the compiled kernel (the numerics of the numpy
-        assembly, to rounding: the loops sum in another order)."""
-        nc = stance.size
-        data = self.data
-        if scale is None:
-            sc = self._ones4[:nc]
-        else:
-            sc = np.minimum(np.maximum(np.asarray(scale, dtype=float)[stance], 0.0), 1.0)
-        kp4 = np.broadcast_to(np.asarray(kp, dtype=float), (4,))
-        kd4 = np.broadcast_to(np.asarray(kd, dtype=float), (4,))
-        R_des = pin.Quaternion(np.asarray(ref.base_orientation, dtype=float)).toRotationMatrix()
-        _k.assemble_levels(
-            data.M, data.nle, self._J, self._Jdv, self._p, _f64(v), _f64(q[:3]), R, stance, swing,
-            N, Hd, Ld, single, self.tau_max, self.mu, self._cos, self._sin, self.f_min,
-            self.f_max, self.fade_max, sc, self.soft, self.delta_prev1[stance],
-            self.delta_prev2[stance], kp4[stance], kd4[stance], float(dt),
-            _f64(ref.base_acceleration), _f64(ref.base_velocity), _f64(ref.base_position),
-            _f64(ref.base_angular_acceleration), _f64(ref.base_angular_velocity),
-            pin.log3(R_des @ R.T), _f64(ref.foot_accelerations), _f64(ref.foot_velocities),
-            _f64(ref.foot_positions), self.kp_lin, self.kd_lin, self.kp_ang, self.kd_ang,
-            self.kp_sw, self.kd_sw, self.w_energy,
-            ws.A1, ws.b1, ws.C2, ws.lo2, ws.hi2, ws.A3, ws.b3, ws.A4, ws.b4, ws.A5, ws.b5,
-            ws.Jc,
-        )  # fmt: skip
-        if nc and ws.force_weight != self.w_force:
-            ws.A5[self.nj :, ws.f0 : ws.d0] = self.w_force * np.eye(3 * nc)
-            ws.force_weight = self.w_force
 
     def _terrain_frames(
         self, terrain_normal: np.ndarray, x_axis: np.ndarray, single: bool

@@ -326,15 +326,11 @@ class WbcTicker:
                 # The step's own model terms give the foot positions (no second FK).
                 feet = self.wbc.model_terms(q, v)
                 terms = True
-                depth = sphere_depth(self.ground, feet, self.foot_radius)
-                contact = with_early_touchdowns(
-                    contact,
-                    cur.phase(),
-                    depth,
-                    self.early,
-                    self.early_phase,
-                    self.early_depth,
-                )
+                planned, contact = contact, np.empty(4, dtype=bool)
+                plan_kernel.early_contact(
+                    planned, cur.phase(), self.ground, feet, self.foot_radius, self.early,
+                    self.early_phase, self.early_depth, contact,
+                )  # fmt: skip
             scale = cur.force_scale(contact, self.fade, self.swing)
         if terrain is not None and self.source == "estimate":
             kp, kd, normal = terrain["kp_est"], terrain["kd_est"], terrain["normal"]

@@ -3,13 +3,16 @@ work in one call.
 
 The bracket of ``t`` in the plan's times, the linear interpolation of the packed fields,
 the quaternion (one hemisphere), the slope of the angular velocity, the step phase and the
-planned contact flags at ``t``. Each value is computed with the same operations as
+planned contact flags at ``t``; and the early-touchdown flags (:func:`early_contact`).
+Each value is computed with the same operations as
 :func:`sbip_wbc.reference.reference_at` and its helpers (``(1 - a) v_i + a v_{i+1}``), so
 they are equal bit for bit. The quaternion is left unnormalised: its norm is numpy's
 (BLAS ``ddot``, whose summation order a loop would not reproduce), see ``PlanCursor``.
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 from numba import njit
@@ -95,3 +98,34 @@ def warm_up() -> None:
         ts, np.zeros((k, 48)), quats, np.zeros((k, 3)), np.zeros(k), np.ones((k, 4), np.bool_),
         0.005, row, quat, w_dot, flags,
     )  # fmt: skip
+    early_contact(
+        flags, 0.6, np.zeros(3), np.zeros((4, 3)), 0.02, np.zeros(4, np.bool_), 0.5, 0.001,
+        np.empty(4, np.bool_),
+    )  # fmt: skip
+
+
+@njit(cache=True)
+def early_contact(
+    planned: np.ndarray,
+    phase: float,
+    ground: np.ndarray,
+    feet: np.ndarray,
+    radius: float,
+    latched: np.ndarray,
+    phase_min: float,
+    depth_min: float,
+    out: np.ndarray,
+) -> None:
+    """:func:`sbip_wbc.reference.with_early_touchdowns` with the depth of
+    :func:`sbip.plane.sphere_depth` (the feet [4, 3] below the plane ``ground``), in one
+    call: ``latched`` is updated in place, the stance flags are written to ``out``."""
+    a, b, c = ground[0], ground[1], ground[2]
+    norm = math.sqrt(1.0 + a * a + b * b)
+    for f in range(4):
+        if planned[f]:
+            latched[f] = False  # a planned touchdown ends the early one
+        elif phase >= phase_min:
+            depth = radius - (feet[f, 2] - a * feet[f, 0] - b * feet[f, 1] - c) / norm
+            if depth > depth_min:
+                latched[f] = True
+        out[f] = planned[f] or latched[f]
