@@ -84,27 +84,25 @@ def input_mode(plan_age: float | None, terrain_age: float | None, limits: StaleL
     than ``damp_after`` ahead: a wrong clock, which never gets old, so damping. Damping
     wins over the holds, a stale plan over a stale terrain."""
 
-    def over(age: float | None, limit: float) -> bool:
-        return age is not None and not (-limits.damp_after <= age <= limit)  # NaN: stale
-
-    if over(plan_age, limits.damp_after) or over(terrain_age, limits.damp_after):
+    ahead = -limits.damp_after
+    if _over(plan_age, ahead, limits.damp_after) or _over(terrain_age, ahead, limits.damp_after):
         return DAMPING
-    if over(plan_age, limits.plan_max_age):
+    if _over(plan_age, ahead, limits.plan_max_age):
         return STALE_PLAN
-    if over(terrain_age, limits.terrain_max_age):
+    if _over(terrain_age, ahead, limits.terrain_max_age):
         return STALE_TERRAIN
     return RUNNING
+
+
+def _over(age: float | None, ahead: float, limit: float) -> bool:
+    return age is not None and not (ahead <= age <= limit)  # NaN: stale
 
 
 def _age(t_ns: int, msg: dict | None) -> float | None:
     """Robot-time age [s] of a decoded input at the state stamp ``t_ns`` (None: no input or
     no header, e.g. a plan built in process)."""
-    if msg is None:
-        return None
-    header = msg.get("header")
-    if header is None:
-        return None
-    return (t_ns - int(header["stamp"])) / 1e9
+    header = None if msg is None else msg.get("header")
+    return None if header is None else (t_ns - header["stamp"]) / 1e9
 
 
 class LatencyEstimator:
@@ -250,12 +248,14 @@ class WbcTicker:
 
     def _update_mode(self, t_ns: int, plan: dict | None, terrain: dict | None) -> str:
         """The mode for this tick's inputs (:func:`input_mode`); logs each change."""
-        self.ages = (_age(t_ns, plan), _age(t_ns, terrain))
-        self.age_max = tuple(
-            m if a is None or (m is not None and m >= a) else a
-            for a, m in zip(self.ages, self.age_max, strict=True)
-        )
-        mode = input_mode(*self.ages, self.stale)
+        pa, ta = _age(t_ns, plan), _age(t_ns, terrain)
+        self.ages = (pa, ta)
+        pm, tm = self.age_max
+        if pa is not None and (pm is None or pa > pm):
+            self.age_max = (pa, tm)
+        if ta is not None and (tm is None or ta > tm):
+            self.age_max = (self.age_max[0], ta)
+        mode = input_mode(pa, ta, self.stale)
         if mode != self.mode:
             self.mode_changes += 1
             log_fn = log.info if mode == RUNNING else log.warning

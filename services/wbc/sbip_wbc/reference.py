@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from sbip_wbc.controller import Reference
-from sbip_wbc.plan_kernel import plan_sample
+from sbip_wbc.plan_kernel import all_stance, plan_sample
 
 
 def _bracket(ts: np.ndarray, t: float) -> tuple[int, float]:
@@ -120,25 +120,36 @@ def reference_at(plan: dict[str, Any], t: float) -> Reference:
     )
 
 
-# Plan fields interpolated linearly by reference_at, in the order packed by PlanCursor.
-_PACKED = (
+# The plan fields of plan_kernel.plan_sample, in its argument order.
+_FIELDS = (
+    "t",
     "base_position",
     "base_velocity",
     "base_acceleration",
+    "base_orientation",
     "base_angular_velocity",
     "foot_positions",
     "foot_velocities",
     "foot_accelerations",
+    "phase",
+    "contact",
 )
+
+
+def _c_array(a: Any, dtype: type) -> np.ndarray:
+    """``a`` if it is a C-ordered array of ``dtype`` (read-only or not), else a copy."""
+    if type(a) is np.ndarray and a.dtype == dtype and a.flags.c_contiguous:
+        return a
+    return np.array(a, dtype=dtype, order="C")
 
 
 class PlanCursor:
     """:func:`reference_at`, :func:`phase_at`, :func:`contact_flags_at` and
     :func:`force_scale` of one plan at one time, with the per-plan work done once per plan
-    (the WBC ticks a plan several times) and the per-tick work in one compiled call
-    (:func:`sbip_wbc.plan_kernel.plan_sample`): the linearly interpolated fields packed
-    into one [k, 48] array (each element computed as in ``_lerp``: the same bits), the
-    bracket found once per tick, and whether the plan walks. The same values as the
+    (the WBC ticks a plan several times: whether it walks) and the per-tick work in one
+    compiled call (:func:`sbip_wbc.plan_kernel.plan_sample`: the bracket, the linear
+    interpolation of every field computed as in ``_lerp``, the quaternion, the slope of
+    the angular velocity, the phase, the contact flags). The same values as the
     functions, bit for bit.
     """
 
@@ -152,21 +163,15 @@ class PlanCursor:
         self._flags = np.zeros(4, dtype=bool)
 
     def at(self, plan: dict[str, Any], t: float) -> None:
-        """Point the cursor at ``plan`` (packed on its first use) and time ``t`` [s]."""
+        """Point the cursor at ``plan`` (its fields checked on its first use) and time
+        ``t`` [s]."""
         if plan is not self._plan:
-            ts = plan["t"]
-            k = len(ts)
-            # Writable C-ordered copies: the types the kernel is compiled for (a decoded
-            # message's arrays are read-only).
-            self._arrays = (
-                np.array(ts, dtype=np.float64),
-                np.concatenate([np.reshape(plan[f], (k, -1)) for f in _PACKED], axis=1),
-                np.array(plan["base_orientation"], dtype=np.float64, order="C"),
-                np.array(plan["base_angular_velocity"], dtype=np.float64, order="C"),
-                np.array(plan["phase"], dtype=np.float64),
-                np.array(plan["contact"], dtype=np.bool_, order="C"),
+            # The kernel reads the fields where they are (a decoded plan's are C-ordered
+            # float64 and bool); any other array is copied once per plan.
+            self._arrays = tuple(
+                _c_array(plan[f], np.bool_ if f == "contact" else np.float64) for f in _FIELDS
             )
-            self._walking = not np.all(plan["contact"])
+            self._walking = not all_stance(self._arrays[-1])
             self._plan = plan
         # Fresh outputs per tick: a Reference handed out earlier stays valid.
         self._row, self._quat, self._w_dot = np.empty(48), np.empty(4), np.empty(3)
