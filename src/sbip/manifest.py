@@ -147,3 +147,13 @@ def stack_manifests(backend_service: str = "sim") -> dict[str, Manifest]:
     for name in ("estimator", "planner", "wbc", *BUILTIN):
         out[name] = service_manifest(name)
     return out
+
+
+def producer_of(key: str, backend_service: str = "sim") -> str | None:
+    """The service of a stack whose manifest declares ``key`` as an output (None: none)."""
+    for name, manifest in stack_manifests(backend_service).items():
+        if name in BUILTIN:
+            continue
+        if key in (p.key for p in manifest.outputs):
+            return name
+    return None

@@ -157,6 +157,7 @@ class ServiceNode:
         self._status_period = 0.5
         # After the backend left, a state queue empty this long [s] ends the run.
         self._drain_s = 0.5
+        self._say_waiting_s = 2.0  # [s wall] a lockstep wait this long is logged, once
         self.gc = GcScheduler(
             int(rt_cfg.get("gc_every_ticks", 0)), float(rt_cfg.get("gc_idle_budget", 0.0))
         )
@@ -196,6 +197,17 @@ class ServiceNode:
         except MessageError as exc:
             self.reject(key, str(exc))
             return None
+
+    def _producer(self, key: str) -> str:
+        """Who publishes ``key``, for messages that say what a service waits for."""
+        from sbip.manifest import ManifestError, producer_of
+
+        backend = str(self.cfg.get("backend", {}).get("service", "sim"))
+        try:
+            name = producer_of(key, backend)
+        except (ManifestError, OSError):
+            name = None
+        return f"the {name}" if name else "its producer"
 
     def add_input(self, key: str, period: float, latency: float) -> None:
         """Subscribe to ``key`` produced every ``period`` [s], used ``latency`` [s] late."""
@@ -243,12 +255,28 @@ class ServiceNode:
             return None
         started = time.monotonic()
         deadline = started + self._wait_s
+        said = False
         with self._cond:
             while stamp not in entry.history:
                 if self.stop_event.is_set():
                     return None
+                if not said and time.monotonic() - started > self._say_waiting_s:
+                    said = True
+                    log.info(
+                        "%s: waiting for %s at %d ns from %s",
+                        self.name,
+                        key,
+                        stamp,
+                        self._producer(key),
+                    )
                 if self._backend_gone.is_set() and time.monotonic() - started > self._drain_s:
-                    log.info("%s: run over while waiting for %s at %d ns", self.name, key, stamp)
+                    log.info(
+                        "%s: run over while waiting for %s (from %s) at %d ns",
+                        self.name,
+                        key,
+                        self._producer(key),
+                        stamp,
+                    )
                     self.stop_event.set()
                     return None
                 newer = [s for s in entry.history if s > stamp]
@@ -265,7 +293,7 @@ class ServiceNode:
                 if left <= 0:
                     raise LockstepTimeoutError(
                         f"{self.name}: {key} at stamp {stamp} ns did not arrive within "
-                        f"{self._wait_s} s (is its producer running?)"
+                        f"{self._wait_s} s (is {self._producer(key)} running?)"
                     )
                 self._cond.wait(min(left, 0.1))
             return entry.history[stamp]

@@ -182,7 +182,7 @@ def test_hand_started_service_exits_when_the_backend_leaves(tmp_path, base_port,
         time.sleep(0.5)
         for k in range(5):
             sim.publish("robot/state", standing_state_payload(k * 5_000_000))
-        time.sleep(0.5)
+        time.sleep(3.0)  # the planner says what it waits for after 2 s
         sim.close()  # the backend leaves: its liveliness token goes with its session
         code = planner.wait(timeout=30)
         out = planner.stdout.read()
@@ -191,9 +191,10 @@ def test_hand_started_service_exits_when_the_backend_leaves(tmp_path, base_port,
             out = stop_process(planner)
         sim.close()
     assert code == 0, out
-    assert "the backend 'sim' has left" in out and "estimator/terrain" in out
+    assert "the backend 'sim' has left" in out
+    assert "waiting for estimator/terrain" in out and "from the estimator" in out
     fault_report(
         "hand-started planner, estimator never started, backend leaves",
         "planner names the input it waits for and exits with the run",
-        f"exit {code}, log names estimator/terrain",
+        f"exit {code}, log: 'waiting for estimator/terrain ... from the estimator'",
     )
