@@ -139,7 +139,8 @@ class CommandBox:
                 if left <= 0:
                     raise LockstepTimeoutError(
                         f"sim: no robot/command for the state at {stamp} ns within {timeout} s "
-                        "(is the wbc running?)"
+                        "(is the wbc running? A wbc that waits for its own inputs says which "
+                        "in its log)"
                     )
                 self.cond.wait(min(left, 0.1))
             msg, reason = self.by_stamp.pop(stamp)
