@@ -155,3 +155,52 @@ def start_recorder(tmp_path, base_port: int, ns: str = "sbip"):
         text=True,
     )
     return proc, path
+
+
+def start_stack(path, base_port: int, *flags: str) -> subprocess.Popen:
+    """``sbip up`` recording to ``path`` on ``base_port``, output captured (text)."""
+    return subprocess.Popen(
+        sbip_cmd("up", "--record", str(path), "--base-port", str(base_port), "--no-kpi", *flags),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+
+def wait_recorded_states(path, n: int, timeout: float = 120.0) -> None:
+    """Block until the recording being written holds ``n`` robot/state messages."""
+    import time
+
+    from sbip.mcap_io import read_messages
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if path.is_file() and sum(1 for m in read_messages(path, {"robot/state"})) >= n:
+            return
+        time.sleep(0.2)
+    raise AssertionError(f"fewer than {n} states recorded in {timeout} s")
+
+
+def kill_matching(pattern: str) -> int:
+    """SIGKILL every process whose command line matches ``pattern``; the time [ns]."""
+    import time
+
+    pids = subprocess.run(["pgrep", "-f", pattern], capture_output=True, text=True).stdout.split()
+    assert pids, f"no process matches {pattern!r}"
+    for pid in pids:
+        subprocess.run(["kill", "-9", pid], check=True)
+    return time.time_ns()
+
+
+def decoded_messages(path, key: str) -> list[tuple[int, dict]]:
+    """(log time, decoded message) of every valid message of ``key`` in a recording."""
+    from sbip.mcap_io import read_messages
+    from sbip.messages import MessageError
+
+    out = []
+    for m in read_messages(path, {key}):
+        try:
+            out.append((m.log_time, m.decode()))
+        except MessageError:
+            pass
+    return out

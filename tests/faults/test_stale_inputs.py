@@ -3,62 +3,27 @@ stack; the WBC names the stale plan within ``wbc.plan_max_age``, holds the stanc
 the joints past ``wbc.damp_after``, says so on its status, and the robot stops walking."""
 
 import re
-import subprocess
-import time
 
 import numpy as np
 
 from sbip.config import resolve
 from sbip.mcap_io import read_messages
-from sbip.messages import MessageError
-from sbip.testing import sbip_cmd
-
-
-# The helpers of test_supervision.py (test modules do not import each other here).
-def _up(path, base_port, *flags):
-    return subprocess.Popen(
-        sbip_cmd("up", "--record", str(path), "--base-port", str(base_port), "--no-kpi", *flags),
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-
-
-def _wait_states(path, n, timeout=120.0):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if path.is_file() and sum(1 for m in read_messages(path, {"robot/state"})) >= n:
-            return
-        time.sleep(0.2)
-    raise AssertionError(f"fewer than {n} states recorded in {timeout} s")
-
-
-def _kill(pattern):
-    pids = subprocess.run(["pgrep", "-f", pattern], capture_output=True, text=True).stdout.split()
-    assert pids, f"no process matches {pattern!r}"
-    for pid in pids:
-        subprocess.run(["kill", "-9", pid], check=True)
-    return time.time_ns()
-
-
-def _decoded(path, key):
-    out = []
-    for m in read_messages(path, {key}):
-        try:
-            out.append((m.log_time, m.decode()))
-        except MessageError:
-            pass
-    return out
+from sbip.testing import (
+    decoded_messages,
+    kill_matching,
+    start_stack,
+    wait_recorded_states,
+)
 
 
 def test_realtime_dead_planner_holds_then_damps(tmp_path, base_port, fault_report):
     cfg = resolve("anymal_c")
     wcfg, dt = cfg["wbc"], 1.0 / cfg["rates"]["control_hz"]
     path = tmp_path / "stale.mcap"
-    proc = _up(path, base_port, "--mode", "realtime", "--duration", "8")
+    proc = start_stack(path, base_port, "--mode", "realtime", "--duration", "8")
     try:
-        _wait_states(path, 500)  # 2.5 s of robot time: walking since command.start_time
-        killed = _kill(f"service planner.*--base-port {base_port}")
+        wait_recorded_states(path, 500)  # 2.5 s of robot time: walking since command.start_time
+        killed = kill_matching(f"service planner.*--base-port {base_port}")
         out, err = proc.communicate(timeout=120)
     finally:
         proc.kill()
@@ -93,7 +58,7 @@ def test_realtime_dead_planner_holds_then_damps(tmp_path, base_port, fault_repor
     np.testing.assert_array_equal(after[-1]["kd"], cfg["sim"]["damping_gain"])
 
     # The status says so: state "damping" (from the WBC's next status on), ages in the note.
-    status = [msg for t, msg in _decoded(path, "wbc/status") if msg["alive"] and t > killed]
+    status = [msg for t, msg in decoded_messages(path, "wbc/status") if msg["alive"] and t > killed]
     states_seen = [msg["state"] for msg in status]
     assert "damping" in states_seen, states_seen
     damping_status = next(msg for msg in status if msg["state"] == "damping")

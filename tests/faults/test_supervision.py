@@ -16,55 +16,23 @@ from mcap.reader import make_reader
 
 from sbip.launcher import segment_path
 from sbip.mcap_io import read_messages
-from sbip.messages import MessageError
-from sbip.testing import sbip_cmd
-
-
-def _up(path, base_port, *flags):
-    return subprocess.Popen(
-        sbip_cmd("up", "--record", str(path), "--base-port", str(base_port), "--no-kpi", *flags),
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-
-
-def _wait_states(path, n, timeout=120.0):
-    """Block until the recording being written holds ``n`` robot/state messages."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if path.is_file() and sum(1 for m in read_messages(path, {"robot/state"})) >= n:
-            return
-        time.sleep(0.2)
-    raise AssertionError(f"fewer than {n} states recorded in {timeout} s")
-
-
-def _kill(pattern):
-    pids = subprocess.run(["pgrep", "-f", pattern], capture_output=True, text=True).stdout.split()
-    assert pids, f"no process matches {pattern!r}"
-    for pid in pids:
-        subprocess.run(["kill", "-9", pid], check=True)
-    return time.time_ns()
-
-
-def _decoded(path, key):
-    out = []
-    for m in read_messages(path, {key}):
-        try:
-            out.append((m.log_time, m.decode()))
-        except MessageError:
-            pass
-    return out
+from sbip.testing import (
+    decoded_messages,
+    kill_matching,
+    sbip_cmd,
+    start_stack,
+    wait_recorded_states,
+)
 
 
 def test_realtime_dead_wbc_leaves_the_robot_in_safe_mode_until_the_end(
     tmp_path, base_port, fault_report
 ):
     path = tmp_path / "rt.mcap"
-    proc = _up(path, base_port, "--mode", "realtime", "--duration", "8")
+    proc = start_stack(path, base_port, "--mode", "realtime", "--duration", "8")
     try:
-        _wait_states(path, 400)  # 2 s of robot time at 200 Hz
-        killed = _kill(f"service wbc.*--base-port {base_port}")
+        wait_recorded_states(path, 400)  # 2 s of robot time at 200 Hz
+        killed = kill_matching(f"service wbc.*--base-port {base_port}")
         out, err = proc.communicate(timeout=120)
     finally:
         proc.kill()
@@ -72,10 +40,10 @@ def test_realtime_dead_wbc_leaves_the_robot_in_safe_mode_until_the_end(
     assert err.count("wbc died") == 1, err
     states = [m.stamp for m in read_messages(path, {"robot/state"})]
     assert states[-1] >= 7.9e9  # the backend ran to --duration without its controller
-    status = _decoded(path, "sim/status")
+    status = decoded_messages(path, "sim/status")
     late = [msg for t, msg in status if t > killed + 300_000_000 and msg["alive"]]
     assert late and all(msg["state"] == "safe_mode" for msg in late), [m["state"] for m in late]
-    truth = _decoded(path, "sim/truth")
+    truth = decoded_messages(path, "sim/truth")
     assert truth[-1][1]["safe_mode"]
     first_safe = next(t for t, m in truth if t > killed and m["safe_mode"])
     fault_report(
@@ -89,10 +57,10 @@ def test_realtime_dead_wbc_leaves_the_robot_in_safe_mode_until_the_end(
 
 def test_lockstep_dead_controller_ends_the_run_and_is_named(tmp_path, base_port, fault_report):
     path = tmp_path / "ls.mcap"
-    proc = _up(path, base_port, "--duration", "60")
+    proc = start_stack(path, base_port, "--duration", "60")
     try:
-        _wait_states(path, 200)
-        _kill(f"service planner.*--base-port {base_port}")
+        wait_recorded_states(path, 200)
+        kill_matching(f"service planner.*--base-port {base_port}")
         out, err = proc.communicate(timeout=60)
     finally:
         proc.kill()
@@ -111,11 +79,11 @@ def test_dead_recorder_restarts_into_a_segment_and_the_robot_goes_on(
     tmp_path, base_port, fault_report
 ):
     path = tmp_path / "seg.mcap"
-    proc = _up(path, base_port, "--mode", "realtime", "--duration", "8")
+    proc = start_stack(path, base_port, "--mode", "realtime", "--duration", "8")
     try:
-        _wait_states(path, 400)
+        wait_recorded_states(path, 400)
         # The recording one, not its warm spare (whose command line ends in --standby).
-        _kill(f"service recorder .*--base-port {base_port} .*--expect [^ ]*$")
+        kill_matching(f"service recorder .*--base-port {base_port} .*--expect [^ ]*$")
         out, err = proc.communicate(timeout=120)
     finally:
         proc.kill()
@@ -147,7 +115,7 @@ def test_busy_port_is_one_line_naming_it_and_the_flag(tmp_path, base_port, fault
     with socket.socket() as s:
         s.bind(("127.0.0.1", base_port))  # the sim's port of this stack
         s.listen()
-        proc = _up(tmp_path / "busy.mcap", base_port, "--duration", "1")
+        proc = start_stack(tmp_path / "busy.mcap", base_port, "--duration", "1")
         out, err = proc.communicate(timeout=120)
     assert proc.returncode != 0
     lines = [ln for ln in err.splitlines() if f"port {base_port}" in ln]
