@@ -11,34 +11,14 @@ Run: ``sbip service estimator --robot anymal_c`` (``--help`` for the flags).
 from __future__ import annotations
 
 import logging
-import math
 from typing import Any
 
 import numpy as np
 
 from sbip.args import config_from_args, service_args
-from sbip.node import NS_PER_S, ServiceNode, setup_logging
+from sbip.node import NS_PER_S, ServiceNode, all_finite, setup_logging
 from sbip.robot_model import build_robot_model
 from sbip_estimator.core import EstimatorParams, TerrainEstimator, contact_at
-
-_FLOATS = (float, np.floating)
-
-
-def all_finite(fields: dict[str, Any], skip: tuple[str, ...] = ()) -> bool:
-    """Every number in ``fields`` (but the ``skip`` keys) is finite: the check of
-    ``np.all(np.isfinite(v))`` per field, with math.isfinite for scalars and one
-    ``isfinite`` over all the arrays' elements together."""
-    arrays = []
-    for key, value in fields.items():
-        if key in skip:
-            continue
-        if isinstance(value, _FLOATS):
-            if not math.isfinite(value):
-                return False
-        else:
-            arrays.append(value.ravel() if isinstance(value, np.ndarray) else np.ravel(value))
-    return not arrays or bool(np.isfinite(np.concatenate(arrays)).all())
-
 
 log = logging.getLogger("sbip")
 

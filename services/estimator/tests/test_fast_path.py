@@ -101,7 +101,7 @@ def test_plane_helpers_match_sbip_plane() -> None:
 
 
 def test_node_finite_check_matches_the_per_field_one() -> None:
-    from sbip_estimator.node import all_finite
+    from sbip.node import all_finite
 
     base = {
         "plane": np.zeros(3),

@@ -15,7 +15,6 @@ Run: ``sbip service planner --robot anymal_c --planner soft`` (``--help`` for th
 from __future__ import annotations
 
 import logging
-import math
 import threading
 from typing import Any
 
@@ -23,30 +22,12 @@ import numpy as np
 
 from sbip.args import config_from_args, service_args
 from sbip.messages import MessageError, decode
-from sbip.node import NS_PER_S, ServiceNode, setup_logging
+from sbip.node import NS_PER_S, ServiceNode, all_finite, setup_logging
 from sbip.robot_model import build_robot_model
 from sbip_planner.command import command_profile
 from sbip_planner.planner import MotionPlanner
 
 log = logging.getLogger("sbip")
-
-_FLOATS = (float, np.floating)
-
-
-def all_finite(fields: dict[str, Any], skip: tuple[str, ...] = ()) -> bool:
-    """Every number in ``fields`` (but the ``skip`` keys) is finite: the check of
-    ``np.all(np.isfinite(v))`` per field, with math.isfinite for scalars and one
-    ``isfinite`` over all the arrays' elements together."""
-    arrays = []
-    for key, value in fields.items():
-        if key in skip:
-            continue
-        if isinstance(value, _FLOATS):
-            if not math.isfinite(value):
-                return False
-        else:
-            arrays.append(value.ravel() if isinstance(value, np.ndarray) else np.ravel(value))
-    return not arrays or bool(np.isfinite(np.concatenate(arrays)).all())
 
 
 class PlannerTick:

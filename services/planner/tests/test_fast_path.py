@@ -337,7 +337,7 @@ def test_time_varying_models_match_the_reference() -> None:
 
 
 def test_node_finite_check_matches_the_per_field_one() -> None:
-    from sbip_planner.node import all_finite
+    from sbip.node import all_finite
 
     rng = np.random.default_rng(6)
     base = {
