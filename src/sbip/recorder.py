@@ -171,10 +171,10 @@ def run(
     namespace: str | None = None,
     listen: list[str] | None = None,
     connect: list[str] | None = None,
-    flush_period: float = 0.25,
+    flush_period: float | None = None,
     expect: list[str] | None = None,
     segment: int = 0,
-    queue_limit: int = 100_000,
+    queue_limit: int | None = None,
 ) -> int:
     """Record until SIGINT/SIGTERM. Returns 0, or 4 if a lockstep gap was found.
 
@@ -199,6 +199,9 @@ def run(
     # The callback never blocks Zenoh (a slow recorder must not stall the robot's
     # publishers); past ``queue_limit`` waiting messages it drops and counts instead, so
     # memory stays bounded.
+    rec_cfg = cfg.get("recorder", {})
+    flush_period = float(rec_cfg["flush_period"]) if flush_period is None else flush_period
+    queue_limit = int(rec_cfg["queue_limit"]) if queue_limit is None else queue_limit
     inbox: queue.Queue = queue.Queue(maxsize=queue_limit)
     statuses: dict[str, dict] = {}
     dropped = [0]
