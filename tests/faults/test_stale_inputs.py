@@ -22,7 +22,9 @@ def test_realtime_dead_planner_holds_then_damps(tmp_path, base_port, fault_repor
     path = tmp_path / "stale.mcap"
     # --rt: on 2 cores the robot's side needs the CPU first to walk in realtime at all
     # (docs/decisions.md); without it a loaded CI host can fell the robot before the kill.
-    proc = start_stack(path, base_port, "--mode", "realtime", "--rt", "--duration", "8")
+    # 14 s: the kill waits for 500 recorded states, and under --rt the recorder (lowest
+    # priority) lags the robot by seconds, so the kill may come late in robot time.
+    proc = start_stack(path, base_port, "--mode", "realtime", "--rt", "--duration", "14")
     try:
         wait_recorded_states(path, 500)  # 2.5 s of robot time: walking since command.start_time
         killed = kill_matching(f"service planner.*--base-port {base_port}")
@@ -33,7 +35,7 @@ def test_realtime_dead_planner_holds_then_damps(tmp_path, base_port, fault_repor
     plans = [m.stamp for m in read_messages(path, {"planner/plan"})]
     last_plan = plans[-1] / 1e9  # robot time of the last plan (its header stamp)
     states = [(m.stamp / 1e9, m.decode()["q"]) for m in read_messages(path, {"robot/state"})]
-    assert states[-1][0] >= 7.9  # the backend ran to --duration
+    assert states[-1][0] >= 13.9  # the backend ran to --duration
     fell = [m.stamp / 1e9 for m in read_messages(path, {"sim/truth"}) if m.decode()["base_contact"]]
     assert not fell or fell[0] > last_plan, (
         f"the robot fell at {fell[0]:.2f} s, before the planner was killed: realtime walking "
@@ -77,6 +79,7 @@ def test_realtime_dead_planner_holds_then_damps(tmp_path, base_port, fault_repor
     walk = (t > last_plan - 1.0) & (t <= last_plan)
     speed_walking = np.linalg.norm(xy[walk][-1] - xy[walk][0]) / (t[walk][-1] - t[walk][0])
     later = t >= t_damp + 1.0  # after the damped collapse onto the belly
+    assert later.sum() > 200, f"too little robot time after damping at {t_damp:.2f} s"
     travel_after = float(np.linalg.norm(xy[later][-1] - xy[later][0]))
     span_after = float(t[later][-1] - t[later][0])
     assert travel_after < 0.2 * speed_walking * span_after, (travel_after, speed_walking)
