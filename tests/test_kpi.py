@@ -174,6 +174,13 @@ def test_fall_detected_at_its_time_with_the_command_speed():
     assert k["cmd_speed_at_fall"] == pytest.approx(0.5)
     k = compute_kpis(**rec, base_contact=np.zeros(n, bool), leg_contact=np.zeros(n, bool))
     assert k["fell"] == 0.0 and math.isnan(k["fall_time"])
+    # A fallen state from another detector counts the same, and names its source.
+    fallen = t >= 3.0
+    k = compute_kpis(**rec, base_contact=base, fallen=fallen, fall_source="state")
+    assert (k["fell"], k["fall_time"], k["fall_source"]) == (1.0, pytest.approx(3.0), "state")
+    # No fall flags at all: unknown, never "did not fall".
+    k = compute_kpis(**rec)
+    assert math.isnan(k["fell"]) and k["fall_source"] is None
 
 
 def test_window_helpers_and_errors():

@@ -24,8 +24,11 @@ before, to the end; both ends configurable):
   distance / duration [m/s].
 
 Over the whole recording: ``fell`` (1.0 if the base or a leg other than a foot ever
-touched the ground, else 0.0), ``fall_time`` [s] (first such sample, NaN if none) and
-``cmd_speed_at_fall`` [m/s] (NaN if none; Table IV's "velocity reached").
+touched the ground, or a ``fallen`` flag was set, else 0.0; NaN when no fall flags are
+given: unknown, never 0), ``fall_time`` [s] (first such sample, NaN if none) and
+``cmd_speed_at_fall`` [m/s] (NaN if none; Table IV's "velocity reached"). ``fall_source``
+names where the flags came from (``"truth"``: the emulator's contacts, ``"state"``: the
+measured state, ``sbip.falls``; None: unknown).
 
 Integrals use each sample's hold time ``dt_i = t_{i+1} - t_i`` (0 for the last sample),
 so a quantity constant over ``[t_a, t_b]`` integrates to exactly ``value * (t_b - t_a)``.
@@ -150,12 +153,14 @@ def compute_kpis(
     base_quaternion: np.ndarray | None = None,
     base_contact: np.ndarray | None = None,
     leg_contact: np.ndarray | None = None,
+    fallen: np.ndarray | None = None,
+    fall_source: str | None = None,
     t_start: float | None = None,
     t_end: float | None = None,
     start_delay: float = 0.0,
     command_threshold: float = 1e-9,
     gravity: float = GRAVITY,
-) -> dict[str, float]:
+) -> dict[str, float | str | None]:
     """All KPIs of one run (see the module docstring for the definitions).
 
     Args:
@@ -169,6 +174,8 @@ def compute_kpis(
         mass: robot mass [kg].
         base_yaw: [N] base yaw [rad]; or give ``base_quaternion`` [N, 4] x y z w.
         base_contact, leg_contact: [N] flags of base / non-foot leg contact (falls).
+        fallen: [N] flags of a fallen state from another detector (``sbip.falls``).
+        fall_source: where the fall flags come from (returned as ``fall_source``).
         t_start: window start [s]; None: the first non-zero command (+ ``start_delay``).
         t_end: window end [s]; None: the last sample.
         start_delay: [s] added to the automatic start (e.g. to skip the gait start).
@@ -178,7 +185,7 @@ def compute_kpis(
     Returns:
         Dict of floats: h_rmse, l_rmse, slip, slip_per_m, cot_paper, cot_mech,
         cot_mech_net, distance, progress, mean_speed, duration, t_start, t_end, n_samples,
-        fell, fall_time, cmd_speed_at_fall.
+        fell, fall_time, cmd_speed_at_fall (floats), fall_source (str or None).
 
     Raises:
         ValueError: inconsistent shapes, no yaw source, or an empty window.
@@ -197,9 +204,11 @@ def compute_kpis(
             raise ValueError("give base_yaw or base_quaternion")
         base_yaw = yaw_from_quaternion(_check("base_quaternion", base_quaternion, (n, 4)))
     yaw = _check("base_yaw", base_yaw, (n,)).astype(float)
-    for name, flags in (("base_contact", base_contact), ("leg_contact", leg_contact)):
+    fall_flags = (("base_contact", base_contact), ("leg_contact", leg_contact), ("fallen", fallen))
+    for name, flags in fall_flags:
         if flags is not None:
             _check(name, flags, (n,))
+    fall_known = any(flags is not None for _, flags in fall_flags)
 
     dt_all = hold_times(t)
     if t_start is None:
@@ -230,7 +239,7 @@ def compute_kpis(
     weight_distance = mass * gravity * distance
     tau_w, qd_w = tau[window], qd[window]
 
-    fall_time = first_contact_time(t, base_contact, leg_contact)
+    fall_time = first_contact_time(t, base_contact, leg_contact, fallen)
     if math.isnan(fall_time):
         cmd_at_fall = math.nan
     else:
@@ -252,7 +261,8 @@ def compute_kpis(
         "t_start": float(t_start),
         "t_end": float(t_end),
         "n_samples": float(window.sum()),
-        "fell": 0.0 if math.isnan(fall_time) else 1.0,
+        "fell": (0.0 if math.isnan(fall_time) else 1.0) if fall_known else math.nan,
         "fall_time": fall_time,
         "cmd_speed_at_fall": cmd_at_fall,
+        "fall_source": fall_source if fall_known else None,
     }

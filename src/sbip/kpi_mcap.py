@@ -7,7 +7,11 @@ Streams used, aligned on the robot/state stamps:
   an adapter publishes a truth-like key);
 - torques: ``sim/truth.tau_applied``, else ``robot/state.tau_measured``;
 - joint velocities: ``robot/state.v[6:]``;
-- command: the ``cmd_vel`` the planner used (``planner/plan``), held between plans.
+- command: the ``cmd_vel`` the planner used (``planner/plan``), held between plans;
+- falls: ``sim/truth``'s base and leg contacts (``fall_source = "truth"``), else the
+  measured state (``sbip.falls``: tilt, base height above the ground under the first
+  state's feet, legs folded; ``"state"``); without a recorded config (no robot model for
+  the kinematics) ``fell`` is NaN (unknown) and ``fall_source`` None.
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from sbip.falls import fall_limits, fallen_from_state, ground_from_feet
 from sbip.kpi import compute_kpis
 from sbip.mcap_io import read_messages, recorded_config
 from sbip.messages import MessageError
@@ -71,6 +76,47 @@ def _robot_mass(cfg: dict[str, Any] | None) -> float:
     return build_robot_model(cfg["robot"]).mass
 
 
+def _falls_config(cfg: dict[str, Any]) -> dict[str, Any]:
+    """The recorded ``[falls]`` section over today's defaults for the recorded robot (a
+    recording made before the section existed is scored with today's limits)."""
+    from sbip.config import ConfigError, deep_merge, resolve
+
+    try:
+        today = resolve(cfg["robot"]["name"], terrain="rigid").get("falls", {})
+    except ConfigError:
+        today = {}
+    return deep_merge(today, cfg.get("falls", {}))
+
+
+def foot_positions(robot: Any, q: np.ndarray) -> np.ndarray:
+    """World foot positions [N, F, 3] of configurations q [N, nq] (Pinocchio)."""
+    import pinocchio as pin
+
+    data = robot.model.createData()
+    out = np.empty((len(q), len(robot.foot_frame_ids), 3))
+    for i, qi in enumerate(q):
+        pin.framesForwardKinematics(robot.model, data, qi)
+        for j, fid in enumerate(robot.foot_frame_ids):
+            out[i, j] = data.oMf[fid].translation
+    return out
+
+
+def state_falls(cfg: dict[str, Any], q: np.ndarray) -> np.ndarray:
+    """Per-state fall flags [N] from the measured configurations q [N, nq] alone."""
+    from sbip.robot_model import build_robot_model
+
+    robot = build_robot_model(cfg["robot"])
+    radius = float(cfg["robot"]["foot_radius"])
+    standing = foot_positions(robot, robot.q_standing[None])[0]
+    standing_height = float(robot.q_standing[2] - standing[:, 2].mean()) + radius
+    limits = fall_limits(
+        _falls_config(cfg), standing_height, robot.mass, float(cfg["terrain"]["kp"])
+    )
+    feet = foot_positions(robot, q)
+    ground = ground_from_feet(feet[0], radius)  # the robot starts standing on the ground
+    return fallen_from_state(q[:, :3], q[:, 3:7], feet, ground, limits, radius)["fallen"]
+
+
 def kpis_from_mcap(path: str | Path, mass: float | None = None, **window: Any) -> dict[str, float]:
     """All KPIs of a recording (see ``sbip.kpi.compute_kpis`` for definitions)."""
     streams = load_streams(path)
@@ -96,6 +142,9 @@ def kpis_from_mcap(path: str | Path, mass: float | None = None, **window: Any) -
         contact = np.zeros((len(states), 4), bool)
         tau = np.array([s["tau_measured"] for s in states])
         base_contact = leg_contact = None
+    cfg = recorded_config(path)
+    fallen = None if use_truth or cfg is None else state_falls(cfg, q)
+    fall_source = "truth" if use_truth else ("state" if fallen is not None else None)
     cmd = np.zeros((len(states), 3))
     cmds = streams["cmds"]
     if cmds:
@@ -103,7 +152,6 @@ def kpis_from_mcap(path: str | Path, mass: float | None = None, **window: Any) -
         idx = np.searchsorted(stamps, t_ns, side="right") - 1
         values = np.array([c[1] for c in cmds])
         cmd[idx >= 0] = values[idx[idx >= 0]]
-    cfg = recorded_config(path)
     if not np.any(np.hypot(cmd[:, 0], cmd[:, 1]) > 1e-9) and window.get("t_start") is None:
         # The run ended (a fall) before the command started: score it from the start.
         window = {**window, "t_start": float(t_ns[0] / 1e9)}
@@ -120,6 +168,8 @@ def kpis_from_mcap(path: str | Path, mass: float | None = None, **window: Any) -
         base_quaternion=quat,
         base_contact=base_contact,
         leg_contact=leg_contact,
+        fallen=fallen,
+        fall_source=fall_source,
         **window,
     )
     if not use_truth:
@@ -150,7 +200,7 @@ LABELS = [
     ("cot_mech", "cost of transport, conventional: sum|tau qdot| dt / (m g d), lower is better"),
     ("distance", "distance travelled [m]"),
     ("mean_speed", "mean speed [m/s]"),
-    ("fell", "fell (1 = base or leg touched the terrain)"),
+    ("fell", "fell (1: base or leg touched the terrain, or fallen state; nan: unknown)"),
     ("fall_time", "time of the fall [s]"),
 ]
 
@@ -204,6 +254,10 @@ def format_kpis(k: dict[str, Any]) -> str:
     for key, label in LABELS:
         value = k.get(key, math.nan)
         lines.append(f"  {label:<78} {value:.6g}")
+    lines.append(
+        f"  {'fall detected from (truth: sim/truth contacts, state: robot/state)':<78} "
+        f"{k.get('fall_source') or 'unknown'}"
+    )
     return "\n".join(lines)
 
 
