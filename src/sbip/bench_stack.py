@@ -120,7 +120,7 @@ def stack_figures(record: str | Path, cfg: dict[str, Any], launched_ns: int) -> 
         "state_to_command_us": _pct(np.array(latencies)),
         "commands_matched": len(latencies),
         "services": services,
-        "fell": bool(kpis.get("fell", 0.0)),
+        "fell": kpis.get("fell") == 1.0,  # NaN (unknown) is not a fall
     }
 
 
