@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from sbip.experiments import markdown_table, plan_runs, summarise
+from sbip.experiments import markdown_table, plan_runs, relative_text, summarise
 from sbip.mcap_io import recorded_config
 from sbip.testing import run_sbip
 
@@ -32,7 +32,7 @@ def test_plans_have_the_papers_configurations():
         plan_runs("table9", 1)
 
 
-def row(combo, seed, h, cot):
+def row(combo, seed, h, cot, fell=0.0, fall_time=math.nan):
     return {
         "robot": "anymal_c",
         "terrain": "soft_anymal",
@@ -41,6 +41,9 @@ def row(combo, seed, h, cot):
         "seed": seed,
         "h_rmse": h,
         "cot_paper": cot,
+        "fell": fell,
+        "fall_time": fall_time,
+        "fall_source": "truth",
     }
 
 
@@ -61,6 +64,43 @@ def test_summary_mean_std_and_relative_change_against_rcrp():
     assert math.isnan(summary["SC+SP"]["slip_mean"])  # KPI missing from the rows
     table = markdown_table(list(summary.values()), ("h_rmse",))
     assert "-25 %" in table
+
+
+def test_no_relative_change_against_a_baseline_that_fell():
+    """RC+RP fell in 2 of 3 runs: its mean RMSE averages walks with falls, so SC+SP's
+    change against it is n/a with the fall count; fall KPIs are still compared."""
+    rows = [
+        row("RC+RP", 0, 0.70, 2.0, fell=1.0, fall_time=1.6),
+        row("RC+RP", 1, 0.60, 2.0, fell=1.0, fall_time=1.8),
+        row("RC+RP", 2, 0.05, 2.0),
+        row("SC+SP", 0, 0.04, 1.0),
+        row("SC+SP", 1, 0.04, 1.0, fell=1.0, fall_time=3.4),
+        row("SC+SP", 2, 0.04, 1.0),
+    ]
+    summary = summarise(rows)
+    by = {e["combo"]: e for e in summary}
+    sc, rc = by["SC+SP"], by["RC+RP"]
+    assert (rc["falls"], sc["falls"]) == (2, 1)
+    assert math.isnan(sc["h_rmse_rel"]) and math.isnan(sc["cot_paper_rel"])
+    assert sc["fall_time_rel"] == pytest.approx((3.4 - 1.7) / 1.7)
+    assert relative_text(sc, rc, "h_rmse") == "n/a (baseline fell 2/3)"
+    assert relative_text(sc, rc, "fall_time") == "+100 %"
+    table = markdown_table(summary, ("h_rmse", "fall_time", "fell"))
+    sc_line = next(line for line in table.splitlines() if "SC+SP" in line)
+    assert "| 0.04 ± 0 (n/a (baseline fell 2/3)) | 3.4 ± 0 (+100 %) | 1/3 |" in sc_line
+    assert "| 2/3 |" in table and "| 1/3 |" in table
+    # A summary written before the fall counts existed: fell_mean x runs.
+    old = {k: v for k, v in rc.items() if k not in ("falls", "falls_unknown")}
+    assert relative_text(sc, old, "l_rmse") == "n/a (baseline fell 2/3)"
+    # A baseline whose falls are unknown (no sim/truth, no robot model) is not compared.
+    rows[2]["fell"] = math.nan
+    rows[0]["fell"] = rows[1]["fell"] = 0.0
+    by = {e["combo"]: e for e in summarise(rows)}
+    assert relative_text(by["SC+SP"], by["RC+RP"], "h_rmse") == "n/a (baseline falls unknown)"
+    # A baseline that walked every run: a percentage.
+    rows[2]["fell"] = 0.0
+    by = {e["combo"]: e for e in summarise(rows)}
+    assert relative_text(by["SC+SP"], by["RC+RP"], "h_rmse") == "-91 %"
 
 
 def test_an_ablation_experiment_runs_its_subset_with_its_config(tmp_path):

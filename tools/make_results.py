@@ -9,6 +9,8 @@ import json
 import math
 from pathlib import Path
 
+from sbip.experiments import fall_count, relative_text, summary_markdown
+
 ROOT = Path(__file__).resolve().parent.parent
 
 PAPER_T3 = {  # relative change SC+SP vs RC+RP: h_rmse, l_rmse, slip, CoT (63)
@@ -17,10 +19,6 @@ PAPER_T3 = {  # relative change SC+SP vs RC+RP: h_rmse, l_rmse, slip, CoT (63)
     ("solo12", "rigid"): (0.9, 0.6, -0.4, 1),
     ("solo12", "soft_solo"): (-10, -50, 1, -58),
 }
-
-
-def pct(x: float) -> str:
-    return "n/a" if x is None or math.isnan(x) else f"{x * 100:+.0f} %"
 
 
 def num(x: float) -> str:
@@ -39,10 +37,10 @@ def table3(summary: list[dict]) -> str:
         if sc is None or rc is None:
             continue
         cells = [
-            f"{pct(sc[f'{k}_rel'])} ({p:+g} %)"
+            f"{relative_text(sc, rc, k)} ({p:+g} %)"
             for k, p in zip(("h_rmse", "l_rmse", "slip", "cot_tau2"), paper, strict=True)
         ]
-        fell = f"{rc['fell_mean'] * rc['runs']:.0f}/{rc['runs']} / {sc['fell_mean'] * sc['runs']:.0f}/{sc['runs']}"
+        fell = f"{fall_count(rc):.0f}/{rc['runs']} / {fall_count(sc):.0f}/{sc['runs']}"
         rows.append(f"| {terrain} - {robot} | {sc['runs']} | {fell} | " + " | ".join(cells) + " |")
     return "\n".join(rows)
 
@@ -81,13 +79,10 @@ def table5(summary: list[dict]) -> str:
         if sc is None or rc is None:
             continue
         cells = [
-            f"{pct(sc[f'{k}_rel'])} ({p:+g} %)"
+            f"{relative_text(sc, rc, k)} ({p:+g} %)"
             for k, p in zip(("h_rmse", "l_rmse", "cot_tau2"), paper, strict=True)
         ]
-        fell = (
-            f"{rc['fell_mean'] * rc['runs']:.0f}/{rc['runs']} / "
-            f"{sc['fell_mean'] * sc['runs']:.0f}/{sc['runs']}"
-        )
+        fell = f"{fall_count(rc):.0f}/{rc['runs']} / {fall_count(sc):.0f}/{sc['runs']}"
         rows.append(f"| {inc:g} deg | {fell} | " + " | ".join(cells) + " |")
     return "\n".join(rows)
 
@@ -177,7 +172,7 @@ def main() -> None:
             )
             continue
         summary = json.loads(path.read_text())
-        runs_md = (ROOT / "results" / name / "summary.md").read_text()
+        runs_md = summary_markdown(name, summary)
         section = [
             f"## {name}\n",
             f"Command: `sbip experiment {name} --runs 3 --out results/{name}`\n",

@@ -55,6 +55,12 @@ KPIS = (
     "fall_time",
     "cmd_speed_at_fall",
 )
+# KPIs that measure the fall itself: compared with a baseline that fell as they are (Table
+# IV's runs all end in a fall). Every other KPI of a baseline that fell in any run averages
+# a walk with a fall: its relative change is not computed (n/a, with the fall count).
+FALL_KPIS = ("fell", "fall_time", "cmd_speed_at_fall")
+# Per-run fields kept beside the KPIs (not averaged).
+RUN_FIELDS = (*KPIS, "fall_source")
 
 
 @dataclass(frozen=True)
@@ -191,7 +197,7 @@ def run_one(
         row.pop("extra")
         try:
             k = kpis_from_mcap(mcap)
-            row.update({key: v for key, v in k.items() if key in KPIS})
+            row.update({key: v for key, v in k.items() if key in RUN_FIELDS})
         except (ValueError, FileNotFoundError) as exc:
             k, row["error"] = {}, str(exc)
         # A run stopped early (Ctrl-C) also has a clean file: keep only complete ones.
@@ -232,12 +238,20 @@ def run_one(
     }
     row.pop("extra")
     try:
-        row.update({k: v for k, v in kpis_from_mcap(mcap).items() if k in KPIS})
+        row.update({k: v for k, v in kpis_from_mcap(mcap).items() if k in RUN_FIELDS})
     except (ValueError, FileNotFoundError) as exc:
         row["error"] = str(exc)
     if proc.returncode != 0:
         row["error"] = (row.get("error", "") + " " + proc.stderr[-500:]).strip()
     return row
+
+
+def _float(value: Any) -> float:
+    """A KPI value of a run (a float, or a string read back from runs.csv); NaN if none."""
+    try:
+        return float(value) if value not in (None, "") else math.nan
+    except ValueError:
+        return math.nan
 
 
 def _mean_std(values: list[float]) -> tuple[float, float]:
@@ -247,9 +261,46 @@ def _mean_std(values: list[float]) -> tuple[float, float]:
     return float(arr.mean()), float(arr.std(ddof=0))
 
 
+def fall_count(entry: dict[str, Any]) -> float:
+    """Runs of a summary entry that fell; NaN when a run's fall is unknown (``fell`` NaN:
+    no sim/truth and no robot model). Summaries written before ``falls`` existed scored
+    every run with sim/truth: ``fell_mean`` x runs."""
+    if "falls" not in entry:
+        return entry["fell_mean"] * entry["runs"]
+    return math.nan if entry["falls_unknown"] else float(entry["falls"])
+
+
+def comparable(baseline: dict[str, Any], kpi: str) -> bool:
+    """Whether ``kpi`` of an entry may be compared with this baseline entry: only fall
+    KPIs when the baseline fell in a run (or its falls are unknown)."""
+    return kpi in FALL_KPIS or fall_count(baseline) == 0.0
+
+
+def relative_text(entry: dict[str, Any], baseline: dict[str, Any] | None, kpi: str) -> str:
+    """The relative change of ``kpi`` against ``baseline`` as a table shows it: ``+12 %``,
+    ``n/a (baseline fell 3/3)`` or ``n/a``."""
+    if baseline is None:
+        return "n/a"
+    if not comparable(baseline, kpi):
+        falls = fall_count(baseline)
+        if math.isnan(falls):
+            return "n/a (baseline falls unknown)"
+        return f"n/a (baseline fell {falls:.0f}/{baseline['runs']})"
+    rel = entry[f"{kpi}_rel"]
+    return "n/a" if rel is None or math.isnan(rel) else f"{rel * 100:+.0f} %"
+
+
+def baselines(summary: list[dict[str, Any]]) -> dict[tuple, dict[str, Any]]:
+    """The RC+RP entry of each (robot, terrain, incline) scenario."""
+    return {
+        (e["robot"], e["terrain"], e["incline_deg"]): e for e in summary if e["combo"] == "RC+RP"
+    }
+
+
 def summarise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """Mean and std of each KPI per (robot, terrain, incline, combo), with the relative
-    change against RC+RP of the same scenario: (KPI - KPI_RCRP) / KPI_RCRP."""
+    change against RC+RP of the same scenario: (KPI - KPI_RCRP) / KPI_RCRP; NaN when the
+    baseline fell (see ``comparable``)."""
     groups: dict[tuple, list[dict]] = {}
     for r in rows:
         groups.setdefault((r["robot"], r["terrain"], r["incline_deg"], r["combo"]), []).append(r)
@@ -264,13 +315,23 @@ def summarise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
         }
         for k in KPIS:
             entry[f"{k}_mean"], entry[f"{k}_std"] = _mean_std([r.get(k) for r in rs])
+        fell = [_float(r.get("fell")) for r in rs]
+        entry["falls"] = sum(f == 1.0 for f in fell)
+        entry["falls_unknown"] = sum(math.isnan(f) for f in fell)
+        sources = sorted({str(r["fall_source"]) for r in rs if r.get("fall_source")})
+        entry["fall_source"] = "/".join(sources) or None
         out.append(entry)
-    base = {(e["robot"], e["terrain"], e["incline_deg"]): e for e in out if e["combo"] == "RC+RP"}
+    base = baselines(out)
     for e in out:
         b = base.get((e["robot"], e["terrain"], e["incline_deg"]))
         for k in KPIS:
             rel = math.nan
-            if b is not None and b[f"{k}_mean"] not in (0.0,) and not math.isnan(b[f"{k}_mean"]):
+            if (
+                b is not None
+                and comparable(b, k)
+                and b[f"{k}_mean"] != 0.0
+                and not math.isnan(b[f"{k}_mean"])
+            ):
                 rel = (e[f"{k}_mean"] - b[f"{k}_mean"]) / abs(b[f"{k}_mean"])
             e[f"{k}_rel"] = rel
     return out
@@ -281,20 +342,45 @@ def _fmt(x: float, digits: int = 4) -> str:
 
 
 def markdown_table(summary: list[dict[str, Any]], kpis: tuple[str, ...]) -> str:
+    """Mean ± std of ``kpis`` per entry, with the relative change against RC+RP
+    (``relative_text``); ``fell`` as the count of runs that fell."""
     head = "| robot | terrain | incline | combo | runs | " + " | ".join(kpis) + " |"
     lines = [head, "|" + "---|" * (5 + len(kpis))]
+    base = baselines(summary)
     for e in summary:
+        b = base.get((e["robot"], e["terrain"], e["incline_deg"]))
         cells = []
         for k in kpis:
+            if k == "fell":
+                falls = fall_count(e)
+                cells.append("n/a" if math.isnan(falls) else f"{falls:.0f}/{e['runs']}")
+                continue
             cell = f"{_fmt(e[f'{k}_mean'])} ± {_fmt(e[f'{k}_std'], 2)}"
-            if e["combo"] != "RC+RP" and not math.isnan(e[f"{k}_rel"]):
-                cell += f" ({e[f'{k}_rel'] * 100:+.0f} %)"
+            if e["combo"] != "RC+RP":
+                rel = relative_text(e, b, k)
+                if rel != "n/a":
+                    cell += f" ({rel})"
             cells.append(cell)
         lines.append(
             f"| {e['robot']} | {e['terrain']} | {e['incline_deg']:g} | {e['combo']} "
             f"| {e['runs']} | " + " | ".join(cells) + " |"
         )
     return "\n".join(lines)
+
+
+def summary_markdown(name: str, summary: list[dict[str, Any]]) -> str:
+    """The ``summary.md`` of an experiment (from its summary entries)."""
+    kpis = (
+        ("cmd_speed_at_fall", "fall_time")
+        if name == "table4"
+        else ("h_rmse", "l_rmse", "slip", "slip_per_m", "cot_tau2", "cot_mech", "fell")
+    )
+    return (
+        f"# {name}\n\nMean ± std over runs; (relative change vs RC+RP; n/a where RC+RP "
+        "fell in a run: a walk compared with a fall); fell: runs that fell.\n\n"
+        + markdown_table(summary, kpis)
+        + "\n"
+    )
 
 
 def write_outputs(name: str, rows: list[dict], out_dir: Path) -> list[dict]:
@@ -309,17 +395,7 @@ def write_outputs(name: str, rows: list[dict], out_dir: Path) -> list[dict]:
         w = csv.DictWriter(f, fieldnames=list(summary[0]))
         w.writeheader()
         w.writerows(summary)
-    kpis = (
-        ("cmd_speed_at_fall", "fall_time")
-        if name == "table4"
-        else ("h_rmse", "l_rmse", "slip", "slip_per_m", "cot_tau2", "cot_mech", "fell")
-    )
-    md = (
-        f"# {name}\n\nMean ± std over runs; (relative change vs RC+RP).\n\n"
-        + markdown_table(summary, kpis)
-        + "\n"
-    )
-    (out_dir / "summary.md").write_text(md)
+    (out_dir / "summary.md").write_text(summary_markdown(name, summary))
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
     try:
         from sbip.plots import experiment_plots
@@ -341,7 +417,7 @@ def rescore(name: str, out_dir: Path) -> int:
             r[key] = int(r[key])
         for key in ("incline_deg", "vx", "duration", "wall_s"):
             r[key] = float(r[key])
-        r.update({k: v for k, v in kpis_from_mcap(r["mcap"]).items() if k in KPIS})
+        r.update({k: v for k, v in kpis_from_mcap(r["mcap"]).items() if k in RUN_FIELDS})
     write_outputs(name, rows, out_dir)
     print((out_dir / "summary.md").read_text())
     return 0
