@@ -6,21 +6,38 @@ import pytest
 from sbip.kpi_mcap import kpis_from_mcap
 from sbip.testing import run_sbip
 
+# Measured (lockstep, so every run of a configuration scores the same; 0.15 m/s from 0.5 to
+# 4 s): h_RMSE, l_RMSE [m/s] and progress along the command [m]. Command x time is 0.525 m.
 WALKS = [
-    # robot, terrain flags, wbc, planner
-    ("anymal_c", ["--kp", "2000", "--kd", "100"], "soft", "soft"),
-    ("anymal_c", ["--terrain", "rigid"], "rigid", "rigid"),
-    ("anymal_c", ["--terrain", "rigid"], "soft", "soft"),
-    ("solo12", ["--terrain", "rigid"], "soft", "soft"),
-    ("solo12", ["--terrain", "rigid"], "rigid", "rigid"),
-    ("solo12", ["--kp", "400", "--kd", "15"], "soft", "soft"),
+    # robot, terrain flags, wbc, planner, (h_rmse, l_rmse, progress) measured
+    ("anymal_c", ["--kp", "2000", "--kd", "100"], "soft", "soft", (0.0535, 0.0396, 0.497)),
+    ("anymal_c", ["--terrain", "rigid"], "rigid", "rigid", (0.0604, 0.0302, 0.363)),
+    ("anymal_c", ["--terrain", "rigid"], "soft", "soft", (0.0606, 0.0322, 0.362)),
+    ("solo12", ["--terrain", "rigid"], "soft", "soft", (0.0551, 0.0697, 0.430)),
+    ("solo12", ["--terrain", "rigid"], "rigid", "rigid", (0.0555, 0.0694, 0.425)),
+    ("solo12", ["--kp", "400", "--kd", "15"], "soft", "soft", (0.0542, 0.0686, 0.433)),
 ]
+VX, START, END = 0.15, 0.5, 4.0
+# Bounds close to what the runs achieve: a robot that stands under this command scores
+# h_RMSE = VX = 0.15 > 2 x 0.061, progress 0 (measured with --vx 0: |v| < 1e-4 m/s); one
+# that drifts sideways at more than twice the measured lateral RMSE, or falls (RC+RP on
+# kp 2000: h_RMSE 0.50, l_RMSE 0.36), fails too.
+RMSE_FACTOR = 2.0
+PROGRESS_FACTOR = 0.8
+
+
+def test_walking_bounds_fail_a_standing_robot():
+    """The bounds below would fail a robot that stands (v = 0) under the command."""
+    for *_, (h, _l, progress) in WALKS:
+        assert RMSE_FACTOR * h < VX and PROGRESS_FACTOR * progress > 0.0
 
 
 @pytest.mark.parametrize(
-    "robot, terrain, wbc, planner", WALKS, ids=[f"{w[0]}-{w[1][-1]}-{w[2]}{w[3]}" for w in WALKS]
+    "robot, terrain, wbc, planner, achieved",
+    WALKS,
+    ids=[f"{w[0]}-{w[1][-1]}-{w[2]}{w[3]}" for w in WALKS],
 )
-def test_trot_without_falling(tmp_path, base_port, robot, terrain, wbc, planner):
+def test_trot_without_falling(tmp_path, base_port, robot, terrain, wbc, planner, achieved):
     path = tmp_path / "walk.mcap"
     out = run_sbip(
         "up",
@@ -32,11 +49,11 @@ def test_trot_without_falling(tmp_path, base_port, robot, terrain, wbc, planner)
         "--planner",
         planner,
         "--vx",
-        "0.15",
+        str(VX),
         "--start-time",
-        "0.5",
+        str(START),
         "--duration",
-        "4",
+        str(END),
         "--record",
         str(path),
         "--base-port",
@@ -46,15 +63,18 @@ def test_trot_without_falling(tmp_path, base_port, robot, terrain, wbc, planner)
     assert out.returncode == 0, out.stdout + out.stderr
     k = kpis_from_mcap(path)
     assert k["fell"] == 0.0, f"fell at {k['fall_time']} s"
-    assert k["t_end"] == pytest.approx(4.0)
-    # It walks forward: at least a third of the commanded distance over the window.
-    assert k["progress"] > 0.15 * (4.0 - 0.5) / 3, k
-    assert k["h_rmse"] < 0.3 and k["l_rmse"] < 0.3, k
+    assert k["t_end"] == pytest.approx(END)
+    h, lateral, progress = achieved
+    assert k["h_rmse"] <= RMSE_FACTOR * h, k
+    assert k["l_rmse"] <= RMSE_FACTOR * lateral, k
+    assert k["progress"] >= PROGRESS_FACTOR * progress, k
+    # Not faster than commanded either (a runaway): progress at most the command's.
+    assert k["progress"] <= 1.1 * VX * (END - START), k
 
 
 @pytest.mark.parametrize("robot, kp", [("anymal_c", 2000.0), ("solo12", 400.0)])
 def test_estimated_sink_of_a_standing_robot_matches_the_emulator(tmp_path, base_port, robot, kp):
-    """delta_avg of the estimator equals the known sink m g / (4 kp) within 10 %."""
+    """delta_avg of the estimator equals the known sink m g / (4 kp) within 1 %."""
     from sbip.config import resolve
     from sbip.mcap_io import read_messages
     from sbip.robot_model import build_robot_model
@@ -86,5 +106,8 @@ def test_estimated_sink_of_a_standing_robot_matches_the_emulator(tmp_path, base_
     ]
     est = next(m for m in last if "delta_avg" in m)
     truth = next(m for m in last if "penetration" in m and "base_contact" in m)
-    assert est["delta_avg"] == pytest.approx(sink, rel=0.10)
-    assert truth["penetration"].mean() == pytest.approx(sink, rel=0.05)
+    # Measured at 3 s: the emulator's feet within 5e-5 of the static sink (the robot still
+    # settles: exact at rest), the estimator's within 0.12 % (ANYmal C; SOLO12 1e-6): its
+    # filter (23) lags the settling.
+    assert truth["penetration"].mean() == pytest.approx(sink, rel=1e-3)
+    assert est["delta_avg"] == pytest.approx(sink, rel=0.01)

@@ -49,17 +49,20 @@ def test_standing_ten_seconds_rigid_and_soft(robot):
         assert np.linalg.norm(truth["base_velocity"]) < 0.01
         # Standing still: the terrain carries the weight.
         mass = emulator.sim_model.robot.mass
-        assert truth["contact_forces"][:, 2].sum() == pytest.approx(mass * G, rel=0.01)
+        # Exact at rest (measured 3.5e-13 after 10 s).
+        assert truth["contact_forces"][:, 2].sum() == pytest.approx(mass * G, rel=1e-6)
         assert truth["contact"].all()
         runs[terrain] = run
     rigid, soft = runs["rigid"], runs[SOFT[robot]]
     # Same joint torques on both terrains: the base is lower on soft ground by the extra
-    # mean foot penetration, which is close to m g / (4 kp).
+    # mean foot penetration. At rest each foot sinks f_i / kp (front and hind carry
+    # different shares) and the f_i sum to m g, so the mean is exactly m g / (4 kp) on each
+    # terrain: the extra sink is m g / 4 (1 / kp_soft - 1 / kp_rigid).
     drop = rigid["height"][-1] - soft["height"][-1]
     extra = soft["truth"]["penetration"].mean() - rigid["truth"]["penetration"].mean()
     assert drop == pytest.approx(extra, abs=0.002)
-    kp = soft["truth"]["terrain_kp"]
-    assert extra == pytest.approx(mass * G / (4 * kp), rel=0.15)
+    kp, kp_rigid = soft["truth"]["terrain_kp"], rigid["truth"]["terrain_kp"]
+    assert extra == pytest.approx(mass * G / 4 * (1 / kp - 1 / kp_rigid), rel=1e-4)
     if robot == "anymal_c":
         assert rigid["penetration"].max() < 1e-3  # rigid preset: sinks less than 1 mm
 
@@ -284,8 +287,9 @@ def test_settle_time_starts_the_run_settled_at_t0():
     truth = em.truth()
     mass = em.sim_model.robot.mass
     kp = cfg["terrain"]["kp"]
-    # Settled on soft ground: each foot carries about m g / 4 and sinks m g / (4 kp).
-    np.testing.assert_allclose(truth["penetration"], mass * G / (4 * kp), rtol=0.1)
+    # Settled on soft ground: each foot carries about m g / 4 and sinks m g / (4 kp); the
+    # base still moves after 1 s of settling (measured: all four feet 0.14 % short).
+    np.testing.assert_allclose(truth["penetration"], mass * G / (4 * kp), rtol=5e-3)
     assert np.linalg.norm(truth["base_velocity"]) < 0.02
 
 

@@ -42,8 +42,10 @@ def test_block_rests_at_mg_over_kp(make_block):
     block.place([0.0, 0.0, 0.05 + radius])
     forces = settle(block, 3.0)
     sink = (0.05 + radius) - block.position[2]
-    assert sink == pytest.approx(mass * G / (4 * kp), rel=0.02)
-    assert forces[:, 2].sum() == pytest.approx(mass * G, rel=0.02)
+    # Exact at static equilibrium (services/sim/README.md); after 3 s the transient is
+    # below 1e-9 (measured 1.4e-10 of the sink).
+    assert sink == pytest.approx(mass * G / (4 * kp), rel=1e-6)
+    assert forces[:, 2].sum() == pytest.approx(mass * G, rel=1e-6)
     np.testing.assert_allclose(forces[:, :2], 0.0, atol=1e-6)
 
 
@@ -52,8 +54,10 @@ def test_single_foot_sink_equals_mg_over_kp(make_block, kp):
     mass = 2.5
     block = make_block(kp=kp, kd=2.0 * np.sqrt(kp * mass), mass=mass, radius=0.016)
     block.place([0.0, 0.0, 0.016])
-    settle(block, 1.0)
-    assert 0.016 - block.position[2] == pytest.approx(mass * G / kp, rel=0.02)
+    # Critically damped: the residual after T is (1 + wn T) exp(-wn T) of the sink, 4.5e-5
+    # for kp 400 after 1 s (wn = 12.6 rad/s), 4e-10 after 2 s.
+    settle(block, 2.0)
+    assert 0.016 - block.position[2] == pytest.approx(mass * G / kp, rel=1e-6)
 
 
 @pytest.mark.parametrize(("kd", "regime"), [(40.0, "under"), (200.0, "critical"), (600.0, "over")])
@@ -110,7 +114,9 @@ def test_slip_starts_at_mu_fn(make_block):
         # c rate / k^2 = 5e-7 m); it slips when it moves beyond that.
         if onset is None and block.position[0] - x0 > stretch + 2e-6:
             onset = push
-    assert onset == pytest.approx(mu * mass * G, rel=0.02)
+    # The onset is seen once the block moved 2 um beyond the anchor's stretch: the push
+    # grows meanwhile (measured 9.90 N for mu m g = 9.81 N, +0.9 %).
+    assert onset == pytest.approx(mu * mass * G, rel=0.015)
     # Sticking below the cap: the friction balances the push; sliding: it is mu f_n.
     push, ft, fn = np.array(tangential).T
     below = push < 0.9 * mu * mass * G
@@ -139,7 +145,7 @@ def test_inclined_plane_normal_and_static_friction(make_block, incline_deg):
     fn = forces[0] @ n
     assert fn == pytest.approx(mass * G * np.cos(np.deg2rad(incline_deg)), rel=1e-3)
     depth = block.radius - (block.position @ n)
-    assert depth == pytest.approx(fn / kp, rel=0.02)
+    assert depth == pytest.approx(fn / kp, rel=1e-6)  # exact at rest (measured < 1e-11)
     along = block.position - start - (block.position - start) @ n * n
     assert np.linalg.norm(along) < 1e-3
 
@@ -158,7 +164,9 @@ def test_block_slides_down_a_slope_at_coulomb_rate(make_block):
     settle(block, duration)
     s1 = block.position @ downhill
     acc = 2.0 * (s1 - s0 - v0 * duration) / duration**2
-    assert acc == pytest.approx(G * (np.sin(a) - mu * np.cos(a)), rel=0.02)
+    # From positions over 1 s (measured +5e-4: the anchor spring's stretch and the
+    # explicit Euler steps of the free block).
+    assert acc == pytest.approx(G * (np.sin(a) - mu * np.cos(a)), rel=2e-3)
 
 
 def test_implicit_force_is_the_implicit_euler_step():
