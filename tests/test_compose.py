@@ -383,4 +383,8 @@ def test_compose_up_walks_and_down_leaves_a_closed_recording(images, tmp_path, b
 
     kpi = kpis_from_mcap(path)
     assert kpi["fell"] == 0.0, kpi
-    assert kpi["distance"] > 0.05, kpi  # 1.5 s of walking at 0.15 m/s
+    # 1.5 s of walking at 0.15 m/s. The same scenario run natively (lockstep: the same
+    # numbers) scores h_RMSE 0.068, l_RMSE 0.037 m/s, progress 0.178 m; a robot standing
+    # under the command scores h_RMSE 0.15 and progress 0, and fails.
+    assert kpi["h_rmse"] <= 2 * 0.068 and kpi["l_rmse"] <= 2 * 0.037, kpi
+    assert kpi["progress"] >= 0.8 * 0.178, kpi
