@@ -1,10 +1,17 @@
 """The robots trot: the real stack (sim, estimator, planner, wbc, recorder as processes over
 Zenoh, lockstep) for a few seconds, scored from the recording alone."""
 
+from pathlib import Path
+
+import numpy as np
 import pytest
 
+from sbip.kpi import compute_kpis
 from sbip.kpi_mcap import kpis_from_mcap
+from sbip.mcap_io import read_messages
 from sbip.testing import run_sbip
+
+GOLDEN = Path(__file__).parent / "golden"
 
 # Measured (lockstep, so every run of a configuration scores the same; 0.15 m/s from 0.5 to
 # 4 s): h_RMSE, l_RMSE [m/s] and progress along the command [m]. Command x time is 0.525 m.
@@ -26,10 +33,36 @@ RMSE_FACTOR = 2.0
 PROGRESS_FACTOR = 0.8
 
 
-def test_walking_bounds_fail_a_standing_robot():
-    """The bounds below would fail a robot that stands (v = 0) under the command."""
-    for *_, (h, _l, progress) in WALKS:
-        assert RMSE_FACTOR * h < VX and PROGRESS_FACTOR * progress > 0.0
+@pytest.mark.parametrize("robot, golden", [("anymal_c", "anymal_soft"), ("solo12", "solo12_soft")])
+def test_walking_bounds_fail_a_standing_robot(robot, golden):
+    """The first second of a golden, where the robot stands, scored against the walking
+    command: it fails every bound of that robot's walks."""
+    truths = [
+        m.decode()
+        for m in read_messages(GOLDEN / f"{golden}.mcap", {"sim/truth"})
+        if m.stamp < 1_000_000_000
+    ]
+    t = np.array([m["header"]["stamp"] for m in truths]) / 1e9
+    n = len(t)
+    k = compute_kpis(
+        t,
+        np.array([m["base_velocity"] for m in truths]),
+        np.full(n, VX),
+        np.zeros(n),
+        np.zeros((n, 4, 3)),
+        np.zeros((n, 4), bool),
+        np.zeros((n, 12)),
+        np.zeros((n, 12)),
+        1.0,
+        base_quaternion=np.array([m["base_quaternion"] for m in truths]),
+        t_start=0.0,
+    )
+    assert k["h_rmse"] == pytest.approx(VX, abs=0.005)
+    for walk_robot, *_, (h, _lateral, progress) in WALKS:
+        if walk_robot == robot:
+            assert k["h_rmse"] > RMSE_FACTOR * h
+            # Progress over the 3.5 s of a walk at the standing rate: far below the bound.
+            assert k["progress"] / k["duration"] * (END - START) < PROGRESS_FACTOR * progress
 
 
 @pytest.mark.parametrize(
