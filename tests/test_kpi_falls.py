@@ -4,6 +4,7 @@ without their sim/truth channel (what a robot without the emulator records)."""
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
@@ -37,9 +38,14 @@ FEET_IN_BASE = np.array(
 
 
 def rewrite_without(
-    src: Path, dst: Path, topics: set[str], metadata: set[str] = frozenset()
+    src: Path,
+    dst: Path,
+    topics: set[str],
+    metadata: set[str] = frozenset(),
+    config: dict | None = None,
 ) -> None:
-    """Copy an MCAP file without the channels ``topics`` and the metadata ``metadata``."""
+    """Copy an MCAP file without the channels ``topics`` and the metadata ``metadata``;
+    ``config``: record this configuration instead of the recorded one."""
     with src.open("rb") as fi, dst.open("wb") as fo:
         reader = make_reader(fi)
         summary = reader.get_summary()
@@ -74,7 +80,9 @@ def rewrite_without(
                     message.sequence,
                 )
         for record in reader.iter_metadata():
-            if record.name not in metadata:
+            if record.name == "config" and config is not None:
+                writer.add_metadata("config", {**record.metadata, "json": json.dumps(config)})
+            elif record.name not in metadata:
                 writer.add_metadata(record.name, record.metadata)
         writer.finish()
 
@@ -221,3 +229,14 @@ def test_fall_is_unknown_without_truth_or_a_robot_model(tmp_path):
     out = run_sbip("kpi", str(bare), "--mass", "52", "--json")
     assert out.returncode == 0, out.stderr
     assert '"fell": null' in out.stdout and '"fall_source": null' in out.stdout
+    # A robot this version has no fall limits for (a hardware robot of its own): unknown.
+    cfg = recorded_config(GOLDEN / "anymal_soft.mcap")
+    cfg["robot"]["name"] = "my_robot"
+    cfg.pop("falls", None)
+    rewrite_without(GOLDEN / "anymal_soft.mcap", bare, {"sim/truth"}, config=cfg)
+    k = kpis_from_mcap(bare)
+    assert math.isnan(k["fell"]) and k["fall_source"] is None
+    # The same robot under its own name: the state decides.
+    cfg["robot"]["name"] = "anymal_c"
+    rewrite_without(GOLDEN / "anymal_soft.mcap", bare, {"sim/truth"}, config=cfg)
+    assert (kpis_from_mcap(bare)["fell"], kpis_from_mcap(bare)["fall_source"]) == (0.0, "state")

@@ -101,17 +101,22 @@ def foot_positions(robot: Any, q: np.ndarray) -> np.ndarray:
     return out
 
 
-def state_falls(cfg: dict[str, Any], q: np.ndarray) -> np.ndarray:
-    """Per-state fall flags [N] from the measured configurations q [N, nq] alone."""
+FALL_LIMIT_KEYS = ("roll_max_deg", "pitch_max_deg", "height_fraction", "leg_fraction")
+
+
+def state_falls(cfg: dict[str, Any], q: np.ndarray) -> np.ndarray | None:
+    """Per-state fall flags [N] from the measured configurations q [N, nq] alone; None
+    (unknown) without fall limits for the robot or with a non-finite state."""
     from sbip.robot_model import build_robot_model
 
+    falls_cfg = _falls_config(cfg)
+    if any(key not in falls_cfg for key in FALL_LIMIT_KEYS) or not np.isfinite(q).all():
+        return None
     robot = build_robot_model(cfg["robot"])
     radius = float(cfg["robot"]["foot_radius"])
     standing = foot_positions(robot, robot.q_standing[None])[0]
     standing_height = float(robot.q_standing[2] - standing[:, 2].mean()) + radius
-    limits = fall_limits(
-        _falls_config(cfg), standing_height, robot.mass, float(cfg["terrain"]["kp"])
-    )
+    limits = fall_limits(falls_cfg, standing_height, robot.mass, float(cfg["terrain"]["kp"]))
     feet = foot_positions(robot, q)
     ground = ground_from_feet(feet[0], radius)  # the robot starts standing on the ground
     return fallen_from_state(q[:, :3], q[:, 3:7], feet, ground, limits, radius)["fallen"]
