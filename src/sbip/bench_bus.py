@@ -12,7 +12,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import signal
 import subprocess
@@ -24,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from sbip.bench_context import BenchContext, add_output_args, emit
 from sbip.bus import Bus, BusSettings
 from sbip.messages import decode, encode, make_header
 from sbip.testing import free_port_block, sbip_cmd
@@ -233,17 +233,17 @@ def recorder_figures(n: int) -> dict[str, float]:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="sbip bench bus", description=__doc__.split("\n\n")[0])
     p.add_argument("--n", type=int, default=2000, help="messages per figure")
-    p.add_argument("--json", action="store_true")
+    add_output_args(p)
     p.add_argument(
         "--secure",
         action="store_true",
         help="one hop open vs secured (mutual TLS + access rules), interleaved; nothing else",
     )
     args = p.parse_args(argv)
+    ctx = BenchContext("bus", argv)
     if args.secure:
         figures = {"secure": secure_latency_figures(args.n), "cpus": os.cpu_count()}
-        if args.json:
-            print(json.dumps(figures, indent=1))
+        if emit(ctx, figures, args):
             return 0
         sec = figures["secure"]
         for name in ("open", "secured"):
@@ -265,8 +265,7 @@ def main(argv: list[str] | None = None) -> int:
         "recorder": recorder_figures(args.n * 5),
         "cpus": os.cpu_count(),
     }
-    if args.json:
-        print(json.dumps(figures, indent=1))
+    if emit(ctx, figures, args):
         return 0
     for name, f in figures["codec"].items():
         print(

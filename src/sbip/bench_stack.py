@@ -19,7 +19,6 @@ Example:
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import tempfile
 import time
@@ -29,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from sbip.args import add_common_args, config_from_args
+from sbip.bench_context import BenchContext, add_output_args, emit
 from sbip.config import ConfigError
 from sbip.kpi_mcap import kpis_from_mcap, service_stats
 from sbip.mcap_io import read_messages, read_metadata
@@ -169,9 +169,10 @@ def main(argv: list[str] | None = None) -> int:
         "start-up, real-time factor and whether the robot fell.",
     )
     add_common_args(parser)
-    parser.add_argument("--json", action="store_true", help="print the figures as JSON")
+    add_output_args(parser)
     parser.add_argument("--record", default=None, help="keep the recording here")
     args = parser.parse_args(argv)
+    ctx = BenchContext("stack", argv)
     try:
         cfg = config_from_args(args)
     except (ConfigError, FileNotFoundError) as exc:
@@ -179,7 +180,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     with tempfile.TemporaryDirectory(prefix="sbip-bench-") as tmp:
         record = args.record or str(Path(tmp) / "bench.mcap")
-        flags = forwarded_flags(parser, args, skip={"json", "record"})
+        flags = forwarded_flags(parser, args, skip={"json", "out", "record"})
         launched = time.time_ns()
         code = run_stack(cfg, flags, record, log_dir=Path(tmp) / "logs", quiet=True)
         if code != 0:
@@ -189,5 +190,6 @@ def main(argv: list[str] | None = None) -> int:
             print(f"sbip bench stack: the stack failed (exit {code})", file=sys.stderr)
             return 1
         figures = stack_figures(record, cfg, launched)
-    print(json.dumps(figures, indent=2) if args.json else format_figures(figures))
+    if not emit(ctx, figures, args):
+        print(format_figures(figures))
     return 0

@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from sbip.bench_context import RunContext
 from sbip.mcap_io import read_metadata
 from sbip.testing import free_port_block
 
@@ -408,6 +409,9 @@ def main(argv: list[str] | None = None) -> int:
         specs = [s for s in specs if s.combo in wanted]
     rows: list[dict] = []
     t0 = time.monotonic()
+    context = RunContext(
+        " ".join(["sbip", "experiment", *(argv if argv is not None else sys.argv[1:])])
+    )
     with ThreadPoolExecutor(max_workers=args.jobs) as pool:
         futures = {
             pool.submit(run_one, s, out_dir, args.timeout, args.resume, extra): s for s in specs
@@ -426,6 +430,7 @@ def main(argv: list[str] | None = None) -> int:
     print(file=sys.stderr)
     rows.sort(key=lambda r: r["name"])
     write_outputs(args.name, rows, out_dir)
+    context.write(out_dir / "context.json")  # machine, load, versions, commit, date
     print((out_dir / "summary.md").read_text())
     print(
         f"sbip experiment: {len(rows)} runs in {time.monotonic() - t0:.0f} s; outputs in {out_dir}"

@@ -14,7 +14,6 @@ one tick alternately on the same inputs (A B, B A, ...).
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 import time
@@ -23,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from sbip.bench_context import BenchContext, add_output_args, emit
 from sbip.config import resolve
 from sbip_estimator.core import GRAVITY
 from sbip_estimator.node import EstimatorTick
@@ -114,19 +114,19 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--robot", action="append", help="robot config name (repeatable)")
     parser.add_argument("--ticks", type=int, default=4000, help="control ticks per robot")
-    parser.add_argument("--json", action="store_true", help="print JSON")
+    add_output_args(parser)
     parser.add_argument(
         "--compare",
         action="store_true",
         help="before/after in one run: the frozen reference and the current core, A B A B",
     )
     args = parser.parse_args(argv)
+    ctx = BenchContext("estimator", argv)
     results = {}
     for robot in args.robot or ["anymal_c", "solo12"]:
         for label, r in run_case(resolve(robot), args.ticks, args.compare).items():
             results[f"{robot}{label}"] = r
-    if args.json:
-        print(json.dumps({"cases": results}, indent=2))
+    if emit(ctx, {"ticks": args.ticks, "cases": results}, args):
         return 0
     print(f"estimator benchmark, {args.ticks} control ticks per robot [us]")
     print(

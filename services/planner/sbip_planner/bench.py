@@ -15,7 +15,6 @@ step alternately on the same states (A B, B A, ...).
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 import time
@@ -24,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from sbip.bench_context import BenchContext, add_output_args, emit
 from sbip.config import resolve
 from sbip.robot_model import build_robot_model
 from sbip_planner.lip import GRAVITY, lip_matrices
@@ -126,13 +126,14 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="sbip bench mpc", description=__doc__.splitlines()[0])
     parser.add_argument("--robot", default="anymal_c", help="robot config name")
     parser.add_argument("--ticks", type=int, default=500, help="MPC ticks per case")
-    parser.add_argument("--json", action="store_true", help="print JSON")
+    add_output_args(parser)
     parser.add_argument(
         "--compare",
         action="store_true",
         help="before/after in one run: the frozen reference and the current planner, A B A B",
     )
     args = parser.parse_args(argv)
+    ctx = BenchContext("mpc", argv)
     classes = {"": MotionPlanner}
     if args.compare:
         classes = {" before": reference_planner_class(), " after": MotionPlanner}
@@ -147,8 +148,7 @@ def main(argv: list[str] | None = None) -> int:
             robot = build_robot_model(cfg["robot"])
         for label, r in run_case(cfg, robot, kind, args.ticks, classes).items():
             results[f"{kind}/{dynamics}/{vertical}{label}"] = r
-    if args.json:
-        print(json.dumps({"robot": args.robot, "cases": results}, indent=2))
+    if emit(ctx, {"robot": args.robot, "ticks": args.ticks, "cases": results}, args):
         return 0
     print(f"planner benchmark, {args.robot}, {args.ticks} MPC ticks per case [us]")
     print(

@@ -1,7 +1,7 @@
 """Emulator speed: physics step of the emulator against a bare mj_step, standing under a hold.
 
 Run: ``sbip bench sim`` or ``.venv/bin/python services/sim/bench_sim.py`` (``--json``,
-``--seconds``, ``--kernel``). Per case it prints the emulator's physics step (compiled and,
+``--out FILE``, ``--seconds``, ``--kernel``). Per case it prints the emulator's physics step (compiled and,
 unless ``--kernel compiled``, the numpy reference), a bare ``mj_step`` of the same model,
 measured in the same run, and their ratios. Timing is CPU time of this thread
 (``time.thread_time``), in ``--rounds`` interleaved rounds (emulator, bare, emulator, ...)
@@ -12,7 +12,6 @@ figures only; nothing is asserted.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import statistics
 import time
@@ -20,6 +19,7 @@ from typing import Any
 
 import mujoco
 
+from sbip.bench_context import BenchContext, add_output_args, emit
 from sbip.config import resolve
 from sbip_sim.emulator import Emulator
 
@@ -112,15 +112,18 @@ def main(argv: list[str] | None = None) -> int:
         default="both",
         help="physics step to time; both: compiled, with the numpy reference alongside",
     )
-    parser.add_argument("--json", action="store_true", help="one JSON object per line")
+    add_output_args(parser)
     args = parser.parse_args(argv)
+    ctx = BenchContext("sim", argv)
     kernels = {"both": ("compiled", "reference")}.get(args.kernel, (args.kernel,))
-    if not args.json:
+    quiet = args.json
+    if not quiet:
         print(f"load average {os.getloadavg()[0]:.2f}; CPU time, median of {args.rounds} rounds")
+    rows = []
     for robot, terrain in CASES:
         row = bench_case(robot, terrain, args.seconds, args.physics_hz, kernels, args.rounds)
-        if args.json:
-            print(json.dumps(row), flush=True)
+        rows.append(row)
+        if quiet:
             continue
         ref = ""
         if "reference_us_per_step" in row:
@@ -135,6 +138,7 @@ def main(argv: list[str] | None = None) -> int:
             f" ({row['realtime_factor']:4.1f}x realtime){ref}",
             flush=True,
         )
+    emit(ctx, {"seconds": args.seconds, "rounds": args.rounds, "cases": rows}, args)
     return 0
 
 

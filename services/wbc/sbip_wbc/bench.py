@@ -25,7 +25,6 @@ from __future__ import annotations
 import argparse
 import cProfile
 import io
-import json
 import os
 import pstats
 import time
@@ -35,6 +34,7 @@ import numpy as np
 import pinocchio as pin
 
 from sbip import messages
+from sbip.bench_context import BenchContext, add_output_args, emit
 from sbip.config import resolve
 from sbip.robot_model import build_robot_model
 from sbip_wbc.node import WbcTicker
@@ -293,7 +293,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--robot", default="anymal_c", help="robot config name")
     parser.add_argument("--ticks", type=int, default=2000, help="control ticks per case")
     parser.add_argument("--vx", type=float, default=0.15, help="trot speed [m/s]")
-    parser.add_argument("--json", action="store_true", help="print JSON")
+    add_output_args(parser)
     parser.add_argument("--profile", action="store_true", help="also print a cProfile of soft/trot")
     parser.add_argument(
         "--reference", action="store_true", help="time the original (reference) per-tick path"
@@ -304,6 +304,7 @@ def main(argv: list[str] | None = None) -> int:
         help="before/after in one run: reference and lean path interleaved (A B A B)",
     )
     args = parser.parse_args(argv)
+    ctx = BenchContext("wbc", argv)
     # The plant is the controller's own model, with no terrain: early touchdowns, which
     # compare the feet with the undeformed ground, would switch its scripted swing feet
     # to stance at random (and the solver then sees infeasible force bounds).
@@ -327,8 +328,7 @@ def main(argv: list[str] | None = None) -> int:
     }
     if args.profile:
         report["profile"] = profile_case(cfg, robot, "soft", "trot", args.ticks, args.vx)
-    if args.json:
-        print(json.dumps(report, indent=2))
+    if emit(ctx, report, args):
         return 0
     print(
         f"WBC benchmark, {args.robot}, terrain {cfg['terrain']['name']}, "
