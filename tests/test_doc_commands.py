@@ -89,8 +89,10 @@ def test_doc_commands_run(doc, tmp_path):
 def _parse_targets() -> list[tuple[str, list[str]]]:
     out = []
     for cmd in COMMANDS:
-        if cmd.check == "parse":
-            out += [(cmd.where, argv) for argv in argv_segments(cmd.command)]
+        if cmd.check == "parse":  # any port number parses
+            out += [
+                (cmd.where, argv) for argv in argv_segments(cmd.command.replace("{port}", "7447"))
+            ]
         elif cmd.check == "script":
             script = ROOT / argv_segments(cmd.command)[0][1]
             for text in sbip_commands_in_script(script):
@@ -131,25 +133,22 @@ def test_scripts_in_the_docs_are_valid_bash():
 
 
 def test_pytest_commands_in_the_docs_collect():
+    """One collection of every documented pytest command's paths and options together."""
+    args: list[str] = []
     for cmd in (c for c in COMMANDS if c.check == "collect"):
         for argv in argv_segments(cmd.command):
-            res = subprocess.run(
-                [
-                    sys.executable,
-                    "-m",
-                    "pytest",
-                    *argv[1:],
-                    "--collect-only",
-                    "-q",
-                    "-p",
-                    "no:cacheprovider",
-                ],
-                capture_output=True,
-                text=True,
-                cwd=ROOT,
-                timeout=120,
-            )
-            assert res.returncode == 0, (
-                f"{cmd.where}: `{cmd.text}` does not collect:\n{res.stdout[-1500:]}\n"
-                f"{res.stderr[-800:]}"
-            )
+            args += [a for a in argv[1:] if a not in args]
+    assert len(args) >= 4
+    res = subprocess.run(
+        [sys.executable, "-m", "pytest", *args, "--collect-only", "-q", "-p", "no:cacheprovider"],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=180,
+    )
+    assert res.returncode == 0, (
+        f"documented pytest commands {args} do not collect:\n{res.stdout[-1500:]}\n"
+        f"{res.stderr[-800:]}"
+    )
+    for path in (a for a in args if not a.startswith("-")):
+        assert f"{path}/" in res.stdout or path in res.stdout, f"nothing collected in {path}"

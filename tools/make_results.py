@@ -1,12 +1,24 @@
-"""Write docs/RESULTS.md from the experiment outputs in results/ (run after experiments).
+"""Write docs/RESULTS.md and the README's status from the outputs in results/.
 
-.venv/bin/python tools/make_results.py
+.venv/bin/python tools/make_results.py            # after experiments or benchmarks
+.venv/bin/python tools/make_results.py --check    # exit 1 if a generated doc is out of date
+
+Every figure the generated text quotes comes from a file the code wrote: the experiments'
+``results/<name>/summary.json`` (with ``context.json``: date, commit, machine) and the
+benchmarks' ``results/bench/*.json`` (``sbip bench ... --out``, with machine and load).
+``docs/results_discussion.md`` writes its figures as references, ``{{EXPERIMENT SELECTOR
+KEY FORMAT}}``, expanded here (see :func:`figure`).
 """
 
 from __future__ import annotations
 
+import argparse
+import fnmatch
 import json
 import math
+import re
+import sys
+import tomllib
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -166,7 +178,8 @@ def ablations() -> list[str]:
     return parts
 
 
-def main() -> None:
+def results_md() -> str:
+    """The text of docs/RESULTS.md."""
     parts = [Path(ROOT / "docs" / "results_intro.md").read_text()]
     for name in ("table3", "fig8", "table4", "table5"):
         path = ROOT / "results" / name / "summary.json"
@@ -219,10 +232,306 @@ def main() -> None:
             section.append(f"![{png.stem}](../results/{name}/{png.name})\n")
         parts.append("\n".join(section))
     parts += ablations()
-    parts.append(Path(ROOT / "docs" / "results_discussion.md").read_text())
-    (ROOT / "docs" / "RESULTS.md").write_text("\n\n".join(parts))
-    print("wrote docs/RESULTS.md")
+    discussion = Path(ROOT / "docs" / "results_discussion.md").read_text()
+    discussion = re.sub(r"<!--.*?-->\n*", "", discussion, flags=re.S)  # notes for its editors
+    parts.append(expand_figures(discussion))
+    return "\n\n".join(parts)
+
+
+# ---- figures quoted in prose: references expanded from the summaries -----------------------
+
+FIGURE = re.compile(r"\{\{([^{}]+)\}\}")
+ROBOTS = {"anymal_c": "ANYmal C", "solo12": "SOLO12"}
+
+
+def load_summary(name: str) -> list[dict] | None:
+    path = ROOT / "results" / name / "summary.json"
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+def _select(summary: list[dict], selector: str) -> list[dict]:
+    """Entries matching ``robot/terrain/combo[@incline]`` (fnmatch patterns)."""
+    where, _, incline = selector.partition("@")
+    parts = where.split("/")
+    if len(parts) != 3:
+        raise ValueError(f"selector {selector!r} is not robot/terrain/combo[@incline]")
+    out = []
+    for e in summary:
+        values = (e["robot"], e["terrain"], e["combo"])
+        if all(fnmatch.fnmatchcase(v, pat) for v, pat in zip(values, parts, strict=True)) and (
+            not incline or float(incline) == float(e["incline_deg"])
+        ):
+            out.append(e)
+    return out
+
+
+def _one(e: dict, key: str, fmt: str) -> tuple[float, str]:
+    if fmt == "pct":  # a relative change, as the tables print it
+        v = e[key]
+        return v, pct(v)
+    if fmt.startswith("±"):  # mean ± std of the KPI
+        spec = fmt[1:]
+        return e[f"{key}_mean"], f"{e[f'{key}_mean']:{spec}} ± {e[f'{key}_std']:{spec}}"
+    if fmt == "falls":  # runs that fell, of the runs
+        n = round(e["fell_mean"] * e["runs"])
+        return n, f"{n} of {e['runs']}"
+    v = e[key]
+    return v, f"{v:{fmt}}"
+
+
+def figure(ref: str) -> str:
+    """The text of one reference ``EXPERIMENT SELECTOR KEY FORMAT``.
+
+    EXPERIMENT is a folder of results/ (``table3``, ``ablation_rp_stance_feet_fig8``);
+    SELECTOR ``robot/terrain/combo[@incline]`` with fnmatch patterns; KEY a summary key
+    (``h_rmse_mean``, ``h_rmse_rel``, ``fall_time_mean``; the KPI name for ``±`` and
+    ``falls``); FORMAT a format spec (``.3f``), ``pct`` (relative change, ``-95 %``),
+    ``±.2f`` (mean ± std) or ``falls`` (``3 of 3``). Several matching entries give the
+    range: ``0.046-0.060``, ``+11 % to +53 %``.
+    """
+    words = ref.split()
+    if len(words) != 4:
+        raise ValueError(f"{{{{{ref}}}}}: want EXPERIMENT SELECTOR KEY FORMAT")
+    name, selector, key, fmt = words
+    summary = load_summary(name)
+    if summary is None:
+        raise ValueError(f"{{{{{ref}}}}}: no results/{name}/summary.json")
+    entries = _select(summary, selector)
+    if not entries:
+        raise ValueError(f"{{{{{ref}}}}}: no entry of results/{name} matches {selector}")
+    values = sorted((_one(e, key, fmt) for e in entries), key=lambda vt: vt[0])
+    texts = list(dict.fromkeys(t for _, t in values))
+    if len(texts) == 1:
+        return texts[0]
+    if fmt.startswith("±") or fmt == "falls":
+        raise ValueError(f"{{{{{ref}}}}}: {len(entries)} entries match; {fmt} needs one")
+    return f"{texts[0]} to {texts[-1]}" if fmt == "pct" else f"{texts[0]}-{texts[-1]}"
+
+
+def expand_figures(text: str) -> str:
+    """``text`` with every ``{{...}}`` reference replaced by its figure."""
+    return FIGURE.sub(lambda m: figure(m.group(1).strip()), text)
+
+
+# ---- the README's status, from the latest results and benchmark files ---------------------
+
+STATUS_BEGIN = "<!-- status: generated by tools/make_results.py from results/; do not edit -->"
+STATUS_END = "<!-- status: end -->"
+STATUS_EXPERIMENTS = ("table3", "fig8", "table5")  # fixed-speed walks
+
+
+def _context(name: str) -> dict:
+    path = ROOT / "results" / name / "context.json"
+    return json.loads(path.read_text()) if path.is_file() else {}
+
+
+def _terrain_label(terrain: str, incline: float) -> str:
+    presets = tomllib.loads((ROOT / "config" / "terrains" / "presets.toml").read_text())
+    p = presets.get(terrain, {})
+    label = (
+        "rigid ground"
+        if terrain == "rigid"
+        else f"{terrain} (kp {p.get('kp', 0):g}, kd {p.get('kd', 0):g})"
+    )
+    return label + (f" at {incline:g} deg" if incline else "")
+
+
+def _walk_and_fall_lines() -> list[str]:
+    walks: dict[tuple[str, str], list[str]] = {}
+    falls: list[str] = []
+    for name in STATUS_EXPERIMENTS:
+        for e in load_summary(name) or []:
+            where = _terrain_label(e["terrain"], float(e["incline_deg"]))
+            n_fell = round(e["fell_mean"] * e["runs"])
+            who = f"{ROBOTS.get(e['robot'], e['robot'])} {e['combo']}"
+            if n_fell == 0:
+                walks.setdefault((e["robot"], e["combo"]), [])
+                if where not in walks[(e["robot"], e["combo"])]:
+                    walks[(e["robot"], e["combo"])].append(where)
+            else:
+                at = (
+                    f", at {e['fall_time_mean']:.1f} s"
+                    if math.isfinite(e["fall_time_mean"])
+                    else ""
+                )
+                falls.append(f"{who} on {where} ({n_fell} of {e['runs']} runs{at}; {name})")
+    walk_text = "; ".join(
+        f"{ROBOTS.get(r, r)} {c} on {', '.join(w)}" for (r, c), w in sorted(walks.items())
+    )
+    return [
+        f"- **Walks** (every run of its experiment, lockstep): {walk_text}.",
+        "- **Falls**: " + ("; ".join(falls) if falls else "none") + ".",
+    ]
+
+
+def _tracking_line() -> str:
+    parts = []
+    for e in load_summary("table3") or []:
+        if e["combo"] == "SC+SP":
+            parts.append(
+                f"{ROBOTS.get(e['robot'], e['robot'])} on {e['terrain']} "
+                f"{e['h_rmse_mean']:.3f}/{e['l_rmse_mean']:.3f}"
+            )
+    return "- **Tracking**, SC+SP heading/lateral velocity RMSE [m/s] (table3): " + (
+        "; ".join(parts) + "." if parts else "not run."
+    )
+
+
+def _speed_line() -> str:
+    parts = [
+        f"{e['combo']} on {e['terrain']} {e['cmd_speed_at_fall_mean']:.2f} ± "
+        f"{e['cmd_speed_at_fall_std']:.2f} m/s"
+        for e in load_summary("table4") or []
+    ]
+    return "- **Speed ramp** (table4, ANYmal C), commanded speed at the fall: " + (
+        "; ".join(parts) + "." if parts else "not run."
+    )
+
+
+def bench_reports() -> dict[str, dict]:
+    """results/bench/*.json by file stem (``sbip bench ... --out``)."""
+    folder = ROOT / "results" / "bench"
+    return {p.stem: json.loads(p.read_text()) for p in sorted(folder.glob("*.json"))}
+
+
+def _machine(ctx: dict) -> str:
+    from sbip.bench_context import context_line
+
+    return context_line(ctx)
+
+
+def _realtime_lines(reports: dict[str, dict]) -> list[str]:
+    lines = []
+    for stem, r in reports.items():
+        if r.get("bench") != "stack":
+            continue
+        ctx = r["context"]
+        rt = " --rt" if " --rt" in ctx["command"] else ""
+        wbc = r["services"].get("wbc", {})
+        lat = r["state_to_command_us"]
+        lines.append(
+            f"  - `{stem}`: {ROBOTS.get(r['robot'], r['robot'])} on {r['terrain']}, "
+            f"{r['mode']}{rt}, WBC {r['control_hz']:g} Hz, {r['duration_s']:.1f} s: "
+            f"{'**fell**' if r['fell'] else 'walked'}; WBC ticked "
+            f"{wbc.get('ticked_pct', float('nan')):.1f} % of its periods, state->command "
+            f"p50 {lat['p50'] / 1e3:.1f} ms, p99 {lat['p99'] / 1e3:.1f} ms, real-time factor "
+            f"{r['real_time_factor']:.2f} ({_machine(ctx)})"
+        )
+    if not lines:
+        return ["- **Realtime**: no `sbip bench stack` file in results/bench/."]
+    return [
+        "- **Realtime and lockstep stacks** (`sbip bench stack --out results/bench/...`; "
+        "realtime depends on the machine and its load):",
+        *lines,
+    ]
+
+
+def _component_line(reports: dict[str, dict]) -> list[str]:
+    parts = []
+    for stem, r in reports.items():
+        cases = r.get("cases")
+        if r.get("bench") == "wbc" and "soft/trot" in cases:
+            t = cases["soft/trot"]["tick"]
+            parts.append(
+                f"WBC tick (soft, trot) p50 {t['p50_us']:.0f} us, p99 {t['p99_us']:.0f} us"
+            )
+        elif r.get("bench") == "mpc" and "soft/hard/linearised" in cases:
+            t = cases["soft/hard/linearised"]["planner_step"]
+            parts.append(f"planner step p50 {t['p50_us']:.0f} us, p99 {t['p99_us']:.0f} us")
+        elif r.get("bench") == "estimator" and cases:
+            t = next(iter(cases.values()))["tick"]
+            parts.append(f"estimator tick p50 {t['p50_us']:.0f} us, p99 {t['p99_us']:.0f} us")
+        elif r.get("bench") == "sim" and cases:
+            c = cases[0]
+            parts.append(
+                f"emulator physics step {c['us_per_step']:.0f} us at {c['physics_hz']:g} Hz "
+                f"({c['realtime_factor']:.1f}x real time)"
+            )
+        elif r.get("bench") == "bus" and "latency" in r:
+            lat = r["latency"]
+            parts.append(f"one Zenoh hop p50 {lat['one_hop_p50_us']:.0f} us")
+        else:
+            continue
+        parts[-1] = f"`{stem}`: {parts[-1]} ({_machine(r['context'])})"
+    if not parts:
+        return []
+    return ["- **Component timings** (`sbip bench ... --out results/bench/...`):"] + [
+        f"  - {p}" for p in parts
+    ]
+
+
+def readme_status() -> str:
+    """The README's status block: what works and what does not, from results/."""
+    ctx = _context("table3")
+    commit = ((ctx.get("git") or {}).get("commit") or "?")[:10]
+    when = f"{ctx.get('date_utc', '?')[:10]}, commit {commit}" if ctx else "date not recorded"
+    if ctx.get("backfilled"):
+        when = f"committed {when}; machine not recorded"
+    reports = bench_reports()
+    lines = [
+        STATUS_BEGIN,
+        "What the stack does today, from the recordings of `sbip experiment` in `results/` "
+        f"(table3 of {when}; lockstep runs give the same payloads on every machine; tables "
+        "and the discussion in `docs/RESULTS.md`) and the benchmark files in "
+        "`results/bench/` (figures of one machine, quoted with it):",
+        "",
+        *_walk_and_fall_lines(),
+        _tracking_line(),
+        _speed_line(),
+        *_realtime_lines(reports),
+        *_component_line(reports),
+        STATUS_END,
+    ]
+    return "\n".join(lines)
+
+
+def with_block(text: str, block: str, begin: str = STATUS_BEGIN, end: str = STATUS_END) -> str:
+    """``text`` with the lines from ``begin`` to ``end`` replaced by ``block``."""
+    if begin not in text or end not in text:
+        raise ValueError(f"markers {begin!r} ... {end!r} not found")
+    head, _, rest = text.partition(begin)
+    _, _, tail = rest.partition(end)
+    return head + block + tail
+
+
+def generated() -> dict[Path, str]:
+    """Each generated document and the text it should have now."""
+    readme = ROOT / "README.md"
+    return {
+        ROOT / "docs" / "RESULTS.md": results_md(),
+        readme: with_block(readme.read_text(), readme_status()),
+    }
+
+
+def _shown(path: Path) -> str:
+    return str(path.relative_to(ROOT)) if path.is_relative_to(ROOT) else str(path)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument(
+        "--check", action="store_true", help="write nothing; exit 1 if a generated doc differs"
+    )
+    args = p.parse_args(argv)
+    try:
+        docs = generated()
+    except ValueError as exc:
+        print(f"make_results: {exc}", file=sys.stderr)
+        return 2
+    stale = [path for path, text in docs.items() if path.read_text() != text]
+    if args.check:
+        for path in stale:
+            print(
+                f"make_results: {_shown(path)} is out of date: run "
+                ".venv/bin/python tools/make_results.py",
+                file=sys.stderr,
+            )
+        return 1 if stale else 0
+    for path in stale:
+        path.write_text(docs[path])
+        print(f"wrote {_shown(path)}")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())
