@@ -1,6 +1,8 @@
 """Linearised vs time-varying SBIP: prediction error and closed-loop tracking, in numbers.
 
-``python -m sbip_planner.compare_vertical [--json]``
+``python -m sbip_planner.compare_vertical [--json] [--out FILE]`` (``--out``: the JSON
+with the run's context, which ``tools/make_results.py`` turns into the planner README's
+tables)
 
 1. Open loop, one footstep: the end-of-step CoM state predicted by each model against a
    tight numerical integration (scipy ``solve_ivp``) of the SBIP (6) + (8), started on the
@@ -18,10 +20,12 @@ from __future__ import annotations
 
 import argparse
 import json
+from pathlib import Path
 
 import numpy as np
 from scipy.integrate import solve_ivp
 
+from sbip.bench_context import RunContext
 from sbip_planner.lip import GRAVITY, StepModel
 from sbip_planner.mpc import FootstepMpc, MpcSettings, orbit_velocity_ratio
 
@@ -118,7 +122,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--duration", type=float, default=6.0, help="closed-loop run [s]")
     parser.add_argument("--json", action="store_true")
+    parser.add_argument("--out", default=None, help="also write the JSON (with context) here")
     args = parser.parse_args(argv)
+    context = RunContext(" ".join(["python -m sbip_planner.compare_vertical", *(argv or [])]))
     fractions = (0.0, 0.5, 0.8, 1.0)
     results = {}
     for name, (m, h, kp, kd, v) in CASES.items():
@@ -131,6 +137,10 @@ def main(argv: list[str] | None = None) -> int:
                 row[key] = closed_loop(m, h, kp, kd, v, f, "time_varying", scale, args.duration)
             res["closed_loop"].append(row)
         results[name] = res
+    if args.out:
+        report = {"context": context.context(), "duration_s": args.duration, "cases": results}
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps(report, indent=2) + "\n")
     if args.json:
         print(json.dumps(results, indent=2))
         return 0
