@@ -19,7 +19,7 @@ make_results = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(make_results)
 
 
-@pytest.mark.parametrize("doc", ["docs/RESULTS.md", "README.md"])
+@pytest.mark.parametrize("doc", ["docs/RESULTS.md", "README.md", "services/planner/README.md"])
 def test_generated_doc_is_what_the_generator_makes_now(doc):
     wanted = make_results.generated()[ROOT / doc]
     have = (ROOT / doc).read_text()
@@ -64,7 +64,7 @@ def test_check_mode_fails_on_a_stale_doc_and_writes_nothing(tmp_path, monkeypatc
 
 def test_status_states_every_fall_and_walk_of_table3():
     """Each table3 configuration is in the status, under Walks or Falls as its runs did."""
-    status = make_results.readme_status()
+    status = make_results.readme_status().replace("\n  ", " ")  # list items unwrapped
     walks = next(line for line in status.splitlines() if line.startswith("- **Walks**"))
     falls = next(line for line in status.splitlines() if line.startswith("- **Falls**"))
     for e in json.loads((ROOT / "results" / "table3" / "summary.json").read_text()):
