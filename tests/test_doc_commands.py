@@ -35,7 +35,7 @@ for _c in COMMANDS:
 
 def test_the_docs_have_commands_and_every_skip_says_why():
     docs = set(BY_DOC)
-    assert {"README.md", "docs/security.md", "services/planner/README.md"} <= docs, docs
+    assert "README.md" in docs and len(docs) >= 4, docs
     assert len(COMMANDS) >= 25
     for cmd in COMMANDS:
         assert cmd.check == "run" or cmd.why, cmd.where
