@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
 from collections import defaultdict
@@ -66,20 +67,25 @@ def test_doc_commands_run(doc, tmp_path):
         line = cmd.command.replace("{port}", str(free_port_block()))
         if cmd.setup:
             subprocess.run(["bash", "-c", cmd.setup], cwd=box, check=True)
+        proc = subprocess.Popen(
+            ["bash", "-c", line],
+            cwd=box,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=dict(os.environ, PYTHONUNBUFFERED="1"),
+            start_new_session=True,  # its own process group: a timeout ends all of it
+        )
         try:
-            done = subprocess.run(
-                ["bash", "-c", line],
-                cwd=box,
-                capture_output=True,
-                text=True,
-                timeout=cmd.timeout,
-                env=dict(os.environ, PYTHONUNBUFFERED="1"),
-            )
+            out, err = proc.communicate(timeout=cmd.timeout)
         except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.communicate()
             pytest.fail(
                 f"{cmd.where}: `{cmd.text}` ran longer than {cmd.timeout:g} s as `{line}`: "
                 "shorten it through tests/doc_commands.toml or list it there with its reason"
             )
+        done = subprocess.CompletedProcess(line, proc.returncode, out, err)
         assert done.returncode in cmd.exit, (
             f"{cmd.where}: `{cmd.text}` (run as `{line}`) exited {done.returncode}:\n"
             f"{done.stdout[-1500:]}\n{done.stderr[-1500:]}"
