@@ -79,6 +79,9 @@ def scripted_inputs(cfg: dict[str, Any], q0: np.ndarray, nv: int, ticks: int):
         yield round(t * 1e9), state, {"planner/plan": {"t": plan_t, "contact": contact}}
 
 
+WARMUP_TICKS = 100  # ticks before the timed ones (caches, allocations, the RLS start)
+
+
 def run_case(cfg: dict[str, Any], ticks: int, compare: bool) -> dict[str, Any]:
     """Time ``ticks`` estimator ticks; per label ("" or " before" / " after")."""
     ticks_by_label = {"": EstimatorTick(None, cfg)}
@@ -97,8 +100,8 @@ def run_case(cfg: dict[str, Any], ticks: int, compare: bool) -> dict[str, Any]:
             times[label]["cpu"].append(time.thread_time() - c0)
     return {
         label: {
-            "tick": _quantiles(times[label]["wall"][100:]),
-            "tick_cpu": _quantiles(times[label]["cpu"][100:]),
+            "tick": _quantiles(times[label]["wall"][WARMUP_TICKS:]),
+            "tick_cpu": _quantiles(times[label]["cpu"][WARMUP_TICKS:]),
             "ticks": ticks,
             "rls_updates": ticks_by_label[label].core.rls.n_updates,
             "failures": ticks_by_label[label].failures,
@@ -121,6 +124,8 @@ def main(argv: list[str] | None = None) -> int:
         help="before/after in one run: the frozen reference and the current core, A B A B",
     )
     args = parser.parse_args(argv)
+    if args.ticks <= WARMUP_TICKS:
+        parser.error(f"--ticks must be more than {WARMUP_TICKS} (the warm-up, not timed)")
     ctx = BenchContext("estimator", argv)
     results = {}
     for robot in args.robot or ["anymal_c", "solo12"]:
