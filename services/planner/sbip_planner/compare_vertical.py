@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -124,7 +125,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", action="store_true")
     parser.add_argument("--out", default=None, help="also write the JSON (with context) here")
     args = parser.parse_args(argv)
-    context = RunContext(" ".join(["python -m sbip_planner.compare_vertical", *(argv or [])]))
+    context = RunContext(
+        " ".join(
+            [
+                "python -m sbip_planner.compare_vertical",
+                *(argv if argv is not None else sys.argv[1:]),
+            ]
+        )
+    )
     fractions = (0.0, 0.5, 0.8, 1.0)
     results = {}
     for name, (m, h, kp, kd, v) in CASES.items():
