@@ -10,6 +10,7 @@ and writes them into a new file with summary and indexes, like ``mcap recover``.
 from __future__ import annotations
 
 import argparse
+import struct
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -82,9 +83,9 @@ def recover(src: str | Path, dst: str | Path) -> Recovered:
                 elif isinstance(record, Metadata):
                     writer.add_metadata(record.name, dict(record.metadata))
                     out.metadata += 1
-        except (McapError, EOFError, KeyError, ValueError, zstandard.ZstdError):
-            # The cut: a record or chunk that ends early (length or zstd errors). What
-            # came before it is complete and kept.
+        except (McapError, EOFError, KeyError, ValueError, struct.error, zstandard.ZstdError):
+            # The cut: a record or chunk that ends early (length, fixed-size field or zstd
+            # errors). What came before it is complete and kept.
             out.complete = False
         writer.finish()
     return out
