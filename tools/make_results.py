@@ -417,28 +417,37 @@ def _machine(ctx: dict) -> str:
     return context_line(ctx)
 
 
+def _stack_line(stem: str, r: dict) -> str:
+    """One ``sbip bench stack`` file. In realtime the backend's own state->command figure
+    is quoted: under ``--rt`` the recorder is starved and its receive times lag."""
+    ctx = r["context"]
+    rt = " --rt" if " --rt" in ctx["command"] else ""
+    head = (
+        f"  - `{stem}`: {ROBOTS.get(r['robot'], r['robot'])} on {r['terrain']}, {r['mode']}{rt}, "
+        f"WBC {r['control_hz']:g} Hz: {'**fell**' if r['fell'] else 'walked'} over the "
+        f"recorded {r['duration_s']:.1f} s"
+    )
+    if r["mode"] == "lockstep":
+        body = f"; real-time factor {r['real_time_factor']:.2f}"
+    else:
+        wbc, sim = r["services"].get("wbc", {}), r["services"].get("sim", {})
+        lat = (sim.get("latency_us") or {}) if sim else {}
+        body = f"; the WBC missed {wbc.get('missed_pct', float('nan')):.0f} % of its periods"
+        if lat.get("p50"):
+            body += (
+                f", state->command applied (measured by the backend) p50 "
+                f"{lat['p50'] / 1e3:.1f} ms, p99 {lat['p99'] / 1e3:.1f} ms"
+            )
+    return f"{head}{body} ({_machine(ctx)})"
+
+
 def _realtime_lines(reports: dict[str, dict]) -> list[str]:
-    lines = []
-    for stem, r in reports.items():
-        if r.get("bench") != "stack":
-            continue
-        ctx = r["context"]
-        rt = " --rt" if " --rt" in ctx["command"] else ""
-        wbc = r["services"].get("wbc", {})
-        lat = r["state_to_command_us"]
-        lines.append(
-            f"  - `{stem}`: {ROBOTS.get(r['robot'], r['robot'])} on {r['terrain']}, "
-            f"{r['mode']}{rt}, WBC {r['control_hz']:g} Hz, {r['duration_s']:.1f} s: "
-            f"{'**fell**' if r['fell'] else 'walked'}; WBC ticked "
-            f"{wbc.get('ticked_pct', float('nan')):.1f} % of its periods, state->command "
-            f"p50 {lat['p50'] / 1e3:.1f} ms, p99 {lat['p99'] / 1e3:.1f} ms, real-time factor "
-            f"{r['real_time_factor']:.2f} ({_machine(ctx)})"
-        )
+    lines = [_stack_line(stem, r) for stem, r in reports.items() if r.get("bench") == "stack"]
     if not lines:
         return ["- **Realtime**: no `sbip bench stack` file in results/bench/."]
     return [
-        "- **Realtime and lockstep stacks** (`sbip bench stack --out results/bench/...`; "
-        "realtime depends on the machine and its load):",
+        "- **The whole stack** (`sbip bench stack --out results/bench/...`, ANYmal C SC+SP; "
+        "realtime depends on the machine and its load, quoted with each):",
         *lines,
     ]
 
@@ -549,7 +558,7 @@ def mpc_bench_block() -> str:
             f"| {name} | {m['p50_us']:.0f} | {m['p99_us']:.0f} | {w['p50_us']:.0f} | "
             f"{w['p99_us']:.0f} | {u['p50_us']:.0f} | {u['p99_us']:.0f} |"
         )
-    return "\n".join([begin, *rows, end])
+    return "\n".join([begin, *(_wrap(r) if not r.startswith("|") else r for r in rows), end])
 
 
 def compare_vertical_block() -> str:
@@ -596,7 +605,7 @@ def compare_vertical_block() -> str:
                 for k in keys
             )
             rows.append(f"| {name if i == 0 else ''} | {row['touchdown_fraction']:g} | {cells} |")
-    return "\n".join([begin, *rows, end])
+    return "\n".join([begin, *(_wrap(r) if not r.startswith("|") else r for r in rows), end])
 
 
 def generated() -> dict[Path, str]:
