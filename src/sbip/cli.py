@@ -233,7 +233,9 @@ def cmd_bench(argv: list[str]) -> int:
         "estimator": "sbip_estimator.bench:main",
     }
     if not argv or argv[0] not in benches:
-        print("usage: sbip bench {" + ",".join(benches) + "} [--json] [--out FILE]", file=sys.stderr)
+        print(
+            "usage: sbip bench {" + ",".join(benches) + "} [--json] [--out FILE]", file=sys.stderr
+        )
         return 2
     return _delegate(benches[argv[0]])(argv[1:])
 
