@@ -14,7 +14,6 @@ one tick alternately on the same inputs (A B, B A, ...).
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 import time
@@ -23,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from sbip.bench_context import BenchContext, add_output_args, emit
 from sbip.config import resolve
 from sbip_estimator.core import GRAVITY
 from sbip_estimator.node import EstimatorTick
@@ -79,6 +79,9 @@ def scripted_inputs(cfg: dict[str, Any], q0: np.ndarray, nv: int, ticks: int):
         yield round(t * 1e9), state, {"planner/plan": {"t": plan_t, "contact": contact}}
 
 
+WARMUP_TICKS = 100  # ticks before the timed ones (caches, allocations, the RLS start)
+
+
 def run_case(cfg: dict[str, Any], ticks: int, compare: bool) -> dict[str, Any]:
     """Time ``ticks`` estimator ticks; per label ("" or " before" / " after")."""
     ticks_by_label = {"": EstimatorTick(None, cfg)}
@@ -97,8 +100,8 @@ def run_case(cfg: dict[str, Any], ticks: int, compare: bool) -> dict[str, Any]:
             times[label]["cpu"].append(time.thread_time() - c0)
     return {
         label: {
-            "tick": _quantiles(times[label]["wall"][100:]),
-            "tick_cpu": _quantiles(times[label]["cpu"][100:]),
+            "tick": _quantiles(times[label]["wall"][WARMUP_TICKS:]),
+            "tick_cpu": _quantiles(times[label]["cpu"][WARMUP_TICKS:]),
             "ticks": ticks,
             "rls_updates": ticks_by_label[label].core.rls.n_updates,
             "failures": ticks_by_label[label].failures,
@@ -114,19 +117,21 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--robot", action="append", help="robot config name (repeatable)")
     parser.add_argument("--ticks", type=int, default=4000, help="control ticks per robot")
-    parser.add_argument("--json", action="store_true", help="print JSON")
+    add_output_args(parser)
     parser.add_argument(
         "--compare",
         action="store_true",
         help="before/after in one run: the frozen reference and the current core, A B A B",
     )
     args = parser.parse_args(argv)
+    if args.ticks <= WARMUP_TICKS:
+        parser.error(f"--ticks must be more than {WARMUP_TICKS} (the warm-up, not timed)")
+    ctx = BenchContext("estimator", argv)
     results = {}
     for robot in args.robot or ["anymal_c", "solo12"]:
         for label, r in run_case(resolve(robot), args.ticks, args.compare).items():
             results[f"{robot}{label}"] = r
-    if args.json:
-        print(json.dumps({"cases": results}, indent=2))
+    if emit(ctx, {"ticks": args.ticks, "cases": results}, args):
         return 0
     print(f"estimator benchmark, {args.ticks} control ticks per robot [us]")
     print(
