@@ -20,7 +20,7 @@ want=$(cat pyproject.toml services/*/pyproject.toml | sha1sum | cut -d' ' -f1)
 if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   echo "setup: installing the stack into .venv"
   .venv/bin/python -m pip install -q --upgrade pip 2>&1 | grep -v "^WARNING: Location" || true
-  .venv/bin/python -m pip install -q -e ".[model,plots,dev]" \
+  .venv/bin/python -m pip install -q -e ".[model,plots,dev,cluster]" \
     -e services/sim -e services/estimator -e services/planner -e services/wbc \
     2>&1 | grep -v "^WARNING: Location" || true
   .venv/bin/python -c "import sbip, sbip_sim, sbip_wbc, sbip_planner, sbip_estimator" \

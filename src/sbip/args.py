@@ -71,6 +71,12 @@ def add_common_args(parser: argparse.ArgumentParser) -> None:
     b.add_argument(
         "--namespace", default=None, help="key prefix of this stack (env SBIP_NAMESPACE)"
     )
+    b.add_argument(
+        "--bus-mode",
+        choices=("peer", "client"),
+        default=None,
+        help="peer: a mesh of the services; client: through [bus] router (env SBIP_BUS_MODE)",
+    )
     b.add_argument("--listen", default=None, help="comma-separated endpoints (env SBIP_LISTEN)")
     b.add_argument("--connect", default=None, help="comma-separated endpoints (env SBIP_CONNECT)")
     b.add_argument(
@@ -113,6 +119,7 @@ def overrides_from_args(args: argparse.Namespace) -> dict[str, Any]:
         "initial_joint_std": ("sim", "initial_joint_std"),
         "namespace": ("bus", "namespace"),
         "base_port": ("bus", "base_port"),
+        "bus_mode": ("bus", "mode"),
         "rt": ("realtime", "rt"),
     }
     out: dict[str, Any] = {}

@@ -88,11 +88,36 @@ def codec_figures(n: int) -> dict[str, dict[str, float]]:
 
 
 def _echo(ep_self: str, ep_other: str) -> None:
-    bus = Bus(BusSettings("bench", (ep_self,), (ep_other,)), "echo")
-    bus.subscribe("bench/ping", lambda k, p, t: bus.publish("bench/pong", p))
+    echo(BusSettings("bench", (ep_self,), (ep_other,)), "echo", "bench/ping", "bench/pong")
+
+
+def echo(settings: BusSettings, name: str, ping_key: str, pong_key: str) -> None:
+    """Publish every payload received on ``ping_key`` back on ``pong_key`` until SIGTERM."""
+    signal.pthread_sigmask(signal.SIG_BLOCK, [signal.SIGTERM, signal.SIGINT])
+    bus = Bus(settings, name)
+    bus.subscribe(ping_key, lambda k, p, t: bus.publish(pong_key, p))
     bus.announce()
     signal.sigwait([signal.SIGTERM, signal.SIGINT])
     bus.close()
+
+
+def ping_hops(bus: Bus, peer: str, n: int, ping_key: str, pong_key: str) -> np.ndarray:
+    """One-hop latencies [us] (round trip / 2) of ``n`` pings answered by ``peer``."""
+    got = threading.Event()
+    bus.subscribe(pong_key, lambda k, p, t: got.set())
+    if not bus.wait_for_peers([peer], 30.0):
+        raise RuntimeError(f"{peer} did not come up")
+    payload = encode("robot_command", _sample_messages()["robot_command"])
+    rtts = []
+    for i in range(n + 20):
+        got.clear()
+        t0 = time.perf_counter()
+        bus.publish(ping_key, payload)
+        if not got.wait(2.0):
+            continue
+        if i >= 20:  # warm-up
+            rtts.append(time.perf_counter() - t0)
+    return np.array(rtts) / 2 * 1e6
 
 
 def _bench_credentials(directory: Path) -> Path:
@@ -129,22 +154,8 @@ def latency_figures(n: int, credentials: Path | None = None) -> dict[str, float]
         os.environ.pop(CREDENTIALS_ENV, None)
         if saved is not None:
             os.environ[CREDENTIALS_ENV] = saved
-    got = threading.Event()
-    bus.subscribe("bench/pong", lambda k, p, t: got.set())
     try:
-        if not bus.wait_for_peers(["echo"], 30.0):
-            raise RuntimeError("echo process did not come up")
-        payload = encode("robot_command", _sample_messages()["robot_command"])
-        rtts = []
-        for i in range(n + 20):
-            got.clear()
-            t0 = time.perf_counter()
-            bus.publish("bench/ping", payload)
-            if not got.wait(2.0):
-                continue
-            if i >= 20:  # warm-up
-                rtts.append(time.perf_counter() - t0)
-        hop = np.array(rtts) / 2 * 1e6
+        hop = ping_hops(bus, "echo", n, "bench/ping", "bench/pong")
     finally:
         child.send_signal(signal.SIGTERM)
         child.wait(10)
@@ -239,8 +250,20 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="one hop open vs secured (mutual TLS + access rules), interleaved; nothing else",
     )
+    p.add_argument(
+        "--hop",
+        choices=("echo", "ping"),
+        default=None,
+        help="one hop between two hosts on a stack's bus ([bus], SBIP_BUS_MODE, "
+        "SBIP_CONNECT, SBIP_CREDENTIALS): 'echo' on one (as the backend: answers "
+        "robot/command on robot/state), then 'ping' on the other (as the wbc); no stack "
+        "may be running in that namespace",
+    )
+    p.add_argument("--namespace", default=None, help="with --hop: the stack's namespace")
     args = p.parse_args(argv)
     ctx = BenchContext("bus", argv)
+    if args.hop is not None:
+        return _hop_role(args.hop, args.n, args.namespace, ctx, args)
     if args.secure:
         figures = {"secure": secure_latency_figures(args.n), "cpus": os.cpu_count()}
         if emit(ctx, figures, args):
@@ -284,4 +307,33 @@ def main(argv: list[str] | None = None) -> int:
         f"{rec['recorded_rate_hz']:.0f} msg/s (publisher {rec['publish_rate_hz']:.0f} msg/s), "
         f"recorder CPU {rec['cpu_per_message_us']:.0f} us per message"
     )
+    return 0
+
+
+def _hop_role(
+    role: str, n: int, namespace: str | None, ctx: BenchContext, args: argparse.Namespace
+) -> int:
+    """``--hop echo|ping``: the two ends of a hop across hosts, with the stack's rights
+    (the echo is the backend ``sim``, the pinger the ``wbc``: the rules let them)."""
+    from sbip.bus import bus_settings
+    from sbip.config import resolve
+
+    cfg = resolve("anymal_c", None, None, {})
+    # Like a tool: no listening endpoint of its own (client mode: through the router).
+    settings = bus_settings(cfg["bus"], None, namespace, None, None)
+    if role == "echo":
+        echo(settings, "sim", "robot/command", "robot/state")
+        return 0
+    bus = Bus(settings, "wbc")
+    try:
+        summary = _hop_summary(ping_hops(bus, "sim", n, "robot/command", "robot/state"))
+    finally:
+        bus.close()
+    if not emit(ctx, {"hop": summary, "mode": settings.mode}, args):
+        print(
+            f"one hop ({settings.mode} mode, {', '.join(settings.connect)}): p50 "
+            f"{summary['one_hop_p50_us']:.0f} us, p99 {summary['one_hop_p99_us']:.0f} us, "
+            f"max {summary['one_hop_max_us']:.0f} us ({summary['samples']} samples, load "
+            f"{os.getloadavg()[0]:.1f})"
+        )
     return 0

@@ -1,12 +1,15 @@
-"""The Zenoh bus: one session per process, peer mode, explicit endpoints, stack namespace.
+"""The Zenoh bus: one session per process, explicit endpoints, stack namespace.
 
-Multicast scouting is off (it fails in containers and CI): every service listens on its
-own loopback endpoint and connects to the others'. All keys live under one namespace, so
-two stacks on one Zenoh network never see each other's traffic.
+Multicast scouting is off (it fails in containers and CI). In ``peer`` mode (the default)
+every service listens on its own endpoint and connects to the others'; in ``client`` mode
+a service listens nowhere and connects to the routers of ``[bus] router`` (``sbip
+router``, ``sbip.router``), which forward between hosts (docs/deployment.md). All keys
+live under one namespace, so two stacks on one Zenoh network never see each other's
+traffic.
 
-Endpoints, namespace and ports come from config ``[bus]``, overridable by the environment
-(``SBIP_NAMESPACE``, ``SBIP_LISTEN``, ``SBIP_CONNECT``, comma-separated endpoints) and by
-CLI flags of the same names.
+Mode, endpoints, namespace and ports come from config ``[bus]``, overridable by the
+environment (``SBIP_BUS_MODE``, ``SBIP_NAMESPACE``, ``SBIP_LISTEN``, ``SBIP_CONNECT``,
+comma-separated endpoints) and by CLI flags of the same names.
 """
 
 from __future__ import annotations
@@ -25,6 +28,8 @@ from sbip.security import Identity, SecurityError, secure_endpoints, session_ide
 
 # Services in a stack, in the order that gives their port offset from bus.base_port.
 SERVICES = ("sim", "estimator", "planner", "wbc", "recorder")
+# Session modes a service may run in ("router" is sbip router's own).
+MODES = ("peer", "client")
 
 
 @dataclass(frozen=True)
@@ -77,6 +82,7 @@ class BusSettings:
     namespace: str
     listen: tuple[str, ...]
     connect: tuple[str, ...]
+    mode: str = "peer"
 
 
 def bus_settings(
@@ -85,24 +91,35 @@ def bus_settings(
     namespace: str | None = None,
     listen: list[str] | None = None,
     connect: list[str] | None = None,
+    mode: str | None = None,
 ) -> BusSettings:
-    """Resolve endpoints: explicit arguments, then environment, then config defaults.
+    """Resolve mode and endpoints: explicit arguments, then environment, then config.
 
-    A service listens on its own endpoint and connects to every other service's; a tool
-    (``service=None``: echo, hz, replay) listens nowhere and connects to all.
+    Peer mode: a service listens on its own endpoint and connects to every other
+    service's; a tool (``service=None``: echo, hz, replay) listens nowhere and connects to
+    all. Client mode: everyone listens nowhere and connects to ``[bus] router``.
     """
     ns = namespace or os.environ.get("SBIP_NAMESPACE") or bus_cfg["namespace"]
+    mode = mode or os.environ.get("SBIP_BUS_MODE") or bus_cfg.get("mode", "peer")
+    if mode not in MODES:
+        raise ValueError(f"bad bus mode {mode!r}: use one of {', '.join(MODES)}")
     if listen is None:
         listen = _split(os.environ.get("SBIP_LISTEN"))
     if listen is None:
-        listen = [service_endpoint(bus_cfg, service)] if service in SERVICES else []
+        own = service in SERVICES and mode == "peer"
+        listen = [service_endpoint(bus_cfg, service)] if own else []
     if connect is None:
         connect = _split(os.environ.get("SBIP_CONNECT"))
     if connect is None:
-        connect = [service_endpoint(bus_cfg, s) for s in SERVICES if s != service]
+        if mode == "client":
+            connect = list(bus_cfg.get("router", []))
+        else:
+            connect = [service_endpoint(bus_cfg, s) for s in SERVICES if s != service]
+    if mode == "client" and not connect:
+        raise ValueError("bus mode 'client' needs a router: set [bus] router or SBIP_CONNECT")
     if not ns or ns.startswith("/") or ns.endswith("/") or any(c in ns for c in "*$?#"):
         raise ValueError(f"bad namespace {ns!r}: use a plain key prefix such as 'sbip/robot1'")
-    return BusSettings(ns, tuple(listen), tuple(connect))
+    return BusSettings(ns, tuple(listen), tuple(connect), mode)
 
 
 def max_message_bytes() -> int:
@@ -115,7 +132,7 @@ def max_message_bytes() -> int:
 
 
 def zenoh_config(settings: BusSettings, identity: Identity | None = None) -> zenoh.Config:
-    """Peer-mode Zenoh config with explicit endpoints and no multicast scouting.
+    """Zenoh config of ``settings.mode`` with explicit endpoints, no multicast scouting.
 
     With an ``identity`` (a secured stack, ``sbip.security``): TLS endpoints with mutual
     authentication by the stack's CA, and the stack's access rules, deny by default.
@@ -124,10 +141,10 @@ def zenoh_config(settings: BusSettings, identity: Identity | None = None) -> zen
     if identity is not None:
         listen, connect = secure_endpoints(listen), secure_endpoints(connect)
     cfg = zenoh.Config()
-    cfg.insert_json5("mode", json.dumps("peer"))
+    cfg.insert_json5("mode", json.dumps(settings.mode))
     cfg.insert_json5("listen/endpoints", json.dumps(listen))
     cfg.insert_json5("connect/endpoints", json.dumps(connect))
-    # Peers that are not up yet are retried in the background instead of failing.
+    # Peers (or a router) not up yet are retried in the background instead of failing.
     cfg.insert_json5("connect/exit_on_failure", "false")
     cfg.insert_json5("scouting/multicast/enabled", "false")
     cfg.insert_json5("scouting/gossip/enabled", "true")
@@ -178,7 +195,9 @@ class Bus:
         self.name = name
         # SBIP_CREDENTIALS (a secured stack) gives the session its identity.
         try:
-            self.identity = session_identity(settings.namespace, name, settings.listen)
+            self.identity = session_identity(
+                settings.namespace, name, (*settings.listen, *settings.connect)
+            )
         except SecurityError as exc:
             raise BusError(str(exc)) from None
         self.session = open_session(settings, self.identity)

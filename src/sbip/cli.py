@@ -255,6 +255,7 @@ COMMANDS = {
     "recover": (_delegate("sbip.mcap_recover:main"), "make a cut recording readable"),
     "warmup": (_delegate("sbip.warmup:main"), "compile the services' numba kernels once"),
     "certs": (_delegate("sbip.security:main"), "make a stack's credentials (docs/security.md)"),
+    "router": (_delegate("sbip.router:main"), "a Zenoh router across hosts (docs/deployment.md)"),
 }
 
 

@@ -22,6 +22,7 @@ import os
 import subprocess
 import sys
 import time
+from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -173,36 +174,51 @@ def plan_runs(name: str, runs: int, duration: float | None = None) -> list[RunSp
     return specs
 
 
+def resumed_row(spec: RunSpec, out_dir: Path) -> dict[str, Any] | None:
+    """The row of a run that finished earlier in ``out_dir`` (None: run it again)."""
+    from sbip.kpi_mcap import kpis_from_mcap
+
+    mcap = out_dir / "runs" / f"{spec.name}.mcap"
+    # The recorder writes its summary metadata on a clean stop.
+    if not (mcap.is_file() and "recording" in read_metadata(mcap)):
+        return None
+    row = {
+        **asdict(spec),
+        "name": spec.name,
+        "mcap": str(mcap),
+        "exit": 0,
+        "wall_s": math.nan,
+        "resumed": True,
+    }
+    row.pop("extra")
+    try:
+        k = kpis_from_mcap(mcap)
+        row.update({key: v for key, v in k.items() if key in RUN_FIELDS})
+    except (ValueError, FileNotFoundError) as exc:
+        k, row["error"] = {}, str(exc)
+    # A run stopped early (Ctrl-C) also has a clean file: keep only complete ones.
+    if k and (k["t_end"] >= spec.duration - 0.01 or k["fell"] == 1.0):
+        return row
+    return None
+
+
 def run_one(
     spec: RunSpec,
     out_dir: Path,
     timeout: float,
     resume: bool = False,
     extra_args: tuple[str, ...] = (),
+    preexec_fn: Callable[[], None] | None = None,
 ) -> dict[str, Any]:
-    """Run one configuration with ``sbip up`` (plus ``extra_args``) and score its recording."""
+    """Run one configuration with ``sbip up`` (plus ``extra_args``) and score its recording
+    (``preexec_fn``: run in the ``sbip up`` child before it starts)."""
     from sbip.kpi_mcap import kpis_from_mcap
 
     mcap = out_dir / "runs" / f"{spec.name}.mcap"
     mcap.parent.mkdir(parents=True, exist_ok=True)
-    if resume and mcap.is_file() and "recording" in read_metadata(mcap):
-        # Finished earlier (the recorder writes its summary metadata on a clean stop).
-        row = {
-            **asdict(spec),
-            "name": spec.name,
-            "mcap": str(mcap),
-            "exit": 0,
-            "wall_s": math.nan,
-            "resumed": True,
-        }
-        row.pop("extra")
-        try:
-            k = kpis_from_mcap(mcap)
-            row.update({key: v for key, v in k.items() if key in RUN_FIELDS})
-        except (ValueError, FileNotFoundError) as exc:
-            k, row["error"] = {}, str(exc)
-        # A run stopped early (Ctrl-C) also has a clean file: keep only complete ones.
-        if k and (k["t_end"] >= spec.duration - 0.01 or k["fell"] == 1.0):
+    if resume:
+        row = resumed_row(spec, out_dir)
+        if row is not None:
             return row
     port = free_port_block()
     cmd = [
@@ -229,6 +245,7 @@ def run_one(
         text=True,
         timeout=timeout,
         env=dict(os.environ, PYTHONUNBUFFERED="1"),
+        preexec_fn=preexec_fn,
     )
     row: dict[str, Any] = {
         **asdict(spec),
@@ -424,6 +441,21 @@ def rescore(name: str, out_dir: Path) -> int:
     return 0
 
 
+def _run_local(
+    specs: list[RunSpec],
+    out_dir: Path,
+    timeout: float,
+    resume: bool,
+    extra: tuple[str, ...],
+    jobs: int,
+) -> Iterator[dict[str, Any]]:
+    """Rows of ``specs`` run as local processes, ``jobs`` at a time, as they finish."""
+    with ThreadPoolExecutor(max_workers=jobs) as pool:
+        futures = [pool.submit(run_one, s, out_dir, timeout, resume, extra) for s in specs]
+        for fut in as_completed(futures):
+            yield fut.result()
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         prog="sbip experiment",
@@ -443,6 +475,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--timeout", type=float, default=1800.0, help="per run [s wall]")
     p.add_argument(
         "--resume", action="store_true", help="keep the runs whose recording finished in --out"
+    )
+    p.add_argument(
+        "--cluster",
+        default=None,
+        metavar="ADDRESS",
+        help="run on a Dask cluster: its scheduler (tcp://host:8786), or local:N for N local "
+        "workers; recordings and KPIs come back to --out (docs/deployment.md)",
     )
     p.add_argument(
         "--rescore",
@@ -488,12 +527,14 @@ def main(argv: list[str] | None = None) -> int:
     context = RunContext(
         " ".join(["sbip", "experiment", *(argv if argv is not None else sys.argv[1:])])
     )
-    with ThreadPoolExecutor(max_workers=args.jobs) as pool:
-        futures = {
-            pool.submit(run_one, s, out_dir, args.timeout, args.resume, extra): s for s in specs
-        }
-        for i, fut in enumerate(as_completed(futures), 1):
-            row = fut.result()
+    from sbip.experiments_cluster import ClusterError, run_on_cluster
+
+    if args.cluster is not None:
+        results = run_on_cluster(args.cluster, specs, out_dir, args.timeout, args.resume, extra)
+    else:
+        results = _run_local(specs, out_dir, args.timeout, args.resume, extra, args.jobs)
+    try:
+        for i, row in enumerate(results, 1):
             rows.append(row)
             bar = "#" * int(30 * i / len(specs))
             print(
@@ -503,6 +544,9 @@ def main(argv: list[str] | None = None) -> int:
                 file=sys.stderr,
                 flush=True,
             )
+    except ClusterError as exc:  # raised before any run is submitted
+        print(f"sbip experiment: {exc}", file=sys.stderr)
+        return 2
     print(file=sys.stderr)
     rows.sort(key=lambda r: r["name"])
     write_outputs(args.name, rows, out_dir)

@@ -20,6 +20,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from importlib.metadata import entry_points
 from pathlib import Path
@@ -180,8 +181,12 @@ def run_stack(
     record: str,
     log_dir: Path | None = None,
     quiet: bool = False,
+    wrap: Callable[[str, list[str]], list[str]] | None = None,
 ) -> int:
     """Run the stack until the backend exits; return 0 if every service ended cleanly.
+
+    ``wrap(name, command)`` gives the command line a service actually runs (e.g. under
+    ``ip netns exec NS``, one network namespace per service: tests/test_multihost.py).
 
     Supervision: a recorder that dies is restarted into the next segment
     (``segment_path``) and the robot goes on; the gap is reported at the end and makes the
@@ -213,7 +218,7 @@ def run_stack(
         return Proc(
             name,
             subprocess.Popen(
-                cmd,
+                wrap(name, cmd) if wrap is not None else cmd,
                 env=env,
                 stdin=stdin,
                 stdout=out,

@@ -50,11 +50,16 @@ CA_KEY = "ca.key"
 ACCESS_FILE = "access.json"
 STACK_FILE = "stack.json"
 READ_ONLY = "observer"
+# The identity of ``sbip router``: a trusted forwarder. Its links carry every identity's
+# traffic, so its peers allow it everything in the namespace, and it applies every
+# identity's rules to the clients it serves (the enforcement point across hosts).
+ROUTER = "router"
 
 # Messages every authenticated peer may exchange on the namespace: telling a peer what
 # one subscribes to (the receiver's rules decide whether to serve it) and liveliness.
 _DECLARATIONS = ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"]
 _LIVELINESS = ["liveliness_token", "liveliness_query", "declare_liveliness_subscriber", "reply"]
+_PUT = ["put", "delete", "query"]
 
 
 class SecurityError(RuntimeError):
@@ -125,6 +130,15 @@ def access_control(namespace: str, manifests: dict[str, Manifest]) -> dict[str, 
             own.append(f"{name}-token-in")
         subjects.append({"id": name, "cert_common_names": [name]})
         policies.append({"id": name, "rules": own, "subjects": [name]})
+    everything = _PUT + _DECLARATIONS + _LIVELINESS
+    rules += [
+        _rule(f"{ROUTER}-in", everything, "ingress", [f"{namespace}/**"]),
+        _rule(f"{ROUTER}-out", everything, "egress", [f"{namespace}/**"]),
+    ]
+    subjects.append({"id": ROUTER, "cert_common_names": [ROUTER]})
+    policies.append(
+        {"id": ROUTER, "rules": [f"{ROUTER}-in", f"{ROUTER}-out"], "subjects": [ROUTER]}
+    )
     return {
         "enabled": True,
         "default_permission": "deny",
@@ -267,7 +281,7 @@ def create_credentials(
 
     directory = Path(directory)
     _private_dir(directory)
-    names = sorted(identities) if identities is not None else sorted(manifests)
+    names = sorted(identities) if identities is not None else sorted({*manifests, ROUTER})
     ca_key, ca_cert = _ca(days, directory)
     ca_pem = ca_cert.public_bytes(serialization.Encoding.PEM)
     access = json.dumps(access_control(namespace, manifests), indent=1).encode()
@@ -397,20 +411,21 @@ def _is_loopback(endpoint: str) -> bool:
         return False
 
 
-def session_identity(namespace: str, name: str | None, listen: Iterable[str]) -> Identity | None:
+def session_identity(namespace: str, name: str | None, endpoints: Iterable[str]) -> Identity | None:
     """The identity of a session from the environment, None for an open session.
 
-    An open session (no ``SBIP_CREDENTIALS``) may listen on loopback only, unless
-    ``SBIP_SECURITY=off``: across hosts the stack is secured or explicitly not.
+    An open session (no ``SBIP_CREDENTIALS``) may listen on and connect to loopback only,
+    unless ``SBIP_SECURITY=off``: across hosts the stack is secured or explicitly not.
     """
     directory = os.environ.get(CREDENTIALS_ENV)
     if directory:
         return load_identity(Path(directory), name, namespace)
-    exposed = [ep for ep in listen if not _is_loopback(ep)]
+    exposed = [ep for ep in endpoints if not _is_loopback(ep)]
     if exposed and os.environ.get(SECURITY_ENV, "").lower() != "off":
         raise SecurityError(
-            f"listening on {', '.join(exposed)} without credentials: set {CREDENTIALS_ENV} "
-            f"to a folder made by 'sbip certs DIR' (or {SECURITY_ENV}=off to run open)"
+            f"endpoint {', '.join(exposed)} is not loopback and there are no credentials: "
+            f"set {CREDENTIALS_ENV} to a folder made by 'sbip certs DIR' (mutual TLS; or "
+            f"{SECURITY_ENV}=off to run open)"
         )
     return None
 
@@ -526,6 +541,6 @@ def main(argv: list[str] | None = None) -> int:
         split=args.split,
     )
     if not args.quiet:
-        names = ", ".join(sorted(args.identity or manifests))
+        names = ", ".join(sorted(args.identity or {*manifests, ROUTER}))
         print(f"sbip certs: {directory}: namespace {namespace!r}, identities {names}")
     return 0

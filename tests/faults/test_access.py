@@ -308,14 +308,43 @@ def test_rules_allow_each_key_to_its_declared_writer_only():
     assert "observer-put-in" not in rules  # read-only
 
 
-def test_open_session_refuses_to_listen_beyond_loopback(monkeypatch):
+def test_open_session_refuses_any_endpoint_beyond_loopback(monkeypatch):
     monkeypatch.delenv(CREDENTIALS_ENV, raising=False)
     monkeypatch.delenv("SBIP_SECURITY", raising=False)
     assert session_identity(NS, "wbc", ["tcp/127.0.0.1:7450"]) is None
     from sbip.bus import Bus
 
-    with pytest.raises(BusError, match="without credentials"):
+    with pytest.raises(BusError, match="not loopback and there are no credentials"):
         Bus(BusSettings(NS, ("tcp/0.0.0.0:7999",), ()), "wbc")
+    # Connecting out (client mode to a remote router) needs TLS as much as listening.
+    with pytest.raises(BusError, match="tcp/10.1.2.3:7447 is not loopback"):
+        Bus(BusSettings(NS, (), ("tcp/10.1.2.3:7447",), "client"), "wbc")
+
+
+def test_router_without_credentials_refuses_a_network_endpoint(monkeypatch):
+    env = {k: v for k, v in os.environ.items() if k not in (CREDENTIALS_ENV, "SBIP_SECURITY")}
+    listen = f"tcp/0.0.0.0:{free_port_block()}"
+    proc = subprocess.run(
+        sbip_cmd("router", "--listen", listen),
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert proc.returncode == 6
+    assert proc.stderr.strip().count("\n") == 0 and "not loopback" in proc.stderr
+
+
+def test_client_mode_connects_to_the_router_only():
+    from sbip.bus import bus_settings
+
+    cfg = {"namespace": "sbip", "host": "127.0.0.1", "base_port": 7450, "mode": "client"}
+    with pytest.raises(ValueError, match="needs a router"):
+        bus_settings({**cfg, "router": []}, "wbc")
+    s = bus_settings({**cfg, "router": ["tcp/10.0.0.1:7447"]}, "wbc")
+    assert (s.mode, s.listen, s.connect) == ("client", (), ("tcp/10.0.0.1:7447",))
+    peer = bus_settings({**cfg, "mode": "peer"}, "wbc")
+    assert peer.listen == ("tcp/127.0.0.1:7453",) and len(peer.connect) == 4
 
 
 def test_credentials_of_another_stack_are_refused(tmp_path, monkeypatch):
