@@ -39,6 +39,7 @@ from sbip.plane import ground_under_spheres, sphere_depth
 from sbip.robot_model import RobotModel, build_robot_model
 from sbip_wbc import plan_kernel
 from sbip_wbc.controller import Reference, WbcOutput, WholeBodyController
+from sbip_wbc.controller_reference import step_reference
 from sbip_wbc.reference import (
     PlanCursor,
     contact_flags_at,
@@ -192,7 +193,7 @@ class WbcTicker:
         self, cfg: dict[str, Any], robot: RobotModel | None = None, reference: bool = False
     ) -> None:
         self.cfg = cfg
-        # The original per-tick path (WholeBodyController.step_reference, a second forward
+        # The original per-tick path (controller_reference.step_reference, a second forward
         # kinematics, uncached plan interpolation): the oracle of the tests and the "before"
         # of ``sbip bench wbc``.
         self.reference_path = bool(reference)
@@ -404,8 +405,8 @@ class WbcTicker:
         else:
             kp, kd = self.cfg["terrain"]["kp"], self.cfg["terrain"]["kd"]
             normal = terrain["normal"] if terrain is not None else np.array([0.0, 0.0, 1.0])
-        out = self.wbc.step_reference(
-            q, v, ref, contact, normal, kp, kd, self.dt, normal_force_scale=scale
+        out = step_reference(
+            self.wbc, q, v, ref, contact, normal, kp, kd, self.dt, normal_force_scale=scale
         )
         self.last = out
         self.ticks += 1

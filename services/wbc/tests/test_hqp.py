@@ -7,6 +7,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from sbip_wbc.hqp import HierarchicalQP, Level, level_residuals
+from sbip_wbc.hqp_reference import solve_reference
 from scipy.optimize import minimize
 
 # derandomize: the same examples on every run (no flaky seeds in CI).
@@ -289,7 +290,7 @@ def test_fast_solve_equals_the_reference_bit_for_bit(seed, defer):
         levels.insert(0, Level.make(n, C=np.ones((1, n)), d=np.array([-1.0])))
     # Separate instances: a piqp solver that is updated rounds differently from a fresh one.
     fast = HierarchicalQP(defer=defer, backend="piqp").solve(levels, n)
-    assert _outcome(fast) == _outcome(HierarchicalQP(defer=defer).solve_reference(levels, n))
+    assert _outcome(fast) == _outcome(solve_reference(HierarchicalQP(defer=defer), levels, n))
 
 
 def tight_reference(**kw) -> HierarchicalQP:
@@ -324,7 +325,7 @@ def test_compiled_solve_is_lexicographically_optimal_against_piqp(seed, defer):
         levels.insert(0, Level.make(n, C=np.ones((1, n)), d=np.array([-1.0])))
     hqp = HierarchicalQP(defer=defer)
     fast = hqp.solve(levels, n)
-    ref = tight_reference(defer=defer).solve_reference(levels, n)
+    ref = solve_reference(tight_reference(defer=defer), levels, n)
     assert hqp.fallbacks == 0 and fast.found == ref.found
     assert np.isfinite(fast.x).all()
     if fast.residuals.shape != ref.residuals.shape:
