@@ -393,11 +393,9 @@ class WholeBodyController:
                 q, v, reference, contact, terrain_normal, kp, kd, dt, normal_force_scale,
                 terms_ready,
             )  # fmt: skip
-        nv, nj = self.nv, self.nj
+        nv = self.nv
         contact = np.asarray(contact, dtype=bool)
         stance, swing, nc, ws, k = self._pattern(contact)
-        f0, d0 = ws.f0, ws.d0
-
         single = np.ndim(terrain_normal) == 1
         if not (
             np.isfinite(q).all()
@@ -416,104 +414,149 @@ class WholeBodyController:
 
         if not terms_ready:
             self.model_terms(q, v)
-        data = self.data
-        M, h = data.M, data.nle
-        J, Jdv, p = self._J, self._Jdv, self._p
-        R = data.oMi[1].rotation
-        vB, wB = v[:3], v[3:6]
-        Jv = (J.reshape(12, nv) @ v).reshape(4, 3)  # foot velocities (world)
-
+        M, h = self.data.M, self.data.nle
+        R = self.data.oMi[1].rotation
         N, Hd, Ld = self._terrain_frames(terrain_normal, R[:, 0], single)
-        Jc, Jcdv = ws.Jc, ws.Jcdv
         Ns = N[stance]
         if nc:
-            Jc[:] = J[stance].reshape(3 * nc, nv)
-            Jcdv[:] = Jdv[stance].reshape(3 * nc)
-        JcT = Jc.T
-        M6, h6 = M[6:], h[6:]
-        mJcT = -JcT
+            ws.Jc[:] = self._J[stance].reshape(3 * nc, nv)
+            ws.Jcdv[:] = self._Jdv[stance].reshape(3 * nc)
+        mJcT = -ws.Jc.T
 
-        # -- level 1: physical consistency (41) -------------------------------------------
-        ws.A1[:, :nv] = M[:6]
-        ws.A1[:, f0:d0] = mJcT[:6]
+        self._consistency_level(ws, M, h, mJcT)
+        self._limits_level(ws, M, h, mJcT, stance, N, Ns, Hd, Ld, single, normal_force_scale)
+        self._contact_level(ws, stance, k, N, Ns, Hd, Ld, single, kp, kd, dt)
+        self._tracking_level(ws, q, v, R, reference, swing)
+        self._minimisation_level(ws, M, h, mJcT)
+        return self._solve_levels(ws, M, h, stance)
+
+    def _consistency_level(
+        self, ws: _Workspace, M: np.ndarray, h: np.ndarray, mJcT: np.ndarray
+    ) -> None:
+        """Level 1, physical consistency (41): ``M_u v_dot - J_cu' f = -h_u``."""
+        ws.A1[:, : self.nv] = M[:6]
+        ws.A1[:, ws.f0 : ws.d0] = mJcT[:6]
         np.negative(h[:6], out=ws.b1)
 
-        # -- level 2: torque limits (43), friction pyramid (45), force modulation (50) -----
+    def _limits_level(
+        self,
+        ws: _Workspace,
+        M: np.ndarray,
+        h: np.ndarray,
+        mJcT: np.ndarray,
+        stance: np.ndarray,
+        N: np.ndarray,
+        Ns: np.ndarray,
+        Hd: np.ndarray,
+        Ld: np.ndarray,
+        single: bool,
+        normal_force_scale: np.ndarray | None,
+    ) -> None:
+        """Level 2: torque limits (43), friction pyramid (45), force modulation (50). The
+        friction rows keep lo = -inf, hi = 0 from the allocation."""
+        nj, nc, f0, d0 = self.nj, stance.size, ws.f0, ws.d0
         C2, lo2, hi2 = ws.C2, ws.lo2, ws.hi2
-        C2[:nj, :nv] = M6
+        h6 = h[6:]
+        C2[:nj, : self.nv] = M[6:]
         C2[:nj, f0:d0] = mJcT[6:]
         np.subtract(self._neg_tau_max, h6, out=lo2[:nj])
         np.subtract(self.tau_max, h6, out=hi2[:nj])
-        if nc:
-            # side j of foot k: (cos t_j h_k + sin t_j l_k - mu n_k)' f_k <= 0
-            if single:  # the same sides at every foot
-                D = self._cos3 * Hd[0] + self._sin3 * Ld[0] - self.mu * N[0]
-                C2[ws.fr_rows, ws.fr_cols] = np.tile(D.ravel(), nc)
-            else:
-                D = (
-                    self._cos[None, :, None] * Hd[stance, None, :]
-                    + self._sin[None, :, None] * Ld[stance, None, :]
-                    - self.mu * Ns[:, None, :]
-                )
-                C2[ws.fr_rows, ws.fr_cols] = D.ravel()
-            C2[ws.fm_rows, ws.force_cols] = Ns.ravel()
-            r_fm = nj + self.sides * nc
-            if normal_force_scale is None:
-                lo2[r_fm:] = self.f_min  # scale 1
-                hi2[r_fm:] = np.maximum(self.f_max, self.f_min) if self.fade_max else self.f_max
-            else:
-                scale = np.asarray(normal_force_scale, dtype=float)[stance]
-                scale = np.minimum(np.maximum(scale, 0.0), 1.0)
-                lo2[r_fm:] = scale * self.f_min
-                hi2[r_fm:] = (
-                    np.maximum(scale * self.f_max, scale * self.f_min)
-                    if self.fade_max
-                    else self.f_max
-                )
-            # friction rows keep lo = -inf, hi = 0 from the allocation
+        if not nc:
+            return
+        # side j of foot k: (cos t_j h_k + sin t_j l_k - mu n_k)' f_k <= 0
+        if single:  # the same sides at every foot
+            D = self._cos3 * Hd[0] + self._sin3 * Ld[0] - self.mu * N[0]
+            C2[ws.fr_rows, ws.fr_cols] = np.tile(D.ravel(), nc)
+        else:
+            D = (
+                self._cos[None, :, None] * Hd[stance, None, :]
+                + self._sin[None, :, None] * Ld[stance, None, :]
+                - self.mu * Ns[:, None, :]
+            )
+            C2[ws.fr_rows, ws.fr_cols] = D.ravel()
+        C2[ws.fm_rows, ws.force_cols] = Ns.ravel()
+        r_fm = nj + self.sides * nc
+        if normal_force_scale is None:
+            lo2[r_fm:] = self.f_min  # scale 1
+            hi2[r_fm:] = np.maximum(self.f_max, self.f_min) if self.fade_max else self.f_max
+        else:
+            scale = np.asarray(normal_force_scale, dtype=float)[stance]
+            scale = np.minimum(np.maximum(scale, 0.0), 1.0)
+            lo2[r_fm:] = scale * self.f_min
+            hi2[r_fm:] = (
+                np.maximum(scale * self.f_max, scale * self.f_min) if self.fade_max else self.f_max
+            )
 
-        # -- level 3: soft contact (55) / rigid contact (3) ------------------------------
+    def _contact_level(
+        self,
+        ws: _Workspace,
+        stance: np.ndarray,
+        k: np.ndarray,
+        N: np.ndarray,
+        Ns: np.ndarray,
+        Hd: np.ndarray,
+        Ld: np.ndarray,
+        single: bool,
+        kp: float | np.ndarray,
+        kd: float | np.ndarray,
+        dt: float,
+    ) -> None:
+        """Level 3: soft contact (55) with the penetration history (56)-(57), or rigid
+        contact (3): the stance feet do not accelerate."""
+        nv, nc = self.nv, stance.size
         A3, b3 = ws.A3, ws.b3
-        if self.soft and nc:
-            d1, d2 = self.delta_prev1[stance], self.delta_prev2[stance]
-            inv_dt, inv_dt2 = 1.0 / dt, 1.0 / (dt * dt)
-            kp_s = kp if np.ndim(kp) == 0 else np.asarray(kp, dtype=float)[stance]
-            kd_s = kd if np.ndim(kd) == 0 else np.asarray(kd, dtype=float)[stance]
-            kds = kd_s * inv_dt
-            # force rows: n'f - (kp + kd/dt) delta = -kd/dt delta_{k-1}
-            A3[ws.row_k, ws.force_cols] = Ns.ravel()
-            A3[k, ws.delta_cols] = -(kp_s + kds)
-            b3[:nc] = -kds * d1
-            # normal kinematics: n'J v_dot + delta/dt^2 = -n'J_dot v + (2 d1 - d2)/dt^2
-            # tangential: [h; l]' (J v_dot + J_dot v) = 0
-            Js = J[stance]
-            Jdvs = Jdv[stance]
-            if single:
-                T2 = self._T2
-                T2[0] = Hd[0]
-                T2[1] = Ld[0]
-                nJ = N[0] @ Js  # (nc, nv)
-                tJ = T2 @ Js  # (nc, 2, nv)
-                nJdv = Jdvs @ N[0]
-                tJdv = Jdvs @ T2.T  # (nc, 2)
-            else:
-                T = np.stack([Hd[stance], Ld[stance]], axis=1)  # (nc, 2, 3)
-                nJ = np.einsum("kc,kcn->kn", Ns, Js)
-                tJ = T @ Js
-                nJdv = np.einsum("kc,kc->k", Ns, Jdvs)
-                tJdv = np.einsum("kjc,kc->kj", T, Jdvs)
-            A3[nc : 2 * nc, :nv] = nJ
-            A3[nc + k, ws.delta_cols] = inv_dt2
-            b3[nc : 2 * nc] = (2.0 * d1 - d2) * inv_dt2 - nJdv
-            A3[2 * nc :, :nv] = tJ.reshape(2 * nc, nv)
-            np.negative(tJdv.ravel(), out=b3[2 * nc :])
-        elif nc:
-            A3[:, :nv] = Jc
-            np.negative(Jcdv, out=b3)
+        if not nc:
+            return
+        if not self.soft:
+            A3[:, :nv] = ws.Jc
+            np.negative(ws.Jcdv, out=b3)
+            return
+        d1, d2 = self.delta_prev1[stance], self.delta_prev2[stance]
+        inv_dt, inv_dt2 = 1.0 / dt, 1.0 / (dt * dt)
+        kp_s = kp if np.ndim(kp) == 0 else np.asarray(kp, dtype=float)[stance]
+        kd_s = kd if np.ndim(kd) == 0 else np.asarray(kd, dtype=float)[stance]
+        kds = kd_s * inv_dt
+        # force rows: n'f - (kp + kd/dt) delta = -kd/dt delta_{k-1}
+        A3[ws.row_k, ws.force_cols] = Ns.ravel()
+        A3[k, ws.delta_cols] = -(kp_s + kds)
+        b3[:nc] = -kds * d1
+        # normal kinematics: n'J v_dot + delta/dt^2 = -n'J_dot v + (2 d1 - d2)/dt^2
+        # tangential: [h; l]' (J v_dot + J_dot v) = 0
+        Js = self._J[stance]
+        Jdvs = self._Jdv[stance]
+        if single:
+            T2 = self._T2
+            T2[0] = Hd[0]
+            T2[1] = Ld[0]
+            nJ = N[0] @ Js  # (nc, nv)
+            tJ = T2 @ Js  # (nc, 2, nv)
+            nJdv = Jdvs @ N[0]
+            tJdv = Jdvs @ T2.T  # (nc, 2)
+        else:
+            T = np.stack([Hd[stance], Ld[stance]], axis=1)  # (nc, 2, 3)
+            nJ = np.einsum("kc,kcn->kn", Ns, Js)
+            tJ = T @ Js
+            nJdv = np.einsum("kc,kc->k", Ns, Jdvs)
+            tJdv = np.einsum("kjc,kc->kj", T, Jdvs)
+        A3[nc : 2 * nc, :nv] = nJ
+        A3[nc + k, ws.delta_cols] = inv_dt2
+        b3[nc : 2 * nc] = (2.0 * d1 - d2) * inv_dt2 - nJdv
+        A3[2 * nc :, :nv] = tJ.reshape(2 * nc, nv)
+        np.negative(tJdv.ravel(), out=b3[2 * nc :])
 
-        # -- level 4: base linear (51), base angular (52), swing feet (53) ---------------
+    def _tracking_level(
+        self,
+        ws: _Workspace,
+        q: np.ndarray,
+        v: np.ndarray,
+        R: np.ndarray,
+        ref: Reference,
+        swing: np.ndarray,
+    ) -> None:
+        """Level 4: base linear (51), base angular (52) and swing-foot (53) tracking."""
+        nv = self.nv
         A4, b4 = ws.A4, ws.b4
-        ref = reference
+        vB, wB = v[:3], v[3:6]
         A4[0:3, 0:3] = R
         b4[0:3] = (
             ref.base_acceleration
@@ -529,6 +572,8 @@ class WholeBodyController:
             + self.kp_ang * pin.log3(R_des @ R.T)
         )
         if swing.size:
+            J, Jdv, p = self._J, self._Jdv, self._p
+            Jv = (J.reshape(12, nv) @ v).reshape(4, 3)  # foot velocities (world)
             A4[6:, :nv] = J[swing].reshape(3 * swing.size, nv)
             b4[6:] = (
                 ref.foot_accelerations[swing]
@@ -537,25 +582,35 @@ class WholeBodyController:
                 - Jdv[swing]
             ).ravel()
 
-        # -- level 5: energy (58) and contact forces (59) -------------------------------
+    def _minimisation_level(
+        self, ws: _Workspace, M: np.ndarray, h: np.ndarray, mJcT: np.ndarray
+    ) -> None:
+        """Level 5: energy (58) and contact-force (59) minimisation."""
+        nj, nc, f0, d0 = self.nj, ws.nc, ws.f0, ws.d0
         A5, b5 = ws.A5, ws.b5
         we, wf = self.w_energy, self.w_force
+        M6, h6 = M[6:], h[6:]
         if we == 1.0:  # 1 x = x, -1 x = -x
-            A5[:nj, :nv] = M6
+            A5[:nj, : self.nv] = M6
             A5[:nj, f0:d0] = mJcT[6:]
             np.negative(h6, out=b5[:nj])
         else:
-            A5[:nj, :nv] = we * M6
-            A5[:nj, f0:d0] = -we * JcT[6:]
+            A5[:nj, : self.nv] = we * M6
+            A5[:nj, f0:d0] = -we * ws.Jc.T[6:]
             b5[:nj] = -we * h6
         if nc and ws.force_weight != wf:
             A5[nj:, f0:d0] = wf * np.eye(3 * nc)
             ws.force_weight = wf
 
-        # -- solve ----------------------------------------------------------------------
+    def _solve_levels(
+        self, ws: _Workspace, M: np.ndarray, h: np.ndarray, stance: np.ndarray
+    ) -> WbcOutput:
+        """The hierarchical solve of the five levels, then the torques (39) and the
+        penetration history (56)-(57); the last safe torques when a level fails."""
+        nv, nc, f0, d0 = self.nv, stance.size, ws.f0, ws.d0
         try:
-            # Inputs were checked above; a non-finite reference or terrain value still
-            # fails the solve (or its result) below, never the control loop.
+            # Inputs were checked by step; a non-finite reference or terrain value still
+            # fails the solve (or its result), never the control loop.
             sol = self.hqp.solve(ws.levels, ws.n, check=False, packed=ws.packed)
         except np.linalg.LinAlgError:
             return self._failure(nc)
@@ -569,7 +624,7 @@ class WholeBodyController:
             return out
         v_dot = x[:nv]
         f_stance = x[f0:d0]
-        tau = M6 @ v_dot + h6 - Jc[:, 6:].T @ f_stance  # (39)
+        tau = M[6:] @ v_dot + h[6:] - ws.Jc[:, 6:].T @ f_stance  # (39)
         saturated = bool((np.abs(tau) > self._tau_max_tol).any())
         tau = np.minimum(np.maximum(tau, self._neg_tau_max), self.tau_max)
         f_c = np.zeros((4, 3))
