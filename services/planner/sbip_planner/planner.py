@@ -176,6 +176,55 @@ class StepInfo:
     future_model: StepModel | None = None
 
 
+@dataclass(slots=True)
+class TerrainBelief:
+    """The ground a planner step plans on, and the heights it plans with.
+
+    Attributes:
+        ground: contact plane [a, b, c] (z = a x + b y + c, world).
+        centres: the plane of the foot-sphere centres standing on it.
+        normal: its unit normal [3].
+        h_com: CoM height above it (18)-(19) [m].
+        h_step: swing apex above it (21) [m].
+        h_pend: the pendulum's height [m] (h_com, or measured).
+    """
+
+    ground: np.ndarray
+    centres: np.ndarray
+    normal: np.ndarray
+    h_com: float
+    h_step: float
+    h_pend: float
+
+
+@dataclass(slots=True)
+class SampleInputs:
+    """What the trajectory sampling of one step reads (besides the planner's state).
+
+    Attributes:
+        t: time of the state [s].
+        base_pos, base_vel: measured base position and velocity (world) [3].
+        zmp: the MPC's ZMPs of the current and the next footsteps [horizon + 1, 2].
+        current, future: the pendulum models of the current and the later footsteps.
+        t0, t_end: start and end of the current footstep [s].
+        footholds: [n_feet, 3] touchdown targets.
+        terrain: the step's terrain belief.
+        yaw_rate: the heading's rate while stepping [rad/s].
+    """
+
+    t: float
+    base_pos: np.ndarray
+    base_vel: np.ndarray
+    zmp: np.ndarray
+    current: StepModel
+    future: StepModel
+    t0: float
+    t_end: float
+    footholds: np.ndarray
+    terrain: TerrainBelief
+    yaw_rate: float
+
+
 class MotionPlanner:
     """SBIP (soft) or LIP (rigid) motion planner (paper Section IV).
 
@@ -298,15 +347,67 @@ class MotionPlanner:
         rot, feet, feet_vel = self._kinematics(q, v)
         base_pos = q[:3]
         base_vel = rot @ v[:3]
-
         if self._t_prev is None:
-            self._yaw_cmd = yaw_of(rot)
-            if p.rigid_ground == "initial_plane":
-                self._rigid_plane = ground_under_spheres(feet, p.foot_radius)
-            else:
-                self._rigid_plane = np.zeros(3)
-            self._stance_latch[:] = feet
-        # Gait and yaw command.
+            self._first_tick(rot, feet)
+        moving, yaw_rate = self._gait_and_yaw(t, cmd)
+        belief = self._terrain_belief(terrain, base_pos)
+        self._filter_acceleration(t, rot, base_vel, imu_acc)
+        time_varying = (
+            self.kind == "soft"
+            and p.vertical_model == "time_varying"
+            and terrain is not None
+            and float(terrain.get("kp_est", 0.0)) > p.min_terrain_stiffness
+        )
+        contact_now = self.gait.contact_at(t)
+        self._footstep_bookkeeping(t, feet, feet_vel, contact_now, terrain, belief, time_varying)
+        zmp0 = self._zmp0(feet, contact_now, base_pos, belief.h_pend, time_varying)
+        t_rem = self.gait.remaining(t)
+        current, future = self._step_models(
+            t_rem, belief, terrain, feet_vel, contact_now, time_varying
+        )
+        t0 = self.gait.step_start(t)
+        zmp = self._solve_zmp(
+            t, t0, t_rem, cmd, moving, yaw_rate, base_pos, base_vel, feet, zmp0, current, future
+        )
+        self.info.zmp0 = zmp0
+        self.info.t_rem = t_rem
+        self.info.pendulum_height = belief.h_pend
+        self.info.plane = belief.ground.copy()
+        self.info.current_model = current
+        self.info.future_model = future
+        swing_now = self.gait.swing_pair_at(t) or ()
+        footholds = self._footholds(t, t0, zmp, yaw_rate, belief.centres, swing_now)
+        self._replan_swings(t, t0, footholds, belief, swing_now)
+        out = self._sample(
+            SampleInputs(
+                t, base_pos, base_vel, zmp, current, future, t0, t0 + p.swing_duration,
+                footholds, belief, yaw_rate,
+            )
+        )  # fmt: skip
+        out.update(
+            footholds=footholds,
+            zmp=zmp.copy(),
+            step_height=float(belief.h_step),
+            base_height=float(belief.h_com),
+            cmd_vel=cmd.copy(),
+            kind=self.kind,
+        )
+        return out
+
+    def _first_tick(self, rot: np.ndarray, feet: np.ndarray) -> None:
+        """The yaw command starts at the measured heading; the rigid ground is latched."""
+        p = self.p
+        self._yaw_cmd = yaw_of(rot)
+        if p.rigid_ground == "initial_plane":
+            self._rigid_plane = ground_under_spheres(feet, p.foot_radius)
+        else:
+            self._rigid_plane = np.zeros(3)
+        self._stance_latch[:] = feet
+
+    def _gait_and_yaw(self, t: float, cmd: np.ndarray) -> tuple[bool, float]:
+        """Advance the gait's start/stop and integrate the yaw command; returns (moving,
+        yaw rate of the heading while stepping)."""
+        p = self.p
         moving = bool(np.abs(cmd).max() > p.command_deadband)
         self.gait.update(t, moving)
         if self._t_prev is not None and self.gait.stepping_at(t):
@@ -314,9 +415,14 @@ class MotionPlanner:
             t_first = self.gait.start_index * p.swing_duration
             self._yaw_cmd += cmd[2] * max(t - max(self._t_prev, t_first), 0.0)
         self._t_prev = t
-        yaw_rate = cmd[2] if self.gait.stepping_at(t) else 0.0
+        return moving, (cmd[2] if self.gait.stepping_at(t) else 0.0)
 
-        # Terrain this planner believes in.
+    def _terrain_belief(
+        self, terrain: dict[str, Any] | None, base_pos: np.ndarray
+    ) -> TerrainBelief:
+        """The ground this planner believes in (see the module doc) and the heights it
+        plans with: CoM (18)-(19) and step height (21) for SP, nominal for RP."""
+        p = self.p
         delta = 0.0
         if self.kind == "soft" and terrain is not None:
             ground = np.ascontiguousarray(terrain["plane"], dtype=float)
@@ -325,9 +431,6 @@ class MotionPlanner:
             ground = ground_under_spheres(self._stance_latch, p.foot_radius)
         else:
             ground = self._rigid_plane
-        centres = self._centre_plane(ground)
-        normal = _plane_normal(ground)
-
         if self.kind == "soft":
             h_com = base_height(
                 p.base_height, p.base_height_max, delta, p.base_thickness, p.clearance_min
@@ -343,10 +446,17 @@ class MotionPlanner:
             )
         else:
             h_pend = h_com
+        return TerrainBelief(
+            ground, self._centre_plane(ground), _plane_normal(ground), h_com, h_step, h_pend
+        )
 
-        # Current ZMP from (6) with the measured (filtered) acceleration: the IMU's
-        # specific force in world plus gravity, or the difference of the measured base
-        # velocity between ticks.
+    def _filter_acceleration(
+        self, t: float, rot: np.ndarray, base_vel: np.ndarray, imu_acc: np.ndarray
+    ) -> None:
+        """Filter the measured base acceleration (for the current ZMP (6)): the IMU's
+        specific force in world plus gravity, or the difference of the measured base
+        velocity between ticks."""
+        p = self.p
         if p.zmp0_source == "velocity_difference":
             if self._vel_prev is None or t <= self._vel_prev[0]:
                 acc = np.zeros(3)
@@ -361,64 +471,105 @@ class MotionPlanner:
             self._acc_filtered = (
                 p.acc_filter_beta * self._acc_filtered + (1.0 - p.acc_filter_beta) * acc
             )
-        time_varying = (
-            self.kind == "soft"
-            and p.vertical_model == "time_varying"
-            and terrain is not None
-            and float(terrain.get("kp_est", 0.0)) > p.min_terrain_stiffness
-        )
 
-        # Footstep bookkeeping at each new grid interval: latch stance feet, lift-offs.
-        contact_now = self.gait.contact_at(t)
+    def _footstep_bookkeeping(
+        self,
+        t: float,
+        feet: np.ndarray,
+        feet_vel: np.ndarray,
+        contact_now: np.ndarray,
+        terrain: dict[str, Any] | None,
+        belief: TerrainBelief,
+        time_varying: bool,
+    ) -> None:
+        """At each new grid interval: latch the stance feet, the lift-off positions and
+        the touchdown vertical state; forget the swings and frozen footholds."""
         k = self.gait.grid_index(t)
-        if k != self._interval:
-            self._interval = k
-            self._stance_latch[contact_now] = feet[contact_now]
-            self._swing.clear()
-            self._frozen_footholds.clear()
-            self._lift_off = feet.copy()
-            if time_varying and self.gait.stepping_at(t):
-                self._touchdown_vertical = self._vertical_state(
-                    terrain, feet_vel, contact_now, normal
-                )
-
-        if p.zmp0_source == "stance_feet":
-            zmp0 = _mean_rows(feet[contact_now, :2])
-        else:
-            g_eff = GRAVITY + (self._acc_filtered[2] if time_varying else 0.0)
-            zmp0 = base_pos[:2] - h_pend * self._acc_filtered[:2] / max(g_eff, 0.1 * GRAVITY)
-
-        # Step models: the rest of the current footstep, then N footsteps.
-        t_rem = self.gait.remaining(t)
-        if time_varying:
-            kp, kd = float(terrain["kp_est"]), max(float(terrain.get("kd_est", 0.0)), 0.0)
-            n_now = int(contact_now.sum())
-            d_now, dd_now = self._vertical_state(terrain, feet_vel, contact_now, normal)
-            current = StepModel.time_varying(
-                t_rem, h_pend, n_now * kp, n_now * kd, self.mass, d_now, dd_now, p.vertical_substeps
+        if k == self._interval:
+            return
+        self._interval = k
+        self._stance_latch[contact_now] = feet[contact_now]
+        self._swing.clear()
+        self._frozen_footholds.clear()
+        self._lift_off = feet.copy()
+        if time_varying and self.gait.stepping_at(t):
+            self._touchdown_vertical = self._vertical_state(
+                terrain, feet_vel, contact_now, belief.normal
             )
-            n_step = self.n_feet - len(self.pairs[0])
-            if self._touchdown_vertical is None:
-                td = (self.mass * GRAVITY / (n_step * kp), 0.0)  # equilibrium until seen
-            else:
-                td = self._touchdown_vertical
-            future = self._future_model(
-                (
-                    p.swing_duration,
-                    h_pend,
-                    n_step * kp,
-                    n_step * kd,
-                    self.mass,
-                    td[0],
-                    td[1],
-                    p.vertical_substeps,
-                )
-            )
-        else:
-            current = StepModel.linear(t_rem, h_pend)
-            future = self._future_model((p.swing_duration, h_pend))
-        futures = [future] * p.horizon
 
+    def _zmp0(
+        self,
+        feet: np.ndarray,
+        contact_now: np.ndarray,
+        base_pos: np.ndarray,
+        h_pend: float,
+        time_varying: bool,
+    ) -> np.ndarray:
+        """The current ZMP: the stance feet's centre, or (6) with the filtered
+        acceleration."""
+        if self.p.zmp0_source == "stance_feet":
+            return _mean_rows(feet[contact_now, :2])
+        acc = self._acc_filtered
+        g_eff = GRAVITY + (acc[2] if time_varying else 0.0)
+        return base_pos[:2] - h_pend * acc[:2] / max(g_eff, 0.1 * GRAVITY)
+
+    def _step_models(
+        self,
+        t_rem: float,
+        belief: TerrainBelief,
+        terrain: dict[str, Any] | None,
+        feet_vel: np.ndarray,
+        contact_now: np.ndarray,
+        time_varying: bool,
+    ) -> tuple[StepModel, StepModel]:
+        """The pendulum of the rest of the current footstep and of the future ones:
+        linearised, or with the terrain's vertical mass-spring-damper (8)."""
+        p, h_pend = self.p, belief.h_pend
+        if not time_varying:
+            return StepModel.linear(t_rem, h_pend), self._future_model((p.swing_duration, h_pend))
+        kp, kd = float(terrain["kp_est"]), max(float(terrain.get("kd_est", 0.0)), 0.0)
+        n_now = int(contact_now.sum())
+        d_now, dd_now = self._vertical_state(terrain, feet_vel, contact_now, belief.normal)
+        current = StepModel.time_varying(
+            t_rem, h_pend, n_now * kp, n_now * kd, self.mass, d_now, dd_now, p.vertical_substeps
+        )
+        n_step = self.n_feet - len(self.pairs[0])
+        if self._touchdown_vertical is None:
+            td = (self.mass * GRAVITY / (n_step * kp), 0.0)  # equilibrium until seen
+        else:
+            td = self._touchdown_vertical
+        future = self._future_model(
+            (
+                p.swing_duration,
+                h_pend,
+                n_step * kp,
+                n_step * kd,
+                self.mass,
+                td[0],
+                td[1],
+                p.vertical_substeps,
+            )
+        )
+        return current, future
+
+    def _solve_zmp(
+        self,
+        t: float,
+        t0: float,
+        t_rem: float,
+        cmd: np.ndarray,
+        moving: bool,
+        yaw_rate: float,
+        base_pos: np.ndarray,
+        base_vel: np.ndarray,
+        feet: np.ndarray,
+        zmp0: np.ndarray,
+        current: StepModel,
+        future: StepModel,
+    ) -> np.ndarray:
+        """The footstep MPC: the ZMP of the current and the next ``horizon`` footsteps
+        ([horizon + 1, 2]); the current ZMP held when it fails."""
+        p = self.p
         # Desired velocity per footstep: the heading-frame command rotated by the yaw
         # command at the end of that footstep (rotate_heading, inlined).
         v_des = np.zeros((p.horizon, 2))
@@ -432,30 +583,33 @@ class MotionPlanner:
         # First footstep from standing: its stance pair is already down, so its ZMP is
         # their midpoint rather than a free variable.
         zmp1_fixed = None
-        t0 = self.gait.step_start(t)
         first_pair = self.gait.swing_pair_at(t0 + 1.5 * p.swing_duration)
         if not self.gait.stepping_at(t) and first_pair is not None:
             support = [f for f in range(self.n_feet) if f not in first_pair]
             zmp1_fixed = _mean_rows(feet[support, :2])
-        sol = self.mpc.solve(state_now, zmp0, current, futures, v_des, zmp1_fixed)
-        if sol.found:
-            zmp = sol.zmp
-            self._last_zmp = zmp.copy()
-        else:
-            self.info.mpc_failures += 1
-            zmp = np.tile(zmp0, (p.horizon + 1, 1))
-            zmp[0] = zmp0
+        sol = self.mpc.solve(state_now, zmp0, current, [future] * p.horizon, v_des, zmp1_fixed)
         self.info.mpc = sol
-        self.info.zmp0 = zmp0
-        self.info.t_rem = t_rem
-        self.info.pendulum_height = h_pend
-        self.info.plane = ground.copy()
-        self.info.current_model = current
-        self.info.future_model = future
+        if sol.found:
+            self._last_zmp = sol.zmp.copy()
+            return sol.zmp
+        self.info.mpc_failures += 1
+        zmp = np.tile(zmp0, (p.horizon + 1, 1))
+        zmp[0] = zmp0
+        return zmp
 
-        # Footholds (20): each foot lands at the end of the footstep in which it next
-        # swings, around the ZMP of the footstep after it (footholds_xy, for all feet).
-        nf = self.n_feet
+    def _footholds(
+        self,
+        t: float,
+        t0: float,
+        zmp: np.ndarray,
+        yaw_rate: float,
+        centres: np.ndarray,
+        swing_now: tuple[int, ...],
+    ) -> np.ndarray:
+        """Footholds (20) [n_feet, 3]: each foot lands at the end of the footstep in which
+        it next swings, around the ZMP of the footstep after it; a swinging foot's is
+        frozen late in its swing."""
+        p, nf = self.p, self.n_feet
         next_swing = [-1] * nf
         for j in range(p.horizon + 1):
             pair = self.gait.swing_pair_at(t0 + (j + 0.5) * p.swing_duration)
@@ -484,15 +638,22 @@ class MotionPlanner:
             centres[0] * xy[:, 0] + centres[1] * xy[:, 1] + centres[2] - p.touchdown_depth
         )
         phase_now = self.gait.phase(t)
-        swing_now = self.gait.swing_pair_at(t) or ()
         for f in swing_now:
             if phase_now >= p.foothold_freeze_phase and f in self._frozen_footholds:
                 footholds[f] = self._frozen_footholds[f]
             else:
                 self._frozen_footholds[f] = footholds[f].copy()
+        return footholds
 
-        # Swing splines of the feet in the air now, re-planned from the reference state.
-        t_end = t0 + p.swing_duration
+    def _replan_swings(
+        self,
+        t: float,
+        t0: float,
+        footholds: np.ndarray,
+        belief: TerrainBelief,
+        swing_now: tuple[int, ...],
+    ) -> None:
+        """Swing splines of the feet in the air now, re-planned from the reference state."""
         for f in swing_now:
             if f in self._swing:
                 pos, vel = np.empty(3), np.empty(3)
@@ -502,35 +663,9 @@ class MotionPlanner:
             else:
                 pos, vel = self._lift_off[f], np.zeros(3)
             self._swing[f] = self._make_swing(
-                t, t0, pos, vel, footholds[f], centres, h_step, self._swing_table[f]
-            )
-
-        out = self._sample(
-            t,
-            base_pos,
-            base_vel,
-            zmp,
-            current,
-            future,
-            t0,
-            t_end,
-            footholds,
-            centres,
-            ground,
-            normal,
-            h_com,
-            h_step,
-            yaw_rate,
-        )
-        out.update(
-            footholds=footholds,
-            zmp=zmp.copy(),
-            step_height=float(h_step),
-            base_height=float(h_com),
-            cmd_vel=cmd.copy(),
-            kind=self.kind,
-        )
-        return out
+                t, t0, pos, vel, footholds[f], belief.centres, belief.h_step,
+                self._swing_table[f],
+            )  # fmt: skip
 
     def _future_model(self, args: tuple) -> StepModel:
         """The future footsteps' model, rebuilt only when its arguments change.
@@ -601,119 +736,19 @@ class MotionPlanner:
             params,
         )
 
-    def _sample(
-        self,
-        t: float,
-        base_pos: np.ndarray,
-        base_vel: np.ndarray,
-        zmp: np.ndarray,
-        current: StepModel,
-        future: StepModel,
-        t0: float,
-        t_end: float,
-        footholds: np.ndarray,
-        centres: np.ndarray,
-        ground: np.ndarray,
-        normal: np.ndarray,
-        h_com: float,
-        h_step: float,
-        yaw_rate: float,
-    ) -> dict[str, Any]:
-        """Sample the generalized trajectory at 1/control_hz from ``t``.
+    def _sample(self, inp: SampleInputs) -> dict[str, Any]:
+        """Sample the generalized trajectory at 1/control_hz from ``inp.t``.
 
         Vectorised over the samples (feet by the compiled kernel, base by stacked numpy);
         element by element the same operations as the per-sample loop it replaces.
         """
-        p = self.p
-        n, nf = p.n_samples, self.n_feet
+        p, t, belief = self.p, inp.t, inp.terrain
+        n = p.n_samples
         ts = t + p.control_dt * self._sample_steps
         k_idx, stepping, contact, phase = self.gait.schedule(ts)
         j = k_idx - self.gait.grid_index(t)
-        later = j != 0
-        s_now = np.array([[base_pos[0], base_vel[0]], [base_pos[1], base_vel[1]]])
-
-        # Feet. A foot swinging now stands on its foothold in later footsteps; the next
-        # swing of a foot lifts off at the start of the first later footstep it swings in.
-        stance_later = self._stance_later
-        swinging = self._swing
-        for f in range(nf):
-            stance_later[f] = footholds[f] if f in swinging else self._stance_latch[f]
-        if later.any():
-            swing_later = later[:, None] & ~contact
-            for f in range(nf):
-                ks = np.flatnonzero(swing_later[:, f])
-                if ks.size:
-                    t_lift = t0 + int(j[ks[0]]) * p.swing_duration
-                    self._make_swing(
-                        t_lift,
-                        t_lift,
-                        stance_later[f],
-                        np.zeros(3),
-                        footholds[f],
-                        centres,
-                        h_step,
-                        self._next_table[f],
-                    )
-        fp = np.empty((n, nf, 3))
-        fv = np.empty((n, nf, 3))
-        fa = np.empty((n, nf, 3))
-        kernels.sample_feet(
-            ts,
-            later,
-            contact,
-            self._stance_latch,
-            stance_later,
-            self._swing_table,
-            self._next_table,
-            fp,
-            fv,
-            fa,
-        )
-
-        # Base: the pendulum states of the stepping samples by stacked numpy (BLAS products
-        # as in the per-sample code), the rest by the compiled kernel.
-        st = np.flatnonzero(stepping)
-        m = st.size
-        w2 = self._no_rates
-        if m:
-            jj = np.minimum(j[st], p.horizon)
-            jj_list = jj.tolist()
-            # CoM state at the end of the current footstep and after each later one (as
-            # far as the samples reach).
-            ends: list[np.ndarray] = []
-            if jj_list[-1] > 0:
-                a0, b0 = current.matrices()
-                ends.append(s_now @ a0.T + np.outer(zmp[0], b0))
-                af, bf = future.matrices()
-                for jx in range(1, jj_list[-1]):
-                    ends.append(ends[jx - 1] @ af.T + np.outer(zmp[jx], bf))
-            tk = ts[st]
-            # The samples in the current footstep come first (jj is non-decreasing).
-            n_cur = jj_list.count(0)
-            flows = np.empty((m, 2, 2))
-            b = np.empty((m, 2))
-            w2 = np.empty(m)
-            for model, lo, hi, taus in (
-                (current, 0, n_cur, tk[:n_cur] - t),
-                (future, n_cur, m, tk[n_cur:] - (t0 + jj[n_cur:] * p.swing_duration)),
-            ):
-                if hi == lo:
-                    continue
-                if model.constant:  # closed form, compiled (StepModel.flows' arithmetic)
-                    w = math.sqrt(max(model.omega2[0], 0.0))
-                    kernels.pendulum_flows(taus, w, model.duration, flows[lo:hi], b[lo:hi])
-                    w2[lo:hi] = float(model.omega2[0])
-                else:
-                    f, w2_f = model.flows(taus.tolist())
-                    flows[lo:hi] = f
-                    w2[lo:hi] = w2_f
-                    b[lo:hi, 0] = 1.0 - f[:, 0, 0]
-                    b[lo:hi, 1] = -f[:, 1, 0]
-            s_start = np.array([s_now if jx == 0 else ends[jx - 1] for jx in jj_list])
-            u = zmp[jj]
-            s = np.matmul(s_start, flows.transpose(0, 2, 1)) + u[:, :, None] * b[:, None, :]
-        else:
-            s, u = self._no_states, self._no_zmp
+        fp, fv, fa = self._sample_feet(inp, ts, j, contact)
+        s, u, w2 = self._pendulum_states(inp, ts, j, stepping)
         bp = np.empty((n, 3))
         bv = np.empty((n, 3))
         ba = np.empty((n, 3))
@@ -721,28 +756,12 @@ class MotionPlanner:
         omega = np.empty((n, 3))
         yaw = np.empty(n)
         orient = self.kind == "soft" and p.orient_to_terrain
+        normal = belief.normal
         kernels.fill_base(
-            ts,
-            stepping,
-            s,
-            u,
-            w2,
-            fp,
-            float(t),
-            float(t_end),
-            float(self._yaw_cmd),
-            float(yaw_rate),
-            ground,
-            float(h_com),
-            normal if orient else self._z_axis,
-            not orient,
-            bp,
-            bv,
-            ba,
-            quat,
-            omega,
-            yaw,
-        )
+            ts, stepping, s, u, w2, fp, float(t), float(inp.t_end), float(self._yaw_cmd),
+            float(inp.yaw_rate), belief.ground, float(belief.h_com),
+            normal if orient else self._z_axis, not orient, bp, bv, ba, quat, omega, yaw,
+        )  # fmt: skip
         if orient:
             for k, yk in enumerate(yaw):
                 quat[k] = quaternion_from_matrix(base_rotation(yk, normal))
@@ -759,6 +778,88 @@ class MotionPlanner:
             "contact": contact,
             "phase": phase,
         }
+
+    def _sample_feet(
+        self, inp: SampleInputs, ts: np.ndarray, j: np.ndarray, contact: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Foot positions, velocities, accelerations at the samples [n, n_feet, 3]. A foot
+        swinging now stands on its foothold in later footsteps; the next swing of a foot
+        lifts off at the start of the first later footstep it swings in."""
+        p, nf, footholds = self.p, self.n_feet, inp.footholds
+        n = ts.size
+        later = j != 0
+        stance_later = self._stance_later
+        swinging = self._swing
+        for f in range(nf):
+            stance_later[f] = footholds[f] if f in swinging else self._stance_latch[f]
+        if later.any():
+            swing_later = later[:, None] & ~contact
+            for f in range(nf):
+                ks = np.flatnonzero(swing_later[:, f])
+                if ks.size:
+                    t_lift = inp.t0 + int(j[ks[0]]) * p.swing_duration
+                    self._make_swing(
+                        t_lift, t_lift, stance_later[f], np.zeros(3), footholds[f],
+                        inp.terrain.centres, inp.terrain.h_step, self._next_table[f],
+                    )  # fmt: skip
+        fp = np.empty((n, nf, 3))
+        fv = np.empty((n, nf, 3))
+        fa = np.empty((n, nf, 3))
+        kernels.sample_feet(
+            ts, later, contact, self._stance_latch, stance_later, self._swing_table,
+            self._next_table, fp, fv, fa,
+        )  # fmt: skip
+        return fp, fv, fa
+
+    def _pendulum_states(
+        self, inp: SampleInputs, ts: np.ndarray, j: np.ndarray, stepping: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """CoM states [m, 2 axes, (position, velocity)], ZMPs [m, 2] and pendulum rates
+        omega^2 [m] of the m stepping samples, by stacked numpy (BLAS products as in the
+        per-sample code; the closed-form flows by the compiled kernel)."""
+        p, t, zmp, current, future = self.p, inp.t, inp.zmp, inp.current, inp.future
+        st = np.flatnonzero(stepping)
+        m = st.size
+        if not m:
+            return self._no_states, self._no_zmp, self._no_rates
+        s_now = np.array([[inp.base_pos[0], inp.base_vel[0]], [inp.base_pos[1], inp.base_vel[1]]])
+        jj = np.minimum(j[st], p.horizon)
+        jj_list = jj.tolist()
+        # CoM state at the end of the current footstep and after each later one (as far as
+        # the samples reach).
+        ends: list[np.ndarray] = []
+        if jj_list[-1] > 0:
+            a0, b0 = current.matrices()
+            ends.append(s_now @ a0.T + np.outer(zmp[0], b0))
+            af, bf = future.matrices()
+            for jx in range(1, jj_list[-1]):
+                ends.append(ends[jx - 1] @ af.T + np.outer(zmp[jx], bf))
+        tk = ts[st]
+        # The samples in the current footstep come first (jj is non-decreasing).
+        n_cur = jj_list.count(0)
+        flows = np.empty((m, 2, 2))
+        b = np.empty((m, 2))
+        w2 = np.empty(m)
+        for model, lo, hi, taus in (
+            (current, 0, n_cur, tk[:n_cur] - t),
+            (future, n_cur, m, tk[n_cur:] - (inp.t0 + jj[n_cur:] * p.swing_duration)),
+        ):
+            if hi == lo:
+                continue
+            if model.constant:  # closed form, compiled (StepModel.flows' arithmetic)
+                w = math.sqrt(max(model.omega2[0], 0.0))
+                kernels.pendulum_flows(taus, w, model.duration, flows[lo:hi], b[lo:hi])
+                w2[lo:hi] = float(model.omega2[0])
+            else:
+                f, w2_f = model.flows(taus.tolist())
+                flows[lo:hi] = f
+                w2[lo:hi] = w2_f
+                b[lo:hi, 0] = 1.0 - f[:, 0, 0]
+                b[lo:hi, 1] = -f[:, 1, 0]
+        s_start = np.array([s_now if jx == 0 else ends[jx - 1] for jx in jj_list])
+        u = zmp[jj]
+        s = np.matmul(s_start, flows.transpose(0, 2, 1)) + u[:, :, None] * b[:, None, :]
+        return s, u, w2
 
 
 def _plane_normal(plane: np.ndarray) -> np.ndarray:
