@@ -162,10 +162,6 @@ def build_sim_model(cfg: dict[str, Any], robot: RobotModel | None = None) -> Sim
     robot_cfg = cfg["robot"]
     robot = robot if robot is not None else build_robot_model(robot_cfg)
     model = robot.model
-    foot_radius = float(robot_cfg["foot_radius"])
-    leg_radius = float(robot_cfg["leg_radius"])
-    shank_fraction = float(robot_cfg["shank_collision_fraction"])
-
     spec = mujoco.MjSpec()
     spec.modelname = robot_cfg["name"]
     spec.compiler.degree = False
@@ -174,8 +170,31 @@ def build_sim_model(cfg: dict[str, Any], robot: RobotModel | None = None) -> Sim
     spec.option.timestep = 1.0 / float(cfg["rates"]["physics_hz"])
     spec.option.integrator = mujoco.mjtIntegrator.mjINT_EULER
     spec.option.gravity = np.array(model.gravity.linear, dtype=float)
-
     incline = float(cfg["terrain"]["incline_deg"])
+    _add_floor(spec, incline)
+
+    bodies: dict[int, Any] = {1: _add_base(spec, model, robot_cfg["base_box"])}
+    foot_frames = [model.frames[fid] for fid in robot.foot_frame_ids]
+    foot_of_joint = {frame.parentJoint: frame for frame in foot_frames}
+    children: dict[int, list[int]] = {}
+    for jid in range(2, model.njoints):
+        children.setdefault(model.parents[jid], []).append(jid)
+    for jid in range(2, model.njoints):
+        bodies[jid] = body = _add_joint_body(bodies[model.parents[jid]], model, jid)
+        # Leg capsule from this joint to the next joint (or towards the foot).
+        foot = foot_of_joint.get(jid)
+        if foot is not None:
+            foot = np.array(foot.placement.translation, dtype=float)
+        nxt = children[jid][0] if jid in children else None
+        _add_leg_geoms(body, model, jid, foot, nxt, robot_cfg)
+    foot_radius = float(robot_cfg["foot_radius"])
+    for name, frame in zip(robot.foot_names, foot_frames, strict=True):
+        _add_foot(bodies[frame.parentJoint], name, frame, foot_radius)
+    return _sim_model(robot, spec.compile(), foot_radius, incline)
+
+
+def _add_floor(spec: Any, incline: float) -> None:
+    """The terrain plane (inclined by ``incline`` degrees) and a light."""
     floor = spec.worldbody.add_geom()
     floor.name = FLOOR_NAME
     floor.type = mujoco.mjtGeom.mjGEOM_PLANE
@@ -197,100 +216,114 @@ def build_sim_model(cfg: dict[str, Any], robot: RobotModel | None = None) -> Sim
     material.texrepeat = np.array([4.0, 4.0])
     material.texuniform = True
     floor.material = "floor_material"
-
     light = spec.worldbody.add_light()
     light.pos = np.array([0.0, 0.0, 5.0])
     light.dir = np.array([0.3, 0.3, -1.0])
     light.diffuse = np.array([0.8, 0.8, 0.8])
 
-    bodies: dict[int, Any] = {}
+
+def _add_base(spec: Any, model: pin.Model, base_box: Any) -> Any:
+    """The free-flying base body with Pinocchio's inertia and its collision box."""
     base = spec.worldbody.add_body()
     base.name = BASE_BODY_NAME
     base.add_freejoint()
     _set_inertia(base, model.inertias[1])
-    bodies[1] = base
     box = base.add_geom()
     box.name = "base_box"
     box.type = mujoco.mjtGeom.mjGEOM_BOX
-    box.size = 0.5 * np.array(robot_cfg["base_box"], dtype=float)
+    box.size = 0.5 * np.array(base_box, dtype=float)
     box.contype = 0
     box.conaffinity = 1
     box.rgba = np.array([0.2, 0.3, 0.8, 1.0])
+    return base
 
-    foot_frames = [model.frames[fid] for fid in robot.foot_frame_ids]
-    foot_of_joint = {frame.parentJoint: frame for frame in foot_frames}
-    children: dict[int, list[int]] = {}
-    for jid in range(2, model.njoints):
-        children.setdefault(model.parents[jid], []).append(jid)
 
-    for jid in range(2, model.njoints):
-        parent = bodies[model.parents[jid]]
-        placement = model.jointPlacements[jid]
-        body = parent.add_body()
-        body.name = model.names[jid]
-        body.pos = np.array(placement.translation, dtype=float)
-        body.quat = _rotation_to_quat_wxyz(placement.rotation)
-        _set_inertia(body, model.inertias[jid])
-        joint = body.add_joint()
-        joint.name = model.names[jid]
-        joint.type = mujoco.mjtJoint.mjJNT_HINGE
-        joint.axis = _joint_axis(model.joints[jid])
-        iq, iv = model.joints[jid].idx_q, model.joints[jid].idx_v
-        lower, upper = model.lowerPositionLimit[iq], model.upperPositionLimit[iq]
-        if np.isfinite(lower) and np.isfinite(upper) and upper > lower and upper < 1e10:
-            joint.limited = mujoco.mjtLimited.mjLIMITED_TRUE
-            joint.range = np.array([lower, upper])
-        else:
-            joint.limited = mujoco.mjtLimited.mjLIMITED_FALSE
-        joint.damping = np.array([float(model.damping[iv]), 0.0, 0.0])  # linear term only
-        joint.frictionloss = float(model.friction[iv])
-        joint.armature = float(model.armature[iv])
-        bodies[jid] = body
+def _add_joint_body(parent: Any, model: pin.Model, jid: int) -> Any:
+    """The body of Pinocchio joint ``jid`` under ``parent``, with its hinge (limits,
+    damping, friction loss, armature from the Pinocchio model)."""
+    placement = model.jointPlacements[jid]
+    body = parent.add_body()
+    body.name = model.names[jid]
+    body.pos = np.array(placement.translation, dtype=float)
+    body.quat = _rotation_to_quat_wxyz(placement.rotation)
+    _set_inertia(body, model.inertias[jid])
+    joint = body.add_joint()
+    joint.name = model.names[jid]
+    joint.type = mujoco.mjtJoint.mjJNT_HINGE
+    joint.axis = _joint_axis(model.joints[jid])
+    iq, iv = model.joints[jid].idx_q, model.joints[jid].idx_v
+    lower, upper = model.lowerPositionLimit[iq], model.upperPositionLimit[iq]
+    if np.isfinite(lower) and np.isfinite(upper) and upper > lower and upper < 1e10:
+        joint.limited = mujoco.mjtLimited.mjLIMITED_TRUE
+        joint.range = np.array([lower, upper])
+    else:
+        joint.limited = mujoco.mjtLimited.mjLIMITED_FALSE
+    joint.damping = np.array([float(model.damping[iv]), 0.0, 0.0])  # linear term only
+    joint.frictionloss = float(model.friction[iv])
+    joint.armature = float(model.armature[iv])
+    return body
 
-        # Leg capsule from this joint to the next joint (or towards the foot).
-        if jid in foot_of_joint:
-            end = np.array(foot_of_joint[jid].placement.translation, dtype=float) * shank_fraction
-        elif jid in children:
-            end = np.array(model.jointPlacements[children[jid][0]].translation, dtype=float)
-        else:
-            end = None
-        if jid in foot_of_joint and shank_fraction < 1.0:
-            # Visual-only rest of the shank (no collision, no mass: inertia is explicit).
-            foot = np.array(foot_of_joint[jid].placement.translation, dtype=float)
-            visual = body.add_geom()
-            visual.name = f"{model.names[jid]}_shank_visual"
-            visual.type = mujoco.mjtGeom.mjGEOM_CAPSULE
-            visual.fromto = np.concatenate([foot * shank_fraction, foot])
-            visual.size = np.array([0.6 * leg_radius, 0.0, 0.0])
-            visual.contype = 0
-            visual.conaffinity = 0
-            visual.group = 1
-            visual.rgba = np.array([0.5, 0.5, 0.5, 1.0])
-        if end is not None and np.linalg.norm(end) > 1e-6:
-            capsule = body.add_geom()
-            capsule.name = f"{model.names[jid]}_leg"
-            capsule.type = mujoco.mjtGeom.mjGEOM_CAPSULE
-            capsule.fromto = np.concatenate([np.zeros(3), end])
-            capsule.size = np.array([leg_radius, 0.0, 0.0])
-            capsule.contype = 0
-            capsule.conaffinity = 0
-            capsule.rgba = np.array([0.6, 0.6, 0.6, 1.0])
 
-    for name, frame in zip(robot.foot_names, foot_frames, strict=True):
-        body = bodies[frame.parentJoint]
-        sphere = body.add_geom()
-        sphere.name = name
-        sphere.type = mujoco.mjtGeom.mjGEOM_SPHERE
-        sphere.size = np.array([foot_radius, 0.0, 0.0])
-        sphere.pos = np.array(frame.placement.translation, dtype=float)
-        sphere.contype = 0
-        sphere.conaffinity = 0
-        sphere.rgba = np.array([0.1, 0.1, 0.1, 1.0])
-        site = body.add_site()
-        site.name = name
-        site.pos = np.array(frame.placement.translation, dtype=float)
+def _add_leg_geoms(
+    body: Any,
+    model: pin.Model,
+    jid: int,
+    foot: np.ndarray | None,
+    child: int | None,
+    robot_cfg: dict[str, Any],
+) -> None:
+    """The leg capsule of joint ``jid``'s body, to its child joint or (the shank, with
+    ``foot`` its foot frame's position) a fraction of the way to the foot, whose rest is
+    visual only."""
+    leg_radius = float(robot_cfg["leg_radius"])
+    shank_fraction = float(robot_cfg["shank_collision_fraction"])
+    if foot is not None:
+        end = foot * shank_fraction
+    elif child is not None:
+        end = np.array(model.jointPlacements[child].translation, dtype=float)
+    else:
+        end = None
+    if foot is not None and shank_fraction < 1.0:
+        # Visual-only rest of the shank (no collision, no mass: inertia is explicit).
+        visual = body.add_geom()
+        visual.name = f"{model.names[jid]}_shank_visual"
+        visual.type = mujoco.mjtGeom.mjGEOM_CAPSULE
+        visual.fromto = np.concatenate([foot * shank_fraction, foot])
+        visual.size = np.array([0.6 * leg_radius, 0.0, 0.0])
+        visual.contype = 0
+        visual.conaffinity = 0
+        visual.group = 1
+        visual.rgba = np.array([0.5, 0.5, 0.5, 1.0])
+    if end is not None and np.linalg.norm(end) > 1e-6:
+        capsule = body.add_geom()
+        capsule.name = f"{model.names[jid]}_leg"
+        capsule.type = mujoco.mjtGeom.mjGEOM_CAPSULE
+        capsule.fromto = np.concatenate([np.zeros(3), end])
+        capsule.size = np.array([leg_radius, 0.0, 0.0])
+        capsule.contype = 0
+        capsule.conaffinity = 0
+        capsule.rgba = np.array([0.6, 0.6, 0.6, 1.0])
 
-    mj_model = spec.compile()
+
+def _add_foot(body: Any, name: str, frame: Any, foot_radius: float) -> None:
+    """The foot sphere (visual: contact is the emulator's soft model) and its site."""
+    sphere = body.add_geom()
+    sphere.name = name
+    sphere.type = mujoco.mjtGeom.mjGEOM_SPHERE
+    sphere.size = np.array([foot_radius, 0.0, 0.0])
+    sphere.pos = np.array(frame.placement.translation, dtype=float)
+    sphere.contype = 0
+    sphere.conaffinity = 0
+    sphere.rgba = np.array([0.1, 0.1, 0.1, 1.0])
+    site = body.add_site()
+    site.name = name
+    site.pos = np.array(frame.placement.translation, dtype=float)
+
+
+def _sim_model(
+    robot: RobotModel, mj_model: mujoco.MjModel, foot_radius: float, incline: float
+) -> SimModel:
+    """The compiled model with its name maps to Pinocchio."""
     joint_names = robot.joint_names
     qpos_index = np.array([mj_model.joint(n).qposadr[0] for n in joint_names], dtype=int)
     dof_index = np.array([mj_model.joint(n).dofadr[0] for n in joint_names], dtype=int)
