@@ -264,7 +264,7 @@ class WholeBodyController:
         # lean-step constants and buffers
         self._patterns: dict[int, tuple] = {}
         self._neg_tau_max = -self.tau_max
-        self._tau_max_tol = self.tau_max + 1e-6  # saturation test of step_reference
+        self._tau_max_tol = self.tau_max + 1e-6  # saturation test (as controller_reference's)
         self._cos3 = self._cos[:, None].copy()
         self._sin3 = self._sin[:, None].copy()
         self._T2 = np.zeros((2, 3))  # heading and lateral rows of one terrain plane
@@ -364,7 +364,8 @@ class WholeBodyController:
     ) -> WbcOutput:
         """One control tick.
 
-        With ``wbc.qp_backend = "piqp"``: the arithmetic of :meth:`step_reference` (its
+        With ``wbc.qp_backend = "piqp"``: the arithmetic of
+        :func:`sbip_wbc.controller_reference.step_reference` (its
         oracle, equal bit for bit) with less per-tick overhead (index patterns per
         contact set, fewer temporaries, the lean HQP solve). With "compiled" (default):
         :meth:`_step_compiled`, the same controller in four compiled calls (rounding
@@ -392,11 +393,9 @@ class WholeBodyController:
                 q, v, reference, contact, terrain_normal, kp, kd, dt, normal_force_scale,
                 terms_ready,
             )  # fmt: skip
-        nv, nj = self.nv, self.nj
+        nv = self.nv
         contact = np.asarray(contact, dtype=bool)
         stance, swing, nc, ws, k = self._pattern(contact)
-        f0, d0 = ws.f0, ws.d0
-
         single = np.ndim(terrain_normal) == 1
         if not (
             np.isfinite(q).all()
@@ -415,104 +414,149 @@ class WholeBodyController:
 
         if not terms_ready:
             self.model_terms(q, v)
-        data = self.data
-        M, h = data.M, data.nle
-        J, Jdv, p = self._J, self._Jdv, self._p
-        R = data.oMi[1].rotation
-        vB, wB = v[:3], v[3:6]
-        Jv = (J.reshape(12, nv) @ v).reshape(4, 3)  # foot velocities (world)
-
+        M, h = self.data.M, self.data.nle
+        R = self.data.oMi[1].rotation
         N, Hd, Ld = self._terrain_frames(terrain_normal, R[:, 0], single)
-        Jc, Jcdv = ws.Jc, ws.Jcdv
         Ns = N[stance]
         if nc:
-            Jc[:] = J[stance].reshape(3 * nc, nv)
-            Jcdv[:] = Jdv[stance].reshape(3 * nc)
-        JcT = Jc.T
-        M6, h6 = M[6:], h[6:]
-        mJcT = -JcT
+            ws.Jc[:] = self._J[stance].reshape(3 * nc, nv)
+            ws.Jcdv[:] = self._Jdv[stance].reshape(3 * nc)
+        mJcT = -ws.Jc.T
 
-        # -- level 1: physical consistency (41) -------------------------------------------
-        ws.A1[:, :nv] = M[:6]
-        ws.A1[:, f0:d0] = mJcT[:6]
+        self._consistency_level(ws, M, h, mJcT)
+        self._limits_level(ws, M, h, mJcT, stance, N, Ns, Hd, Ld, single, normal_force_scale)
+        self._contact_level(ws, stance, k, N, Ns, Hd, Ld, single, kp, kd, dt)
+        self._tracking_level(ws, q, v, R, reference, swing)
+        self._minimisation_level(ws, M, h, mJcT)
+        return self._solve_levels(ws, M, h, stance)
+
+    def _consistency_level(
+        self, ws: _Workspace, M: np.ndarray, h: np.ndarray, mJcT: np.ndarray
+    ) -> None:
+        """Level 1, physical consistency (41): ``M_u v_dot - J_cu' f = -h_u``."""
+        ws.A1[:, : self.nv] = M[:6]
+        ws.A1[:, ws.f0 : ws.d0] = mJcT[:6]
         np.negative(h[:6], out=ws.b1)
 
-        # -- level 2: torque limits (43), friction pyramid (45), force modulation (50) -----
+    def _limits_level(
+        self,
+        ws: _Workspace,
+        M: np.ndarray,
+        h: np.ndarray,
+        mJcT: np.ndarray,
+        stance: np.ndarray,
+        N: np.ndarray,
+        Ns: np.ndarray,
+        Hd: np.ndarray,
+        Ld: np.ndarray,
+        single: bool,
+        normal_force_scale: np.ndarray | None,
+    ) -> None:
+        """Level 2: torque limits (43), friction pyramid (45), force modulation (50). The
+        friction rows keep lo = -inf, hi = 0 from the allocation."""
+        nj, nc, f0, d0 = self.nj, stance.size, ws.f0, ws.d0
         C2, lo2, hi2 = ws.C2, ws.lo2, ws.hi2
-        C2[:nj, :nv] = M6
+        h6 = h[6:]
+        C2[:nj, : self.nv] = M[6:]
         C2[:nj, f0:d0] = mJcT[6:]
         np.subtract(self._neg_tau_max, h6, out=lo2[:nj])
         np.subtract(self.tau_max, h6, out=hi2[:nj])
-        if nc:
-            # side j of foot k: (cos t_j h_k + sin t_j l_k - mu n_k)' f_k <= 0
-            if single:  # the same sides at every foot
-                D = self._cos3 * Hd[0] + self._sin3 * Ld[0] - self.mu * N[0]
-                C2[ws.fr_rows, ws.fr_cols] = np.tile(D.ravel(), nc)
-            else:
-                D = (
-                    self._cos[None, :, None] * Hd[stance, None, :]
-                    + self._sin[None, :, None] * Ld[stance, None, :]
-                    - self.mu * Ns[:, None, :]
-                )
-                C2[ws.fr_rows, ws.fr_cols] = D.ravel()
-            C2[ws.fm_rows, ws.force_cols] = Ns.ravel()
-            r_fm = nj + self.sides * nc
-            if normal_force_scale is None:
-                lo2[r_fm:] = self.f_min  # scale 1
-                hi2[r_fm:] = np.maximum(self.f_max, self.f_min) if self.fade_max else self.f_max
-            else:
-                scale = np.asarray(normal_force_scale, dtype=float)[stance]
-                scale = np.minimum(np.maximum(scale, 0.0), 1.0)
-                lo2[r_fm:] = scale * self.f_min
-                hi2[r_fm:] = (
-                    np.maximum(scale * self.f_max, scale * self.f_min)
-                    if self.fade_max
-                    else self.f_max
-                )
-            # friction rows keep lo = -inf, hi = 0 from the allocation
+        if not nc:
+            return
+        # side j of foot k: (cos t_j h_k + sin t_j l_k - mu n_k)' f_k <= 0
+        if single:  # the same sides at every foot
+            D = self._cos3 * Hd[0] + self._sin3 * Ld[0] - self.mu * N[0]
+            C2[ws.fr_rows, ws.fr_cols] = np.tile(D.ravel(), nc)
+        else:
+            D = (
+                self._cos[None, :, None] * Hd[stance, None, :]
+                + self._sin[None, :, None] * Ld[stance, None, :]
+                - self.mu * Ns[:, None, :]
+            )
+            C2[ws.fr_rows, ws.fr_cols] = D.ravel()
+        C2[ws.fm_rows, ws.force_cols] = Ns.ravel()
+        r_fm = nj + self.sides * nc
+        if normal_force_scale is None:
+            lo2[r_fm:] = self.f_min  # scale 1
+            hi2[r_fm:] = np.maximum(self.f_max, self.f_min) if self.fade_max else self.f_max
+        else:
+            scale = np.asarray(normal_force_scale, dtype=float)[stance]
+            scale = np.minimum(np.maximum(scale, 0.0), 1.0)
+            lo2[r_fm:] = scale * self.f_min
+            hi2[r_fm:] = (
+                np.maximum(scale * self.f_max, scale * self.f_min) if self.fade_max else self.f_max
+            )
 
-        # -- level 3: soft contact (55) / rigid contact (3) ------------------------------
+    def _contact_level(
+        self,
+        ws: _Workspace,
+        stance: np.ndarray,
+        k: np.ndarray,
+        N: np.ndarray,
+        Ns: np.ndarray,
+        Hd: np.ndarray,
+        Ld: np.ndarray,
+        single: bool,
+        kp: float | np.ndarray,
+        kd: float | np.ndarray,
+        dt: float,
+    ) -> None:
+        """Level 3: soft contact (55) with the penetration history (56)-(57), or rigid
+        contact (3): the stance feet do not accelerate."""
+        nv, nc = self.nv, stance.size
         A3, b3 = ws.A3, ws.b3
-        if self.soft and nc:
-            d1, d2 = self.delta_prev1[stance], self.delta_prev2[stance]
-            inv_dt, inv_dt2 = 1.0 / dt, 1.0 / (dt * dt)
-            kp_s = kp if np.ndim(kp) == 0 else np.asarray(kp, dtype=float)[stance]
-            kd_s = kd if np.ndim(kd) == 0 else np.asarray(kd, dtype=float)[stance]
-            kds = kd_s * inv_dt
-            # force rows: n'f - (kp + kd/dt) delta = -kd/dt delta_{k-1}
-            A3[ws.row_k, ws.force_cols] = Ns.ravel()
-            A3[k, ws.delta_cols] = -(kp_s + kds)
-            b3[:nc] = -kds * d1
-            # normal kinematics: n'J v_dot + delta/dt^2 = -n'J_dot v + (2 d1 - d2)/dt^2
-            # tangential: [h; l]' (J v_dot + J_dot v) = 0
-            Js = J[stance]
-            Jdvs = Jdv[stance]
-            if single:
-                T2 = self._T2
-                T2[0] = Hd[0]
-                T2[1] = Ld[0]
-                nJ = N[0] @ Js  # (nc, nv)
-                tJ = T2 @ Js  # (nc, 2, nv)
-                nJdv = Jdvs @ N[0]
-                tJdv = Jdvs @ T2.T  # (nc, 2)
-            else:
-                T = np.stack([Hd[stance], Ld[stance]], axis=1)  # (nc, 2, 3)
-                nJ = np.einsum("kc,kcn->kn", Ns, Js)
-                tJ = T @ Js
-                nJdv = np.einsum("kc,kc->k", Ns, Jdvs)
-                tJdv = np.einsum("kjc,kc->kj", T, Jdvs)
-            A3[nc : 2 * nc, :nv] = nJ
-            A3[nc + k, ws.delta_cols] = inv_dt2
-            b3[nc : 2 * nc] = (2.0 * d1 - d2) * inv_dt2 - nJdv
-            A3[2 * nc :, :nv] = tJ.reshape(2 * nc, nv)
-            np.negative(tJdv.ravel(), out=b3[2 * nc :])
-        elif nc:
-            A3[:, :nv] = Jc
-            np.negative(Jcdv, out=b3)
+        if not nc:
+            return
+        if not self.soft:
+            A3[:, :nv] = ws.Jc
+            np.negative(ws.Jcdv, out=b3)
+            return
+        d1, d2 = self.delta_prev1[stance], self.delta_prev2[stance]
+        inv_dt, inv_dt2 = 1.0 / dt, 1.0 / (dt * dt)
+        kp_s = kp if np.ndim(kp) == 0 else np.asarray(kp, dtype=float)[stance]
+        kd_s = kd if np.ndim(kd) == 0 else np.asarray(kd, dtype=float)[stance]
+        kds = kd_s * inv_dt
+        # force rows: n'f - (kp + kd/dt) delta = -kd/dt delta_{k-1}
+        A3[ws.row_k, ws.force_cols] = Ns.ravel()
+        A3[k, ws.delta_cols] = -(kp_s + kds)
+        b3[:nc] = -kds * d1
+        # normal kinematics: n'J v_dot + delta/dt^2 = -n'J_dot v + (2 d1 - d2)/dt^2
+        # tangential: [h; l]' (J v_dot + J_dot v) = 0
+        Js = self._J[stance]
+        Jdvs = self._Jdv[stance]
+        if single:
+            T2 = self._T2
+            T2[0] = Hd[0]
+            T2[1] = Ld[0]
+            nJ = N[0] @ Js  # (nc, nv)
+            tJ = T2 @ Js  # (nc, 2, nv)
+            nJdv = Jdvs @ N[0]
+            tJdv = Jdvs @ T2.T  # (nc, 2)
+        else:
+            T = np.stack([Hd[stance], Ld[stance]], axis=1)  # (nc, 2, 3)
+            nJ = np.einsum("kc,kcn->kn", Ns, Js)
+            tJ = T @ Js
+            nJdv = np.einsum("kc,kc->k", Ns, Jdvs)
+            tJdv = np.einsum("kjc,kc->kj", T, Jdvs)
+        A3[nc : 2 * nc, :nv] = nJ
+        A3[nc + k, ws.delta_cols] = inv_dt2
+        b3[nc : 2 * nc] = (2.0 * d1 - d2) * inv_dt2 - nJdv
+        A3[2 * nc :, :nv] = tJ.reshape(2 * nc, nv)
+        np.negative(tJdv.ravel(), out=b3[2 * nc :])
 
-        # -- level 4: base linear (51), base angular (52), swing feet (53) ---------------
+    def _tracking_level(
+        self,
+        ws: _Workspace,
+        q: np.ndarray,
+        v: np.ndarray,
+        R: np.ndarray,
+        ref: Reference,
+        swing: np.ndarray,
+    ) -> None:
+        """Level 4: base linear (51), base angular (52) and swing-foot (53) tracking."""
+        nv = self.nv
         A4, b4 = ws.A4, ws.b4
-        ref = reference
+        vB, wB = v[:3], v[3:6]
         A4[0:3, 0:3] = R
         b4[0:3] = (
             ref.base_acceleration
@@ -528,6 +572,8 @@ class WholeBodyController:
             + self.kp_ang * pin.log3(R_des @ R.T)
         )
         if swing.size:
+            J, Jdv, p = self._J, self._Jdv, self._p
+            Jv = (J.reshape(12, nv) @ v).reshape(4, 3)  # foot velocities (world)
             A4[6:, :nv] = J[swing].reshape(3 * swing.size, nv)
             b4[6:] = (
                 ref.foot_accelerations[swing]
@@ -536,25 +582,35 @@ class WholeBodyController:
                 - Jdv[swing]
             ).ravel()
 
-        # -- level 5: energy (58) and contact forces (59) -------------------------------
+    def _minimisation_level(
+        self, ws: _Workspace, M: np.ndarray, h: np.ndarray, mJcT: np.ndarray
+    ) -> None:
+        """Level 5: energy (58) and contact-force (59) minimisation."""
+        nj, nc, f0, d0 = self.nj, ws.nc, ws.f0, ws.d0
         A5, b5 = ws.A5, ws.b5
         we, wf = self.w_energy, self.w_force
+        M6, h6 = M[6:], h[6:]
         if we == 1.0:  # 1 x = x, -1 x = -x
-            A5[:nj, :nv] = M6
+            A5[:nj, : self.nv] = M6
             A5[:nj, f0:d0] = mJcT[6:]
             np.negative(h6, out=b5[:nj])
         else:
-            A5[:nj, :nv] = we * M6
-            A5[:nj, f0:d0] = -we * JcT[6:]
+            A5[:nj, : self.nv] = we * M6
+            A5[:nj, f0:d0] = -we * ws.Jc.T[6:]
             b5[:nj] = -we * h6
         if nc and ws.force_weight != wf:
             A5[nj:, f0:d0] = wf * np.eye(3 * nc)
             ws.force_weight = wf
 
-        # -- solve ----------------------------------------------------------------------
+    def _solve_levels(
+        self, ws: _Workspace, M: np.ndarray, h: np.ndarray, stance: np.ndarray
+    ) -> WbcOutput:
+        """The hierarchical solve of the five levels, then the torques (39) and the
+        penetration history (56)-(57); the last safe torques when a level fails."""
+        nv, nc, f0, d0 = self.nv, stance.size, ws.f0, ws.d0
         try:
-            # Inputs were checked above; a non-finite reference or terrain value still
-            # fails the solve (or its result) below, never the control loop.
+            # Inputs were checked by step; a non-finite reference or terrain value still
+            # fails the solve (or its result), never the control loop.
             sol = self.hqp.solve(ws.levels, ws.n, check=False, packed=ws.packed)
         except np.linalg.LinAlgError:
             return self._failure(nc)
@@ -568,7 +624,7 @@ class WholeBodyController:
             return out
         v_dot = x[:nv]
         f_stance = x[f0:d0]
-        tau = M6 @ v_dot + h6 - Jc[:, 6:].T @ f_stance  # (39)
+        tau = M[6:] @ v_dot + h[6:] - ws.Jc[:, 6:].T @ f_stance  # (39)
         saturated = bool((np.abs(tau) > self._tau_max_tol).any())
         tau = np.minimum(np.maximum(tau, self._neg_tau_max), self.tau_max)
         f_c = np.zeros((4, 3))
@@ -669,235 +725,6 @@ class WholeBodyController:
         return WbcOutput(
             tau=tau,
             v_dot=v_dot,
-            f_c=f_c,
-            delta_d=delta,
-            found=True,
-            level_residuals=sol.residuals,
-            levels=sol.levels,
-            solve_time=sol.solve_time,
-            torque_saturated=saturated,
-        )
-
-    def step_reference(
-        self,
-        q: np.ndarray,
-        v: np.ndarray,
-        reference: Reference,
-        contact: np.ndarray,
-        terrain_normal: np.ndarray,
-        kp: float | np.ndarray,
-        kd: float | np.ndarray,
-        dt: float,
-        normal_force_scale: np.ndarray | None = None,
-    ) -> WbcOutput:
-        """The original implementation of :meth:`step` (with the original HQP solve), kept as
-        its test oracle and for ``sbip bench wbc --reference``: the same results, bit for bit.
-
-        Args:
-            q: [nq] configuration (Pinocchio order, quaternion x y z w).
-            v: [nv] velocity (base linear/angular in the BASE frame).
-            reference: desired motion (world frame).
-            contact: [4] bool, planned stance feet.
-            terrain_normal: [3] unit normal of the terrain plane, or [4, 3] per foot.
-            kp: terrain stiffness [N/m], scalar or [4].
-            kd: terrain damping [N s/m], scalar or [4].
-            dt: control period [s] for the backward differences (56)-(57).
-            normal_force_scale: optional [4] in [0, 1] fading the force-modulation bounds
-                (50) at lift-off/touchdown: F_min = scale * normal_force_min (and F_max =
-                max(scale * normal_force_max, F_min) when wbc.force_fade_max).
-
-        Returns:
-            WbcOutput (never NaN; ``found`` False means: keep the last safe command).
-        """
-        model, data = self.model, self.data
-        nv, nj = self.nv, self.nj
-        contact = np.asarray(contact, dtype=bool)
-        stance = np.flatnonzero(contact)
-        swing = np.flatnonzero(~contact)
-        nc = stance.size
-        ws = self.workspace(nc)
-        f0, d0 = ws.f0, ws.d0
-
-        single = np.ndim(terrain_normal) == 1
-        if not (
-            np.isfinite(q).all()
-            and np.isfinite(v).all()
-            and np.isfinite(kp).all()
-            and np.isfinite(kd).all()
-            and np.isfinite(terrain_normal).all()
-        ):
-            return self._failure(nc)
-
-        # Touchdown resets the history (paper: the penetration starts from zero).
-        touchdown = contact & ~self._prev_contact
-        reset = touchdown | ~contact
-        self.delta_prev1[reset] = 0.0
-        self.delta_prev2[reset] = 0.0
-        self._prev_contact[:] = contact
-
-        # -- model terms: M, h, foot Jacobians and J_dot v (one computeAllTerms) --------
-        pin.computeAllTerms(model, data, q, v)
-        M, h = data.M, data.nle
-        J, Jdv, p = self._J, self._Jdv, self._p
-        LWA = pin.LOCAL_WORLD_ALIGNED
-        for i, fid in enumerate(self.foot_ids):
-            J[i] = pin.getFrameJacobian(model, data, fid, LWA)[:3]
-            # computeAllTerms leaves the zero-acceleration (bias) accelerations in data.a,
-            # so the classical acceleration of the frame is J_dot v (checked in the tests).
-            Jdv[i] = pin.getFrameClassicalAcceleration(model, data, fid, LWA).linear
-            p[i] = data.oMf[fid].translation
-        R = data.oMi[1].rotation
-        vB, wB = v[:3], v[3:6]
-        Jv = (J.reshape(12, nv) @ v).reshape(4, 3)  # foot velocities (world)
-
-        # Terrain frames at every foot: normal n, heading h (base x projected on the
-        # terrain plane) and lateral l = n x h, for (45)-(49) and (55).
-        N, Hd, Ld = self._terrain_frames(terrain_normal, R[:, 0], single)
-        kp_f = np.broadcast_to(np.asarray(kp, dtype=float), (4,)) if np.ndim(kp) else kp
-        kd_f = np.broadcast_to(np.asarray(kd, dtype=float), (4,)) if np.ndim(kd) else kd
-
-        Jc, Jcdv = ws.Jc, ws.Jcdv
-        Ns = N[stance]
-        if nc:
-            Jc[:] = J[stance].reshape(3 * nc, nv)
-            Jcdv[:] = Jdv[stance].reshape(3 * nc)
-        JcT = Jc.T
-
-        # -- level 1: physical consistency (41) -------------------------------------------
-        ws.A1[:, :nv] = M[:6]
-        ws.A1[:, f0:d0] = -JcT[:6]
-        ws.b1[:] = -h[:6]
-
-        # -- level 2: torque limits (43), friction pyramid (45), force modulation (50) -----
-        C2, lo2, hi2 = ws.C2, ws.lo2, ws.hi2
-        C2[:nj, :nv] = M[6:]
-        C2[:nj, f0:d0] = -JcT[6:]
-        lo2[:nj] = -self.tau_max - h[6:]
-        hi2[:nj] = self.tau_max - h[6:]
-        if nc:
-            # side j of foot k: (cos t_j h_k + sin t_j l_k - mu n_k)' f_k <= 0
-            D = (
-                self._cos[None, :, None] * Hd[stance, None, :]
-                + self._sin[None, :, None] * Ld[stance, None, :]
-                - self.mu * Ns[:, None, :]
-            )
-            C2[ws.fr_rows, ws.fr_cols] = D.ravel()
-            C2[ws.fm_rows, ws.force_cols] = Ns.ravel()
-            scale = (
-                np.ones(nc)
-                if normal_force_scale is None
-                else np.clip(np.asarray(normal_force_scale, dtype=float)[stance], 0.0, 1.0)
-            )
-            r_fm = nj + self.sides * nc
-            lo2[r_fm:] = scale * self.f_min
-            hi2[r_fm:] = (
-                np.maximum(scale * self.f_max, scale * self.f_min) if self.fade_max else self.f_max
-            )
-            # friction rows keep lo = -inf, hi = 0 from the allocation
-
-        # -- level 3: soft contact (55) / rigid contact (3) ------------------------------
-        A3, b3 = ws.A3, ws.b3
-        if self.soft and nc:
-            d1, d2 = self.delta_prev1[stance], self.delta_prev2[stance]
-            inv_dt, inv_dt2 = 1.0 / dt, 1.0 / (dt * dt)
-            kp_s = kp_f if np.ndim(kp_f) == 0 else kp_f[stance]
-            kds = (kd_f if np.ndim(kd_f) == 0 else kd_f[stance]) * inv_dt
-            k = np.arange(nc)
-            # force rows: n'f - (kp + kd/dt) delta = -kd/dt delta_{k-1}
-            A3[ws.row_k, ws.force_cols] = Ns.ravel()
-            A3[k, ws.delta_cols] = -(kp_s + kds)
-            b3[:nc] = -kds * d1
-            # normal kinematics: n'J v_dot + delta/dt^2 = -n'J_dot v + (2 d1 - d2)/dt^2
-            # tangential: [h; l]' (J v_dot + J_dot v) = 0
-            Js = J[stance]
-            if single:
-                nJ = N[0] @ Js  # (nc, nv)
-                tJ = np.stack([Hd[0], Ld[0]]) @ Js  # (nc, 2, nv)
-                nJdv = Jdv[stance] @ N[0]
-                tJdv = Jdv[stance] @ np.stack([Hd[0], Ld[0]]).T  # (nc, 2)
-            else:
-                T = np.stack([Hd[stance], Ld[stance]], axis=1)  # (nc, 2, 3)
-                nJ = np.einsum("kc,kcn->kn", Ns, Js)
-                tJ = T @ Js
-                nJdv = np.einsum("kc,kc->k", Ns, Jdv[stance])
-                tJdv = np.einsum("kjc,kc->kj", T, Jdv[stance])
-            A3[nc : 2 * nc, :nv] = nJ
-            A3[nc + k, ws.delta_cols] = inv_dt2
-            b3[nc : 2 * nc] = (2.0 * d1 - d2) * inv_dt2 - nJdv
-            A3[2 * nc :, :nv] = tJ.reshape(2 * nc, nv)
-            b3[2 * nc :] = -tJdv.ravel()
-        elif nc:
-            A3[:, :nv] = Jc
-            b3[:] = -Jcdv
-
-        # -- level 4: base linear (51), base angular (52), swing feet (53) ---------------
-        A4, b4 = ws.A4, ws.b4
-        ref = reference
-        A4[0:3, 0:3] = R
-        b4[0:3] = (
-            ref.base_acceleration
-            + self.kd_lin * (ref.base_velocity - R @ vB)
-            + self.kp_lin * (ref.base_position - q[:3])
-            - R @ _cross(wB, vB)
-        )
-        A4[3:6, 3:6] = R
-        R_des = pin.Quaternion(np.asarray(ref.base_orientation, dtype=float)).toRotationMatrix()
-        b4[3:6] = (
-            ref.base_angular_acceleration
-            + self.kd_ang * (ref.base_angular_velocity - R @ wB)
-            + self.kp_ang * pin.log3(R_des @ R.T)
-        )
-        if swing.size:
-            A4[6:, :nv] = J[swing].reshape(3 * swing.size, nv)
-            b4[6:] = (
-                ref.foot_accelerations[swing]
-                + self.kd_sw * (ref.foot_velocities[swing] - Jv[swing])
-                + self.kp_sw * (ref.foot_positions[swing] - p[swing])
-                - Jdv[swing]
-            ).ravel()
-
-        # -- level 5: energy (58) and contact forces (59) -------------------------------
-        A5, b5 = ws.A5, ws.b5
-        we, wf = self.w_energy, self.w_force
-        A5[:nj, :nv] = we * M[6:]
-        A5[:nj, f0:d0] = -we * JcT[6:]
-        b5[:nj] = -we * h[6:]
-        if nc and ws.force_weight != wf:
-            A5[nj:, f0:d0] = wf * np.eye(3 * nc)
-            ws.force_weight = wf
-
-        # -- solve ----------------------------------------------------------------------
-        try:
-            # Inputs were checked above; a non-finite reference or terrain value still
-            # fails the solve (or its result) below, never the control loop.
-            sol = self.hqp.solve_reference(ws.levels, ws.n, check=False)
-        except np.linalg.LinAlgError:
-            return self._failure(nc)
-        if sol.found and not np.isfinite(sol.x).all():
-            sol.found = False
-        if not sol.found:
-            out = self._failure(nc)
-            out.levels = sol.levels
-            out.solve_time = sol.solve_time
-            return out
-        x = sol.x
-        v_dot = x[:nv]
-        f_stance = x[f0:d0]
-        tau = M[6:] @ v_dot + h[6:] - Jc[:, 6:].T @ f_stance  # (39)
-        saturated = bool(np.any(np.abs(tau) > self.tau_max + 1e-6))
-        tau = np.clip(tau, -self.tau_max, self.tau_max)
-        f_c = np.zeros((4, 3))
-        f_c[stance] = f_stance.reshape(nc, 3)
-        delta = np.zeros(4)
-        if self.soft and nc:
-            delta[stance] = x[d0:]
-            # Shift the history (56)-(57) with the optimised delta_d.
-            self.delta_prev2[:] = self.delta_prev1
-            self.delta_prev1[:] = delta
-        self.last_tau[:] = tau
-        return WbcOutput(
-            tau=tau,
-            v_dot=v_dot.copy(),
             f_c=f_c,
             delta_d=delta,
             found=True,
