@@ -6,11 +6,16 @@ written into every recording so that a run can be reproduced from its file alone
 from __future__ import annotations
 
 import copy
+import difflib
 import math
 import tomllib
+import typing
 from pathlib import Path
 from typing import Any
 
+import msgspec
+
+from sbip.config_schema import Config, Section
 from sbip.paths import data_dir
 
 
@@ -77,13 +82,17 @@ def resolve(
         overrides: nested dict merged last (command-line flags).
 
     Returns:
-        A dict with sections ``robot gait planner wbc estimator terrain rates latency
-        timeouts bus command sim`` and top-level ``mode`` and ``duration``.
+        A dict with every section and key of ``sbip.config_schema.Config`` (defaults
+        filled in; docs/configuration.md lists them).
     """
     cfg = _read_toml(data_dir("config") / "stack.toml")
     cfg = deep_merge(cfg, load_robot(robot))
     if user_file is not None:
         user = _read_toml(Path(user_file))
+        try:
+            _unknown_keys(user, Config)
+        except ConfigError as exc:
+            raise ConfigError(f"{user_file}: {exc}") from None
         robot = user.get("robot", {}).get("name", robot)
         cfg = deep_merge(cfg, user)
     terrain_name = terrain or cfg.get("terrain", {}).get("name") or default_terrain(robot)
@@ -96,33 +105,29 @@ def resolve(
     cfg["terrain"]["name"] = terrain_name
     if overrides:
         cfg = deep_merge(cfg, overrides)
-    validate(cfg)
-    return cfg
+    return complete(cfg)
 
 
-def _positive(cfg: dict[str, Any], section: str, key: str, allow_zero: bool = False) -> None:
-    value = cfg[section][key]
-    if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
-        raise ConfigError(f"{section}.{key} must be a finite number, got {value!r}")
-    if value < 0 or (value == 0 and not allow_zero):
-        raise ConfigError(f"{section}.{key} must be {'>= 0' if allow_zero else '> 0'}, got {value}")
+def _unknown_keys(raw: dict[str, Any], model: type, prefix: str = "") -> None:
+    # One line naming the first unknown key and the nearest valid one, before msgspec's
+    # own check (which names the key but suggests nothing).
+    fields = msgspec.structs.fields(model)
+    by_name = {f.name: f for f in fields}
+    for key, value in raw.items():
+        name = f"{prefix}{key}"
+        if key not in by_name:
+            near = difflib.get_close_matches(str(key), list(by_name), n=1, cutoff=0.6)
+            what = f"section [{name}]" if isinstance(value, dict) else f"key {name}"
+            hint = f"; did you mean {prefix}{near[0]}?" if near else ""
+            valid = "" if near else f"; valid: {', '.join(by_name)}"
+            raise ConfigError(f"unknown config {what}{hint}{valid}")
+        sub = by_name[key].type
+        if isinstance(value, dict) and isinstance(sub, type) and issubclass(sub, Section):
+            _unknown_keys(value, sub, f"{name}.")
 
 
-def validate(cfg: dict[str, Any]) -> None:
-    """Raise ConfigError naming the first bad value."""
-    for section in ("robot", "gait", "planner", "wbc", "terrain", "rates", "latency", "bus"):
-        if section not in cfg:
-            raise ConfigError(f"config section [{section}] is missing")
-    if cfg.get("mode") not in ("lockstep", "realtime"):
-        raise ConfigError(f"mode must be 'lockstep' or 'realtime', got {cfg.get('mode')!r}")
-    _positive(cfg, "terrain", "kp")
-    _positive(cfg, "terrain", "kd", allow_zero=True)
-    _positive(cfg, "terrain", "mu")
-    incline = cfg["terrain"]["incline_deg"]
-    if not isinstance(incline, (int, float)) or not -30.0 <= incline <= 30.0:
-        raise ConfigError(f"terrain.incline_deg must be within [-30, 30], got {incline!r}")
-    for key in ("physics_hz", "control_hz", "mpc_hz"):
-        _positive(cfg, "rates", key)
+def _cross_checks(cfg: dict[str, Any]) -> None:
+    # What one field's type cannot say: relations between fields.
     rates = cfg["rates"]
     for key in ("control_hz", "mpc_hz"):
         ratio = rates["physics_hz"] / rates[key]
@@ -131,22 +136,67 @@ def validate(cfg: dict[str, Any]) -> None:
     ratio = rates["control_hz"] / rates["mpc_hz"]
     if abs(ratio - round(ratio)) > 1e-9:
         raise ConfigError("rates.control_hz must be a multiple of rates.mpc_hz")
-    _positive(cfg, "latency", "plan", allow_zero=True)
-    _positive(cfg, "latency", "terrain", allow_zero=True)
-    if cfg["planner"].get("kind") not in ("soft", "rigid"):
-        raise ConfigError(
-            f"planner.kind must be 'soft' or 'rigid', got {cfg['planner'].get('kind')!r}"
-        )
-    if cfg["wbc"].get("kind") not in ("soft", "rigid"):
-        raise ConfigError(f"wbc.kind must be 'soft' or 'rigid', got {cfg['wbc'].get('kind')!r}")
-    duration = cfg.get("duration")
-    if not isinstance(duration, (int, float)) or duration <= 0:
-        raise ConfigError(f"duration must be > 0 seconds, got {duration!r}")
-    for key in ("vx", "vy", "yaw_rate", "start_time", "ramp_step", "ramp_period"):
-        value = cfg["command"][key]
-        if not isinstance(value, (int, float)) or not math.isfinite(value):
-            raise ConfigError(f"command.{key} must be a finite number, got {value!r}")
-    _positive(cfg, "command", "ramp_period")
-    _positive(cfg, "robot", "torque_limit")
-    if len(cfg["robot"]["feet"]) != 4:
-        raise ConfigError("robot.feet must name exactly four feet")
+    for key in ("vx", "vy", "yaw_rate", "start_time", "ramp_step"):
+        if not math.isfinite(cfg["command"][key]):
+            raise ConfigError(f"command.{key} must be a finite number, got {cfg['command'][key]}")
+    feet = cfg["robot"]["feet"]
+    for pair in cfg["robot"]["diagonal_pairs"]:
+        unknown = [f for f in pair if f not in feet]
+        if unknown:
+            raise ConfigError(f"robot.diagonal_pairs: {unknown} not in robot.feet {feet}")
+
+
+def _explain(text: str, cfg: dict[str, Any]) -> str:
+    # msgspec says "Expected `float` > 0.0 - at `$.wbc.mu`": name the key first, add the
+    # value given and, for a choice, the valid ones.
+    message, sep, where = text.rpartition(" - at `$.")
+    if not sep:
+        return f"config: {text}"
+    path = where.rstrip("`")
+    value: Any = cfg
+    model: Any = Config
+    for part in path.split("."):
+        value = value.get(part) if isinstance(value, dict) else None
+        fields = {f.name: f.type for f in msgspec.structs.fields(model)} if model else {}
+        model = fields.get(part)
+        model = model if isinstance(model, type) and issubclass(model, Section) else model
+    out = f"config {path}: {message}"
+    if value is not None and "got" not in message:
+        out += f", got {value!r}"
+    choices = _choices(model)
+    if choices:
+        out += f" (one of: {', '.join(choices)})"
+    return out
+
+
+def _choices(tp: Any) -> tuple[str, ...]:
+    if tp is None or isinstance(tp, type):
+        return ()
+    if typing.get_origin(tp) is typing.Annotated:
+        return _choices(typing.get_args(tp)[0])
+    if typing.get_origin(tp) is typing.Literal:
+        return tuple(str(a) for a in typing.get_args(tp))
+    return ()
+
+
+def complete(cfg: dict[str, Any]) -> dict[str, Any]:
+    """Validate a merged config and return it with every default of
+    ``sbip.config_schema`` filled in; ConfigError (one line) naming the first bad key.
+
+    This is the one check of a configuration: ``resolve`` ends with it, and code that
+    builds a config by hand (tests, benchmarks, a recorded config with overrides) passes
+    it here, so that it runs with the same defaults as production.
+    """
+    _unknown_keys(cfg, Config)
+    try:
+        typed = msgspec.convert(cfg, Config)
+    except msgspec.ValidationError as exc:
+        raise ConfigError(_explain(str(exc), cfg)) from None
+    out = msgspec.to_builtins(typed)
+    _cross_checks(out)
+    return out
+
+
+def validate(cfg: dict[str, Any]) -> None:
+    """Raise ConfigError naming the first bad value (see ``complete``)."""
+    complete(cfg)

@@ -37,7 +37,7 @@ def backend_targets() -> dict[str, str]:
 
 def backend_target(cfg: dict[str, Any]) -> str:
     """The ``module:function`` of the backend that ``backend.entry`` selects."""
-    name = cfg.get("backend", {}).get("entry", "mujoco")
+    name = cfg["backend"]["entry"]
     targets = backend_targets()
     if name not in targets:
         raise ConfigError(
@@ -50,7 +50,7 @@ def backend_target(cfg: dict[str, Any]) -> str:
 
 def backend_service(cfg: dict[str, Any]) -> str:
     """The service name the configured backend announces (liveliness, status key)."""
-    return str(cfg.get("backend", {}).get("service", "sim"))
+    return str(cfg["backend"]["service"])
 
 
 def run_backend(argv: list[str]) -> int:
@@ -198,7 +198,7 @@ def run_stack(
     logs = []
     interrupted = False
     realtime = cfg["mode"] == "realtime"
-    max_restarts = int(cfg.get("supervision", {}).get("recorder_restarts", 5))
+    max_restarts = int(cfg["supervision"]["recorder_restarts"])
 
     def _on_sigint(signum: int, frame: Any) -> None:
         nonlocal interrupted

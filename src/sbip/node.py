@@ -136,11 +136,11 @@ class ServiceNode:
         self.name = name
         self.cfg = cfg
         self.mode = cfg["mode"]
-        rt_cfg = cfg.get("realtime", {})
+        rt_cfg = cfg["realtime"]
         self.rt_cfg = rt_cfg
         # Before the session opens: CPU set and scheduling policy are per thread on Linux
         # and Zenoh's threads inherit them only if they are created after.
-        self.rt_note = apply_rt(name, rt_cfg) if rt_cfg.get("rt") else ""
+        self.rt_note = apply_rt(name, rt_cfg) if rt_cfg["rt"] else ""
         if self.rt_note:
             log.info("%s: %s", name, self.rt_note)
         self.bus = Bus(bus_settings(cfg["bus"], name, namespace, listen, connect), name)
@@ -153,14 +153,12 @@ class ServiceNode:
         self._inputs: dict[str, _Input] = {}
         self._cond = threading.Condition()
         self._states: queue.Queue = queue.Queue()
-        self._wait_s = float(cfg.get("timeouts", {}).get("lockstep_wait", 30.0))
+        self._wait_s = float(cfg["timeouts"]["lockstep_wait"])
         self._status_period = 0.5
         # After the backend left, a state queue empty this long [s] ends the run.
         self._drain_s = 0.5
         self._say_waiting_s = 2.0  # [s wall] a lockstep wait this long is logged, once
-        self.gc = GcScheduler(
-            int(rt_cfg.get("gc_every_ticks", 0)), float(rt_cfg.get("gc_idle_budget", 0.0))
-        )
+        self.gc = GcScheduler(int(rt_cfg["gc_every_ticks"]), float(rt_cfg["gc_idle_budget"]))
         self._cpu_start = 0.0
         self._backend_gone = threading.Event()
         self._watch = None
@@ -202,7 +200,7 @@ class ServiceNode:
         """Who publishes ``key``, for messages that say what a service waits for."""
         from sbip.manifest import ManifestError, producer_of
 
-        backend = str(self.cfg.get("backend", {}).get("service", "sim"))
+        backend = str(self.cfg["backend"]["service"])
         try:
             name = producer_of(key, backend)
         except (ManifestError, OSError):
@@ -376,7 +374,7 @@ class ServiceNode:
         """Stop this node when the robot backend's liveliness token goes away after it was
         seen (the run is over), once the states already received are ticked: a service
         started by hand exits with its run instead of waiting forever."""
-        backend = str(self.cfg.get("backend", {}).get("service", "sim"))
+        backend = str(self.cfg["backend"]["service"])
         if backend == self.name:
             return
 

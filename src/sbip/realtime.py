@@ -54,7 +54,7 @@ def apply_rt(service: str, rt_cfg: dict[str, Any]) -> str:
     Returns a one-line note of what was applied or refused (for the status note).
     """
     notes = []
-    cpus = rt_cfg.get("cpus", {}).get(service)
+    cpus = rt_cfg["cpus"].get(service)
     if cpus is not None:
         wanted = {int(c) for c in cpus}
         try:
@@ -62,7 +62,7 @@ def apply_rt(service: str, rt_cfg: dict[str, Any]) -> str:
             notes.append(f"cpus {sorted(wanted)}")
         except (OSError, ValueError) as exc:
             notes.append(f"cpus {sorted(wanted)} refused ({exc.__class__.__name__}: {exc})")
-    priority = rt_cfg.get("priority", {}).get(service)
+    priority = rt_cfg["priority"].get(service)
     if priority is not None and int(priority) > 0:
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(priority)))

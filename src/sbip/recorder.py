@@ -183,8 +183,8 @@ def run(
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    rt_cfg = cfg.get("realtime", {})
-    if rt_cfg.get("rt"):  # before the session: Zenoh's threads inherit it
+    rt_cfg = cfg["realtime"]
+    if rt_cfg["rt"]:  # before the session: Zenoh's threads inherit it
         log.info("recorder: %s", apply_rt("recorder", rt_cfg))
     bus = Bus(bus_settings(cfg["bus"], "recorder", namespace, listen, connect), "recorder")
     # Topics are keys relative to the namespace, so a recording replays into any stack.
@@ -199,7 +199,7 @@ def run(
     # The callback never blocks Zenoh (a slow recorder must not stall the robot's
     # publishers); past ``queue_limit`` waiting messages it drops and counts instead, so
     # memory stays bounded.
-    rec_cfg = cfg.get("recorder", {})
+    rec_cfg = cfg["recorder"]
     flush_period = float(rec_cfg["flush_period"]) if flush_period is None else flush_period
     queue_limit = int(rec_cfg["queue_limit"]) if queue_limit is None else queue_limit
     inbox: queue.Queue = queue.Queue(maxsize=queue_limit)

@@ -48,7 +48,7 @@ from pathlib import Path
 from typing import Any
 
 from sbip.compare import FieldDelta, fields_of
-from sbip.config import ConfigError, deep_merge, resolve, validate
+from sbip.config import ConfigError, complete, deep_merge, resolve
 from sbip.mcap_io import Recorded, read_messages, recorded_config
 from sbip.messages import MessageError, decode, encode, make_header, type_for_key
 from sbip.node import due_stamp, seconds_to_ns
@@ -138,9 +138,7 @@ def _check_override_keys(cfg: dict[str, Any], overrides: dict[str, Any], prefix:
 def apply_overrides(cfg: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
     """The recorded config with ``overrides`` merged in, validated."""
     _check_override_keys(cfg, overrides)
-    out = deep_merge(cfg, overrides)
-    validate(out)
-    return out
+    return complete(deep_merge(cfg, overrides))
 
 
 @dataclass(frozen=True)

@@ -431,8 +431,8 @@ def stack_environment(
     or a temporary folder, unless the caller's environment already names a folder);
     without, no credentials at all."""
     env = dict(env)
-    sec = cfg.get("security", {})
-    if not sec.get("enabled", True):
+    sec = cfg["security"]
+    if not sec["enabled"]:
         env.pop(CREDENTIALS_ENV, None)
         return env
     if env.get(CREDENTIALS_ENV):
@@ -449,7 +449,7 @@ def stack_environment(
         directory,
         namespace,
         stack_manifests(backend_service(cfg)),
-        days=float(sec.get("cert_days", 30.0)),
+        days=float(sec["cert_days"]),
     )
     env[CREDENTIALS_ENV] = str(directory)
     if not quiet:
@@ -504,9 +504,7 @@ def main(argv: list[str] | None = None) -> int:
             f"sbip certs: {directory / CA_KEY} is missing: cannot add identities", file=sys.stderr
         )
         return 2
-    days = (
-        args.days if args.days is not None else float(cfg.get("security", {}).get("cert_days", 30))
-    )
+    days = args.days if args.days is not None else float(cfg["security"]["cert_days"])
     extra = {n: Manifest(n, (), ()) for n in args.identity or [] if n not in manifests}
     if extra:
         print(

@@ -76,10 +76,6 @@ def _plane_normal(plane: np.ndarray) -> np.ndarray:
     return n / _norm(n)
 
 
-class EstimatorConfigError(ValueError):
-    """A value in the ``[estimator]`` section is missing or out of range."""
-
-
 # --------------------------------------------------------------------------------------
 # Filter (23) and its gain
 # --------------------------------------------------------------------------------------
@@ -306,36 +302,28 @@ class EstimatorParams:
     @classmethod
     def from_config(cls, cfg: dict[str, Any], mass: float) -> EstimatorParams:
         """Build from the resolved config (sections estimator, terrain, robot, rates)."""
-        est = cfg.get("estimator", {})
+        est = cfg["estimator"]
 
-        def number(key: str, default: float, low: float = 0.0, high: float = math.inf) -> float:
-            value = est.get(key, default)
-            if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise EstimatorConfigError(f"estimator.{key} must be a number, got {value!r}")
-            if not (low <= value <= high) or not math.isfinite(value):
-                raise EstimatorConfigError(
-                    f"estimator.{key} must be within [{low}, {high}], got {value}"
-                )
-            return float(value)
+        # Ranges are checked once, when the config is resolved (sbip.config_schema).
+        def number(key: str) -> float:
+            return float(est[key])
 
         dt = 1.0 / float(cfg["rates"]["control_hz"])
-        if est.get("prior_from_terrain", True):
+        if est["prior_from_terrain"]:
             kp_prior = float(cfg["terrain"]["kp"])
             kd_prior = float(cfg["terrain"]["kd"])
         else:
-            kp_prior = number("kp_prior", 2000.0, 1e-9)
-            kd_prior = number("kd_prior", 100.0)
-        std_ratio = number("prior_std_ratio", 1.0, 1e-6)
-        if est.get("filter_beta_from_terrain", True):
-            stance = number("filter_stance_feet", 2.0, 1.0, 4.0)
+            kp_prior = number("kp_prior")
+            kd_prior = number("kd_prior")
+        std_ratio = number("prior_std_ratio")
+        if est["filter_beta_from_terrain"]:
+            stance = number("filter_stance_feet")
             omega = terrain_oscillation_frequency(kp_prior, kd_prior, mass / stance)
-            gain = number("filter_attenuation", 0.25, 1e-6, 1.0 - 1e-6)
+            gain = number("filter_attenuation")
             beta = filter_beta_for_gain(gain, omega, dt)
         else:
-            beta = number("filter_beta", 0.95, 0.0, 1.0 - 1e-12)
-        offset = cfg["robot"].get("foot_center_offset", [0.0, 0.0, 0.0])
-        if len(offset) != 3:
-            raise EstimatorConfigError(f"robot.foot_center_offset must be 3 numbers: {offset}")
+            beta = number("filter_beta")
+        offset = cfg["robot"]["foot_center_offset"]
         return cls(
             dt=dt,
             beta=beta,
@@ -348,12 +336,12 @@ class EstimatorParams:
             # A zero-damping prior still needs a spread: that of a damping ratio of 0.1
             # for a quarter of the mass.
             kd_prior_std=std_ratio * max(kd_prior, 0.1 * math.sqrt(kp_prior * mass)),
-            forgetting=number("rls_forgetting", 0.998, 1e-6, 1.0),
-            force_noise_std=number("force_noise_ratio", 0.05, 1e-9) * mass * GRAVITY,
-            min_penetration=number("min_penetration", 0.002),
-            excitation_std_ratio=number("excitation_std_ratio", 0.5, 1e-9, 1.0),
-            force_com_correction=bool(est.get("force_com_correction", True)),
-            start_settled=bool(est.get("start_settled", False)),
+            forgetting=number("rls_forgetting"),
+            force_noise_std=number("force_noise_ratio") * mass * GRAVITY,
+            min_penetration=number("min_penetration"),
+            excitation_std_ratio=number("excitation_std_ratio"),
+            force_com_correction=bool(est["force_com_correction"]),
+            start_settled=bool(est["start_settled"]),
         )
 
 

@@ -119,8 +119,8 @@ class MpcSettings:
             q_des=float(p["q_des"]),
             q_min=float(p["q_min"]),
             max_step_length=float(p["max_step_length"]),
-            dynamics=p.get("mpc_dynamics", "hard"),
-            velocity_tracking=p.get("velocity_tracking", "end_of_step"),
+            dynamics=p["mpc_dynamics"],
+            velocity_tracking=p["velocity_tracking"],
         )
 
 

@@ -159,7 +159,7 @@ def main(argv: list[str] | None = None) -> int:
         cfg["rates"]["mpc_hz"],
         p.n_samples,
         cfg["rates"]["control_hz"],
-        cfg["planner"].get("mpc_dynamics", "hard"),
+        cfg["planner"]["mpc_dynamics"],
     )
     if tick.kind == "soft":
         node.add_input(

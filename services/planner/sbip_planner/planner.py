@@ -56,13 +56,6 @@ from sbip_planner.trajectory import (
 )
 
 KINDS = ("soft", "rigid")
-_CHOICES = {
-    "vertical_model": ("linearised", "time_varying"),
-    "pendulum_height": ("planned", "measured"),
-    "zmp0_source": ("stance_feet", "imu", "velocity_difference"),
-    "rigid_ground": ("initial_plane", "zero", "stance_feet"),
-    "vertical_state": ("force", "penetration"),
-}
 
 
 @dataclass
@@ -103,31 +96,21 @@ class PlannerParams:
     def from_config(cls, cfg: dict[str, Any], kind: str | None = None) -> PlannerParams:
         """Read ``[gait]``, ``[planner]``, ``[robot]``, ``[rates]`` and ``[latency]``."""
         p = cfg["planner"]
-        kind = kind or p.get("kind", "soft")
+        kind = kind or p["kind"]
         if kind not in KINDS:
             raise ValueError(f"planner kind must be one of {KINDS}, got {kind!r}")
-        for key, choices in _CHOICES.items():
-            if p.get(key, choices[0]) not in choices:
-                raise ValueError(f"planner.{key} must be one of {choices}, got {p[key]!r}")
         control_hz = float(cfg["rates"]["control_hz"])
         mpc_hz = float(cfg["rates"]["mpc_hz"])
         # Cover plan_mpc_periods MPC periods plus the configured plan latency, so a
         # consumer that holds a plan that long can still interpolate.
-        span = float(p.get("plan_mpc_periods", 4)) / mpc_hz + float(cfg["latency"]["plan"])
+        span = float(p["plan_mpc_periods"]) / mpc_hz + float(cfg["latency"]["plan"])
         n_samples = int(math.ceil(span * control_hz - 1e-9)) + 1
-        freeze = float(p.get("foothold_freeze_phase", 0.8))
-        if not 0.0 < freeze <= 1.0:
-            raise ValueError(f"planner.foothold_freeze_phase must be in (0, 1], got {freeze}")
-        horizontal = float(p.get("swing_horizontal_fraction", 1.0))
-        if not 0.0 < horizontal <= 1.0:
-            raise ValueError(
-                f"planner.swing_horizontal_fraction must be in (0, 1], got {horizontal}"
-            )
+        # Ranges and choices are checked once, when the config is resolved.
+        freeze = float(p["foothold_freeze_phase"])
+        horizontal = float(p["swing_horizontal_fraction"])
         # A foothold stops moving once the foot holds it horizontally.
         freeze = min(freeze, horizontal)
-        beta = float(p.get("acc_filter_beta", 0.5))
-        if not 0.0 <= beta < 1.0:
-            raise ValueError(f"planner.acc_filter_beta must be in [0, 1), got {beta}")
+        beta = float(p["acc_filter_beta"])
         return cls(
             kind=kind,
             swing_duration=float(cfg["gait"]["swing_duration"]),
@@ -142,22 +125,22 @@ class PlannerParams:
             step_height_gain=float(p["step_height_gain"]),
             step_height_max_increase=float(p["step_height_max_increase"]),
             touchdown_depth=float(p["touchdown_depth"]),
-            touchdown_velocity=float(p.get("touchdown_velocity", 0.0)),
+            touchdown_velocity=float(p["touchdown_velocity"]),
             swing_horizontal_fraction=horizontal,
             foothold_radius=float(p["foothold_radius"]),
             foothold_angle=float(p["foothold_angle"]),
             foothold_freeze_phase=freeze,
             foot_radius=float(cfg["robot"]["foot_radius"]),
-            vertical_model=p.get("vertical_model", "linearised"),
-            vertical_substeps=int(p.get("vertical_substeps", 20)),
-            vertical_state=p.get("vertical_state", "force"),
-            pendulum_height=p.get("pendulum_height", "planned"),
-            zmp0_source=p.get("zmp0_source", "stance_feet"),
+            vertical_model=p["vertical_model"],
+            vertical_substeps=int(p["vertical_substeps"]),
+            vertical_state=p["vertical_state"],
+            pendulum_height=p["pendulum_height"],
+            zmp0_source=p["zmp0_source"],
             acc_filter_beta=beta,
-            rigid_ground=p.get("rigid_ground", "initial_plane"),
-            orient_to_terrain=bool(p.get("orient_to_terrain", False)),
-            command_deadband=float(p.get("command_deadband", 1e-3)),
-            min_terrain_stiffness=float(p.get("min_terrain_stiffness", 1.0)),
+            rigid_ground=p["rigid_ground"],
+            orient_to_terrain=bool(p["orient_to_terrain"]),
+            command_deadband=float(p["command_deadband"]),
+            min_terrain_stiffness=float(p["min_terrain_stiffness"]),
         )
 
 

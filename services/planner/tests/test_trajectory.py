@@ -137,14 +137,11 @@ def test_swing_reaches_the_foothold_horizontally_at_its_fraction_and_holds_it() 
 
 
 def test_bad_swing_horizontal_fraction_is_refused() -> None:
-    from sbip_planner.planner import MotionPlanner
-
-    from sbip.config import resolve
+    from sbip.config import ConfigError, resolve
 
     for bad in (0.0, 1.2):
-        cfg = resolve("solo12", overrides={"planner": {"swing_horizontal_fraction": bad}})
-        with pytest.raises(ValueError, match="swing_horizontal_fraction"):
-            MotionPlanner(cfg, "soft")
+        with pytest.raises(ConfigError, match=f"swing_horizontal_fraction.*got {bad}"):
+            resolve("solo12", overrides={"planner": {"swing_horizontal_fraction": bad}})
 
 
 def test_swing_replan_keeps_position_and_velocity_continuous() -> None:

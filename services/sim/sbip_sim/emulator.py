@@ -118,9 +118,9 @@ class Emulator:
         self.contact = TerrainContact(self.model, sm.foot_sites, self.terrain)
         self.normal = self.terrain.normal
         self.gravity = np.array(self.model.opt.gravity, dtype=float)
-        self._noise = bool(sim.get("noise", False))
+        self._noise = bool(sim["noise"])
         self._noise_std = {
-            key: float(sim.get(key, 0.0))
+            key: float(sim[key])
             for key in (
                 "joint_position_noise",
                 "joint_velocity_noise",
@@ -131,7 +131,7 @@ class Emulator:
                 "imu_linear_acceleration_noise",
             )
         }
-        self.rng = np.random.default_rng(int(sim.get("seed", 0)))
+        self.rng = np.random.default_rng(int(sim["seed"]))
         self._collision_points()
         # Per-step workspaces.
         self._qfrc = np.zeros(self.model.nv)
@@ -143,7 +143,7 @@ class Emulator:
         self._v_des = np.zeros(self.n_joints)
         self.tau_applied = np.zeros(self.n_joints)
         self._rotation = np.zeros(9)
-        self._setup_kernel(str(sim.get("physics_kernel", "compiled")))
+        self._setup_kernel(str(sim["physics_kernel"]))
         self.reset()
 
     def _setup_kernel(self, kernel: str) -> None:
@@ -216,11 +216,11 @@ class Emulator:
         """SRDF standing pose aligned with the terrain, feet just touching it (q, v)."""
         sm = self.sim_model
         q = np.array(sm.robot.q_standing, dtype=float)
-        std = float(self.cfg["sim"].get("initial_joint_std", 0.0))
+        std = float(self.cfg["sim"]["initial_joint_std"])
         if std > 0.0:
             # Runs of one configuration differ by their seed through the initial joint
             # angles (a different start each time, like a robot put down by hand).
-            rng = np.random.default_rng(int(self.cfg["sim"].get("seed", 0)) + 1_000_003)
+            rng = np.random.default_rng(int(self.cfg["sim"]["seed"]) + 1_000_003)
             q[7:] += rng.normal(0.0, std, self.n_joints)
         quat = incline_quat_wxyz(self.params.incline_deg)
         q[0:3] = 0.0
@@ -261,7 +261,7 @@ class Emulator:
         self.leg_contact = False
         self.safe_mode = False
         self.safe_reason: str | None = None
-        settle = float(self.cfg["sim"].get("settle_time", 0.0))
+        settle = float(self.cfg["sim"]["settle_time"])
         if settle > 0.0 and q is q0:
             hold = self.hold_command()
             for _ in range(round(settle * self.control_hz)):

@@ -180,7 +180,7 @@ class SimNode:
         self.period_ns = seconds_to_ns(1.0 / float(cfg["rates"]["control_hz"]))
         self.duration_ns = seconds_to_ns(float(cfg["duration"]))
         self.timeout_ns = seconds_to_ns(float(cfg["timeouts"]["command"]))
-        self.wait_s = float(cfg["timeouts"].get("lockstep_wait", 30.0))
+        self.wait_s = float(cfg["timeouts"]["lockstep_wait"])
         self.commands = CommandBox(
             node, self.em.n_joints, limits=CommandLimits.from_config(cfg, self.timeout_ns)
         )
@@ -260,7 +260,7 @@ class SimNode:
 
     def _fell(self) -> bool:
         """True when ``sim.stop_on_fall`` is set and the base touched the terrain."""
-        if self.em.cfg["sim"].get("stop_on_fall") and self.em.base_contact:
+        if self.em.cfg["sim"]["stop_on_fall"] and self.em.base_contact:
             self.node.state_note = "fell"
             return True
         return False
@@ -407,9 +407,9 @@ def main(argv: list[str] | None = None) -> int:
             render = Recorder(
                 args.render,
                 emulator,
-                fps=float(sim_cfg.get("render_fps", 25.0)),
-                width=int(sim_cfg.get("render_width", 480)),
-                height=int(sim_cfg.get("render_height", 360)),
+                fps=float(sim_cfg["render_fps"]),
+                width=int(sim_cfg["render_width"]),
+                height=int(sim_cfg["render_height"]),
             )
         sim = SimNode(node, cfg, emulator, render)
         node.start()

@@ -66,15 +66,15 @@ class TerrainParams:
     @classmethod
     def from_config(cls, config: dict[str, Any]) -> TerrainParams:
         """Read ``config["terrain"]`` and the contact keys of ``config["sim"]``."""
-        terrain, sim = config["terrain"], config.get("sim", {})
+        terrain, sim = config["terrain"], config["sim"]
         return cls(
             kp=float(terrain["kp"]),
             kd=float(terrain["kd"]),
             mu=float(terrain["mu"]),
             incline_deg=float(terrain["incline_deg"]),
-            friction_stiffness=float(sim.get("friction_stiffness", 1.0e5)),
-            friction_damping=float(sim.get("friction_damping", 1.0e3)),
-            scheme=str(sim.get("terrain_scheme", "implicit")),
+            friction_stiffness=float(sim["friction_stiffness"]),
+            friction_damping=float(sim["friction_damping"]),
+            scheme=str(sim["terrain_scheme"]),
         )
 
 

@@ -205,7 +205,7 @@ class WholeBodyController:
         self, cfg: dict[str, Any], kind: str | None = None, robot: RobotModel | None = None
     ) -> None:
         wcfg = cfg["wbc"]
-        kind = kind or wcfg.get("kind", "soft")
+        kind = kind or wcfg["kind"]
         if kind not in ("soft", "rigid"):
             raise ValueError(f"kind must be 'soft' or 'rigid', got {kind!r}")
         self.kind = kind
@@ -236,17 +236,17 @@ class WholeBodyController:
         self.f_max = float(wcfg["normal_force_max"])  # [N]
         if not 0.0 <= self.f_min <= self.f_max:
             raise ValueError("need 0 <= wbc.normal_force_min <= wbc.normal_force_max")
-        self.fade_max = bool(wcfg.get("force_fade_max", False))
-        self.w_energy = float(wcfg.get("energy_weight", 1.0))
-        self.w_force = float(wcfg.get("force_weight", 1.0))
+        self.fade_max = bool(wcfg["force_fade_max"])
+        self.w_energy = float(wcfg["energy_weight"])
+        self.w_force = float(wcfg["force_weight"])
         theta = 2.0 * np.pi * np.arange(self.sides) / self.sides
         self._cos, self._sin = np.cos(theta), np.sin(theta)
         self.hqp = HierarchicalQP(
             sigma=float(wcfg["sigma"]),
-            max_iter=int(wcfg.get("qp_max_iter", 200)),
-            regularization=str(wcfg.get("regularization", "null")),
-            backend=str(wcfg.get("qp_backend", "compiled")),
-            active_set_max_iter=int(wcfg.get("active_set_max_iter", 500)),
+            max_iter=int(wcfg["qp_max_iter"]),
+            regularization=str(wcfg["regularization"]),
+            backend=str(wcfg["qp_backend"]),
+            active_set_max_iter=int(wcfg["active_set_max_iter"]),
         )
 
         self._ws: dict[int, _Workspace] = {}

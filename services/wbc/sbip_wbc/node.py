@@ -200,17 +200,13 @@ class WbcTicker:
         self.robot = robot or build_robot_model(cfg["robot"])
         self.wbc = WholeBodyController(cfg, cfg["wbc"]["kind"], self.robot)
         self.dt = 1.0 / cfg["rates"]["control_hz"]
-        self.fade = float(cfg["wbc"].get("force_fade_time", 0.0))
+        self.fade = float(cfg["wbc"]["force_fade_time"])
         self.swing = float(cfg["gait"]["swing_duration"])
-        self.source = cfg["wbc"].get("terrain_source", "estimate")
+        self.source = cfg["wbc"]["terrain_source"]
         # Early touchdowns, judged against the undeformed ground: the plane under the feet at
         # the first tick (a run starts with the feet resting on the ground, unloaded).
         self.early_phase = float(cfg["wbc"]["early_contact_phase"])
         self.early_depth = float(cfg["wbc"]["early_contact_depth"])
-        if not 0.0 <= self.early_phase <= 1.0:
-            raise ValueError(f"wbc.early_contact_phase must be in [0, 1], got {self.early_phase}")
-        if not self.early_depth >= 0.0:
-            raise ValueError(f"wbc.early_contact_depth must be >= 0, got {self.early_depth}")
         self.foot_radius = float(cfg["robot"]["foot_radius"])
         self.ground: np.ndarray | None = None
         self.early = np.zeros(4, dtype=bool)
@@ -223,7 +219,7 @@ class WbcTicker:
             self.latency = LatencyEstimator.from_config(cfg["wbc"])
             self.predict = self.latency.value
         else:
-            self.predict = float(cfg["wbc"].get("state_prediction", 0.0))
+            self.predict = float(cfg["wbc"]["state_prediction"])
         self.nq, self.nv = self.robot.model.nq, self.robot.model.nv
         self.ticks = 0
         self.failures = 0
@@ -507,5 +503,5 @@ def _follow_emulator_latency(node: ServiceNode, latency: LatencyEstimator) -> No
         if isinstance(value, int | float):
             latency.add_emulator(float(value) / 1e6)
 
-    backend = str(node.cfg.get("backend", {}).get("service", "sim"))
+    backend = str(node.cfg["backend"]["service"])
     node.bus.subscribe(f"{backend}/status", _on)
