@@ -161,7 +161,7 @@ def _explain(text: str, cfg: dict[str, Any]) -> str:
         model = fields.get(part)
         model = model if isinstance(model, type) and issubclass(model, Section) else model
     out = f"config {path}: {message}"
-    if value is not None and "got" not in message:
+    if value is not None and "got" not in message and "Invalid enum" not in message:
         out += f", got {value!r}"
     choices = _choices(model)
     if choices:
