@@ -7,7 +7,6 @@ caught and located (key, field, first diverging stamp).
 """
 
 import json
-import signal
 import subprocess
 from collections import Counter
 from pathlib import Path
@@ -18,11 +17,10 @@ from mcap.reader import make_reader
 
 from sbip.compare import compare_recordings
 from sbip.config import ConfigError
+from sbip.due import seconds_to_ns
 from sbip.mcap_io import read_messages, read_metadata, recorded_config
-from sbip.node import ServiceNode, due_stamp, seconds_to_ns
 from sbip.regress import (
     Tolerances,
-    _Stream,
     load_tolerances,
     parse_set,
     regress_targets,
@@ -177,38 +175,6 @@ def test_regress_rejects_bad_arguments(tmp_path):
         "wbc": {"swing_kp": [1, 2, 3], "kind": "rigid"},
         "a": {"b": {"c": True}},
     }
-
-
-def test_regress_due_rule_matches_service_node():
-    # The regress stream and the real node pick the same input for every tick, including
-    # a skipped producer stamp (newest older one) and the first ticks (none yet).
-    from sbip.config import resolve
-    from sbip.mcap_io import Recorded
-
-    cfg = resolve("solo12", "rigid", overrides={"timeouts": {"lockstep_wait": 0.05}})
-    handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
-    node = ServiceNode("wbc", cfg, namespace="regress-due", listen=[], connect=[])
-    try:
-        period, latency = 0.01, 0.01
-        node.add_input("planner/plan", period, latency)
-        stamps = [s * 10_000_000 for s in range(12) if s not in (3, 4, 7)]  # 30, 40, 70 ms lost
-        stream = _Stream("planner/plan")
-        for s in stamps:
-            stream.add(Recorded("planner/plan", b"", 0, s))
-            node._inputs["planner/plan"].history[s] = {"header": {"stamp": s}}
-        for t in range(0, 115_000_000, 5_000_000):
-            got = node.input_at("planner/plan", t)
-            want, missing = stream.due(t, seconds_to_ns(period), seconds_to_ns(latency))
-            assert not missing
-            assert (got["header"]["stamp"] if got else None) == want, t
-        # Past the last recorded stamp the node waits (and times out); regress stops.
-        t = 135_000_000
-        assert due_stamp(t, 10_000_000, 10_000_000) == 120_000_000 > stamps[-1]
-        assert stream.due(t, 10_000_000, 10_000_000) == (None, True)
-    finally:
-        node.bus.close()
-        for sig, handler in handlers.items():
-            signal.signal(sig, handler)
 
 
 def test_regress_live_service_process_reproduces_golden(tolerances):

@@ -139,6 +139,9 @@ def _cross_checks(cfg: dict[str, Any]) -> None:
     for key in ("vx", "vy", "yaw_rate", "start_time", "ramp_step"):
         if not math.isfinite(cfg["command"][key]):
             raise ConfigError(f"command.{key} must be a finite number, got {cfg['command'][key]}")
+    sim = cfg["sim"]
+    if sim["realtime_batch_steps"] > sim["realtime_max_catchup"]:
+        raise ConfigError("sim.realtime_batch_steps must be <= sim.realtime_max_catchup")
     feet = cfg["robot"]["feet"]
     for pair in cfg["robot"]["diagonal_pairs"]:
         unknown = [f for f in pair if f not in feet]

@@ -41,26 +41,11 @@ import numpy as np
 import zenoh
 
 from sbip.bus import Bus, bus_settings
+from sbip.due import NS_PER_S, Due, DueInput, due_stamp, seconds_to_ns  # noqa: F401 (re-exported)
 from sbip.messages import MessageError, decode, encode, make_header, type_for_key
 from sbip.realtime import GcScheduler, apply_rt
 
 log = logging.getLogger("sbip")
-
-NS_PER_S = 1_000_000_000
-
-
-def seconds_to_ns(seconds: float) -> int:
-    """Exact integer nanoseconds of a period or latency given in seconds."""
-    return int(round(seconds * NS_PER_S))
-
-
-def due_stamp(t_ns: int, period_ns: int, latency_ns: int) -> int | None:
-    """Stamp of the producer output a consumer uses at ``t_ns`` (None before the first)."""
-    ready = t_ns - latency_ns
-    if ready < 0:
-        return None
-    return (ready // period_ns) * period_ns
-
 
 class LockstepTimeoutError(RuntimeError):
     """A due input did not arrive within ``timeouts.lockstep_wait`` (producer stuck)."""
@@ -70,8 +55,7 @@ class LockstepTimeoutError(RuntimeError):
 class _Input:
     key: str
     msg_type: str
-    period_ns: int
-    latency_ns: int
+    rule: DueInput
     history: collections.OrderedDict
     latest: dict | None = None
 
@@ -210,11 +194,7 @@ class ServiceNode:
     def add_input(self, key: str, period: float, latency: float) -> None:
         """Subscribe to ``key`` produced every ``period`` [s], used ``latency`` [s] late."""
         entry = _Input(
-            key,
-            type_for_key(key),
-            seconds_to_ns(period),
-            seconds_to_ns(latency),
-            collections.OrderedDict(),
+            key, type_for_key(key), DueInput.from_seconds(period, latency), collections.OrderedDict()
         )
         self._inputs[key] = entry
 
@@ -248,7 +228,7 @@ class ServiceNode:
         entry = self._inputs[key]
         if self.mode == "realtime":
             return entry.latest
-        stamp = due_stamp(t_ns, entry.period_ns, entry.latency_ns)
+        stamp = entry.rule.stamp(t_ns)
         if stamp is None:
             return None
         started = time.monotonic()
@@ -277,16 +257,14 @@ class ServiceNode:
                     )
                     self.stop_event.set()
                     return None
-                newer = [s for s in entry.history if s > stamp]
-                if newer and stamp < next(iter(entry.history)):
+                choice = entry.rule.choose(t_ns, sorted(entry.history))
+                if choice.due is Due.BEHIND:
                     raise LockstepTimeoutError(
                         f"{self.name}: {key} at stamp {stamp} ns is older than the "
                         f"{len(entry.history)} messages kept: this service fell behind"
                     )
-                if newer:
-                    # The exact stamp was skipped by its producer: use the newest older one.
-                    older = [s for s in entry.history if s < stamp]
-                    return entry.history[older[-1]] if older else None
+                if choice.due is Due.OLDER:  # its producer skipped the due stamp
+                    return entry.history[choice.stamp]
                 left = deadline - time.monotonic()
                 if left <= 0:
                     raise LockstepTimeoutError(

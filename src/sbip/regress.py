@@ -6,9 +6,9 @@ recorded run, field by field, with the tolerances of a TOML file (default
 ``config/regress_tolerances.toml``). Lockstep runs are deterministic, so a service whose
 code has not changed reproduces its outputs to round-off (in practice bit for bit).
 
-The inputs are chosen by the lockstep rule of ``sbip.node.ServiceNode.input_at``: at a
+The inputs are chosen by the lockstep rule of ``sbip.due.DueInput`` (the node's too): at a
 tick with state stamp t the output of a producer with period P and latency L used is the
-one stamped ``due_stamp(t, P, L)``; if the producer skipped that stamp (and a newer one
+one stamped ``floor((t - L) / P) * P``; if the producer skipped that stamp (and a newer one
 exists), the newest older one. P and L come from the recorded configuration (the
 recording's ``config`` metadata), with ``--set section.key=value`` overrides applied to it
 (``--set wbc.base_linear_kp=120`` shows what a gain change does to the outputs).
@@ -32,7 +32,6 @@ Example:
 from __future__ import annotations
 
 import argparse
-import bisect
 import json
 import math
 import os
@@ -49,9 +48,9 @@ from typing import Any
 
 from sbip.compare import FieldDelta, fields_of
 from sbip.config import ConfigError, complete, deep_merge, resolve
+from sbip.due import Due, DueInput, seconds_to_ns
 from sbip.mcap_io import Recorded, read_messages, recorded_config
 from sbip.messages import MessageError, decode, encode, make_header, type_for_key
-from sbip.node import due_stamp, seconds_to_ns
 from sbip.paths import data_dir
 
 ENTRY_GROUP = "sbip.regress"
@@ -221,23 +220,18 @@ class _Stream:
             self._decoded[stamp] = msg
         return msg
 
-    def due(self, t_ns: int, period_ns: int, latency_ns: int) -> tuple[int | None, bool]:
+    def due(self, t_ns: int, rule: DueInput) -> tuple[int | None, bool]:
         """(stamp of the due message or None, whether the input is missing).
 
-        Mirrors ``ServiceNode.input_at``: the exact due stamp; if the producer skipped
-        it and a newer stamp exists, the newest older one; if nothing at or after the
-        due stamp was recorded, the node would have waited: missing.
+        The node's rule (``sbip.due``): the exact due stamp; if the producer skipped it,
+        the newest older one; if nothing at or after the due stamp was recorded, the node
+        would have waited: missing. The recording holds every message, so a due stamp
+        before the first one recorded means none.
         """
-        stamp = due_stamp(t_ns, period_ns, latency_ns)
-        if stamp is None:
-            return None, False
-        if stamp in self.records:
-            return stamp, False
-        stamps = self.stamps
-        i = bisect.bisect_left(stamps, stamp)
-        if i == len(stamps):
-            return None, True
-        return (stamps[i - 1] if i > 0 else None), False
+        choice = rule.choose(t_ns, self.stamps)
+        if choice.due in (Due.EXACT, Due.OLDER):
+            return choice.stamp, False
+        return None, choice.due is Due.WAIT
 
 
 @dataclass
@@ -394,7 +388,7 @@ def run_regress(
     for key in target.outputs:
         if not streams[key].records:
             raise ConfigError(f"{path}: no {key} messages: was {service} running?")
-    timing = {k: (seconds_to_ns(p), seconds_to_ns(lat)) for k, (p, lat) in target.inputs.items()}
+    rules = {k: DueInput.from_seconds(p, lat) for k, (p, lat) in target.inputs.items()}
     period_ns = seconds_to_ns(target.period)
     pending = sorted(
         (r for k in target.async_inputs for r in streams[k].records.values()),
@@ -416,12 +410,12 @@ def run_regress(
         if max_ticks is not None and result.ticks >= max_ticks:
             break
         inputs: dict[str, dict | None] = {}
-        for key, (p_ns, l_ns) in timing.items():
-            stamp, missing = streams[key].due(t_ns, p_ns, l_ns)
+        for key, rule in rules.items():
+            stamp, missing = streams[key].due(t_ns, rule)
             if missing:
                 result.stopped_at = t_ns
                 result.stop_reason = (
-                    f"{key} due at stamp {due_stamp(t_ns, p_ns, l_ns)} ns is not recorded "
+                    f"{key} due at stamp {rule.stamp(t_ns)} ns is not recorded "
                     "(the recording ends before it): the node would have waited"
                 )
                 break

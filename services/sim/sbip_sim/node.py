@@ -38,6 +38,7 @@ from typing import Any
 import msgpack
 
 from sbip.args import add_common_args, config_from_args, endpoint_list
+from sbip.due import DueInput
 from sbip.messages import MessageError, decode
 from sbip.node import NS_PER_S, LockstepTimeoutError, ServiceNode, seconds_to_ns, setup_logging
 from sbip_sim.command_guard import CommandLimits, refusal
@@ -181,6 +182,10 @@ class SimNode:
         self.duration_ns = seconds_to_ns(float(cfg["duration"]))
         self.timeout_ns = seconds_to_ns(float(cfg["timeouts"]["command"]))
         self.wait_s = float(cfg["timeouts"]["lockstep_wait"])
+        # Lockstep: the command due at a state's stamp is the one answering that state
+        # (the WBC's output at the control period, latency 0): the due-input rule with an
+        # exact stamp; a command that never comes ends the run after lockstep_wait.
+        self.command_due = DueInput(self.period_ns, 0)
         self.commands = CommandBox(
             node, self.em.n_joints, limits=CommandLimits.from_config(cfg, self.timeout_ns)
         )
@@ -190,10 +195,6 @@ class SimNode:
         self.spin_s = float(sim["realtime_spin_s"])
         self.batch_steps = int(sim["realtime_batch_steps"])
         self.publish_tolerance = float(sim["realtime_publish_tolerance"])
-        if self.max_catchup < 1:
-            raise ValueError("sim.realtime_max_catchup must be >= 1")
-        if not 1 <= self.batch_steps <= self.max_catchup:
-            raise ValueError("sim.realtime_batch_steps must be in [1, realtime_max_catchup]")
         # Realtime bookkeeping: publish wall time [ns, time.time_ns like the bus's receive
         # stamps] of the last states by stamp, and the overrun counters.
         self.published_ns: collections.OrderedDict[int, int] = collections.OrderedDict()
@@ -274,7 +275,9 @@ class SimNode:
             self.publish_tick(t_ns)
             if t_ns >= self.duration_ns or self._fell():
                 break
-            msg, reason = self.commands.wait(t_ns, self.wait_s, node.stop_event)
+            msg, reason = self.commands.wait(
+                self.command_due.stamp(t_ns), self.wait_s, node.stop_event
+            )
             if node.stop_event.is_set():
                 break
             answered = time.perf_counter()
