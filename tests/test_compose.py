@@ -31,7 +31,7 @@ from mcap.reader import make_reader
 from sbip.args import add_common_args, config_from_args
 from sbip.cli import _up_parser
 from sbip.config import resolve
-from sbip.launcher import CONTROLLERS, forwarded_flags, stack_commands
+from sbip.launcher import controllers, forwarded_flags, stack_commands
 from sbip.mcap_io import read_messages, read_metadata, recorded_config
 from sbip.paths import data_dir
 
@@ -199,9 +199,9 @@ def test_start_and_stop_order():
     services = load_compose()["services"]
     deps = {name: svc.get("depends_on", {}) for name, svc in services.items()}
     assert deps["recorder"] == {}
-    for name in CONTROLLERS:
+    for name in controllers():
         assert deps[name] == {"recorder": {"condition": "service_healthy"}}, name
-    assert deps["sim"] == {n: {"condition": "service_healthy"} for n in ("recorder", *CONTROLLERS)}
+    assert deps["sim"] == {n: {"condition": "service_healthy"} for n in ("recorder", *controllers())}
     # Every service waits for (so outlives) nothing but the recorder's health.
     grace = {name: _grace_s(svc["stop_grace_period"]) for name, svc in services.items()}
     assert grace["recorder"] >= 10.0 and grace["recorder"] >= max(grace.values())

@@ -5,7 +5,8 @@ from collections import Counter
 
 from mcap.reader import make_reader
 
-from sbip.mcap_io import read_messages, read_metadata
+from sbip.manifest import service_manifest
+from sbip.mcap_io import read_messages, read_metadata, recorded_config
 from sbip.testing import run_sbip
 
 STACK_KEYS = {
@@ -56,18 +57,30 @@ def test_up_records_every_key_with_counts_matching_publishers(tmp_path, base_por
     assert counts["robot/state"] == counts["robot/command"] == counts["sim/truth"] == 401
     assert counts["planner/plan"] == 201
     # The publishers' final status counts equal what the file holds.
-    finals = {}
+    finals, final_status = {}, {}
+    cfg = recorded_config(path)
     for m in read_messages(
         path, {"sim/status", "wbc/status", "planner/status", "estimator/status"}
     ):
         msg = m.decode()
         if not msg["alive"]:
             finals[msg["service"]] = msg["published"]
+            final_status[msg["service"]] = msg
     assert set(finals) == {"sim", "wbc", "planner", "estimator"}
     for published in finals.values():
         for key, n in published.items():
             if not key.endswith("/status"):
                 assert counts[key] == n, key
+    # The manifests are the contract: each service published exactly its declared outputs
+    # (and status), subscribed to every input this config reads and to nothing undeclared.
+    for name, msg in final_status.items():
+        manifest = service_manifest(name)
+        assert set(msg["published"]) == set(manifest.writes), name
+        reads = {p.key for p in manifest.inputs if p.required and p.active(cfg)}
+        assert reads <= set(msg["subscribed"]) <= set(manifest.reads), name
+        assert all(msg["subscribed"][k] > 0 for k in reads - {"operator/cmd_vel"}), name
+    declared = {k for m in map(service_manifest, finals) for k in m.writes}
+    assert topics <= declared, topics - declared
 
 
 def test_lockstep_runs_are_identical(tmp_path, base_port):

@@ -26,7 +26,7 @@ import numpy as np
 from sbip.bench_context import BenchContext, add_output_args, emit
 from sbip.bus import Bus, BusSettings
 from sbip.messages import decode, encode, make_header
-from sbip.testing import free_port_block, sbip_cmd
+from sbip.processes import free_port_block, sbip_cmd
 
 
 def _sample_messages() -> dict[str, dict]:

@@ -21,10 +21,8 @@ from typing import Any
 
 import zenoh
 
+from sbip.manifest import stack_services
 from sbip.security import Identity, SecurityError, secure_endpoints, session_identity
-
-# Services in a stack, in the order that gives their port offset from bus.base_port.
-SERVICES = ("sim", "estimator", "planner", "wbc", "recorder")
 
 
 @dataclass(frozen=True)
@@ -60,8 +58,12 @@ def qos_for(key: str) -> QoS:
 
 def service_endpoint(bus_cfg: dict[str, Any], service: str) -> str:
     """The loopback endpoint ``service`` listens on by default."""
-    index = SERVICES.index(service)
-    return f"tcp/{bus_cfg['host']}:{int(bus_cfg['base_port']) + index}"
+    from sbip.manifest import service_manifest
+
+    offset = service_manifest(service).port
+    if offset is None:
+        raise ValueError(f"{service!r} is not a stack service (its manifest has no port)")
+    return f"tcp/{bus_cfg['host']}:{int(bus_cfg['base_port']) + offset}"
 
 
 def _split(value: str | None) -> list[str] | None:
@@ -95,11 +97,11 @@ def bus_settings(
     if listen is None:
         listen = _split(os.environ.get("SBIP_LISTEN"))
     if listen is None:
-        listen = [service_endpoint(bus_cfg, service)] if service in SERVICES else []
+        listen = [service_endpoint(bus_cfg, service)] if service in stack_services() else []
     if connect is None:
         connect = _split(os.environ.get("SBIP_CONNECT"))
     if connect is None:
-        connect = [service_endpoint(bus_cfg, s) for s in SERVICES if s != service]
+        connect = [service_endpoint(bus_cfg, s) for s in stack_services() if s != service]
     if not ns or ns.startswith("/") or ns.endswith("/") or any(c in ns for c in "*$?#"):
         raise ValueError(f"bad namespace {ns!r}: use a plain key prefix such as 'sbip/robot1'")
     return BusSettings(ns, tuple(listen), tuple(connect))
@@ -187,6 +189,7 @@ class Bus:
         self._token = None
         self._lock = threading.Lock()
         self.published: dict[str, int] = {}
+        self.subscribed: dict[str, int] = {}  # samples received per subscribed key
 
     def announce(self) -> None:
         """Declare this process's liveliness token (call after its subscriptions exist:
@@ -225,7 +228,10 @@ class Bus:
         ``rel`` may hold wildcards (``**``). Callbacks run on Zenoh threads: keep them short.
         """
 
+        self.subscribed.setdefault(rel, 0)
+
         def _on_sample(sample: zenoh.Sample) -> None:
+            self.subscribed[rel] += 1
             callback(self.rel(str(sample.key_expr)), sample.payload.to_bytes(), time.time_ns())
 
         self._subscribers.append(self.session.declare_subscriber(self.key(rel), _on_sample))

@@ -31,7 +31,7 @@ import numpy as np
 
 from sbip.bench_context import RunContext
 from sbip.mcap_io import read_metadata
-from sbip.testing import free_port_block
+from sbip.processes import free_port_block
 
 # Runs of one configuration differ by their seed through the initial joint angles (std
 # [rad]), as a robot put down by hand; sensor noise (--noise) stays off: see RESULTS.md.

@@ -26,8 +26,13 @@ from pathlib import Path
 from typing import Any
 
 from sbip.config import ConfigError
+from sbip.manifest import services_with_role
 
-CONTROLLERS = ("estimator", "planner", "wbc")
+
+def controllers() -> tuple[str, ...]:
+    """The controller services (their manifests' role), in port order: started after the
+    recorder, before the backend."""
+    return services_with_role("controller")
 
 
 def backend_targets() -> dict[str, str]:
@@ -105,7 +110,7 @@ def recorder_command(
 ) -> list[str]:
     """The recorder's command line; ``standby``: the warm spare that takes over the next
     segment (told which on its stdin) when the recorder dies."""
-    expect = ",".join((*CONTROLLERS, backend_service(cfg)))
+    expect = ",".join((*controllers(), backend_service(cfg)))
     extra = ["--standby"] if standby else []
     return service_command("recorder", [*flags, "--record", record, "--expect", expect, *extra])
 
@@ -113,11 +118,11 @@ def recorder_command(
 def stack_commands(cfg: dict[str, Any], flags: list[str], record: str) -> dict[str, list[str]]:
     """Every service of the stack and its command line, in start order."""
     cmds = {"recorder": recorder_command(flags, record, cfg)}
-    for name in CONTROLLERS:
+    for name in controllers():
         cmds[name] = service_command(name, flags)
     # The "sim" slot runs whichever backend the config selects.
     cmds["sim"] = service_command(
-        "robot", [*flags, "--wait-for", "recorder," + ",".join(CONTROLLERS)]
+        "robot", [*flags, "--wait-for", "recorder," + ",".join(controllers())]
     )
     return cmds
 
@@ -268,7 +273,7 @@ def run_stack(
             # anything else is a death.
             dead = [
                 n
-                for n in CONTROLLERS
+                for n in controllers()
                 if by_name[n].popen.poll() not in (None, 0) and n not in reported
             ]
             for name in dead:
@@ -289,8 +294,8 @@ def run_stack(
                     reason = _last_line(log_dir, "sim")
                     failed.append(f"sim (exit {sim_code}{': ' + reason if reason else ''})")
                 break
-        _stop([by_name[n] for n in CONTROLLERS] + [by_name["sim"]], signal.SIGINT, 10.0)
-        for name in CONTROLLERS:
+        _stop([by_name[n] for n in controllers()] + [by_name["sim"]], signal.SIGINT, 10.0)
+        for name in controllers():
             code = by_name[name].popen.returncode
             if code not in (0, -signal.SIGINT) and name not in reported:
                 failed.append(f"{name} (exit {code})")

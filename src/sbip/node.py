@@ -1,6 +1,7 @@
 """The thin I/O shell every service shares: inputs, lockstep timing, status, shutdown.
 
-A service subclasses nothing: it builds a ``ServiceNode``, declares its inputs, and calls
+A service subclasses nothing: it builds a ``ServiceNode``, declares its inputs (from its
+manifest: ``add_manifest_inputs``), and calls
 ``run_ticks`` with a pure ``tick`` function. The node decodes and validates inputs at the
 boundary (a bad message is counted, logged once, and never reaches ``tick``), waits for the
 inputs that lockstep mode makes due, times every tick, publishes ``<service>/status``, and
@@ -15,8 +16,7 @@ on its own wall-clock timer with the latest inputs.
 Example (an estimator-like service)::
 
     node = ServiceNode("estimator", cfg)
-    node.add_input("planner/plan", period=1 / cfg["rates"]["mpc_hz"],
-                   latency=cfg["latency"]["plan"])
+    node.add_manifest_inputs()  # planner/plan: rates.mpc_hz, latency.plan
     def tick(t_ns, state, inputs):
         out = core.step(state["q"], inputs["planner/plan"])
         return {"estimator/terrain": ("terrain_estimate", out)}
@@ -46,6 +46,7 @@ from sbip.messages import MessageError, decode, encode, make_header, type_for_ke
 from sbip.realtime import GcScheduler, apply_rt
 
 log = logging.getLogger("sbip")
+
 
 class LockstepTimeoutError(RuntimeError):
     """A due input did not arrive within ``timeouts.lockstep_wait`` (producer stuck)."""
@@ -194,7 +195,10 @@ class ServiceNode:
     def add_input(self, key: str, period: float, latency: float) -> None:
         """Subscribe to ``key`` produced every ``period`` [s], used ``latency`` [s] late."""
         entry = _Input(
-            key, type_for_key(key), DueInput.from_seconds(period, latency), collections.OrderedDict()
+            key,
+            type_for_key(key),
+            DueInput.from_seconds(period, latency),
+            collections.OrderedDict(),
         )
         self._inputs[key] = entry
 
@@ -210,6 +214,14 @@ class ServiceNode:
                 self._cond.notify_all()
 
         self.bus.subscribe(key, _on)
+
+    def add_manifest_inputs(self) -> None:
+        """Declare the lockstep inputs the service's manifest lists for its config."""
+        from sbip.manifest import service_manifest
+
+        inputs = service_manifest(self.name).lockstep_inputs(self.cfg)
+        for key, (period, latency) in inputs.items():
+            self.add_input(key, period, latency)
 
     def subscribe_state(self) -> None:
         """Queue every valid ``robot/state`` (lockstep ticks on them in order)."""
@@ -302,6 +314,7 @@ class ServiceNode:
             "deadline_misses": self.stats.deadline_misses,
             "rejected": dict(self.rejected),
             "published": dict(self.bus.published),
+            "subscribed": dict(self.bus.subscribed),
             "note": "; ".join(n for n in (self.note, self.rt_note) if n),
             "cpu_s": time.process_time() - self._cpu_start,
             **self.stats.summary(),

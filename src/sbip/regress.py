@@ -514,7 +514,7 @@ def run_live(
     """Run ``sbip service NAME`` against ``sbip replay`` of its recorded inputs and
     compare what it publishes with the recorded outputs."""
     from sbip.bus import Bus, bus_settings
-    from sbip.testing import free_port_block, sbip_cmd
+    from sbip.processes import free_port_block, sbip_cmd
 
     overrides = overrides or {}
     result = RegressResult(str(path), service, "live", overrides=overrides)

@@ -110,7 +110,5 @@ def main(argv: list[str] | None = None) -> int:
         tick.params.kp_prior,
         tick.params.kd_prior,
     )
-    node.add_input(
-        "planner/plan", period=1.0 / cfg["rates"]["mpc_hz"], latency=cfg["latency"]["plan"]
-    )
+    node.add_manifest_inputs()
     return node.run_ticks(period=1.0 / cfg["rates"]["control_hz"], tick=tick)

@@ -2,23 +2,25 @@
 tool drives it.
 
 The same :class:`sbip_estimator.node.EstimatorTick` (without a node) and the same input
-as the node: the plan due by ``latency.plan`` (its contact schedule).
+as the node, from its manifest: the plan due by ``latency.plan`` (its contact schedule).
 """
 
 from __future__ import annotations
 
 from typing import Any
 
+from sbip.manifest import service_manifest
 from sbip.regress import RegressTarget
 from sbip_estimator.node import EstimatorTick
 
 
 def regress_target(cfg: dict[str, Any]) -> RegressTarget:
     """A fresh estimator (state as at the start of a run) for ``cfg``."""
+    manifest = service_manifest("estimator")
     return RegressTarget(
         service="estimator",
-        period=1.0 / cfg["rates"]["control_hz"],
-        inputs={"planner/plan": (1.0 / cfg["rates"]["mpc_hz"], cfg["latency"]["plan"])},
-        outputs=("estimator/terrain",),
+        period=manifest.period(cfg),
+        inputs=manifest.lockstep_inputs(cfg),
+        outputs=manifest.output_keys,
         tick=EstimatorTick(None, cfg),
     )

@@ -161,11 +161,6 @@ def main(argv: list[str] | None = None) -> int:
         cfg["rates"]["control_hz"],
         cfg["planner"]["mpc_dynamics"],
     )
-    if tick.kind == "soft":
-        node.add_input(
-            "estimator/terrain",
-            period=1.0 / cfg["rates"]["control_hz"],
-            latency=cfg["latency"]["terrain"],
-        )
+    node.add_manifest_inputs()  # the terrain estimate for the soft planner only
     node.bus.subscribe("operator/cmd_vel", tick.on_cmd_vel)
     return node.run_ticks(period=1.0 / cfg["rates"]["mpc_hz"], tick=tick)

@@ -2,8 +2,8 @@
 drives it.
 
 The same :class:`sbip_planner.node.PlannerTick` (without a node) and the same inputs as
-the node: the terrain estimate due by ``latency.terrain`` for the soft planner, none for
-the rigid one; the ``[command]`` profile of the recorded config, or recorded
+the node, from its manifest: the terrain estimate due by ``latency.terrain`` for the soft
+planner, none for the rigid one; the ``[command]`` profile of the recorded config, or recorded
 ``operator/cmd_vel`` messages fed as they arrived.
 """
 
@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from typing import Any
 
+from sbip.manifest import service_manifest
 from sbip.regress import RegressTarget
 from sbip_planner.node import PlannerTick
 
@@ -18,14 +19,12 @@ from sbip_planner.node import PlannerTick
 def regress_target(cfg: dict[str, Any]) -> RegressTarget:
     """A fresh planner (state as at the start of a run) for ``cfg``."""
     planner = PlannerTick(None, cfg)
-    inputs = {}
-    if planner.kind == "soft":
-        inputs["estimator/terrain"] = (1.0 / cfg["rates"]["control_hz"], cfg["latency"]["terrain"])
+    manifest = service_manifest("planner")
     return RegressTarget(
         service="planner",
-        period=1.0 / cfg["rates"]["mpc_hz"],
-        inputs=inputs,
-        outputs=("planner/plan",),
+        period=manifest.period(cfg),
+        inputs=manifest.lockstep_inputs(cfg),
+        outputs=manifest.output_keys,
         tick=planner,
         feed=lambda key, payload: planner.on_cmd_vel(key, payload, 0),
         async_inputs=("operator/cmd_vel",),

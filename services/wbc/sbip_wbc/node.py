@@ -453,8 +453,7 @@ def main(argv: list[str] | None = None) -> int:
     warm = ticker.warm_up()
     log.info("wbc: compiled HQP ready in %.2f s", warm)
     node = ServiceNode.from_args("wbc", cfg, args)
-    node.add_input("planner/plan", 1.0 / cfg["rates"]["mpc_hz"], cfg["latency"]["plan"])
-    node.add_input("estimator/terrain", 1.0 / cfg["rates"]["control_hz"], cfg["latency"]["terrain"])
+    node.add_manifest_inputs()
     node.note = ticker.note()
     if ticker.latency is not None:
         _follow_emulator_latency(node, ticker.latency)

@@ -1,7 +1,7 @@
 """``sbip regress --service wbc``: the WBC's per-tick core as the regression tool drives it.
 
-The same :class:`sbip_wbc.node.WbcTicker` and the same inputs (period, latency) as the
-node, so a recording's ``robot/command`` can be reproduced in process from its
+The same :class:`sbip_wbc.node.WbcTicker` and the same inputs (period, latency: its
+manifest) as the node, so a recording's ``robot/command`` can be reproduced in process from its
 ``robot/state``, ``planner/plan`` and ``estimator/terrain``.
 """
 
@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from typing import Any
 
+from sbip.manifest import service_manifest
 from sbip.regress import RegressTarget
 from sbip_wbc.node import WbcTicker
 
@@ -16,7 +17,7 @@ from sbip_wbc.node import WbcTicker
 def regress_target(cfg: dict[str, Any]) -> RegressTarget:
     """A fresh WBC (state as at the start of a run) for ``cfg``."""
     ticker = WbcTicker(cfg)
-    control_dt = 1.0 / cfg["rates"]["control_hz"]
+    manifest = service_manifest("wbc")
 
     def tick(t_ns: int, state: dict, inputs: dict[str, dict | None]) -> dict:
         fields = ticker.tick(t_ns, state, inputs["planner/plan"], inputs["estimator/terrain"])
@@ -24,11 +25,8 @@ def regress_target(cfg: dict[str, Any]) -> RegressTarget:
 
     return RegressTarget(
         service="wbc",
-        period=control_dt,
-        inputs={
-            "planner/plan": (1.0 / cfg["rates"]["mpc_hz"], cfg["latency"]["plan"]),
-            "estimator/terrain": (control_dt, cfg["latency"]["terrain"]),
-        },
-        outputs=("robot/command",),
+        period=manifest.period(cfg),
+        inputs=manifest.lockstep_inputs(cfg),
+        outputs=manifest.output_keys,
         tick=tick,
     )
