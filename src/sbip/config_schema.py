@@ -139,8 +139,9 @@ class Robot(Section, kw_only=True):
     shank_collision_fraction: Annotated[
         Fraction,
         doc(
-            "part of the shank, from the knee, that is a fall-detection capsule; see "
-            "services/sim/README.md (Fall detection) for its derivation from the static sink"
+            "part of the shank, from the knee, that is a fall-detection capsule; the rest "
+            "(about m g / kp: twice the static trot sink m g / (2 kp) on the paper's soft "
+            "terrain) sinks with the foot (services/sim/README.md, Falls)"
         ),
     ]
     foot_center_offset: Annotated[

@@ -156,3 +156,22 @@ def test_model_compiles_without_warnings_and_feet_do_not_collide(sim_models, rob
         assert pair == {sm.floor_geom, sm.base_geom}
     assert data.ncon > 0
     assert all(m.geom_contype[g] == 0 and m.geom_conaffinity[g] == 0 for g in sm.leg_geoms)
+
+
+@pytest.mark.parametrize("robot", ["anymal_c", "solo12"])
+def test_shank_capsule_leaves_out_what_sinks_on_the_paper_terrain(robot):
+    # services/sim/README.md (Falls): the shank below the capsule sinks with the foot,
+    # about twice the static trot sink m g / (2 kp) (a suddenly applied load on a spring).
+    # The per-robot fraction must leave out 1.8 to 3 times that static sink on the robot's
+    # soft paper terrain: less and a walking robot's shank "touches" the ground, more and
+    # a knee on the ground goes unseen.
+    from sbip.config import default_terrain, resolve
+    from sbip.robot_model import build_robot_model
+
+    cfg = resolve(robot, default_terrain(robot))
+    model = build_robot_model(cfg["robot"])
+    foot = model.model.getFrameId(cfg["robot"]["feet"][0])
+    shank = float(np.linalg.norm(model.model.frames[foot].placement.translation))
+    sink = model.mass * 9.81 / (2.0 * cfg["terrain"]["kp"])
+    left_out = (1.0 - cfg["robot"]["shank_collision_fraction"]) * shank
+    assert 1.8 * sink <= left_out <= 3.0 * sink, (left_out, sink)
