@@ -19,14 +19,9 @@ from sbip.compare import compare_recordings
 from sbip.config import ConfigError
 from sbip.due import seconds_to_ns
 from sbip.mcap_io import read_messages, read_metadata, recorded_config
-from sbip.regress import (
-    Tolerances,
-    load_tolerances,
-    parse_set,
-    regress_targets,
-    run_live,
-    run_regress,
-)
+from sbip.regress import regress_targets, run_regress
+from sbip.regress_config import Tolerances, load_tolerances, parse_set
+from sbip.regress_live import run_live
 from sbip.testing import run_sbip
 
 GOLDEN_DIR = Path(__file__).parent / "golden"

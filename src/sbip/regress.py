@@ -33,13 +33,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
-import os
-import subprocess
 import sys
-import tempfile
-import time
-import tomllib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from importlib.metadata import entry_points
@@ -47,11 +41,17 @@ from pathlib import Path
 from typing import Any
 
 from sbip.compare import FieldDelta, fields_of
-from sbip.config import ConfigError, complete, deep_merge, resolve
+from sbip.config import ConfigError
 from sbip.due import Due, DueInput, seconds_to_ns
-from sbip.mcap_io import Recorded, read_messages, recorded_config
+from sbip.mcap_io import Recorded, read_messages
 from sbip.messages import MessageError, decode, encode, make_header, type_for_key
-from sbip.paths import data_dir
+from sbip.regress_config import (
+    Tolerances,
+    default_tolerance_file,
+    load_tolerances,
+    parse_set,
+    recording_config,
+)
 
 ENTRY_GROUP = "sbip.regress"
 STATE_KEY = "robot/state"
@@ -98,89 +98,6 @@ def load_target(service: str, cfg: dict[str, Any]) -> RegressTarget:
             f"installed: {known}"
         )
     return found[0].load()(cfg)
-
-
-# ---- configuration and tolerances -----------------------------------------------------
-def parse_set(items: list[str]) -> dict[str, Any]:
-    """``["wbc.base_linear_kp=120", "planner.kind=rigid"]`` -> nested overrides.
-
-    Values are TOML values (numbers, booleans, arrays, quoted strings); anything that
-    does not parse as one is taken as a plain string.
-    """
-    out: dict[str, Any] = {}
-    for item in items:
-        path, sep, text = item.partition("=")
-        parts = [p.strip() for p in path.split(".")]
-        if not sep or not all(parts):
-            raise ConfigError(f"--set {item!r}: expected section.key=value")
-        try:
-            value = tomllib.loads(f"v = {text.strip()}")["v"]
-        except tomllib.TOMLDecodeError:
-            value = text.strip()
-        node = out
-        for part in parts[:-1]:
-            node = node.setdefault(part, {})
-        node[parts[-1]] = value
-    return out
-
-
-def _check_override_keys(cfg: dict[str, Any], overrides: dict[str, Any], prefix: str = "") -> None:
-    # A typo in --set would silently test nothing: every key must exist already.
-    for key, value in overrides.items():
-        name = f"{prefix}{key}"
-        if key not in cfg:
-            raise ConfigError(f"--set {name}: no such key in the recorded config")
-        if isinstance(value, dict) and isinstance(cfg[key], dict):
-            _check_override_keys(cfg[key], value, name + ".")
-
-
-def apply_overrides(cfg: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
-    """The recorded config with ``overrides`` merged in, validated."""
-    _check_override_keys(cfg, overrides)
-    return complete(deep_merge(cfg, overrides))
-
-
-@dataclass(frozen=True)
-class Tolerances:
-    """Per-field tolerances: ``|replayed - recorded| <= atol + rtol * |recorded|``."""
-
-    default: tuple[float, float]
-    per_field: dict[str, dict[str, tuple[float, float]]] = field(default_factory=dict)
-
-    def of(self, key: str, name: str) -> tuple[float, float]:
-        table = self.per_field.get(key, {})
-        return table.get(name, table.get("*", self.default))
-
-
-def default_tolerance_file() -> Path:
-    return data_dir("config") / "regress_tolerances.toml"
-
-
-def load_tolerances(path: str | Path | None = None) -> Tolerances:
-    """Read a tolerance file (format: see ``config/regress_tolerances.toml``)."""
-    path = Path(path) if path is not None else default_tolerance_file()
-    if not path.is_file():
-        raise ConfigError(f"tolerance file not found: {path}")
-    try:
-        raw = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
-
-    def pair(spec: Any, where: str) -> tuple[float, float]:
-        if not isinstance(spec, dict) or not set(spec) <= {"atol", "rtol"}:
-            raise ConfigError(f"{path}: {where} must be a table of atol and rtol")
-        atol, rtol = float(spec.get("atol", 0.0)), float(spec.get("rtol", 0.0))
-        if not (atol >= 0 and rtol >= 0):
-            raise ConfigError(f"{path}: {where}: tolerances must be >= 0")
-        return atol, rtol
-
-    default = pair(raw.pop("default", {"atol": 1e-9, "rtol": 1e-9}), "[default]")
-    per_field: dict[str, dict[str, tuple[float, float]]] = {}
-    for key, table in raw.items():
-        if not isinstance(table, dict):
-            raise ConfigError(f"{path}: [{key!r}] must be a table of fields")
-        per_field[key] = {name: pair(spec, f"{key}.{name}") for name, spec in table.items()}
-    return Tolerances(default, per_field)
 
 
 # ---- the in-process replay ------------------------------------------------------------
@@ -334,41 +251,6 @@ def read_recording(path: str | Path, keys: set[str]) -> tuple[list[Recorded], di
     return states, streams
 
 
-def _absent_keys(base: dict[str, Any], cfg: dict[str, Any], prefix: str = "") -> list[str]:
-    out = []
-    for key, value in base.items():
-        if key not in cfg:
-            out.append(prefix + key)
-        elif isinstance(value, dict) and isinstance(cfg[key], dict):
-            out += _absent_keys(value, cfg[key], f"{prefix}{key}.")
-    return out
-
-
-def recording_config(
-    path: str | Path, overrides: dict[str, Any], notes: list[str] | None = None
-) -> dict[str, Any]:
-    """The recorded config with overrides; ConfigError if absent or not lockstep.
-
-    Keys added to the project's config after the recording was made (which the current
-    code may read) take today's defaults for the recorded robot and terrain; every
-    recorded value wins. Such keys are listed in ``notes``.
-    """
-    recorded = recorded_config(path)
-    if recorded is None:
-        raise ConfigError(f"{path}: no config metadata (not an sbip recording?)")
-    try:
-        base = resolve(recorded["robot"]["name"], recorded["terrain"]["name"])
-    except (ConfigError, KeyError):
-        base = {}
-    absent = _absent_keys(base, recorded)
-    if absent and notes is not None:
-        notes.append(f"not in the recorded config, today's defaults used: {', '.join(absent)}")
-    cfg = apply_overrides(deep_merge(base, recorded), overrides)
-    if cfg["mode"] != "lockstep":
-        raise ConfigError(f"{path}: a {cfg['mode']} recording: regress needs lockstep")
-    return cfg
-
-
 def run_regress(
     path: str | Path,
     service: str,
@@ -462,187 +344,6 @@ def run_regress(
                 f"(first {extra[0]} ns)"
             )
     return result
-
-
-# ---- the distributed path (--live) ----------------------------------------------------
-def _toml_value(value: Any) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, (int, float)):
-        if isinstance(value, float) and not math.isfinite(value):
-            return ("-" if value < 0 else "") + ("nan" if math.isnan(value) else "inf")
-        return repr(value)
-    if isinstance(value, str):
-        return json.dumps(value)  # a JSON string is a valid TOML basic string
-    if isinstance(value, list):
-        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
-    if isinstance(value, dict):
-        return (
-            "{" + ", ".join(f"{json.dumps(k)} = {_toml_value(v)}" for k, v in value.items()) + "}"
-        )
-    raise TypeError(f"cannot write {type(value).__name__} to TOML")
-
-
-def to_toml(cfg: dict[str, Any]) -> str:
-    """A resolved config (nested tables of scalars and lists) as TOML text."""
-    lines: list[str] = []
-
-    def table(prefix: str, data: dict[str, Any]) -> None:
-        subtables = []
-        for key, value in data.items():
-            if isinstance(value, dict):
-                subtables.append((key, value))
-            else:
-                lines.append(f"{json.dumps(key)} = {_toml_value(value)}")
-        for key, value in subtables:
-            name = f"{prefix}.{json.dumps(key)}" if prefix else json.dumps(key)
-            lines.append(f"\n[{name}]")
-            table(name, value)
-
-    table("", cfg)
-    return "\n".join(lines) + "\n"
-
-
-def run_live(
-    path: str | Path,
-    service: str,
-    tolerances: Tolerances,
-    overrides: dict[str, Any] | None = None,
-    rate: float = 1.0,
-    timeout: float = 60.0,
-) -> RegressResult:
-    """Run ``sbip service NAME`` against ``sbip replay`` of its recorded inputs and
-    compare what it publishes with the recorded outputs."""
-    from sbip.bus import Bus, bus_settings
-    from sbip.processes import free_port_block, sbip_cmd
-
-    overrides = overrides or {}
-    result = RegressResult(str(path), service, "live", overrides=overrides)
-    cfg = recording_config(path, overrides, result.notes)
-    target = load_target(service, cfg)  # for its keys and period only
-    states, streams = read_recording(path, set(target.outputs))
-    period_ns = seconds_to_ns(target.period)
-    tick_stamps = sorted({r.stamp for r in states if r.stamp % period_ns == 0})
-    base_port = free_port_block()
-    namespace = f"regress{os.getpid()}"
-    cfg = deep_merge(cfg, {"bus": {"base_port": base_port, "namespace": namespace}})
-    received: dict[str, dict[int, bytes]] = {k: {} for k in target.outputs}
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
-    with tempfile.TemporaryDirectory(prefix="sbip-regress-") as tmp:
-        cfg_file = Path(tmp) / "config.toml"
-        cfg_file.write_text(to_toml(cfg))
-        log_file = (Path(tmp) / f"{service}.log").open("w+")
-        flags = [
-            "--robot",
-            cfg["robot"]["name"],
-            "--config",
-            str(cfg_file),
-            "--namespace",
-            namespace,
-            "--base-port",
-            str(base_port),
-        ]
-        proc = subprocess.Popen(
-            sbip_cmd("service", service, *flags),
-            env=env,
-            stdout=log_file,
-            stderr=subprocess.STDOUT,
-            start_new_session=True,
-        )
-        # The regress session takes the recorder's slot (its endpoint), so that the replay,
-        # which connects to every slot, sees its liveliness directly.
-        bus = Bus(bus_settings(cfg["bus"], "recorder", namespace), "regress")
-        try:
-            for key in target.outputs:
-                bus.subscribe(
-                    key, lambda k, payload, t: received[k].setdefault(_stamp(payload), payload)
-                )
-            bus.announce()
-            topics = [STATE_KEY, "clock", *target.inputs, *target.async_inputs]
-            replay = subprocess.run(
-                sbip_cmd(
-                    "replay",
-                    str(path),
-                    "--topics",
-                    *topics,
-                    "--remap",
-                    namespace,
-                    "--base-port",
-                    str(base_port),
-                    "--rate",
-                    str(rate),
-                    "--wait-for",
-                    f"{service},regress",
-                ),
-                env=env,
-                capture_output=True,
-                text=True,
-                timeout=timeout + 60,
-            )
-            if replay.returncode != 0:
-                raise RuntimeError(f"sbip replay failed ({replay.returncode}): {replay.stderr}")
-            deadline = time.monotonic() + timeout
-            want = len(tick_stamps)
-            while time.monotonic() < deadline and proc.poll() is None:
-                if all(len(received[k]) >= want for k in target.outputs):
-                    break
-                time.sleep(0.05)
-        finally:
-            if proc.poll() is None:
-                proc.send_signal(2)  # SIGINT: the node publishes its last status and exits
-                try:
-                    proc.wait(timeout=10)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
-                    proc.wait()
-            bus.close()
-            log_file.seek(0)
-            service_log = log_file.read()
-            log_file.close()
-    if proc.returncode not in (0, -2):
-        result.notes.append(f"{service} exited {proc.returncode}: {service_log[-2000:]}")
-    comparer = _Comparer(result, tolerances)
-    result.ticks = len(tick_stamps)
-    for key in target.outputs:
-        msg_type = type_for_key(key)
-        got = received[key]
-        for t_ns in tick_stamps:
-            if t_ns not in got:
-                result.missing_replayed.append(t_ns)
-                continue
-            if t_ns not in streams[key].records:
-                result.missing_recorded.append(t_ns)
-                continue
-            try:
-                replayed = decode(msg_type, got[t_ns])
-            except MessageError as exc:
-                result.notes.append(f"{key} at {t_ns}: undecodable ({exc})")
-                result.missing_replayed.append(t_ns)
-                continue
-            if replayed["header"].get("input_stamp") != t_ns:
-                result.input_stamp_mismatches += 1
-            comparer.add(key, t_ns, streams[key].get(t_ns), replayed)
-            result.compared += 1
-    if rate <= 0 or rate > 4:
-        result.notes.append(
-            f"replayed at rate {rate:g}: a service that falls behind by more than its input "
-            "history (256 messages) uses wrong inputs; a mismatch may come from that"
-        )
-    if result.missing_replayed:
-        result.notes.append(
-            f"{service} published {sum(map(len, received.values()))} of "
-            f"{len(tick_stamps) * len(target.outputs)} outputs; log tail: {service_log[-800:]}"
-        )
-    return result
-
-
-def _stamp(payload: bytes) -> int:
-    import msgpack
-
-    try:
-        return int(msgpack.unpackb(payload, raw=False)["header"]["stamp"])
-    except (KeyError, TypeError, ValueError, msgpack.UnpackException):
-        return -1
 
 
 # ---- report ---------------------------------------------------------------------------
@@ -739,6 +440,8 @@ def main(argv: list[str] | None = None) -> int:
         if not Path(args.file).is_file():
             raise FileNotFoundError(f"recording not found: {args.file}")
         if args.live:
+            from sbip.regress_live import run_live
+
             result = run_live(args.file, args.service, tol, overrides, rate=args.rate)
         else:
             result = run_regress(args.file, args.service, tol, overrides, args.max_ticks)

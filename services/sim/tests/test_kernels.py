@@ -21,7 +21,7 @@ from sbip_sim.terrain import Terrain, TerrainParams
 
 from sbip.config import resolve
 from sbip.mcap_io import read_messages
-from sbip.regress import recording_config
+from sbip.regress_config import recording_config
 
 pytestmark = pytest.mark.skipif(kernels.load_error() is not None, reason=str(kernels.load_error()))
 
