@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import copy
 import difflib
+import functools
 import math
 import tomllib
 import typing
@@ -108,11 +109,16 @@ def resolve(
     return complete(cfg)
 
 
+@functools.cache
+def _fields(model: type) -> dict[str, Any]:
+    # name -> annotated type; msgspec evaluates the annotations on every call.
+    return {f.name: f.type for f in msgspec.structs.fields(model)}
+
+
 def _unknown_keys(raw: dict[str, Any], model: type, prefix: str = "") -> None:
     # One line naming the first unknown key and the nearest valid one, before msgspec's
     # own check (which names the key but suggests nothing).
-    fields = msgspec.structs.fields(model)
-    by_name = {f.name: f for f in fields}
+    by_name = _fields(model)
     for key, value in raw.items():
         name = f"{prefix}{key}"
         if key not in by_name:
@@ -121,7 +127,7 @@ def _unknown_keys(raw: dict[str, Any], model: type, prefix: str = "") -> None:
             hint = f"; did you mean {prefix}{near[0]}?" if near else ""
             valid = "" if near else f"; valid: {', '.join(by_name)}"
             raise ConfigError(f"unknown config {what}{hint}{valid}")
-        sub = by_name[key].type
+        sub = by_name[key]
         if isinstance(value, dict) and isinstance(sub, type) and issubclass(sub, Section):
             _unknown_keys(value, sub, f"{name}.")
 
@@ -160,7 +166,7 @@ def _explain(text: str, cfg: dict[str, Any]) -> str:
     model: Any = Config
     for part in path.split("."):
         value = value.get(part) if isinstance(value, dict) else None
-        fields = {f.name: f.type for f in msgspec.structs.fields(model)} if model else {}
+        fields = _fields(model) if model else {}
         model = fields.get(part)
         model = model if isinstance(model, type) and issubclass(model, Section) else model
     out = f"config {path}: {message}"
