@@ -24,10 +24,9 @@ from typing import Any
 
 import zenoh
 
+from sbip.manifest import stack_services
 from sbip.security import Identity, SecurityError, secure_endpoints, session_identity
 
-# Services in a stack, in the order that gives their port offset from bus.base_port.
-SERVICES = ("sim", "estimator", "planner", "wbc", "recorder")
 # Session modes a service may run in ("router" is sbip router's own).
 MODES = ("peer", "client")
 
@@ -65,8 +64,12 @@ def qos_for(key: str) -> QoS:
 
 def service_endpoint(bus_cfg: dict[str, Any], service: str) -> str:
     """The loopback endpoint ``service`` listens on by default."""
-    index = SERVICES.index(service)
-    return f"tcp/{bus_cfg['host']}:{int(bus_cfg['base_port']) + index}"
+    from sbip.manifest import service_manifest
+
+    offset = service_manifest(service).port
+    if offset is None:
+        raise ValueError(f"{service!r} is not a stack service (its manifest has no port)")
+    return f"tcp/{bus_cfg['host']}:{int(bus_cfg['base_port']) + offset}"
 
 
 def _split(value: str | None) -> list[str] | None:
@@ -100,21 +103,21 @@ def bus_settings(
     all. Client mode: everyone listens nowhere and connects to ``[bus] router``.
     """
     ns = namespace or os.environ.get("SBIP_NAMESPACE") or bus_cfg["namespace"]
-    mode = mode or os.environ.get("SBIP_BUS_MODE") or bus_cfg.get("mode", "peer")
+    mode = mode or os.environ.get("SBIP_BUS_MODE") or bus_cfg["mode"]
     if mode not in MODES:
         raise ValueError(f"bad bus mode {mode!r}: use one of {', '.join(MODES)}")
     if listen is None:
         listen = _split(os.environ.get("SBIP_LISTEN"))
     if listen is None:
-        own = service in SERVICES and mode == "peer"
+        own = service in stack_services() and mode == "peer"
         listen = [service_endpoint(bus_cfg, service)] if own else []
     if connect is None:
         connect = _split(os.environ.get("SBIP_CONNECT"))
     if connect is None:
         if mode == "client":
-            connect = list(bus_cfg.get("router", []))
+            connect = list(bus_cfg["router"])
         else:
-            connect = [service_endpoint(bus_cfg, s) for s in SERVICES if s != service]
+            connect = [service_endpoint(bus_cfg, s) for s in stack_services() if s != service]
     if mode == "client" and not connect:
         raise ValueError("bus mode 'client' needs a router: set [bus] router or SBIP_CONNECT")
     if not ns or ns.startswith("/") or ns.endswith("/") or any(c in ns for c in "*$?#"):
@@ -206,6 +209,7 @@ class Bus:
         self._token = None
         self._lock = threading.Lock()
         self.published: dict[str, int] = {}
+        self.subscribed: dict[str, int] = {}  # samples received per subscribed key
 
     def announce(self) -> None:
         """Declare this process's liveliness token (call after its subscriptions exist:
@@ -244,7 +248,10 @@ class Bus:
         ``rel`` may hold wildcards (``**``). Callbacks run on Zenoh threads: keep them short.
         """
 
+        self.subscribed.setdefault(rel, 0)
+
         def _on_sample(sample: zenoh.Sample) -> None:
+            self.subscribed[rel] += 1
             callback(self.rel(str(sample.key_expr)), sample.payload.to_bytes(), time.time_ns())
 
         self._subscribers.append(self.session.declare_subscriber(self.key(rel), _on_sample))
