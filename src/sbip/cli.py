@@ -246,6 +246,7 @@ COMMANDS = {
     "topics": (cmd_topics, "list live services and keys with rates"),
     "echo": (cmd_echo, "print decoded messages of a key"),
     "hz": (cmd_hz, "print the rate of a key"),
+    "info": (_delegate("sbip.info:main"), "what a recording holds (like ros2 bag info)"),
     "kpi": (_delegate("sbip.kpi_mcap:main"), "KPIs of a recording"),
     "bench": (cmd_bench, "benchmarks: wbc, mpc, bus, sim, stack, estimator"),
     "experiment": (_delegate("sbip.experiments:main"), "run a paper experiment"),
@@ -260,6 +261,11 @@ COMMANDS = {
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in ("-V", "--version"):
+        from sbip import __version__
+
+        print(f"sbip {__version__} (Python {sys.version.split()[0]})")
+        return 0
     if not argv or argv[0] in ("-h", "--help"):
         print(__doc__)
         print("commands:")

@@ -17,22 +17,23 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from sbip.mcap_io import read_messages
+from sbip.mcap_io import (
+    RecordingError,
+    add_allow_truncated,
+    is_sim_stamped,
+    open_recording,
+    read_messages,
+    recording_exit,
+)
 from sbip.messages import MessageError, decode, type_for_key
 
 _EMPTY = np.zeros(0)
-
-
-def is_sim_stamped(key: str) -> bool:
-    """True for keys stamped with sim (robot) time; status keys carry wall time."""
-    return not key.endswith("/status") and not key.startswith("alive/")
 
 
 def _as_values(value: Any) -> np.ndarray | str | None:
@@ -183,9 +184,11 @@ def compare_recordings(path_a: str | Path, path_b: str | Path, kpis: bool = True
                 entry.add(stamp, a.get(name), b.get(name))
         report["keys"][key]["undecodable"] = bad
         report["fields"] += [s.as_dict() for s in stats.values()]
-    report["identical"] = all(
-        c["a"] == c["b"] for k, c in report["counts"].items() if is_sim_stamped(k)
-    ) and all(f["max_abs"] == 0.0 for f in report["fields"])
+    report["identical"] = (
+        all(c["a"] == c["b"] for k, c in report["counts"].items() if is_sim_stamped(k))
+        and all(k["only_a"] == k["only_b"] == k["undecodable"] == 0 for k in report["keys"].values())
+        and all(f["max_abs"] == 0.0 for f in report["fields"])
+    )
     if kpis:
         report["kpis"] = kpi_table(path_a, path_b)
     return report
@@ -200,6 +203,8 @@ def kpi_table(path_a: str | Path, path_b: str | Path) -> dict[str, dict[str, Any
     for path in (path_a, path_b):
         try:
             results.append(kpis_from_mcap(path))
+        except RecordingError:
+            raise
         except ValueError as exc:  # e.g. no robot/state: not a stack recording
             results.append({"error": str(exc)})
     ka, kb = results
@@ -263,7 +268,8 @@ def format_report(r: dict[str, Any]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``sbip compare A B [--json] [--no-kpi]``; exit 0 (report), 2 on a bad file."""
+    """``sbip compare A B [--json] [--no-kpi]``: exit 0 identical, 1 the recordings differ,
+    2 a bad file, 3 a truncated one."""
     p = argparse.ArgumentParser(
         prog="sbip compare",
         description="Align two recordings by stamp: per-key counts, per-field max/mean "
@@ -274,11 +280,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("b", help="recording to compare (B)")
     p.add_argument("--json", action="store_true", help="print JSON")
     p.add_argument("--no-kpi", action="store_true", help="skip the KPIs")
+    add_allow_truncated(p)
     args = p.parse_args(argv)
-    for path in (args.a, args.b):
-        if not Path(path).is_file():
-            print(f"sbip compare: recording not found: {path}", file=sys.stderr)
-            return 2
-    report = compare_recordings(args.a, args.b, kpis=not args.no_kpi)
+    try:
+        for path in (args.a, args.b):
+            open_recording(path, args.allow_truncated, prog="sbip compare")
+        report = compare_recordings(args.a, args.b, kpis=not args.no_kpi)
+    except RecordingError as exc:
+        return recording_exit("sbip compare", exc)
     print(json.dumps(report, sort_keys=True) if args.json else format_report(report))
-    return 0
+    return 0 if report["identical"] else 1

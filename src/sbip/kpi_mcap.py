@@ -27,7 +27,14 @@ import numpy as np
 
 from sbip.falls import fall_limits, fallen_from_state, ground_from_feet
 from sbip.kpi import compute_kpis
-from sbip.mcap_io import read_messages, recorded_config
+from sbip.mcap_io import (
+    RecordingError,
+    add_allow_truncated,
+    open_recording,
+    read_messages,
+    recorded_config,
+    recording_exit,
+)
 from sbip.messages import MessageError
 
 KEYS = {"robot/state", "sim/truth", "planner/plan", "operator/cmd_vel"}
@@ -267,6 +274,7 @@ def format_kpis(k: dict[str, Any]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """``sbip kpi FILE``: exit 0 (KPIs printed), 2 a bad file, 3 a truncated one."""
     p = argparse.ArgumentParser(
         prog="sbip kpi",
         description="KPIs of a recording (paper eqs. (60)-(63)).",
@@ -283,13 +291,17 @@ def main(argv: list[str] | None = None) -> int:
         help="also print each service's last status (tick times, deadline "
         "misses, state-to-command latency)",
     )
+    add_allow_truncated(p)
     args = p.parse_args(argv)
     try:
+        open_recording(args.file, args.allow_truncated, prog="sbip kpi")
         k = kpis_from_mcap(args.file, args.mass, t_start=args.start, t_end=args.end)
-    except (ValueError, FileNotFoundError) as exc:
+        stats = service_stats(args.file) if args.status else None
+    except RecordingError as exc:
+        return recording_exit("sbip kpi", exc)
+    except ValueError as exc:  # a readable MCAP file that is not a stack recording
         print(f"sbip kpi: {exc}", file=sys.stderr)
         return 2
-    stats = service_stats(args.file) if args.status else None
     if args.json:
         out = {key: (None if isinstance(v, float) and math.isnan(v) else v) for key, v in k.items()}
         if stats is not None:

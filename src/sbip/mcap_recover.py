@@ -16,10 +16,12 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import zstandard
-from mcap.exceptions import McapError
+from mcap.exceptions import EndOfFile, McapError
 from mcap.records import Channel, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader
+from mcap.stream_reader import CRCValidationError, StreamReader
 from mcap.writer import CompressionType, Writer
+
+from sbip.mcap_io import RecordingError, check_recording
 
 
 @dataclass
@@ -37,26 +39,25 @@ def recover(src: str | Path, dst: str | Path) -> Recovered:
     """Copy every complete record of ``src`` into a new, indexed MCAP file ``dst``.
 
     Raises:
-        FileNotFoundError: ``src`` does not exist.
-        ValueError: ``src`` is not an MCAP file (bad magic), or ``dst`` is ``src``.
+        RecordingError: ``src`` is missing, not an MCAP file, or corrupt (a cut is fine).
+        ValueError: ``dst`` is ``src``.
     """
     src, dst = Path(src), Path(dst)
-    if not src.is_file():
-        raise FileNotFoundError(f"recording not found: {src}")
     if dst.resolve() == src.resolve():
         raise ValueError("recover writes a new file: OUT must differ from IN")
-    with src.open("rb") as f:
-        if f.read(8) != b"\x89MCAP0\r\n":
-            raise ValueError(f"{src} is not an MCAP file (no MCAP magic at its start)")
+    # The shared rules: missing, tiny, non-MCAP and corrupt inputs are refused; a
+    # truncated one is what recover is for.
+    check_recording(src)
     out = Recovered()
     schema_ids: dict[int, int] = {}
     channel_ids: dict[int, int] = {}
     dst.parent.mkdir(parents=True, exist_ok=True)
+    damage = None
     with src.open("rb") as f, dst.open("wb") as g:
         writer = Writer(g, compression=CompressionType.ZSTD)
         writer.start(profile="", library="sbip-recover")
         try:
-            for record in StreamReader(f, skip_magic=False).records:
+            for record in StreamReader(f, skip_magic=False, validate_crcs=True).records:
                 if isinstance(record, Schema):
                     if record.id not in schema_ids:
                         schema_ids[record.id] = writer.register_schema(
@@ -83,16 +84,22 @@ def recover(src: str | Path, dst: str | Path) -> Recovered:
                 elif isinstance(record, Metadata):
                     writer.add_metadata(record.name, dict(record.metadata))
                     out.metadata += 1
-        except (McapError, EOFError, KeyError, ValueError, struct.error, zstandard.ZstdError):
-            # The cut: a record or chunk that ends early (length, fixed-size field or zstd
-            # errors). What came before it is complete and kept.
+        except (EndOfFile, EOFError, struct.error):
+            # The cut: a record or chunk that ends early (or inside a fixed-size field).
+            # What came before it is complete and kept.
             out.complete = False
+        except (McapError, CRCValidationError, KeyError, zstandard.ZstdError) as exc:
+            damage = exc  # a damaged record (a CRC that does not match): not a cut
         writer.finish()
+    if damage is not None:
+        dst.unlink()
+        raise RecordingError(f"{src} is corrupt: {damage or type(damage).__name__}")
     return out
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``sbip recover IN OUT``: exit 0 with a one-line summary, 2 on a bad input."""
+    """``sbip recover IN OUT``: exit 0 with a one-line summary, 2 on a bad input (missing,
+    not MCAP, corrupt). A truncated input is recover's purpose: it is not refused."""
     parser = argparse.ArgumentParser(
         prog="sbip recover",
         description="Rewrite a recording cut off by a crash (no summary or footer) into a "

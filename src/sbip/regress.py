@@ -22,7 +22,8 @@ recorded inputs and clock under a private namespace, and compares what it publis
 distributed path: codec, bus, lockstep waits).
 
 Exit codes: 0 every field within tolerance, 1 a mismatch (key, field, first diverging
-stamp, largest error are printed), 2 a bad file, service or argument.
+stamp, largest error are printed), 2 a bad file, service or argument, 3 a truncated
+recording (unless ``--allow-truncated``).
 
 Example:
     sbip regress tests/golden/anymal_soft.mcap --service wbc
@@ -49,7 +50,15 @@ from typing import Any
 
 from sbip.compare import FieldDelta, fields_of
 from sbip.config import ConfigError, deep_merge, resolve, validate
-from sbip.mcap_io import Recorded, read_messages, recorded_config
+from sbip.mcap_io import (
+    Recorded,
+    RecordingError,
+    add_allow_truncated,
+    open_recording,
+    read_messages,
+    recorded_config,
+    recording_exit,
+)
 from sbip.messages import MessageError, decode, encode, make_header, type_for_key
 from sbip.node import due_stamp, seconds_to_ns
 from sbip.paths import data_dir
@@ -740,16 +749,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--max-ticks", type=int, default=None, help="in process: stop after this many ticks"
     )
+    add_allow_truncated(p)
     args = p.parse_args(argv)
     try:
         tol = load_tolerances(args.tolerances)
         overrides = parse_set(args.sets)
-        if not Path(args.file).is_file():
-            raise FileNotFoundError(f"recording not found: {args.file}")
+        open_recording(args.file, args.allow_truncated, prog="sbip regress")
         if args.live:
             result = run_live(args.file, args.service, tol, overrides, rate=args.rate)
         else:
             result = run_regress(args.file, args.service, tol, overrides, args.max_ticks)
+    except RecordingError as exc:
+        return recording_exit("sbip regress", exc)
     except (ConfigError, FileNotFoundError, MessageError, RuntimeError) as exc:
         print(f"sbip regress: {exc}", file=sys.stderr)
         return 2

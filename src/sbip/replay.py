@@ -23,7 +23,14 @@ from pathlib import Path
 from sbip.args import endpoint_list
 from sbip.bus import Bus, bus_settings
 from sbip.config import resolve
-from sbip.mcap_io import Recorded, read_messages
+from sbip.mcap_io import (
+    Recorded,
+    RecordingError,
+    add_allow_truncated,
+    open_recording,
+    read_messages,
+    recording_exit,
+)
 
 
 def is_wall_stamped(key: str) -> bool:
@@ -147,18 +154,19 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--wait-for", default="", help="services to wait for before playing")
     p.add_argument("--linger", type=float, default=0.3, help="[s] wait after the last message")
     p.add_argument("--quiet", action="store_true", help="no progress line")
+    add_allow_truncated(p)
     args = p.parse_args(argv)
     if args.rate < 0:
         print("sbip replay: --rate must be >= 0", file=sys.stderr)
         return 2
     path = Path(args.file)
     try:
+        open_recording(path, args.allow_truncated, prog="sbip replay")
         messages = select(
             list(read_messages(path)), args.topics, args.exclude, args.start, args.end
         )
-    except FileNotFoundError as exc:
-        print(f"sbip replay: {exc}", file=sys.stderr)
-        return 2
+    except RecordingError as exc:
+        return recording_exit("sbip replay", exc)
     if not messages:
         print(f"sbip replay: no messages of {path} selected", file=sys.stderr)
         return 1

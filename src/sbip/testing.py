@@ -171,12 +171,15 @@ def wait_recorded_states(path, n: int, timeout: float = 120.0) -> None:
     """Block until the recording being written holds ``n`` robot/state messages."""
     import time
 
-    from sbip.mcap_io import read_messages
+    from sbip.mcap_io import RecordingError, read_messages
 
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
-        if path.is_file() and sum(1 for m in read_messages(path, {"robot/state"})) >= n:
-            return
+        try:
+            if path.is_file() and sum(1 for m in read_messages(path, {"robot/state"})) >= n:
+                return
+        except RecordingError:
+            pass  # not even the magic written yet
         time.sleep(0.2)
     raise AssertionError(f"fewer than {n} states recorded in {timeout} s")
 
