@@ -4,8 +4,11 @@ Examples:
     sbip up --robot anymal_c --kp 2000 --kd 100 --vx 0.15 --duration 10 --record run.mcap
     sbip service wbc --robot solo12          # one service (what a container runs)
     sbip topics                              # who is up, which keys carry traffic
-    sbip echo robot/state                    # decoded messages of one key
+    sbip echo robot/state -n 1               # decoded messages of one key
     sbip hz planner/plan                     # message rate of one key
+    sbip pub operator/cmd_vel --vx 0.2 --once   # a velocity command to the planner
+    sbip teleop                              # drive from the keyboard
+    sbip info run.mcap                       # what a recording holds
     sbip kpi run.mcap --json                 # KPIs from a recording alone
 """
 
@@ -13,14 +16,13 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import json
 import sys
 import time
 from datetime import datetime
 from importlib.metadata import entry_points
 from pathlib import Path
 
-from sbip.args import add_common_args, config_from_args, endpoint_list
+from sbip.args import add_common_args, config_from_args
 from sbip.config import ConfigError
 
 # "robot" runs the backend that config [backend] selects (sbip.launcher.run_backend).
@@ -123,102 +125,18 @@ def cmd_up(argv: list[str]) -> int:
     return code
 
 
-def _tool_bus(argv: list[str], prog: str, extra) -> tuple:
-    from sbip.bus import Bus, bus_settings
-    from sbip.config import resolve
-
-    p = argparse.ArgumentParser(prog=prog)
-    p.add_argument("--namespace", default=None)
-    p.add_argument("--connect", default=None, help="comma-separated endpoints")
-    p.add_argument("--base-port", type=int, default=None)
-    extra(p)
-    args = p.parse_args(argv)
-    cfg = resolve(
-        "anymal_c", overrides={"bus": {"base_port": args.base_port}} if args.base_port else None
-    )
-    bus = Bus(
-        bus_settings(cfg["bus"], None, args.namespace, [], endpoint_list(args.connect)),
-        prog.replace(" ", "-"),
-    )
-    return bus, args
-
-
-def cmd_topics(argv: list[str]) -> int:
-    bus, args = _tool_bus(
-        argv,
-        "sbip topics",
-        lambda p: p.add_argument("--seconds", type=float, default=1.0, help="listen this long"),
-    )
-    counts: dict[str, int] = {}
-    bus.subscribe("**", lambda k, payload, t: counts.__setitem__(k, counts.get(k, 0) + 1))
-    time.sleep(args.seconds)
-    print("services up: " + (", ".join(bus.alive_services()) or "none"))
-    for key, n in sorted(counts.items()):
-        if not key.startswith("alive/"):
-            print(f"{bus.key(key)}  {n / args.seconds:.1f} Hz")
-    bus.close()
-    return 0
-
-
-def cmd_echo(argv: list[str]) -> int:
-    from sbip.messages import MessageError, decode_any
-
-    def extra(p):
-        p.add_argument("key", help="key relative to the namespace, e.g. robot/state")
-        p.add_argument("-n", type=int, default=0, help="stop after n messages")
-
-    bus, args = _tool_bus(argv, "sbip echo", extra)
-    seen = [0]
-
-    def on(key, payload, t):
-        try:
-            msg = decode_any(key, payload)
-            text = {k: (v.round(4).tolist() if hasattr(v, "round") else v) for k, v in msg.items()}
-            print(json.dumps(text, default=str), flush=True)
-        except MessageError as exc:
-            print(f"# rejected: {exc}", flush=True)
-        seen[0] += 1
-
-    bus.subscribe(args.key, on)
-    try:
-        while not args.n or seen[0] < args.n:
-            time.sleep(0.05)
-    except KeyboardInterrupt:
-        pass
-    bus.close()
-    return 0
-
-
-def cmd_hz(argv: list[str]) -> int:
-    def extra(p):
-        p.add_argument("key")
-        p.add_argument("--window", type=float, default=1.0, help="report every [s]")
-        p.add_argument("--count", type=int, default=0, help="stop after this many reports")
-
-    bus, args = _tool_bus(argv, "sbip hz", extra)
-    stamps: list[float] = []
-    bus.subscribe(args.key, lambda k, p, t: stamps.append(t / 1e9))
-    reports = 0
-    try:
-        while not args.count or reports < args.count:
-            time.sleep(args.window)
-            n = len(stamps)
-            stamps.clear()
-            print(f"{bus.key(args.key)}: {n / args.window:.1f} Hz", flush=True)
-            reports += 1
-    except KeyboardInterrupt:
-        pass
-    bus.close()
-    return 0
-
-
 def _delegate(target: str):
     def run(argv: list[str]) -> int:
+        from sbip.bus import EXIT_BUS, BusError
+
         try:
             return int(_load(target)(argv) or 0)
         except (ConfigError, FileNotFoundError) as exc:
             print(f"sbip: {exc}", file=sys.stderr)
             return 2
+        except BusError as exc:  # e.g. credentials of another stack
+            print(f"sbip: {exc}", file=sys.stderr)
+            return EXIT_BUS
 
     return run
 
@@ -243,9 +161,11 @@ def cmd_bench(argv: list[str]) -> int:
 COMMANDS = {
     "up": (cmd_up, "start the whole stack"),
     "service": (cmd_service, "run one service"),
-    "topics": (cmd_topics, "list live services and keys with rates"),
-    "echo": (cmd_echo, "print decoded messages of a key"),
-    "hz": (cmd_hz, "print the rate of a key"),
+    "topics": (_delegate("sbip.bus_tools:cmd_topics"), "live services, keys with type and rate"),
+    "echo": (_delegate("sbip.bus_tools:cmd_echo"), "print decoded messages of a key"),
+    "hz": (_delegate("sbip.bus_tools:cmd_hz"), "rate of a key (min/max/std of intervals)"),
+    "pub": (_delegate("sbip.bus_tools:cmd_pub"), "send a velocity command (operator/cmd_vel)"),
+    "teleop": (_delegate("sbip.teleop:run"), "drive the robot from the keyboard"),
     "info": (_delegate("sbip.info:main"), "what a recording holds (like ros2 bag info)"),
     "kpi": (_delegate("sbip.kpi_mcap:main"), "KPIs of a recording"),
     "bench": (cmd_bench, "benchmarks: wbc, mpc, bus, sim, stack, estimator"),
