@@ -34,6 +34,7 @@ def test_plans_have_the_papers_configurations():
 
 def row(combo, seed, h, cot, fell=0.0, fall_time=math.nan):
     return {
+        "exit": 0,
         "robot": "anymal_c",
         "terrain": "soft_anymal",
         "incline_deg": 0.0,
@@ -124,3 +125,30 @@ def test_an_ablation_experiment_runs_its_subset_with_its_config(tmp_path):
     assert bad.returncode == 2 and "RC+RP" in bad.stderr
     missing = run_sbip(*args, "--config", str(tmp_path / "nope.toml"))
     assert missing.returncode == 2 and "no config file" in missing.stderr
+
+
+def test_failed_runs_are_listed_not_averaged_and_make_the_exit_non_zero(tmp_path):
+    """Runs whose stack refuses its config (sbip up exits 2): each is listed, none counts."""
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[terrain]\nkp = -5.0\n")
+    out = tmp_path / "out"
+    res = run_sbip(
+        "experiment", "fig8", "--runs", "1", "--duration", "0.5", "--out", str(out),
+        "--combos", "SC+SP", "--config", str(bad), "--jobs", "2",
+    )  # fmt: skip
+    assert res.returncode == 1, res.stdout + res.stderr
+    assert res.stderr.count("FAILED anymal_c-fig8_t") == 2  # two terrains, one run each
+    assert "terrain.kp must be > 0" in res.stderr and "2 of 2 runs failed" in res.stderr
+    summary = list(csv.DictReader((out / "summary.csv").open()))
+    assert [(r["runs"], r["failed"]) for r in summary] == [("0", "1")] * 2
+
+
+def test_summary_counts_only_valid_runs():
+    rows = [row("RC+RP", 0, 0.10, 2.0), row("RC+RP", 1, 0.50, 2.0), row("RC+RP", 2, 0.14, 2.0)]
+    for r, (code, error) in zip(rows, [(0, ""), (1, "wbc died"), (0, "")], strict=True):
+        r.update(exit=code, error=error, name=f"run{r['seed']}")
+    rows[2]["error"] = "run.mcap ends at 5.09 s, truncated"
+    (entry,) = summarise(rows)
+    assert entry["runs"] == 1 and entry["failed"] == 2
+    assert entry["h_rmse_mean"] == pytest.approx(0.10)  # the failed runs' 0.50, 0.14 left out
+    assert "1 (2 failed)" in markdown_table([entry], ("h_rmse",))

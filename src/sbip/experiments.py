@@ -28,9 +28,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
 from sbip.bench_context import RunContext
-from sbip.mcap_io import read_metadata
+from sbip.mcap_io import open_recording, read_metadata
 from sbip.testing import free_port_block
 
 # Runs of one configuration differ by their seed through the initial joint angles (std
@@ -199,7 +200,7 @@ def run_one(
         try:
             k = kpis_from_mcap(mcap)
             row.update({key: v for key, v in k.items() if key in RUN_FIELDS})
-        except (ValueError, FileNotFoundError) as exc:
+        except ValueError as exc:
             k, row["error"] = {}, str(exc)
         # A run stopped early (Ctrl-C) also has a clean file: keep only complete ones.
         if k and (k["t_end"] >= spec.duration - 0.01 or k["fell"] == 1.0):
@@ -238,10 +239,7 @@ def run_one(
         "wall_s": time.monotonic() - t0,
     }
     row.pop("extra")
-    try:
-        row.update({k: v for k, v in kpis_from_mcap(mcap).items() if k in RUN_FIELDS})
-    except (ValueError, FileNotFoundError) as exc:
-        row["error"] = str(exc)
+    row.update(score(mcap))
     if proc.returncode != 0:
         row["error"] = (row.get("error", "") + " " + proc.stderr[-500:]).strip()
     return row
@@ -253,6 +251,23 @@ def _float(value: Any) -> float:
         return float(value) if value not in (None, "") else math.nan
     except ValueError:
         return math.nan
+
+
+def score(mcap: Path | str) -> dict[str, Any]:
+    """The KPIs of one run's recording, or ``error`` when it cannot be scored (missing,
+    corrupt, truncated: the shared rules of ``sbip.mcap_io``)."""
+    from sbip.kpi_mcap import kpis_from_mcap
+
+    try:
+        open_recording(mcap)
+        return {k: v for k, v in kpis_from_mcap(mcap).items() if k in RUN_FIELDS}
+    except ValueError as exc:  # RecordingError, or not a stack recording
+        return {"error": str(exc)}
+
+
+def is_valid(row: dict[str, Any]) -> bool:
+    """A run that exited cleanly and was scored from a complete recording."""
+    return int(row["exit"]) == 0 and not row.get("error")
 
 
 def _mean_std(values: list[float]) -> tuple[float, float]:
@@ -299,20 +314,23 @@ def baselines(summary: list[dict[str, Any]]) -> dict[tuple, dict[str, Any]]:
 
 
 def summarise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Mean and std of each KPI per (robot, terrain, incline, combo), with the relative
+    """Mean and std of each KPI per (robot, terrain, incline, combo) over the valid runs
+    (``runs``; ``failed`` counts the others, see :func:`is_valid`), with the relative
     change against RC+RP of the same scenario: (KPI - KPI_RCRP) / KPI_RCRP; NaN when the
     baseline fell (see ``comparable``)."""
     groups: dict[tuple, list[dict]] = {}
     for r in rows:
         groups.setdefault((r["robot"], r["terrain"], r["incline_deg"], r["combo"]), []).append(r)
     out = []
-    for (robot, terrain, incline, combo), rs in sorted(groups.items()):
+    for (robot, terrain, incline, combo), group in sorted(groups.items()):
+        rs = [r for r in group if is_valid(r)]
         entry: dict[str, Any] = {
             "robot": robot,
             "terrain": terrain,
             "incline_deg": incline,
             "combo": combo,
             "runs": len(rs),
+            "failed": len(group) - len(rs),
         }
         for k in KPIS:
             entry[f"{k}_mean"], entry[f"{k}_std"] = _mean_std([r.get(k) for r in rs])
@@ -342,6 +360,10 @@ def _fmt(x: float, digits: int = 4) -> str:
     return "n/a" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{digits}g}"
 
 
+def _runs(e: dict[str, Any]) -> str:
+    return f"{e['runs']} ({e['failed']} failed)" if e.get("failed") else str(e["runs"])
+
+
 def markdown_table(summary: list[dict[str, Any]], kpis: tuple[str, ...]) -> str:
     """Mean ± std of ``kpis`` per entry, with the relative change against RC+RP
     (``relative_text``); ``fell`` as the count of runs that fell."""
@@ -364,7 +386,7 @@ def markdown_table(summary: list[dict[str, Any]], kpis: tuple[str, ...]) -> str:
             cells.append(cell)
         lines.append(
             f"| {e['robot']} | {e['terrain']} | {e['incline_deg']:g} | {e['combo']} "
-            f"| {e['runs']} | " + " | ".join(cells) + " |"
+            f"| {_runs(e)} | " + " | ".join(cells) + " |"
         )
     return "\n".join(lines)
 
@@ -409,8 +431,6 @@ def write_outputs(name: str, rows: list[dict], out_dir: Path) -> list[dict]:
 
 def rescore(name: str, out_dir: Path) -> int:
     """Recompute every run's KPIs from its recording and rewrite the outputs."""
-    from sbip.kpi_mcap import kpis_from_mcap
-
     with (out_dir / "runs.csv").open() as f:
         rows = list(csv.DictReader(f))
     for r in rows:
@@ -418,10 +438,31 @@ def rescore(name: str, out_dir: Path) -> int:
             r[key] = int(r[key])
         for key in ("incline_deg", "vx", "duration", "wall_s"):
             r[key] = float(r[key])
-        r.update({k: v for k, v in kpis_from_mcap(r["mcap"]).items() if k in RUN_FIELDS})
+        r.pop("error", None)
+        r.update(score(r["mcap"]))
     write_outputs(name, rows, out_dir)
     print((out_dir / "summary.md").read_text())
-    return 0
+    return report_failed(rows)
+
+
+def report_failed(rows: list[dict[str, Any]]) -> int:
+    """List the runs that failed (exit, unreadable or truncated recording) on stderr; the
+    exit code of the experiment: 1 if any did."""
+    failed = [r for r in rows if not is_valid(r)]
+    for r in failed:
+        reason = (r.get("error") or "").strip().splitlines()
+        print(
+            f"sbip experiment: FAILED {r['name']} (exit {r['exit']})"
+            + (f": {reason[-1][:200]}" if reason else ""),
+            file=sys.stderr,
+        )
+    if failed:
+        print(
+            f"sbip experiment: {len(failed)} of {len(rows)} runs failed; the summary counts "
+            "only the valid ones",
+            file=sys.stderr,
+        )
+    return 1 if failed else 0
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -488,22 +529,18 @@ def main(argv: list[str] | None = None) -> int:
     context = RunContext(
         " ".join(["sbip", "experiment", *(argv if argv is not None else sys.argv[1:])])
     )
-    with ThreadPoolExecutor(max_workers=args.jobs) as pool:
+    with (
+        ThreadPoolExecutor(max_workers=args.jobs) as pool,
+        tqdm(total=len(specs), unit="run", file=sys.stderr, disable=None) as bar,
+    ):
         futures = {
             pool.submit(run_one, s, out_dir, args.timeout, args.resume, extra): s for s in specs
         }
-        for i, fut in enumerate(as_completed(futures), 1):
+        for fut in as_completed(futures):
             row = fut.result()
             rows.append(row)
-            bar = "#" * int(30 * i / len(specs))
-            print(
-                f"\r[{bar:<30}] {i}/{len(specs)} runs, {time.monotonic() - t0:.0f} s "
-                f"(last: {row['name']}, exit {row['exit']})",
-                end="",
-                file=sys.stderr,
-                flush=True,
-            )
-    print(file=sys.stderr)
+            bar.set_postfix_str(f"last {row['name']}, exit {row['exit']}")
+            bar.update()
     rows.sort(key=lambda r: r["name"])
     write_outputs(args.name, rows, out_dir)
     context.write(out_dir / "context.json")  # machine, load, versions, commit, date
@@ -511,7 +548,4 @@ def main(argv: list[str] | None = None) -> int:
     print(
         f"sbip experiment: {len(rows)} runs in {time.monotonic() - t0:.0f} s; outputs in {out_dir}"
     )
-    failed = [r["name"] for r in rows if r["exit"] != 0]
-    if failed:
-        print(f"sbip experiment: runs that did not exit cleanly: {failed}", file=sys.stderr)
-    return 0
+    return report_failed(rows)
