@@ -15,7 +15,7 @@ import json
 import os
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -173,12 +173,16 @@ class Bus:
         >>> bus.subscribe("robot/state", lambda key, payload, t_ns: ...)  # doctest: +SKIP
     """
 
-    def __init__(self, settings: BusSettings, name: str) -> None:
+    def __init__(
+        self, settings: BusSettings, name: str, environ: Mapping[str, str] | None = None
+    ) -> None:
         self.settings = settings
         self.name = name
-        # SBIP_CREDENTIALS (a secured stack) gives the session its identity.
+        # SBIP_CREDENTIALS (a secured stack) gives the session its identity; ``environ``
+        # (default the process's) is where to look, e.g. the environment of a stack that
+        # the launcher started.
         try:
-            self.identity = session_identity(settings.namespace, name, settings.listen)
+            self.identity = session_identity(settings.namespace, name, settings.listen, environ)
         except SecurityError as exc:
             raise BusError(str(exc)) from None
         self.session = open_session(settings, self.identity)

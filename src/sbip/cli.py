@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 import time
 from datetime import datetime
@@ -84,6 +85,14 @@ def _up_parser() -> argparse.ArgumentParser:
     p.add_argument("--record", default=None, help="MCAP output (default runs/<time>-<robot>.mcap)")
     p.add_argument("--log-dir", default=None, help="write each service's log here")
     p.add_argument("--no-kpi", action="store_true", help="do not print KPIs at the end")
+    p.add_argument(
+        "--quiet", action="store_true", help="no progress bar (it shows on a terminal only)"
+    )
+    v = p.add_argument_group("seeing the run (the sim's flags)")
+    v.add_argument("--render", default=None, metavar="FILE", help="offscreen video, .gif or .mp4")
+    v.add_argument(
+        "--viewer", action="store_true", help="MuJoCo's interactive viewer (needs a display)"
+    )
     return p
 
 
@@ -99,7 +108,16 @@ def cmd_up(argv: list[str]) -> int:
         return 2
     record = args.record or f"runs/{datetime.now():%Y%m%d-%H%M%S}-{cfg['robot']['name']}.mcap"
     Path(record).parent.mkdir(parents=True, exist_ok=True)
-    flags = forwarded_flags(parser, args, skip={"record", "log_dir", "no_kpi"})
+    sim_only = {"render", "viewer"}
+    flags = forwarded_flags(parser, args, skip={"record", "log_dir", "no_kpi", "quiet", *sim_only})
+    sim_flags = forwarded_flags(parser, args, skip=set(vars(args)) - sim_only)
+    if args.viewer and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        print(
+            "sbip up: --viewer needs a display (DISPLAY and WAYLAND_DISPLAY are unset); "
+            "use --render FILE.gif for a video",
+            file=sys.stderr,
+        )
+        return 2
     log_dir = Path(args.log_dir) if args.log_dir else Path(record).with_suffix(".logs")
     print(
         f"sbip up: {cfg['robot']['name']} on {cfg['terrain']['name']} "
@@ -109,7 +127,14 @@ def cmd_up(argv: list[str]) -> int:
         flush=True,
     )
     t0 = time.monotonic()
-    code = run_stack(cfg, flags, record, log_dir=log_dir)
+    code = run_stack(
+        cfg,
+        flags,
+        record,
+        log_dir=log_dir,
+        sim_flags=sim_flags,
+        progress=False if args.quiet else None,
+    )
     print(
         f"sbip up: finished in {time.monotonic() - t0:.1f} s wall, exit {code}; "
         f"recording: {record}",

@@ -110,14 +110,17 @@ def recorder_command(
     return service_command("recorder", [*flags, "--record", record, "--expect", expect, *extra])
 
 
-def stack_commands(cfg: dict[str, Any], flags: list[str], record: str) -> dict[str, list[str]]:
-    """Every service of the stack and its command line, in start order."""
+def stack_commands(
+    cfg: dict[str, Any], flags: list[str], record: str, sim_flags: list[str] | None = None
+) -> dict[str, list[str]]:
+    """Every service of the stack and its command line, in start order; ``sim_flags`` go
+    to the backend only (``--render FILE``, ``--viewer``)."""
     cmds = {"recorder": recorder_command(flags, record, cfg)}
     for name in CONTROLLERS:
         cmds[name] = service_command(name, flags)
     # The "sim" slot runs whichever backend the config selects.
     cmds["sim"] = service_command(
-        "robot", [*flags, "--wait-for", "recorder," + ",".join(CONTROLLERS)]
+        "robot", [*flags, *(sim_flags or []), "--wait-for", "recorder," + ",".join(CONTROLLERS)]
     )
     return cmds
 
@@ -180,6 +183,8 @@ def run_stack(
     record: str,
     log_dir: Path | None = None,
     quiet: bool = False,
+    sim_flags: list[str] | None = None,
+    progress: bool | None = False,
 ) -> int:
     """Run the stack until the backend exits; return 0 if every service ended cleanly.
 
@@ -188,8 +193,11 @@ def run_stack(
     exit code non-zero. A controller that dies is named once; in lockstep the run ends
     (the clock cannot advance without it), in realtime the backend stays up in its safe
     mode (its command watchdog) until ``--duration`` or Ctrl-C, as a robot must.
+
+    ``progress``: a bar of robot time, real-time factor, distance and a fall
+    (``sbip.progress``); None shows it on a terminal only.
     """
-    cmds = stack_commands(cfg, flags, record)
+    cmds = stack_commands(cfg, flags, record, sim_flags)
     from sbip.security import stack_environment
 
     # [security] enabled: this run's credentials (SBIP_CREDENTIALS) for every process.
@@ -228,9 +236,14 @@ def run_stack(
 
     old = signal.signal(signal.SIGINT, _on_sigint)
     spare: Proc | None = None
+    bar = None
     try:
         for name, cmd in cmds.items():
             procs.append(_spawn(name, cmd, name))
+        if progress is not False:
+            from sbip.progress import open_progress
+
+            bar = open_progress(cfg, env, progress)
         by_name = {p.name: p for p in procs}
         failed: list[str] = []
         reported: set[str] = set()
@@ -238,6 +251,8 @@ def run_stack(
         spare = _spare(1)
         while not interrupted:
             time.sleep(0.05)
+            if bar is not None:
+                bar.update()
             sim_code = by_name["sim"].popen.poll()
             rec = by_name["recorder"]
             if rec.popen.poll() is not None and sim_code is None:
@@ -289,6 +304,9 @@ def run_stack(
                     reason = _last_line(log_dir, "sim")
                     failed.append(f"sim (exit {sim_code}{': ' + reason if reason else ''})")
                 break
+        if bar is not None:
+            bar.close()
+            bar = None
         _stop([by_name[n] for n in CONTROLLERS] + [by_name["sim"]], signal.SIGINT, 10.0)
         for name in CONTROLLERS:
             code = by_name[name].popen.returncode
@@ -318,6 +336,8 @@ def run_stack(
         return 130 if interrupted else 0
     finally:
         signal.signal(signal.SIGINT, old)
+        if bar is not None:
+            bar.close()
         if spare is not None:
             procs.append(spare)
         for p in procs:

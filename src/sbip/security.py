@@ -34,7 +34,7 @@ import shutil
 import stat
 import sys
 import tempfile
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -343,8 +343,8 @@ def _check_private(path: Path) -> None:
         )
 
 
-def _pick_identity(directory: Path, name: str | None) -> str:
-    wanted = os.environ.get(IDENTITY_ENV)
+def _pick_identity(directory: Path, name: str | None, environ: Mapping[str, str]) -> str:
+    wanted = environ.get(IDENTITY_ENV)
     if wanted:
         return wanted
     if name and (directory / f"{name}.pem").is_file():
@@ -357,8 +357,11 @@ def _pick_identity(directory: Path, name: str | None) -> str:
     raise SecurityError(f"no identity for {name!r} in {directory} (set {IDENTITY_ENV})")
 
 
-def load_identity(directory: Path, name: str | None, namespace: str) -> Identity:
-    """The identity a session named ``name`` in ``namespace`` uses from ``directory``."""
+def load_identity(
+    directory: Path, name: str | None, namespace: str, environ: Mapping[str, str] | None = None
+) -> Identity:
+    """The identity a session named ``name`` in ``namespace`` uses from ``directory``
+    (``SBIP_IDENTITY`` of ``environ``, default the process environment, first)."""
     directory = Path(directory)
     if not (directory / STACK_FILE).is_file():
         raise SecurityError(
@@ -371,7 +374,7 @@ def load_identity(directory: Path, name: str | None, namespace: str) -> Identity
         raise SecurityError(
             f"the credentials in {directory} are for namespace {stack_ns!r}, not {namespace!r}"
         )
-    ident = _pick_identity(directory, name)
+    ident = _pick_identity(directory, name, os.environ if environ is None else environ)
     key = directory / f"{ident}.key"
     for path in (key, directory / ACCESS_FILE):
         _check_private(path)
@@ -397,17 +400,24 @@ def _is_loopback(endpoint: str) -> bool:
         return False
 
 
-def session_identity(namespace: str, name: str | None, listen: Iterable[str]) -> Identity | None:
-    """The identity of a session from the environment, None for an open session.
+def session_identity(
+    namespace: str,
+    name: str | None,
+    listen: Iterable[str],
+    environ: Mapping[str, str] | None = None,
+) -> Identity | None:
+    """The identity of a session from the environment (``environ``, default the
+    process's), None for an open session.
 
     An open session (no ``SBIP_CREDENTIALS``) may listen on loopback only, unless
     ``SBIP_SECURITY=off``: across hosts the stack is secured or explicitly not.
     """
-    directory = os.environ.get(CREDENTIALS_ENV)
+    environ = os.environ if environ is None else environ
+    directory = environ.get(CREDENTIALS_ENV)
     if directory:
-        return load_identity(Path(directory), name, namespace)
+        return load_identity(Path(directory), name, namespace, environ)
     exposed = [ep for ep in listen if not _is_loopback(ep)]
-    if exposed and os.environ.get(SECURITY_ENV, "").lower() != "off":
+    if exposed and environ.get(SECURITY_ENV, "").lower() != "off":
         raise SecurityError(
             f"listening on {', '.join(exposed)} without credentials: set {CREDENTIALS_ENV} "
             f"to a folder made by 'sbip certs DIR' (or {SECURITY_ENV}=off to run open)"

@@ -388,6 +388,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--render", default=None, help="write an offscreen video of the run (.gif or .mp4)"
     )
+    parser.add_argument(
+        "--viewer", action="store_true", help="MuJoCo's interactive viewer (needs a display)"
+    )
     return parser
 
 
@@ -411,6 +414,10 @@ def main(argv: list[str] | None = None) -> int:
                 width=int(sim_cfg.get("render_width", 480)),
                 height=int(sim_cfg.get("render_height", 360)),
             )
+        if args.viewer:
+            from sbip_sim.viewer import Outputs, Viewer
+
+            render = Outputs(render, Viewer(emulator))
         sim = SimNode(node, cfg, emulator, render)
         node.start()
         wait_for = endpoint_list(args.wait_for) or []
