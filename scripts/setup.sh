@@ -16,11 +16,12 @@ if [ ! -x .venv/bin/python ]; then
   "$PY" -m venv .venv
 fi
 stamp=.venv/.sbip-installed
-want=$(cat pyproject.toml services/*/pyproject.toml | sha1sum | cut -d' ' -f1)
+want=$(cat pyproject.toml services/*/pyproject.toml constraints.txt | sha1sum | cut -d' ' -f1)
 if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   echo "setup: installing the stack into .venv"
   .venv/bin/python -m pip install -q --upgrade pip 2>&1 | grep -v "^WARNING: Location" || true
-  .venv/bin/python -m pip install -q -e ".[model,plots,dev]" \
+  # constraints.txt: the versions the tests pass with (scripts/lock.py regenerates it).
+  .venv/bin/python -m pip install -q -c constraints.txt -e ".[model,plots,dev]" \
     -e services/sim -e services/estimator -e services/planner -e services/wbc \
     2>&1 | grep -v "^WARNING: Location" || true
   .venv/bin/python -c "import sbip, sbip_sim, sbip_wbc, sbip_planner, sbip_estimator" \

@@ -35,7 +35,6 @@ from __future__ import annotations
 import argparse
 import bisect
 import json
-import math
 import os
 import subprocess
 import sys
@@ -47,6 +46,8 @@ from dataclasses import dataclass, field
 from importlib.metadata import entry_points
 from pathlib import Path
 from typing import Any
+
+import tomli_w
 
 from sbip.compare import FieldDelta, fields_of
 from sbip.config import ConfigError, deep_merge, resolve, validate
@@ -482,44 +483,6 @@ def run_regress(
 
 
 # ---- the distributed path (--live) ----------------------------------------------------
-def _toml_value(value: Any) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, (int, float)):
-        if isinstance(value, float) and not math.isfinite(value):
-            return ("-" if value < 0 else "") + ("nan" if math.isnan(value) else "inf")
-        return repr(value)
-    if isinstance(value, str):
-        return json.dumps(value)  # a JSON string is a valid TOML basic string
-    if isinstance(value, list):
-        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
-    if isinstance(value, dict):
-        return (
-            "{" + ", ".join(f"{json.dumps(k)} = {_toml_value(v)}" for k, v in value.items()) + "}"
-        )
-    raise TypeError(f"cannot write {type(value).__name__} to TOML")
-
-
-def to_toml(cfg: dict[str, Any]) -> str:
-    """A resolved config (nested tables of scalars and lists) as TOML text."""
-    lines: list[str] = []
-
-    def table(prefix: str, data: dict[str, Any]) -> None:
-        subtables = []
-        for key, value in data.items():
-            if isinstance(value, dict):
-                subtables.append((key, value))
-            else:
-                lines.append(f"{json.dumps(key)} = {_toml_value(value)}")
-        for key, value in subtables:
-            name = f"{prefix}.{json.dumps(key)}" if prefix else json.dumps(key)
-            lines.append(f"\n[{name}]")
-            table(name, value)
-
-    table("", cfg)
-    return "\n".join(lines) + "\n"
-
-
 def run_live(
     path: str | Path,
     service: str,
@@ -547,7 +510,7 @@ def run_live(
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     with tempfile.TemporaryDirectory(prefix="sbip-regress-") as tmp:
         cfg_file = Path(tmp) / "config.toml"
-        cfg_file.write_text(to_toml(cfg))
+        cfg_file.write_text(tomli_w.dumps(cfg))
         log_file = (Path(tmp) / f"{service}.log").open("w+")
         flags = [
             "--robot",
