@@ -40,14 +40,9 @@ import math
 
 import numpy as np
 
+from sbip.rotations import yaw_from_quaternion
+
 GRAVITY = 9.81  # [m/s^2]
-
-
-def yaw_from_quaternion(quat_xyzw: np.ndarray) -> np.ndarray:
-    """Yaw [rad] (ZYX convention: rotation about world z) of quaternions [..., 4] x y z w."""
-    q = np.asarray(quat_xyzw, dtype=float)
-    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    return np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
 
 def heading_lateral(

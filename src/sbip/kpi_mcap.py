@@ -36,15 +36,9 @@ from sbip.mcap_io import (
     recording_exit,
 )
 from sbip.messages import MessageError
+from sbip.rotations import rotate_by_quaternion
 
 KEYS = {"robot/state", "sim/truth", "planner/plan", "operator/cmd_vel"}
-
-
-def _quat_rotate(q_xyzw: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Rotate vectors v [N,3] by unit quaternions [N,4] (x y z w)."""
-    u, w = q_xyzw[:, :3], q_xyzw[:, 3:4]
-    t = 2.0 * np.cross(u, v)
-    return v + w * t + np.cross(u, t)
 
 
 def load_streams(path: str | Path) -> dict[str, Any]:
@@ -149,7 +143,7 @@ def kpis_from_mcap(path: str | Path, mass: float | None = None, **window: Any) -
         leg_contact = np.array([m["leg_contact"] for m in truths])
     else:
         quat = q[:, 3:7]
-        base_vel = _quat_rotate(quat, v[:, :3])  # v is in the base frame (Pinocchio)
+        base_vel = rotate_by_quaternion(quat, v[:, :3])  # v is in the base frame (Pinocchio)
         foot_v = np.zeros((len(states), 4, 3))
         contact = np.zeros((len(states), 4), bool)
         tau = np.array([s["tau_measured"] for s in states])

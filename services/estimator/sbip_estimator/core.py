@@ -448,18 +448,6 @@ class FootKinematics:
         return self._q[3:7]
 
 
-def quaternion_to_matrix(quat_xyzw: np.ndarray) -> np.ndarray:
-    """Rotation matrix of a unit quaternion in x y z w order."""
-    x, y, z, w = np.asarray(quat_xyzw, dtype=float) / np.linalg.norm(quat_xyzw)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
 # --------------------------------------------------------------------------------------
 # The estimator
 # --------------------------------------------------------------------------------------
@@ -587,7 +575,8 @@ class TerrainEstimator:
     def _total_force(self, unit_quat: np.ndarray, v: np.ndarray, imu: np.ndarray) -> np.ndarray:
         """:meth:`total_force` from the normalised base quaternion."""
         p = self.params
-        # quaternion_to_matrix, on Python floats (the same arithmetic, faster).
+        # The rotation of the quaternion, inlined on Python floats (faster than a library
+        # call per tick; sbip.rotations.quaternion_to_matrix is the reference).
         x, y, z, w = unit_quat.tolist()
         rot = np.array(
             [

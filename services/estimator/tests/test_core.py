@@ -17,13 +17,13 @@ from sbip_estimator.core import (
     contact_at,
     filter_beta_for_gain,
     first_order_filter_gain,
-    quaternion_to_matrix,
     terrain_oscillation_frequency,
 )
 
 from sbip.config import resolve
 from sbip.plane import fit_plane, plane_normal
 from sbip.robot_model import build_robot_model
+from sbip.rotations import quaternion_to_matrix
 
 DT = 1.0 / 200.0
 
