@@ -48,7 +48,7 @@ class RunProgress:
             desc="robot time",
             file=sys.stderr,
             disable=None if enabled is None else not enabled,
-            bar_format="{desc} {n:.2f}/{total:.2f} s |{bar}| {postfix}",
+            bar_format="{desc} {n:.2f}/{total:.2f} s |{bar}|{postfix}",  # postfix: ", x0.9 real time, ..."
             mininterval=0.25,
         )
         self.latest: bytes | None = None
