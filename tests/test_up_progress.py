@@ -2,11 +2,14 @@
 and --render passed through to the sim. The bar's numbers are checked on a golden
 recording's sim/truth, the terminal behaviour on a real 1 s stack in a pseudo-terminal."""
 
+import fcntl
 import os
 import pty
 import re
 import select
+import struct
 import subprocess
+import termios
 from pathlib import Path
 
 import numpy as np
@@ -49,6 +52,8 @@ def test_up_draws_the_bar_on_a_terminal_and_renders_the_video(tmp_path, base_por
     """A real 1 s lockstep stack on a pseudo-terminal (its cost: one short stack run)."""
     video = tmp_path / "run.gif"
     fd, child_tty = pty.openpty()
+    # A terminal of 120 columns (a fresh pty reports 0, and tqdm then draws nothing).
+    fcntl.ioctl(child_tty, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 120, 0, 0))
     proc = subprocess.Popen(
         sbip_cmd(
             "up", "--duration", "1", "--base-port", str(base_port), "--namespace",

@@ -186,7 +186,9 @@ def compare_recordings(path_a: str | Path, path_b: str | Path, kpis: bool = True
         report["fields"] += [s.as_dict() for s in stats.values()]
     report["identical"] = (
         all(c["a"] == c["b"] for k, c in report["counts"].items() if is_sim_stamped(k))
-        and all(k["only_a"] == k["only_b"] == k["undecodable"] == 0 for k in report["keys"].values())
+        and all(
+            k["only_a"] == k["only_b"] == k["undecodable"] == 0 for k in report["keys"].values()
+        )
         and all(f["max_abs"] == 0.0 for f in report["fields"])
     )
     if kpis:
