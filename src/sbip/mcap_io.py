@@ -156,7 +156,7 @@ def check_recording(path: str | Path) -> RecordingStatus:
             with path.open("rb") as f:
                 if make_reader(f).get_summary() is None:
                     raise RecordingError(f"{path} is corrupt: it ends like MCAP but has no summary")
-        except _DAMAGED as exc:
+        except (*_DAMAGED, struct.error) as exc:
             raise RecordingError(f"{path} is corrupt: its summary cannot be read ({exc})") from None
         return RecordingStatus(path, True)
     stamps = [m.stamp for m in read_messages(path) if is_sim_stamped(m.key)]
