@@ -25,7 +25,7 @@ for minor in 3.12 3.13; do
     "$py" -m venv "$venv" || { code=1; continue; }
     "$venv/bin/python" -c 'import tomllib; print("\n".join(tomllib.load(open("pyproject.toml", "rb"))["project"]["dependencies"]))' > "$venv/requirements.txt"
     "$venv/bin/python" -m pip install -q -c constraints.txt -r "$venv/requirements.txt" \
-      pytest pytest-timeout hypothesis 2>&1 | grep -v "^\[notice\]" || true
+      pytest pytest-timeout hypothesis 2>&1 | grep -v "^\[notice\]\|^WARNING: Location" || true
     echo "$want" > "$venv/.sbip-deps"
     echo "pythons: built the $minor venv in $(( $(date +%s) - start )) s"
   fi

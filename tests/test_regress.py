@@ -291,7 +291,7 @@ def test_compare_deltas_match_direct_computation():
     assert entry["mean_abs"] == pytest.approx(diff.mean(), rel=1e-12)
     assert report["kpis"]["terrain_kp"] == {"a": 400.0, "b": 1.0e6, "b_minus_a": 1.0e6 - 400.0}
     out = run_sbip("compare", str(a), str(b), "--json", "--no-kpi")
-    assert out.returncode == 0, out.stderr
+    assert out.returncode == 1, out.stderr  # the recordings differ
     assert json.loads(out.stdout)["counts"]["robot/state"] == {"a": 401, "b": 401}
 
 
