@@ -3,8 +3,6 @@ to, the tolerance file, and a resolved config written back as TOML (``--live``).
 
 from __future__ import annotations
 
-import json
-import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -130,41 +128,3 @@ def recording_config(
     if cfg["mode"] != "lockstep":
         raise ConfigError(f"{path}: a {cfg['mode']} recording: regress needs lockstep")
     return cfg
-
-
-def _toml_value(value: Any) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, (int, float)):
-        if isinstance(value, float) and not math.isfinite(value):
-            return ("-" if value < 0 else "") + ("nan" if math.isnan(value) else "inf")
-        return repr(value)
-    if isinstance(value, str):
-        return json.dumps(value)  # a JSON string is a valid TOML basic string
-    if isinstance(value, list):
-        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
-    if isinstance(value, dict):
-        return (
-            "{" + ", ".join(f"{json.dumps(k)} = {_toml_value(v)}" for k, v in value.items()) + "}"
-        )
-    raise TypeError(f"cannot write {type(value).__name__} to TOML")
-
-
-def to_toml(cfg: dict[str, Any]) -> str:
-    """A resolved config (nested tables of scalars and lists) as TOML text."""
-    lines: list[str] = []
-
-    def table(prefix: str, data: dict[str, Any]) -> None:
-        subtables = []
-        for key, value in data.items():
-            if isinstance(value, dict):
-                subtables.append((key, value))
-            else:
-                lines.append(f"{json.dumps(key)} = {_toml_value(value)}")
-        for key, value in subtables:
-            name = f"{prefix}.{json.dumps(key)}" if prefix else json.dumps(key)
-            lines.append(f"\n[{name}]")
-            table(name, value)
-
-    table("", cfg)
-    return "\n".join(lines) + "\n"

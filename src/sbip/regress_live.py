@@ -10,6 +10,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+import tomli_w
+
 from sbip.config import deep_merge
 from sbip.due import seconds_to_ns
 from sbip.messages import MessageError, decode, type_for_key
@@ -21,7 +23,7 @@ from sbip.regress import (
     load_target,
     read_recording,
 )
-from sbip.regress_config import recording_config, to_toml
+from sbip.regress_config import recording_config
 
 
 def run_live(
@@ -51,7 +53,7 @@ def run_live(
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     with tempfile.TemporaryDirectory(prefix="sbip-regress-") as tmp:
         cfg_file = Path(tmp) / "config.toml"
-        cfg_file.write_text(to_toml(cfg))
+        cfg_file.write_text(tomli_w.dumps(cfg))
         log_file = (Path(tmp) / f"{service}.log").open("w+")
         flags = [
             "--robot",

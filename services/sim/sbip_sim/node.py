@@ -391,6 +391,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--render", default=None, help="write an offscreen video of the run (.gif or .mp4)"
     )
+    parser.add_argument(
+        "--viewer", action="store_true", help="MuJoCo's interactive viewer (needs a display)"
+    )
     return parser
 
 
@@ -414,6 +417,10 @@ def main(argv: list[str] | None = None) -> int:
                 width=int(sim_cfg["render_width"]),
                 height=int(sim_cfg["render_height"]),
             )
+        if args.viewer:
+            from sbip_sim.viewer import Outputs, Viewer
+
+            render = Outputs(render, Viewer(emulator))
         sim = SimNode(node, cfg, emulator, render)
         node.start()
         wait_for = endpoint_list(args.wait_for) or []
