@@ -138,7 +138,7 @@ def test_failed_runs_are_listed_not_averaged_and_make_the_exit_non_zero(tmp_path
     )  # fmt: skip
     assert res.returncode == 1, res.stdout + res.stderr
     assert res.stderr.count("FAILED anymal_c-fig8_t") == 2  # two terrains, one run each
-    assert "terrain.kp must be > 0" in res.stderr and "2 of 2 runs failed" in res.stderr
+    assert "terrain.kp: Expected `float` > 0.0" in res.stderr and "2 of 2 runs failed" in res.stderr
     summary = list(csv.DictReader((out / "summary.csv").open()))
     assert [(r["runs"], r["failed"]) for r in summary] == [("0", "1")] * 2
 
