@@ -21,9 +21,9 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   echo "setup: installing the stack into .venv"
   .venv/bin/python -m pip install -q --upgrade pip 2>&1 | grep -v "^WARNING: Location" || true
   .venv/bin/python -m pip install -q -e ".[model,plots,dev,cluster]" \
-    -e services/sim -e services/estimator -e services/planner -e services/wbc \
+    -e services/sim -e services/estimator -e services/planner -e services/wbc -e services/state \
     2>&1 | grep -v "^WARNING: Location" || true
-  .venv/bin/python -c "import sbip, sbip_sim, sbip_wbc, sbip_planner, sbip_estimator" \
+  .venv/bin/python -c "import sbip, sbip_sim, sbip_wbc, sbip_planner, sbip_estimator, sbip_state" \
     || { echo "setup: install failed" >&2; exit 1; }
   echo "$want" > "$stamp"
 fi

@@ -94,6 +94,30 @@ MESSAGES = {
             "dt": num("control period [s]"),
         },
     ),
+    "state_estimate": (
+        1,
+        "Proprioceptive base state (IMU, encoders, torques, contact schedule, terrain) from the state service; header.input_stamp is the robot/state it answers.",
+        {
+            "base_position": arr([3], "[m] world (the frame of sim/truth)"),
+            "base_quaternion": arr([4], "x y z w, base to world"),
+            "base_velocity": arr([3], "[m/s] world"),
+            "base_angular_velocity": arr([3], "[rad/s] world (the gyro rotated to the world)"),
+            "covariance": arr(
+                [9, 9],
+                "error covariance of (position [m], orientation [rad, world rotation vector], velocity [m/s]), world",
+            ),
+            "contact": arr(
+                ["nf"],
+                "stance set used: scheduled by the plan and confirmed by the estimated normal force",
+                "bool",
+            ),
+            "normal_force": arr(["nf"], "foot normal force estimated from the measured torques [N]"),
+            "penetration": arr(
+                ["nf"],
+                "the filter's penetration of each stance foot [m] (0 for the rigid contact model)",
+            ),
+        },
+    ),
     "terrain_estimate": (
         1,
         "Terrain plane and penetrations from the terrain estimator (paper IV-D).",

@@ -34,6 +34,25 @@ def add_common_args(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="soft = soft contact WBC (SC), rigid = rigid contact WBC (RC)",
     )
+    g.add_argument(
+        "--state-source",
+        choices=("mocap", "estimate"),
+        default=None,
+        help="base pose and twist for planner, wbc and estimator: mocap (robot/state) or "
+        "estimate (state/estimate of the state service, which then runs too)",
+    )
+    g.add_argument(
+        "--contact-model",
+        choices=("soft", "rigid"),
+        default=None,
+        help="stance feet of the state estimator: soft (they sink) or rigid (they stay)",
+    )
+    g.add_argument(
+        "--with-state",
+        action="store_true",
+        default=None,
+        help="run the state estimator even with --state-source mocap (to score it)",
+    )
     g.add_argument("--vx", type=float, default=None, help="heading velocity command [m/s]")
     g.add_argument("--vy", type=float, default=None, help="lateral velocity command [m/s]")
     g.add_argument("--yaw-rate", type=float, default=None, help="yaw rate command [rad/s]")
@@ -102,6 +121,9 @@ def overrides_from_args(args: argparse.Namespace) -> dict[str, Any]:
         "incline_deg": ("terrain", "incline_deg"),
         "planner": ("planner", "kind"),
         "wbc": ("wbc", "kind"),
+        "state_source": ("state", "source"),
+        "contact_model": ("state", "contact_model"),
+        "with_state": ("state", "run"),
         "vx": ("command", "vx"),
         "vy": ("command", "vy"),
         "yaw_rate": ("command", "yaw_rate"),

@@ -27,7 +27,8 @@ import zenoh
 from sbip.security import Identity, SecurityError, secure_endpoints, session_identity
 
 # Services in a stack, in the order that gives their port offset from bus.base_port.
-SERVICES = ("sim", "estimator", "planner", "wbc", "recorder")
+# Index = port offset from bus.base_port (new services go at the end: ports stay put).
+SERVICES = ("sim", "estimator", "planner", "wbc", "recorder", "state")
 # Session modes a service may run in ("router" is sbip router's own).
 MODES = ("peer", "client")
 
@@ -50,6 +51,7 @@ QOS_TABLE: dict[str, QoS] = {
     "clock": QoS(zenoh.Priority.REAL_TIME, True, zenoh.CongestionControl.BLOCK),
     "planner/plan": QoS(zenoh.Priority.INTERACTIVE_HIGH, True, zenoh.CongestionControl.BLOCK),
     "estimator/terrain": QoS(zenoh.Priority.INTERACTIVE_HIGH, True, zenoh.CongestionControl.BLOCK),
+    "state/estimate": QoS(zenoh.Priority.REAL_TIME, True, zenoh.CongestionControl.BLOCK),
     "operator/cmd_vel": QoS(zenoh.Priority.INTERACTIVE_HIGH, True, zenoh.CongestionControl.BLOCK),
     "sim/truth": QoS(zenoh.Priority.DATA, False, zenoh.CongestionControl.BLOCK),
 }

@@ -133,12 +133,24 @@ def validate(cfg: dict[str, Any]) -> None:
         raise ConfigError("rates.control_hz must be a multiple of rates.mpc_hz")
     _positive(cfg, "latency", "plan", allow_zero=True)
     _positive(cfg, "latency", "terrain", allow_zero=True)
+    _positive(cfg, "latency", "state", allow_zero=True)
     if cfg["planner"].get("kind") not in ("soft", "rigid"):
         raise ConfigError(
             f"planner.kind must be 'soft' or 'rigid', got {cfg['planner'].get('kind')!r}"
         )
     if cfg["wbc"].get("kind") not in ("soft", "rigid"):
         raise ConfigError(f"wbc.kind must be 'soft' or 'rigid', got {cfg['wbc'].get('kind')!r}")
+    state = cfg.get("state")
+    if state is None:
+        raise ConfigError("config section [state] is missing")
+    for key, allowed in (
+        ("source", ("mocap", "estimate")),
+        ("contact_model", ("soft", "rigid")),
+        ("terrain_source", ("config", "estimate")),
+        ("force_model", ("dynamic", "quasi_static")),
+    ):
+        if state.get(key) not in allowed:
+            raise ConfigError(f"state.{key} must be one of {allowed}, got {state.get(key)!r}")
     duration = cfg.get("duration")
     if not isinstance(duration, (int, float)) or duration <= 0:
         raise ConfigError(f"duration must be > 0 seconds, got {duration!r}")

@@ -31,6 +31,15 @@ from sbip.config import ConfigError
 CONTROLLERS = ("estimator", "planner", "wbc")
 
 
+def controllers(cfg: dict[str, Any]) -> tuple[str, ...]:
+    """The controller-side services of a run: the three controllers, and the state
+    estimator when they take their base state from it (``state.source = "estimate"``) or
+    it is asked for (``state.run``, ``--with-state``)."""
+    state = cfg.get("state", {})
+    wanted = state.get("source") == "estimate" or bool(state.get("run"))
+    return ("state", *CONTROLLERS) if wanted else CONTROLLERS
+
+
 def backend_targets() -> dict[str, str]:
     """Installed robot backends: name -> ``module:function`` (``sbip.backends`` group)."""
     return {ep.name: ep.value for ep in entry_points(group="sbip.backends")}
@@ -106,7 +115,7 @@ def recorder_command(
 ) -> list[str]:
     """The recorder's command line; ``standby``: the warm spare that takes over the next
     segment (told which on its stdin) when the recorder dies."""
-    expect = ",".join((*CONTROLLERS, backend_service(cfg)))
+    expect = ",".join((*controllers(cfg), backend_service(cfg)))
     extra = ["--standby"] if standby else []
     return service_command("recorder", [*flags, "--record", record, "--expect", expect, *extra])
 
@@ -114,11 +123,11 @@ def recorder_command(
 def stack_commands(cfg: dict[str, Any], flags: list[str], record: str) -> dict[str, list[str]]:
     """Every service of the stack and its command line, in start order."""
     cmds = {"recorder": recorder_command(flags, record, cfg)}
-    for name in CONTROLLERS:
+    for name in controllers(cfg):
         cmds[name] = service_command(name, flags)
     # The "sim" slot runs whichever backend the config selects.
     cmds["sim"] = service_command(
-        "robot", [*flags, "--wait-for", "recorder," + ",".join(CONTROLLERS)]
+        "robot", [*flags, "--wait-for", "recorder," + ",".join(controllers(cfg))]
     )
     return cmds
 
@@ -195,6 +204,7 @@ def run_stack(
     mode (its command watchdog) until ``--duration`` or Ctrl-C, as a robot must.
     """
     cmds = stack_commands(cfg, flags, record)
+    run_controllers = controllers(cfg)
     from sbip.security import stack_environment
 
     # [security] enabled: this run's credentials (SBIP_CREDENTIALS) for every process.
@@ -273,7 +283,7 @@ def run_stack(
             # anything else is a death.
             dead = [
                 n
-                for n in CONTROLLERS
+                for n in run_controllers
                 if by_name[n].popen.poll() not in (None, 0) and n not in reported
             ]
             for name in dead:
@@ -294,8 +304,8 @@ def run_stack(
                     reason = _last_line(log_dir, "sim")
                     failed.append(f"sim (exit {sim_code}{': ' + reason if reason else ''})")
                 break
-        _stop([by_name[n] for n in CONTROLLERS] + [by_name["sim"]], signal.SIGINT, 10.0)
-        for name in CONTROLLERS:
+        _stop([by_name[n] for n in run_controllers] + [by_name["sim"]], signal.SIGINT, 10.0)
+        for name in run_controllers:
             code = by_name[name].popen.returncode
             if code not in (0, -signal.SIGINT) and name not in reported:
                 failed.append(f"{name} (exit {code})")

@@ -144,7 +144,7 @@ def stack_manifests(backend_service: str = "sim") -> dict[str, Manifest]:
     """Every identity of a stack: the backend (the ``sim`` contract under the name it
     announces), the controllers, the recorder and the tools' identities."""
     out = {backend_service: service_manifest("sim").renamed(backend_service)}
-    for name in ("estimator", "planner", "wbc", *BUILTIN):
+    for name in ("estimator", "planner", "wbc", "state", *BUILTIN):
         out[name] = service_manifest(name)
     return out
 

@@ -36,6 +36,7 @@ KEY_TYPES: dict[str, str] = {
     "sim/truth": "sim_truth",
     "clock": "clock",
     "estimator/terrain": "terrain_estimate",
+    "state/estimate": "state_estimate",
     "planner/plan": "plan",
     "operator/cmd_vel": "cmd_vel",
 }

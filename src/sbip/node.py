@@ -151,6 +151,7 @@ class ServiceNode:
         self.seq: dict[str, int] = {}
         self.stop_event = threading.Event()
         self._inputs: dict[str, _Input] = {}
+        self._state_source = "mocap"
         self._cond = threading.Condition()
         self._states: queue.Queue = queue.Queue()
         self._wait_s = float(cfg.get("timeouts", {}).get("lockstep_wait", 30.0))
@@ -232,6 +233,19 @@ class ServiceNode:
                 self._cond.notify_all()
 
         self.bus.subscribe(key, _on)
+
+    def use_state_source(self) -> None:
+        """Take the base pose and twist from ``state/estimate`` when the config says
+        ``state.source = "estimate"`` (see ``sbip.state_source``); call before run_ticks."""
+        from sbip.state_source import ESTIMATE_KEY
+
+        self._state_source = str(self.cfg.get("state", {}).get("source", "mocap"))
+        if self._state_source == "estimate":
+            self.add_input(
+                ESTIMATE_KEY,
+                period=1.0 / float(self.cfg["rates"]["control_hz"]),
+                latency=float(self.cfg["latency"]["state"]),
+            )
 
     def subscribe_state(self) -> None:
         """Queue every valid ``robot/state`` (lockstep ticks on them in order)."""
@@ -425,6 +439,13 @@ class ServiceNode:
         inputs = {key: self.input_at(key, t_ns) for key in self._inputs}
         if self.stop_event.is_set():
             return
+        if self._state_source == "estimate":
+            from sbip.state_source import ESTIMATE_KEY, with_estimate
+
+            estimate = inputs.pop(ESTIMATE_KEY)
+            if estimate is None:  # realtime, before the first estimate: nothing to act on
+                return
+            state = with_estimate(state, estimate)
         outputs = tick(t_ns, state, inputs)
         for key, fields in outputs.items():
             self.publish(key, fields, t_ns, input_stamp=state["header"]["stamp"])

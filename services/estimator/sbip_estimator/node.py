@@ -113,4 +113,5 @@ def main(argv: list[str] | None = None) -> int:
     node.add_input(
         "planner/plan", period=1.0 / cfg["rates"]["mpc_hz"], latency=cfg["latency"]["plan"]
     )
+    node.use_state_source()  # state.source: mocap (robot/state) or state/estimate
     return node.run_ticks(period=1.0 / cfg["rates"]["control_hz"], tick=tick)

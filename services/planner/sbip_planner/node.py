@@ -168,4 +168,5 @@ def main(argv: list[str] | None = None) -> int:
             latency=cfg["latency"]["terrain"],
         )
     node.bus.subscribe("operator/cmd_vel", tick.on_cmd_vel)
+    node.use_state_source()  # state.source: mocap (robot/state) or state/estimate
     return node.run_ticks(period=1.0 / cfg["rates"]["mpc_hz"], tick=tick)

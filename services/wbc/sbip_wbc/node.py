@@ -490,6 +490,7 @@ def main(argv: list[str] | None = None) -> int:
             node.note = ticker.note()
         return {"robot/command": fields}
 
+    node.use_state_source()  # state.source: mocap (robot/state) or state/estimate
     code = node.run_ticks(1.0 / cfg["rates"]["control_hz"], tick)
     log.info("wbc: %s", ticker.note())
     return code

@@ -1,0 +1,1 @@
+"""Proprioceptive state estimator: contact-aided invariant EKF with soft stance feet."""
