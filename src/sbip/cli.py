@@ -231,6 +231,7 @@ def cmd_bench(argv: list[str]) -> int:
         "sim": "sbip_sim.bench:main",
         "stack": "sbip.bench_stack:main",
         "estimator": "sbip_estimator.bench:main",
+        "state": "sbip_state.bench:main",
     }
     if not argv or argv[0] not in benches:
         print(
@@ -247,7 +248,7 @@ COMMANDS = {
     "echo": (cmd_echo, "print decoded messages of a key"),
     "hz": (cmd_hz, "print the rate of a key"),
     "kpi": (_delegate("sbip.kpi_mcap:main"), "KPIs of a recording"),
-    "bench": (cmd_bench, "benchmarks: wbc, mpc, bus, sim, stack, estimator"),
+    "bench": (cmd_bench, "benchmarks: wbc, mpc, bus, sim, stack, estimator, state"),
     "experiment": (_delegate("sbip.experiments:main"), "run a paper experiment"),
     "replay": (_delegate("sbip.replay:main"), "publish a recording back onto Zenoh"),
     "regress": (_delegate("sbip.regress:main"), "check a service against a recording"),

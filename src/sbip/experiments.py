@@ -457,10 +457,16 @@ def _run_local(
 
 
 def main(argv: list[str] | None = None) -> int:
+    args_in = sys.argv[1:] if argv is None else argv
+    if args_in[:1] == ["state_estimator"]:  # its own flags: sbip.state_experiment
+        from sbip.state_experiment import main as state_main
+
+        return state_main(args_in[1:])
     p = argparse.ArgumentParser(
         prog="sbip experiment",
         description=__doc__.split("\n\n")[0],
-        epilog="example: sbip experiment table3 --runs 3 --out results/table3",
+        epilog="example: sbip experiment table3 --runs 3 --out results/table3 "
+        "(also: sbip experiment state_estimator --help)",
     )
     p.add_argument("name", choices=("table3", "fig8", "table4", "table5"))
     p.add_argument("--runs", type=int, default=3, help="runs per configuration (seeds 0..)")

@@ -44,30 +44,31 @@ TERRAIN_SOURCES = ("config", "estimate")
 
 @dataclass(frozen=True)
 class StateParams:
-    """Filter parameters (config section ``[state]``, see config/stack.toml).
+    """Filter parameters (config section ``[state]``: the values and their meaning are in
+    config/stack.toml).
 
     Standard deviations are per control tick for sensors (as the emulator's noise is
     given) and per second for random walks.
     """
 
-    contact_model: str = "soft"
-    gyro_std: float = 0.02  # [rad/s] per sample
-    accel_std: float = 0.2  # [m/s^2] per sample (sensor noise and vibration)
-    contact_walk_std: float = 0.02  # [m/s] random walk of a stance foot
-    sink_velocity_std_ratio: float = 0.3  # std of the predicted sink velocity / its size
-    encoder_std: float = 0.001  # [rad]
-    encoder_velocity_std: float = 0.02  # [rad/s]
-    kinematics_std: float = 0.003  # [m] foot position model error
-    foot_velocity_std: float = 0.03  # [m/s] stance foot velocity model error
-    imu_tilt_std: float = 0.005  # [rad] roll, pitch of the IMU orientation
-    imu_yaw_std: float = 0.2  # [rad] its yaw (may drift)
-    ground_update: bool = True
-    ground_std: float = 0.005  # [m] stance foot height below the start plane
-    swing_position_std: float = 1.0  # [m] a foot's contact point while in swing
-    contact_force_min: float = 10.0  # [N] normal force that confirms a scheduled stance
-    initial_velocity_std: float = 0.05  # [m/s]
-    initial_position_std: float = 0.01  # [m]
-    initial_orientation_std: float = 0.01  # [rad]
+    contact_model: str
+    gyro_std: float  # [rad/s] per sample
+    accel_std: float  # [m/s^2] per sample (sensor noise and vibration)
+    contact_walk_std: float  # [m/s] random walk of a stance foot
+    sink_velocity_std_ratio: float  # std of the predicted sink velocity / its size
+    encoder_std: float  # [rad]
+    encoder_velocity_std: float  # [rad/s]
+    kinematics_std: float  # [m] foot position model error
+    foot_velocity_std: float  # [m/s] stance foot velocity model error
+    imu_tilt_std: float  # [rad] roll, pitch of the IMU orientation
+    imu_yaw_std: float  # [rad] its yaw (may drift)
+    ground_update: bool
+    ground_std: float  # [m] stance foot height below the start plane
+    swing_position_std: float  # [m] a foot's contact point while in swing
+    contact_force_min: float  # [N] normal force that confirms a scheduled stance
+    initial_velocity_std: float  # [m/s]
+    initial_position_std: float  # [m]
+    initial_orientation_std: float  # [rad]
 
     @classmethod
     def from_config(cls, cfg: dict[str, Any], mass: float) -> StateParams:
@@ -422,12 +423,8 @@ class ContactEKF:
         noise = (ad * q_body) @ ad.T
         for i in range(self.n):
             j = 9 + 3 * i
-            speed = float(np.linalg.norm(u[i]))
-            sigma_n = p.sink_velocity_std_ratio * speed
             noise[j : j + 3, j : j + 3] += (p.contact_walk_std**2 * dt) * np.eye(3)
-            if speed > 0.0:
-                axis = u[i] / speed
-                noise[j : j + 3, j : j + 3] += (sigma_n * dt) ** 2 * np.outer(axis, axis)
+            noise[j : j + 3, j : j + 3] += self.sink_covariance(u[i]) * dt * dt
         self.cov = phi @ self.cov @ phi.T + noise
         # A foot in swing has no contact point: forget it (uncorrelated, uninformed).
         for i in range(self.n):
@@ -437,6 +434,14 @@ class ContactEKF:
             self.cov[j : j + 3, :] = 0.0
             self.cov[:, j : j + 3] = 0.0
             self.cov[j : j + 3, j : j + 3] = np.eye(3) * p.swing_position_std**2
+
+    def sink_covariance(self, u: np.ndarray) -> np.ndarray:
+        """World covariance [m^2/s^2] of a predicted sink velocity ``u``: a standard
+        deviation of ``sink_velocity_std_ratio`` x |u| along u (force and kp, kd errors)."""
+        speed_sq = float(u @ u)
+        if speed_sq == 0.0:
+            return np.zeros((3, 3))
+        return self.params.sink_velocity_std_ratio**2 * np.outer(u, u)
 
     def _update(
         self, feet: FootMeasurements, stance: np.ndarray, u: np.ndarray, imu_rotation: np.ndarray
@@ -453,7 +458,7 @@ class ContactEKF:
             rows_r.append(velocity_residual(x, feet.velocity[i], u[i]))
             rows_h.append(velocity_jacobian(self.n, u[i]))
             cov_v = feet.velocity_cov[i] + np.eye(3) * p.foot_velocity_std**2
-            blocks_n.append(r_mat @ cov_v @ r_mat.T)
+            blocks_n.append(r_mat @ cov_v @ r_mat.T + self.sink_covariance(u[i]))
             if p.ground_update:
                 rows_r.append(
                     np.array([ground_residual(x, i, self.plane_normal, self.plane_offset, self.delta[i])])
