@@ -358,3 +358,14 @@ def test_regress_fills_config_keys_added_after_recording(tmp_path, tolerances):
     result = run_regress(dst, "wbc", tolerances, max_ticks=10)
     assert result.ok, result.notes
     assert any("wbc.sigma" in n for n in result.notes)
+
+
+@pytest.mark.parametrize("service", ("state", *SERVICES))
+def test_regress_reproduces_the_state_estimate_golden(service, tolerances):
+    """anymal_soft_state: noise on, controllers fed by state/estimate (--state-source
+    estimate). The state service reproduces its estimates, and each controller its
+    outputs from the recorded estimates written over the base fields, as its node does."""
+    result = run_regress(golden("anymal_soft_state"), service, tolerances)
+    assert result.ok, [f.as_dict() for f in result.failures] + result.notes
+    assert result.ticks == result.compared == TICKS.get(service, 401)
+    assert max(f.max_abs for f in result.fields) <= 1e-9

@@ -23,10 +23,13 @@ declare -A RUNS=(
   [solo12_soft]="--robot solo12 --terrain soft_solo --wbc soft --planner soft"
   # SOLO12, RC+RP on rigid ground.
   [solo12_rigid]="--robot solo12 --terrain rigid --wbc rigid --planner rigid"
+  # ANYmal C SC+SP on soft ground with sensor noise, fed by the state estimator
+  # (--state-source estimate): sbip regress ... --service state (and the controllers).
+  [anymal_soft_state]="--robot anymal_c --terrain soft_anymal --wbc soft --planner soft --noise --seed 1 --state-source estimate"
 )
 
 names=("$@")
-[ ${#names[@]} -eq 0 ] && names=(anymal_soft anymal_rigid solo12_soft solo12_rigid)
+[ ${#names[@]} -eq 0 ] && names=(anymal_soft anymal_rigid solo12_soft solo12_rigid anymal_soft_state)
 mkdir -p "$OUT"
 for name in "${names[@]}"; do
   flags=${RUNS[$name]:?unknown golden $name (known: ${!RUNS[*]})}

@@ -174,6 +174,50 @@ def ablations() -> list[str]:
     return parts
 
 
+def state_estimator() -> list[str]:
+    """The proprioceptive state estimator's validation (results/state_estimator)."""
+    path = ROOT / "results" / "state_estimator" / "summary.json"
+    if not path.is_file():
+        return [
+            "## State estimator\n\nNot run yet in this revision "
+            "(`sbip experiment state_estimator`).\n"
+        ]
+    summary = json.loads(path.read_text())
+    t = summary["targets"]
+    rows = [
+        "| robot | terrain | runs | falls | v RMSE [m/s] mean (max) | target | rigid model v RMSE | "
+        "soft model gain | height err max [cm] | yaw drift max [deg] | NEES (3 dof) | met |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for c in summary["conditions"]:
+        soft = c["terrain"] != "rigid"
+        rows.append(
+            f"| {c['robot']} | {c['terrain']} | {c['runs']} | {c['fell']} | "
+            f"{c['velocity_rmse_mean']:.4f} ({c['velocity_rmse_max']:.4f}) | "
+            f"<= {c['velocity_rmse_target']:g} | {c['rigid_model_velocity_rmse_mean']:.4f} | "
+            f"{c['soft_model_gain'] * 100:+.0f} %{' (>= +30 %)' if soft else ''} | "
+            f"{c['height_error_max'] * 100:.2f} | {c['yaw_drift_deg_max']:.2f} | "
+            f"{c['nees_mean']:.2f} | {'yes' if c['met'] else '**no**'} |"
+        )
+    return [
+        "\n".join(
+            [
+                "## State estimator\n",
+                "Command: `sbip experiment state_estimator` (SC+SP, `--noise`, "
+                f"{summary['duration']:g} s walks at 0.15 m/s, planner, WBC and terrain "
+                "estimator fed by `state/estimate` with the soft contact model; 3 seeds). "
+                "The rigid contact model is scored by re-running the state service's tick "
+                'with `contact_model = "rigid"` on the same recorded sensor data. '
+                f"Targets: height error <= {t['height_error'] * 100:g} cm and yaw drift <= "
+                f"{t['yaw_drift_deg']:g} deg after the walk; on soft ground the soft model's "
+                f"velocity RMSE at least {t['soft_model_gain'] * 100:g} % below the rigid one's.\n",
+                *rows,
+                "",
+            ]
+        )
+    ]
+
+
 def results_md() -> str:
     """The text of docs/RESULTS.md."""
     parts = [Path(ROOT / "docs" / "results_intro.md").read_text()]
@@ -228,6 +272,7 @@ def results_md() -> str:
             section.append(f"![{png.stem}](../results/{name}/{png.name})\n")
         parts.append("\n".join(section))
     parts += ablations()
+    parts += state_estimator()
     discussion = Path(ROOT / "docs" / "results_discussion.md").read_text()
     discussion = re.sub(r"<!--.*?-->\n*", "", discussion, flags=re.S)  # notes for its editors
     parts.append(expand_figures(discussion))

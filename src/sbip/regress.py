@@ -389,14 +389,24 @@ def run_regress(
     result = RegressResult(str(path), service, "in-process", overrides=overrides)
     cfg = recording_config(path, overrides, result.notes)
     target = load_target(service, cfg)
-    keys = {*target.inputs, *target.outputs, *target.async_inputs}
+    # state.source = "estimate": the node writes state/estimate over the state's base pose
+    # and twist before the tick (sbip.node.ServiceNode.use_state_source); so does this.
+    from sbip.state_source import ESTIMATE_KEY, with_estimate
+
+    on_estimate = (
+        cfg.get("state", {}).get("source") == "estimate" and ESTIMATE_KEY not in target.outputs
+    )
+    inputs_timing = dict(target.inputs)
+    if on_estimate:
+        inputs_timing[ESTIMATE_KEY] = (1.0 / cfg["rates"]["control_hz"], cfg["latency"]["state"])
+    keys = {*inputs_timing, *target.outputs, *target.async_inputs}
     states, streams = read_recording(path, keys)
     if not states:
         raise ConfigError(f"{path}: no {STATE_KEY} messages")
     for key in target.outputs:
         if not streams[key].records:
             raise ConfigError(f"{path}: no {key} messages: was {service} running?")
-    timing = {k: (seconds_to_ns(p), seconds_to_ns(lat)) for k, (p, lat) in target.inputs.items()}
+    timing = {k: (seconds_to_ns(p), seconds_to_ns(lat)) for k, (p, lat) in inputs_timing.items()}
     period_ns = seconds_to_ns(target.period)
     pending = sorted(
         (r for k in target.async_inputs for r in streams[k].records.values()),
@@ -440,6 +450,11 @@ def run_regress(
             rejected_states += 1  # the node rejects it at the boundary: no tick
             continue
         state["_recv_ns"] = rec.log_time
+        if on_estimate:
+            estimate = inputs.pop(ESTIMATE_KEY)
+            if estimate is None:
+                continue  # the node ticks only on an estimate
+            state = with_estimate(state, estimate)
         outputs = target.tick(t_ns, state, inputs)
         ticked.add(t_ns)
         result.ticks += 1

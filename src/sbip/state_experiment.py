@@ -83,9 +83,7 @@ def run_condition(
     """One closed-loop run on the estimate, scored, and its rigid-model re-filter."""
     from sbip.experiments import RunSpec, run_one
 
-    spec = RunSpec(
-        "state_estimator", robot, terrain, "SC+SP", seed, 0.15, duration
-    )
+    spec = RunSpec("state_estimator", robot, terrain, "SC+SP", seed, 0.15, duration)
     row = run_one(spec, out_dir, timeout, extra_args=("--noise", "--state-source", "estimate"))
     mcap = Path(row["mcap"])
     try:
@@ -148,14 +146,19 @@ def main(argv: list[str] | None = None) -> int:
     )
     args = p.parse_args(argv)
     if args.runs < 1 or args.jobs < 1 or args.duration <= 0:
-        print("sbip experiment state_estimator: --runs, --jobs >= 1, --duration > 0", file=sys.stderr)
+        print(
+            "sbip experiment state_estimator: --runs, --jobs >= 1, --duration > 0", file=sys.stderr
+        )
         return 2
     conditions = [(r, t) for r, t, _ in CONDITIONS]
     if args.only:
         wanted = [tuple(c.split(":")) for c in args.only.split(",")]
         bad = [w for w in wanted if w not in conditions]
         if bad:
-            print(f"sbip experiment state_estimator: unknown --only {bad}; known {conditions}", file=sys.stderr)
+            print(
+                f"sbip experiment state_estimator: unknown --only {bad}; known {conditions}",
+                file=sys.stderr,
+            )
             return 2
         conditions = wanted
     out_dir = Path(args.out)
@@ -186,5 +189,7 @@ def main(argv: list[str] | None = None) -> int:
             f"h {c['height_error_max'] * 100:.2f} cm yaw {c['yaw_drift_deg_max']:.2f} deg "
             f"NEES {c['nees_mean']:.1f} fell {c['fell']}/{c['runs']} {'met' if c['met'] else 'NOT met'}"
         )
-    print(f"sbip experiment state_estimator: {len(rows)} runs in {time.monotonic() - t0:.0f} s; {out_dir}/summary.json")
+    print(
+        f"sbip experiment state_estimator: {len(rows)} runs in {time.monotonic() - t0:.0f} s; {out_dir}/summary.json"
+    )
     return 0 if all(r["exit"] == 0 for r in rows) else 1

@@ -37,7 +37,11 @@ def matched_pairs(path: str | Path) -> list[tuple[dict, dict]]:
         else:
             estimates.append(msg)
     estimates.sort(key=lambda m: m["header"]["input_stamp"])
-    return [(e, truth[e["header"]["input_stamp"]]) for e in estimates if e["header"]["input_stamp"] in truth]
+    return [
+        (e, truth[e["header"]["input_stamp"]])
+        for e in estimates
+        if e["header"]["input_stamp"] in truth
+    ]
 
 
 def chi2_mean_bounds(dof: int, samples: int, level: float = 0.95) -> tuple[float, float]:
@@ -59,7 +63,9 @@ def score_state(path: str | Path, skip_s: float = 0.0, window: int = 20) -> dict
     and NEES (the filter's initial transient)."""
     pairs = matched_pairs(path)
     if not pairs:
-        raise ValueError(f"{path}: no state/estimate matched to sim/truth (was the state service running?)")
+        raise ValueError(
+            f"{path}: no state/estimate matched to sim/truth (was the state service running?)"
+        )
     t = np.array([e["header"]["input_stamp"] for e, _ in pairs]) / 1e9
     ev = np.array([e["base_velocity"] - tr["base_velocity"] for e, tr in pairs])
     keep = t >= skip_s

@@ -97,12 +97,19 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.ticks < 20:
         parser.error("--ticks must be >= 20")
-    results = {robot: run_case(resolve(robot), args.ticks) for robot in args.robot or ["anymal_c", "solo12"]}
+    results = {
+        robot: run_case(resolve(robot), args.ticks)
+        for robot in args.robot or ["anymal_c", "solo12"]
+    }
     if args.json:
         print(json.dumps({"cases": results}, indent=2))
         return 0
-    print(f"state estimator benchmark, {args.ticks} control ticks per robot [us] (target p99 <= 300)")
-    print(f"{'robot':10s} {'tick p50':>9s} {'p99':>7s} {'max':>7s} {'cpu p50':>8s} {'p99':>7s} {'stance':>7s}")
+    print(
+        f"state estimator benchmark, {args.ticks} control ticks per robot [us] (target p99 <= 300)"
+    )
+    print(
+        f"{'robot':10s} {'tick p50':>9s} {'p99':>7s} {'max':>7s} {'cpu p50':>8s} {'p99':>7s} {'stance':>7s}"
+    )
     for name, r in results.items():
         w, c = r["tick"], r["tick_cpu"]
         print(

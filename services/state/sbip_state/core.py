@@ -257,9 +257,7 @@ def ground_jacobian(x: GroupState, i: int, normal: np.ndarray) -> np.ndarray:
     return h
 
 
-def sink_step(
-    delta: float, force: float, kp: float, kd: float, dt: float
-) -> tuple[float, float]:
+def sink_step(delta: float, force: float, kp: float, kd: float, dt: float) -> tuple[float, float]:
     """Penetration after ``dt`` of f = kp delta + kd delta_dot under a constant normal
     force (exact), and the mean penetration rate over the step: (delta', rate)."""
     force = max(force, 0.0)
@@ -409,7 +407,11 @@ class ContactEKF:
 
     # ---- internals ------------------------------------------------------------------
     def _predict(
-        self, gyro: np.ndarray, accel_world: np.ndarray, u: np.ndarray, stance: np.ndarray,
+        self,
+        gyro: np.ndarray,
+        accel_world: np.ndarray,
+        u: np.ndarray,
+        stance: np.ndarray,
         dt: float,
     ) -> None:
         p = self.params
@@ -461,7 +463,9 @@ class ContactEKF:
             blocks_n.append(r_mat @ cov_v @ r_mat.T + self.sink_covariance(u[i]))
             if p.ground_update:
                 rows_r.append(
-                    np.array([ground_residual(x, i, self.plane_normal, self.plane_offset, self.delta[i])])
+                    np.array(
+                        [ground_residual(x, i, self.plane_normal, self.plane_offset, self.delta[i])]
+                    )
                 )
                 rows_h.append(ground_jacobian(x, i, self.plane_normal))
                 blocks_n.append(np.array([[p.ground_std**2]]))

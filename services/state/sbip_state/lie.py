@@ -23,11 +23,7 @@ def so3_exp(theta: np.ndarray) -> np.ndarray:
     k = skew(theta)
     if angle < _SMALL:
         return np.eye(3) + k + 0.5 * k @ k
-    return (
-        np.eye(3)
-        + (np.sin(angle) / angle) * k
-        + ((1.0 - np.cos(angle)) / angle**2) * k @ k
-    )
+    return np.eye(3) + (np.sin(angle) / angle) * k + ((1.0 - np.cos(angle)) / angle**2) * k @ k
 
 
 def so3_log(rotation: np.ndarray) -> np.ndarray:

@@ -118,7 +118,9 @@ class StateTick:
         ekf = self.filter
         try:
             if not ekf.initialised:
-                feet = self.kinematics.measure(imu_rotation, np.zeros(3), gyro, joint_q, joint_v, tau)
+                feet = self.kinematics.measure(
+                    imu_rotation, np.zeros(3), gyro, joint_q, joint_v, tau
+                )
                 ekf.initialise(imu_rotation, feet, self.base_xy, self.foot_height)
                 est = ekf.current(gyro, feet.force @ normal)
             else:

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from sbip_state import core
 from sbip_state.core import GroupState, local, retract
 from sbip_state.lie import matrix_to_quat, quat_to_matrix, so3_exp, so3_log

@@ -14,10 +14,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from sbip.config import resolve
 from sbip_state.core import GRAVITY, ContactEKF, FootMeasurements, StateParams
 from sbip_state.lie import so3_exp, so3_log, yaw_of
+
+from sbip.config import resolve
 from sbip.state_kpi import chi2_mean_bounds
 
 DT = 0.005
@@ -31,8 +31,16 @@ MASS = 50.0
 
 def base_pose(t: float) -> tuple[np.ndarray, np.ndarray]:
     """Truth base position [m] and rotation at ``t``."""
-    p = np.array([0.3 * t, 0.02 * np.sin(2 * np.pi * 2.5 * t), 0.45 + 0.01 * np.sin(2 * np.pi * 5 * t)])
-    angles = np.array([0.03 * np.sin(2 * np.pi * 2.5 * t), 0.02 * np.sin(2 * np.pi * 5 * t), 0.1 * np.sin(0.5 * t)])
+    p = np.array(
+        [0.3 * t, 0.02 * np.sin(2 * np.pi * 2.5 * t), 0.45 + 0.01 * np.sin(2 * np.pi * 5 * t)]
+    )
+    angles = np.array(
+        [
+            0.03 * np.sin(2 * np.pi * 2.5 * t),
+            0.02 * np.sin(2 * np.pi * 5 * t),
+            0.1 * np.sin(0.5 * t),
+        ]
+    )
     e = np.eye(3)
     r = so3_exp(e[2] * angles[2]) @ so3_exp(e[1] * angles[1]) @ so3_exp(e[0] * angles[0])
     return p, r
@@ -133,7 +141,17 @@ def run_filter(ticks, model: str, kp: float, kd: float):
     errors, covs = [], []
     normal = np.array([0.0, 0.0, 1.0])
     for tk in ticks[1:]:
-        est = ekf.step(DT, tk["gyro"], tk["accel"], tk["imu_rotation"], tk["feet"], tk["stance"], normal, kp, kd)
+        est = ekf.step(
+            DT,
+            tk["gyro"],
+            tk["accel"],
+            tk["imu_rotation"],
+            tk["feet"],
+            tk["stance"],
+            normal,
+            kp,
+            kd,
+        )
         errors.append(est.velocity - tk["v"])
         covs.append(est.covariance[6:9, 6:9])
     last = ticks[-1]
