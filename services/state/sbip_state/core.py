@@ -35,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from sbip_state.lie import matrix_to_quat, skew, so3_exp, so3_left_jacobian, so3_log
+from sbip_state.lie import cross, matrix_to_quat, skew, so3_exp, so3_left_jacobian, so3_log
 
 GRAVITY = 9.81  # [m/s^2]
 CONTACT_MODELS = ("soft", "rigid")
@@ -252,7 +252,7 @@ def ground_residual(
 def ground_jacobian(x: GroupState, i: int, normal: np.ndarray) -> np.ndarray:
     """H of :func:`ground_residual`: theta: (d_i x n)^T, d_i: n^T."""
     h = np.zeros((1, dim(x.contacts.shape[0])))
-    h[0, 0:3] = np.cross(x.contacts[i], normal)
+    h[0, 0:3] = cross(x.contacts[i], normal)
     h[0, 9 + 3 * i : 12 + 3 * i] = normal
     return h
 

@@ -14,7 +14,7 @@ import numpy as np
 
 from sbip.robot_model import RobotModel
 from sbip_state.core import FootMeasurements
-from sbip_state.lie import matrix_to_quat
+from sbip_state.lie import cross, matrix_to_quat
 
 
 class LegKinematics:
@@ -102,7 +102,7 @@ class LegKinematics:
             r_base = rt @ self.data.oMf[fid].translation
             positions[i] = r_base
             position_cov[i] = self.var_q * (j_leg @ j_leg.T)
-            velocities[i] = np.cross(gyro, r_base) + j_leg @ joint_v[cols]
+            velocities[i] = cross(gyro, r_base) + j_leg @ joint_v[cols]
             r_skew = np.array(
                 [[0.0, -r_base[2], r_base[1]], [r_base[2], 0.0, -r_base[0]],
                  [-r_base[1], r_base[0], 0.0]]

@@ -24,7 +24,7 @@ from sbip.node import NS_PER_S, ServiceNode, all_finite, setup_logging
 from sbip.robot_model import build_robot_model
 from sbip_state.core import GRAVITY, ContactEKF, Estimate, StateParams
 from sbip_state.kinematics import LegKinematics
-from sbip_state.lie import quat_to_matrix
+from sbip_state.lie import cross, quat_to_matrix
 
 log = logging.getLogger("sbip")
 
@@ -161,7 +161,7 @@ class StateTick:
         acc = np.empty(6 + len(self._last_joint_v))
         # Spatial acceleration of the free flyer: classical acceleration minus omega x v.
         classical = state["imu_linear_acceleration"] + rotation.T @ np.array([0.0, 0.0, -GRAVITY])
-        acc[0:3] = classical - np.cross(gyro, velocity_in_base)
+        acc[0:3] = classical - cross(gyro, velocity_in_base)
         acc[3:6] = (gyro - self._last_gyro) / dt
         acc[6:] = (state["v"][6:] - self._last_joint_v) / dt
         return acc
