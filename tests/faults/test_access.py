@@ -293,6 +293,7 @@ def test_rules_allow_each_key_to_its_declared_writer_only():
             "clock",
             "planner/plan",
             "estimator/terrain",
+            "state/estimate",
             "operator/cmd_vel",
         )
     }
@@ -303,6 +304,7 @@ def test_rules_allow_each_key_to_its_declared_writer_only():
         "clock": ["sim"],
         "planner/plan": ["planner"],
         "estimator/terrain": ["estimator"],
+        "state/estimate": ["state"],
         "operator/cmd_vel": ["operator"],
     }
     assert "observer-put-in" not in rules  # read-only
