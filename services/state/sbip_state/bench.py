@@ -10,12 +10,12 @@ largest update). Prints p50, p99 and max in microseconds, wall and thread CPU ti
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from typing import Any
 
 import numpy as np
 
+from sbip.bench_context import BenchContext, add_output_args, emit
 from sbip.config import resolve
 from sbip.robot_model import build_robot_model
 from sbip_state.node import StateTick
@@ -93,16 +93,16 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="sbip bench state", description=__doc__.splitlines()[0])
     parser.add_argument("--robot", action="append", help="robot config name (repeatable)")
     parser.add_argument("--ticks", type=int, default=4000, help="control ticks per robot")
-    parser.add_argument("--json", action="store_true", help="print JSON")
+    add_output_args(parser)
     args = parser.parse_args(argv)
     if args.ticks < 20:
         parser.error("--ticks must be >= 20")
+    ctx = BenchContext("state", argv)
     results = {
         robot: run_case(resolve(robot), args.ticks)
         for robot in args.robot or ["anymal_c", "solo12"]
     }
-    if args.json:
-        print(json.dumps({"cases": results}, indent=2))
+    if emit(ctx, {"ticks": args.ticks, "cases": results}, args):
         return 0
     print(
         f"state estimator benchmark, {args.ticks} control ticks per robot [us] (target p99 <= 300)"
