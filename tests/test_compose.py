@@ -199,9 +199,10 @@ def test_start_and_stop_order():
     services = load_compose()["services"]
     deps = {name: svc.get("depends_on", {}) for name, svc in services.items()}
     assert deps["recorder"] == {}
-    for name in controllers():
+    stack = controllers(resolve("anymal_c"))  # compose runs the motion-capture stack
+    for name in stack:
         assert deps[name] == {"recorder": {"condition": "service_healthy"}}, name
-    assert deps["sim"] == {n: {"condition": "service_healthy"} for n in ("recorder", *controllers())}
+    assert deps["sim"] == {n: {"condition": "service_healthy"} for n in ("recorder", *stack)}
     # Every service waits for (so outlives) nothing but the recorder's health.
     grace = {name: _grace_s(svc["stop_grace_period"]) for name, svc in services.items()}
     assert grace["recorder"] >= 10.0 and grace["recorder"] >= max(grace.values())

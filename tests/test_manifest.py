@@ -20,17 +20,21 @@ from sbip.regress import load_target
 
 
 def test_stack_services_ports_and_start_order():
-    assert stack_services() == ("sim", "estimator", "planner", "wbc", "recorder")
-    assert controllers() == ("estimator", "planner", "wbc")
+    assert stack_services() == ("sim", "estimator", "planner", "wbc", "recorder", "state")
     cfg = resolve("anymal_c")
+    assert controllers(cfg) == ("estimator", "planner", "wbc")
+    on_estimate = resolve("anymal_c", overrides={"state": {"source": "estimate"}})
+    assert controllers(on_estimate) == ("state", "estimator", "planner", "wbc")
     base = cfg["bus"]["base_port"]
     ports = [int(service_endpoint(cfg["bus"], s).rsplit(":", 1)[1]) for s in stack_services()]
-    assert ports == [base + i for i in range(5)]
+    assert ports == [base + i for i in range(6)]
     wbc = bus_settings(cfg["bus"], "wbc")
     assert wbc.listen == (service_endpoint(cfg["bus"], "wbc"),)
-    assert len(wbc.connect) == 4
+    assert len(wbc.connect) == 5
     commands = stack_commands(cfg, [], "run.mcap")
-    assert list(commands) == ["recorder", *controllers(), "sim"]
+    assert list(commands) == ["recorder", *controllers(cfg), "sim"]
+    commands = stack_commands(on_estimate, [], "run.mcap")
+    assert list(commands) == ["recorder", "state", "estimator", "planner", "wbc", "sim"]
 
 
 def test_declared_types_are_the_keys_types_and_have_schemas():

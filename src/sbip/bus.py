@@ -49,6 +49,7 @@ QOS_TABLE: dict[str, QoS] = {
     "clock": QoS(zenoh.Priority.REAL_TIME, True, zenoh.CongestionControl.BLOCK),
     "planner/plan": QoS(zenoh.Priority.INTERACTIVE_HIGH, True, zenoh.CongestionControl.BLOCK),
     "estimator/terrain": QoS(zenoh.Priority.INTERACTIVE_HIGH, True, zenoh.CongestionControl.BLOCK),
+    "state/estimate": QoS(zenoh.Priority.REAL_TIME, True, zenoh.CongestionControl.BLOCK),
     "operator/cmd_vel": QoS(zenoh.Priority.INTERACTIVE_HIGH, True, zenoh.CongestionControl.BLOCK),
     "sim/truth": QoS(zenoh.Priority.DATA, False, zenoh.CongestionControl.BLOCK),
 }

@@ -174,6 +174,7 @@ def cmd_bench(argv: list[str]) -> int:
         "sim": "sbip_sim.bench:main",
         "stack": "sbip.bench_stack:main",
         "estimator": "sbip_estimator.bench:main",
+        "state": "sbip_state.bench:main",
     }
     if not argv or argv[0] not in benches:
         print(
@@ -193,7 +194,7 @@ COMMANDS = {
     "teleop": (_delegate("sbip.teleop:run"), "drive the robot from the keyboard"),
     "info": (_delegate("sbip.info:main"), "what a recording holds (like ros2 bag info)"),
     "kpi": (_delegate("sbip.kpi_mcap:main"), "KPIs of a recording"),
-    "bench": (cmd_bench, "benchmarks: wbc, mpc, bus, sim, stack, estimator"),
+    "bench": (cmd_bench, "benchmarks: wbc, mpc, bus, sim, stack, estimator, state"),
     "experiment": (_delegate("sbip.experiments:main"), "run a paper experiment"),
     "replay": (_delegate("sbip.replay:main"), "publish a recording back onto Zenoh"),
     "regress": (_delegate("sbip.regress:main"), "check a service against a recording"),

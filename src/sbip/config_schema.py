@@ -47,6 +47,9 @@ class Latency(Section, kw_only=True):
 
     plan: Annotated[NonNeg, doc("[s] planner/plan as read by the WBC and the estimator")]
     terrain: Annotated[NonNeg, doc("[s] estimator/terrain as read by the WBC and the planner")]
+    state: Annotated[
+        NonNeg, doc("[s] state/estimate as read by the controllers with state.source = estimate")
+    ]
 
 
 class Timeouts(Section, kw_only=True):
@@ -460,6 +463,61 @@ class Estimator(Section, kw_only=True):
     ] = False
 
 
+class State(Section, kw_only=True):
+    """The proprioceptive state estimator (services/state/README.md)."""
+
+    source: Annotated[
+        Literal["mocap", "estimate"],
+        doc("where planner, wbc and estimator take the base pose and twist (--state-source)"),
+    ] = "mocap"
+    run: Annotated[
+        bool, doc("start the state service with sbip up even when source = mocap")
+    ] = False
+    contact_model: Annotated[
+        Literal["soft", "rigid"],
+        doc("soft: stance feet sink (terrain spring-damper) | rigid: stance feet still"),
+    ] = "soft"
+    force_model: Annotated[
+        Literal["dynamic", "quasi_static"],
+        doc("foot forces from the torques: inverse dynamics (IMU, differenced velocities) or static"),
+    ] = "dynamic"
+    terrain_source: Annotated[
+        Literal["config", "estimate"],
+        doc("kp, kd of the sink model: [terrain] or the terrain estimator's online estimate"),
+    ] = "config"
+    initial_base_xy: Annotated[
+        Annotated[list[float], Meta(min_length=2, max_length=2)],
+        doc("[m] base x, y at start (not observable from proprioception)"),
+    ] = msgspec.field(default_factory=lambda: [0.0, 0.0])
+    contact_force_ratio: Annotated[
+        NonNeg, doc("a scheduled stance counts once its estimated normal force exceeds this x m g")
+    ] = 0.02
+    gyro_std: Annotated[Pos, doc("[rad/s] per sample")] = 0.02
+    accel_std: Annotated[Pos, doc("[m/s^2] per sample (sensor noise and vibration)")] = 0.2
+    contact_walk_std: Annotated[
+        Pos, doc("[m/s^(1/2)] random walk of a stance foot's contact point")
+    ] = 0.02
+    sink_velocity_std_ratio: Annotated[
+        Pos, doc("std of the predicted sink velocity / its size (NEES about 3, ANYmal soft run)")
+    ] = 0.2
+    encoder_std: Annotated[Pos, doc("[rad]")] = 0.001
+    encoder_velocity_std: Annotated[Pos, doc("[rad/s]")] = 0.02
+    kinematics_std: Annotated[Pos, doc("[m] foot position model error")] = 0.003
+    foot_velocity_std: Annotated[
+        Pos, doc("[m/s] stance foot velocity model error (rolling, slip)")
+    ] = 0.02
+    imu_tilt_std: Annotated[Pos, doc("[rad] roll, pitch of the IMU's orientation")] = 0.005
+    imu_yaw_std: Annotated[Pos, doc("[rad] its yaw, which may drift: a loose anchor")] = 0.2
+    ground_update: Annotated[
+        bool, doc("stance feet lie their penetration below the plane found under the feet at start")
+    ] = True
+    ground_std: Annotated[Pos, doc("[m]")] = 0.005
+    swing_position_std: Annotated[Pos, doc("[m] a swing foot's contact point: forgotten")] = 1.0
+    initial_velocity_std: Annotated[Pos, doc("[m/s]")] = 0.05
+    initial_position_std: Annotated[Pos, doc("[m]")] = 0.01
+    initial_orientation_std: Annotated[Pos, doc("[rad]")] = 0.01
+
+
 class Config(Section, kw_only=True):
     """One run's configuration (what `sbip.config.resolve` returns, as a dict)."""
 
@@ -483,3 +541,4 @@ class Config(Section, kw_only=True):
     planner: Planner
     wbc: Wbc
     estimator: Estimator = msgspec.field(default_factory=Estimator)
+    state: State = msgspec.field(default_factory=State)

@@ -30,10 +30,14 @@ from sbip.config import ConfigError
 from sbip.manifest import services_with_role
 
 
-def controllers() -> tuple[str, ...]:
-    """The controller services (their manifests' role), in port order: started after the
-    recorder, before the backend."""
-    return services_with_role("controller")
+def controllers(cfg: dict[str, Any]) -> tuple[str, ...]:
+    """The controller-side services of a run (their manifests' role), in port order:
+    started after the recorder, before the backend. The state estimator (role ``state``)
+    comes first when the controllers take their base state from it
+    (``state.source = "estimate"``) or it is asked for (``state.run``, ``--with-state``)."""
+    wanted = cfg["state"]["source"] == "estimate" or bool(cfg["state"]["run"])
+    state = services_with_role("state") if wanted else ()
+    return (*state, *services_with_role("controller"))
 
 
 def backend_targets() -> dict[str, str]:
@@ -111,7 +115,7 @@ def recorder_command(
 ) -> list[str]:
     """The recorder's command line; ``standby``: the warm spare that takes over the next
     segment (told which on its stdin) when the recorder dies."""
-    expect = ",".join((*controllers(), backend_service(cfg)))
+    expect = ",".join((*controllers(cfg), backend_service(cfg)))
     extra = ["--standby"] if standby else []
     return service_command("recorder", [*flags, "--record", record, "--expect", expect, *extra])
 
@@ -122,11 +126,11 @@ def stack_commands(
     """Every service of the stack and its command line, in start order; ``sim_flags`` go
     to the backend only (``--render FILE``, ``--viewer``)."""
     cmds = {"recorder": recorder_command(flags, record, cfg)}
-    for name in controllers():
+    for name in controllers(cfg):
         cmds[name] = service_command(name, flags)
     # The "sim" slot runs whichever backend the config selects.
     cmds["sim"] = service_command(
-        "robot", [*flags, *(sim_flags or []), "--wait-for", "recorder," + ",".join(controllers())]
+        "robot", [*flags, *(sim_flags or []), "--wait-for", "recorder," + ",".join(controllers(cfg))]
     )
     return cmds
 
@@ -208,6 +212,7 @@ def run_stack(
     (``sbip.progress``); None shows it on a terminal only.
     """
     cmds = stack_commands(cfg, flags, record, sim_flags)
+    run_controllers = controllers(cfg)
     from sbip.security import stack_environment
 
     # [security] enabled: this run's credentials (SBIP_CREDENTIALS) for every process.
@@ -293,7 +298,7 @@ def run_stack(
             # anything else is a death.
             dead = [
                 n
-                for n in controllers()
+                for n in run_controllers
                 if by_name[n].popen.poll() not in (None, 0) and n not in reported
             ]
             for name in dead:
@@ -317,8 +322,8 @@ def run_stack(
         if bar is not None:
             bar.close()
             bar = None
-        _stop([by_name[n] for n in controllers()] + [by_name["sim"]], signal.SIGINT, 10.0)
-        for name in controllers():
+        _stop([by_name[n] for n in run_controllers] + [by_name["sim"]], signal.SIGINT, 10.0)
+        for name in run_controllers:
             code = by_name[name].popen.returncode
             if code not in (0, -signal.SIGINT) and name not in reported:
                 failed.append(f"{name} (exit {code})")

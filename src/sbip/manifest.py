@@ -9,7 +9,7 @@ them (``python -m sbip.manifest_doc``)::
     rate = "rates.control_hz"      # optional: the config key of its tick rate [Hz]
     params = "wbc"                 # optional: its config section (docs/configuration.md)
     port = 3                       # optional: a stack service, listening on bus.base_port + 3
-    role = "controller"            # optional: backend | controller | recorder (sbip up)
+    role = "controller"            # optional: backend | controller | state | recorder (sbip up)
     [[inputs]]
     key = "planner/plan"           # relative to the stack namespace; ** allowed
     type = "plan"                  # optional: message type (schemas/<type>.json)
@@ -51,7 +51,7 @@ class ManifestError(ValueError):
     """A manifest is missing or malformed."""
 
 
-ROLES = ("backend", "controller", "recorder")
+ROLES = ("backend", "controller", "state", "recorder")
 _PORT_FIELDS = {"key", "type", "rate", "latency", "required", "when"}
 _FIELDS = {"name", "rate", "params", "port", "role", "status", "liveliness", "inputs", "outputs"}
 

@@ -136,6 +136,7 @@ class ServiceNode:
         self.seq: dict[str, int] = {}
         self.stop_event = threading.Event()
         self._inputs: dict[str, _Input] = {}
+        self._state_source = "mocap"
         self._cond = threading.Condition()
         self._states: queue.Queue = queue.Queue()
         self._wait_s = float(cfg["timeouts"]["lockstep_wait"])
@@ -216,12 +217,23 @@ class ServiceNode:
         self.bus.subscribe(key, _on)
 
     def add_manifest_inputs(self) -> None:
-        """Declare the lockstep inputs the service's manifest lists for its config."""
+        """Declare the lockstep inputs the service's manifest lists for its config
+        (``state/estimate`` too, with ``state.source = "estimate"``: its ``when``)."""
         from sbip.manifest import service_manifest
 
         inputs = service_manifest(self.name).lockstep_inputs(self.cfg)
         for key, (period, latency) in inputs.items():
             self.add_input(key, period, latency)
+
+    def use_state_source(self) -> None:
+        """Take the base pose and twist from ``state/estimate`` when the config says
+        ``state.source = "estimate"`` (see ``sbip.state_source``; the manifest declares the
+        input); call after ``add_manifest_inputs``, before run_ticks."""
+        from sbip.state_source import ESTIMATE_KEY
+
+        self._state_source = str(self.cfg["state"]["source"])
+        if self._state_source == "estimate" and ESTIMATE_KEY not in self._inputs:
+            raise RuntimeError(f"{self.name}: its manifest does not declare {ESTIMATE_KEY}")
 
     def subscribe_state(self) -> None:
         """Queue every valid ``robot/state`` (lockstep ticks on them in order)."""
@@ -414,6 +426,13 @@ class ServiceNode:
         inputs = {key: self.input_at(key, t_ns) for key in self._inputs}
         if self.stop_event.is_set():
             return
+        if self._state_source == "estimate":
+            from sbip.state_source import ESTIMATE_KEY, with_estimate
+
+            estimate = inputs.pop(ESTIMATE_KEY)
+            if estimate is None:  # realtime, before the first estimate: nothing to act on
+                return
+            state = with_estimate(state, estimate)
         outputs = tick(t_ns, state, inputs)
         for key, fields in outputs.items():
             self.publish(key, fields, t_ns, input_stamp=state["header"]["stamp"])

@@ -111,4 +111,5 @@ def main(argv: list[str] | None = None) -> int:
         tick.params.kd_prior,
     )
     node.add_manifest_inputs()
+    node.use_state_source()  # state.source: mocap (robot/state) or state/estimate
     return node.run_ticks(period=1.0 / cfg["rates"]["control_hz"], tick=tick)
