@@ -7,6 +7,8 @@ Examples:
     sbip echo robot/state                    # decoded messages of one key
     sbip hz planner/plan                     # message rate of one key
     sbip kpi run.mcap --json                 # KPIs from a recording alone
+    sbip up ... --foxglove 8765              # live view in Foxglove (docs/foxglove.md)
+    sbip export --foxglove run.mcap out.mcap # a recording Foxglove opens
 """
 
 from __future__ import annotations
@@ -82,6 +84,16 @@ def _up_parser() -> argparse.ArgumentParser:
     p.add_argument("--record", default=None, help="MCAP output (default runs/<time>-<robot>.mcap)")
     p.add_argument("--log-dir", default=None, help="write each service's log here")
     p.add_argument("--no-kpi", action="store_true", help="do not print KPIs at the end")
+    p.add_argument(
+        "--foxglove",
+        nargs="?",
+        type=int,
+        const=-1,
+        default=None,
+        metavar="PORT",
+        help="live view: also run the Foxglove bridge on this WebSocket port (default config "
+        "[foxglove] port, 8765); docs/foxglove.md",
+    )
     return p
 
 
@@ -97,7 +109,15 @@ def cmd_up(argv: list[str]) -> int:
         return 2
     record = args.record or f"runs/{datetime.now():%Y%m%d-%H%M%S}-{cfg['robot']['name']}.mcap"
     Path(record).parent.mkdir(parents=True, exist_ok=True)
-    flags = forwarded_flags(parser, args, skip={"record", "log_dir", "no_kpi"})
+    flags = forwarded_flags(parser, args, skip={"record", "log_dir", "no_kpi", "foxglove"})
+    foxglove_port = None
+    if args.foxglove is not None:
+        foxglove_port = int(cfg["foxglove"]["port"]) if args.foxglove < 0 else args.foxglove
+        print(
+            f"sbip up: Foxglove live view on ws://{cfg['foxglove']['host']}:{foxglove_port} "
+            "(layout docs/foxglove-layout.json)",
+            flush=True,
+        )
     log_dir = Path(args.log_dir) if args.log_dir else Path(record).with_suffix(".logs")
     print(
         f"sbip up: {cfg['robot']['name']} on {cfg['terrain']['name']} "
@@ -107,7 +127,7 @@ def cmd_up(argv: list[str]) -> int:
         flush=True,
     )
     t0 = time.monotonic()
-    code = run_stack(cfg, flags, record, log_dir=log_dir)
+    code = run_stack(cfg, flags, record, log_dir=log_dir, foxglove_port=foxglove_port)
     print(
         f"sbip up: finished in {time.monotonic() - t0:.1f} s wall, exit {code}; "
         f"recording: {record}",
@@ -256,6 +276,8 @@ COMMANDS = {
     "warmup": (_delegate("sbip.warmup:main"), "compile the services' numba kernels once"),
     "certs": (_delegate("sbip.security:main"), "make a stack's credentials (docs/security.md)"),
     "router": (_delegate("sbip.router:main"), "a Zenoh router across hosts (docs/deployment.md)"),
+    "foxglove": (_delegate("sbip.foxglove_bridge:main"), "live Foxglove view of a stack"),
+    "export": (_delegate("sbip.foxglove_export:main"), "a recording for Foxglove (--foxglove)"),
 }
 
 

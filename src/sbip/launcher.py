@@ -29,6 +29,7 @@ from typing import Any
 from sbip.config import ConfigError
 
 CONTROLLERS = ("estimator", "planner", "wbc")
+FOXGLOVE = "foxglove"  # the optional live-view bridge: not on the control path
 
 
 def backend_targets() -> dict[str, str]:
@@ -111,15 +112,21 @@ def recorder_command(
     return service_command("recorder", [*flags, "--record", record, "--expect", expect, *extra])
 
 
-def stack_commands(cfg: dict[str, Any], flags: list[str], record: str) -> dict[str, list[str]]:
-    """Every service of the stack and its command line, in start order."""
+def stack_commands(
+    cfg: dict[str, Any], flags: list[str], record: str, foxglove_port: int | None = None
+) -> dict[str, list[str]]:
+    """Every service of the stack and its command line, in start order; with
+    ``foxglove_port`` also the Foxglove bridge (``sbip foxglove``), which the robot waits
+    for like the others so a viewer sees the run from its first state."""
     cmds = {"recorder": recorder_command(flags, record, cfg)}
     for name in CONTROLLERS:
         cmds[name] = service_command(name, flags)
+    wait = ["recorder", *CONTROLLERS]
+    if foxglove_port is not None:
+        cmds[FOXGLOVE] = [sys.executable, "-m", "sbip", "foxglove", "--port", str(foxglove_port), *flags]
+        wait.append(FOXGLOVE)
     # The "sim" slot runs whichever backend the config selects.
-    cmds["sim"] = service_command(
-        "robot", [*flags, "--wait-for", "recorder," + ",".join(CONTROLLERS)]
-    )
+    cmds["sim"] = service_command("robot", [*flags, "--wait-for", ",".join(wait)])
     return cmds
 
 
@@ -182,6 +189,7 @@ def run_stack(
     log_dir: Path | None = None,
     quiet: bool = False,
     wrap: Callable[[str, list[str]], list[str]] | None = None,
+    foxglove_port: int | None = None,
 ) -> int:
     """Run the stack until the backend exits; return 0 if every service ended cleanly.
 
@@ -194,7 +202,7 @@ def run_stack(
     (the clock cannot advance without it), in realtime the backend stays up in its safe
     mode (its command watchdog) until ``--duration`` or Ctrl-C, as a robot must.
     """
-    cmds = stack_commands(cfg, flags, record)
+    cmds = stack_commands(cfg, flags, record, foxglove_port)
     from sbip.security import stack_environment
 
     # [security] enabled: this run's credentials (SBIP_CREDENTIALS) for every process.
@@ -289,12 +297,25 @@ def run_stack(
                 )
             if dead and not realtime:
                 break
+            viewer = by_name.get(FOXGLOVE)
+            if viewer is not None and viewer.popen.poll() not in (None, 0):
+                if FOXGLOVE not in reported:  # a viewer that dies ends nothing
+                    reported.add(FOXGLOVE)
+                    reason = _last_line(log_dir, FOXGLOVE)
+                    print(
+                        f"sbip up: the Foxglove bridge died (exit {viewer.popen.returncode})"
+                        + (f": {reason}" if reason else "")
+                        + "; the run goes on",
+                        file=sys.stderr,
+                        flush=True,
+                    )
             if sim_code is not None:
                 if sim_code != 0:
                     reason = _last_line(log_dir, "sim")
                     failed.append(f"sim (exit {sim_code}{': ' + reason if reason else ''})")
                 break
-        _stop([by_name[n] for n in CONTROLLERS] + [by_name["sim"]], signal.SIGINT, 10.0)
+        viewers = [by_name[FOXGLOVE]] if FOXGLOVE in by_name else []
+        _stop([by_name[n] for n in CONTROLLERS] + [by_name["sim"], *viewers], signal.SIGINT, 10.0)
         for name in CONTROLLERS:
             code = by_name[name].popen.returncode
             if code not in (0, -signal.SIGINT) and name not in reported:

@@ -2,7 +2,7 @@
 
 A manifest is a small TOML file, ``services/<name>/manifest.toml`` for the services and
 ``src/sbip/manifests/<name>.toml`` for the runtime's own identities (recorder, read-only
-tools, operator, replay)::
+tools, operator, replay, the Foxglove bridge)::
 
     name = "wbc"
     rate = "rates.control_hz"      # optional: the config key of its tick rate
@@ -29,7 +29,7 @@ from pathlib import Path
 _PACKAGE_DIR = Path(__file__).resolve().parent
 
 # Processes whose manifest ships with the runtime, not with a service package.
-BUILTIN = ("recorder", "observer", "operator", "replay")
+BUILTIN = ("recorder", "observer", "operator", "replay", "foxglove")
 
 
 class ManifestError(ValueError):
