@@ -8,8 +8,10 @@
 // channels, per topic the message count and the first KEEP messages (log time [ns] and
 // payload in base64), and the server times it broadcast.
 import { writeFileSync } from "node:fs";
-import { FoxgloveClient } from "@foxglove/ws-protocol";
+import wsProtocol from "@foxglove/ws-protocol"; // CommonJS: no named exports
 import WebSocket from "ws";
+
+const { FoxgloveClient } = wsProtocol;
 
 const [url, out, waitS, keepArg] = process.argv.slice(2);
 const keep = Number(keepArg ?? 5);
