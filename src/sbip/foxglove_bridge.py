@@ -120,8 +120,8 @@ class Bridge:
             self.channels.log(out)
 
     def run(self) -> None:
-        """Work the queue until ``stop``."""
-        while not self.stop.is_set():
+        """Work the queue until ``stop``, then what is still queued (the run's end)."""
+        while True:
             if self._resend_static.is_set():
                 self._resend_static.clear()
                 for out in self.builder.static_outputs(self.robot_ns):
@@ -129,6 +129,8 @@ class Bridge:
             try:
                 key, payload = self.inbox.get(timeout=0.1)
             except queue.Empty:
+                if self.stop.is_set():
+                    return
                 continue
             self.handle(key, payload)
 

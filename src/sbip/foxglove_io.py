@@ -4,12 +4,18 @@ WebSocket server or an MCAP file) through one foxglove-sdk ``Context``."""
 
 from __future__ import annotations
 
-import json
 from typing import Any
 
 import numpy as np
 
-from sbip.foxglove_scene import VELOCITY_TOPIC, LinkVisual, Output, json_schema, velocity_schema
+from sbip.foxglove_scene import (
+    VELOCITY_TOPIC,
+    LinkVisual,
+    Output,
+    json_bytes,
+    json_schema,
+    velocity_schema,
+)
 from sbip.messages import MessageError, type_for_key
 
 
@@ -119,7 +125,7 @@ class FoxgloveChannels:
     def log(self, out: Output) -> None:
         ch = self.channel(out.topic, out.message)
         if isinstance(out.message, dict):
-            ch.log(json.dumps(out.message, allow_nan=False).encode(), log_time=out.log_time)
+            ch.log(json_bytes(out.message), log_time=out.log_time)
         else:
             ch.log(out.message, log_time=out.log_time)
         self.counts[out.topic] = self.counts.get(out.topic, 0) + 1

@@ -34,6 +34,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
+import msgspec
 import numpy as np
 from foxglove import messages as fm
 
@@ -197,15 +198,20 @@ def velocity_schema() -> dict[str, Any]:
     }
 
 
-def to_json(value: Any) -> Any:
-    """A decoded message as JSON-ready values (arrays as nested lists)."""
+def _json_default(value: Any) -> Any:
     if isinstance(value, np.ndarray):
         return value.tolist()
-    if isinstance(value, dict):
-        return {k: to_json(v) for k, v in value.items()}
-    if isinstance(value, (np.generic,)):
+    if isinstance(value, np.generic):
         return value.item()
-    return value
+    raise TypeError(f"cannot encode {type(value).__name__} as JSON")
+
+
+_JSON = msgspec.json.Encoder(enc_hook=_json_default)
+
+
+def json_bytes(msg: dict[str, Any]) -> bytes:
+    """A decoded message (or a plain dict) as JSON, arrays as nested number arrays."""
+    return _JSON.encode(msg)
 
 
 # ---- the scene -------------------------------------------------------------------------
@@ -213,7 +219,8 @@ def to_json(value: Any) -> Any:
 
 @dataclass(frozen=True)
 class Output:
-    """One message for Foxglove: topic, a Foxglove message or a JSON dict, log time [ns]."""
+    """One message for Foxglove: topic, a Foxglove message or a dict (sent as JSON,
+    ``json_bytes``), log time [ns]."""
 
     topic: str
     message: Any
@@ -275,7 +282,7 @@ class SceneBuilder:
         """The Foxglove messages for one decoded sbip message on ``key`` at ``log_time``
         [ns robot time]: its JSON mirror, and scene messages when due. ``wanted(topic)``
         False skips building what nobody listens to (the scene's state is kept up)."""
-        out = [Output("/" + key, to_json(msg), log_time)] if wanted("/" + key) else []
+        out = [Output("/" + key, msg, log_time)] if wanted("/" + key) else []
         stamp = msg["header"]["stamp"] if not key.endswith("/status") else log_time
         if not self.static_sent:
             self.static_sent = True
