@@ -62,10 +62,16 @@ def reference_link_poses(robot: str):
 
 
 def check_transforms(model, data, q: np.ndarray, transforms) -> int:
-    """Assert each transform equals forward kinematics at ``q``; return how many."""
+    """Assert each transform equals forward kinematics at ``q`` (``robot_base``: the
+    free-flyer pose q[:7]); return how many."""
     pin.framesForwardKinematics(model, data, q)
     for tf in transforms:
         assert tf.parent_frame_id == "world"
+        if tf.child_frame_id == "robot_base":
+            r = tf.rotation
+            np.testing.assert_allclose([tf.translation.x, tf.translation.y, tf.translation.z], q[:3])
+            np.testing.assert_allclose(np.abs(np.dot([r.x, r.y, r.z, r.w], q[3:7])), 1.0, atol=1e-12)
+            continue
         pose = data.oMf[model.getFrameId(tf.child_frame_id, pin.FrameType.BODY)]
         t = np.array([tf.translation.x, tf.translation.y, tf.translation.z])
         r = tf.rotation
@@ -150,12 +156,12 @@ def test_export_transforms_are_pinocchio_forward_kinematics(exported):
     for log_time, msg, _ in tfs:
         # Robot time: the log time is the state's stamp, and so is each transform's.
         assert log_time in states
-        assert {tf.child_frame_id for tf in msg.transforms} == bodies  # every link
+        assert {tf.child_frame_id for tf in msg.transforms} == bodies | {"robot_base"}
         assert all(
             tf.timestamp.seconds * 10**9 + tf.timestamp.nanos == log_time for tf in msg.transforms
         )
         checked += check_transforms(model, data, states[log_time]["q"], msg.transforms)
-    assert checked == len(tfs) * len(bodies)
+    assert checked == len(tfs) * (len(bodies) + 1)
     # First message near robot time 0; every JSON state carries its stamp as log time.
     assert min(t for msgs in topics.values() for t, _, _ in msgs) < 10_000_000
     json_states = topics["/robot/state"]
@@ -310,7 +316,22 @@ def test_live_stack_in_foxglove_client(tmp_path):
         if int(m["log_time"]) in states:
             msg = cls.FromString(base64.b64decode(m["data"]))
             checked += check_transforms(model, data, states[int(m["log_time"])], msg.transforms)
-    assert checked >= 10 * 17  # SOLO12 has 17 links
+    assert checked >= 10 * 18  # SOLO12 has 17 links, and robot_base
     # The server clock follows robot time.
     times = [int(t) for t in got["times"]]
     assert times == sorted(times) and times[-1] == max(recorded)
+
+
+def test_shipped_layout_is_built_from_the_scene_topics(exported):
+    from sbip.foxglove_layout import layout_json
+
+    shipped = (ROOT / "docs" / "foxglove-layout.json").read_text()
+    assert shipped == layout_json(), "regenerate: python -m sbip.foxglove_layout docs/foxglove-layout.json"
+    topics = _read_foxglove(exported)
+    layout = json.loads(shipped)
+    text = json.dumps(layout)
+    import re
+
+    named = set(re.findall(r'"(/[a-z_]+/[a-z_]+)', text))  # topics of plot paths and the scene
+    assert named and named <= set(topics) | {"/wbc/status"}, named - set(topics)
+    assert {"/sbip/base_velocity", "/sim/truth", "/wbc/status", "/scene/contacts"} <= named

@@ -8,7 +8,8 @@ the URDF), the caller decides where the output goes.
 Topics (Foxglove's well-known schemas, protobuf, from the foxglove-sdk package):
 
 - ``/tf`` ``foxglove.FrameTransforms``: ``world`` -> every link (Pinocchio BODY frame),
-  from Pinocchio forward kinematics of ``robot/state`` (base pose and joint angles).
+  from Pinocchio forward kinematics of ``robot/state`` (base pose and joint angles), and
+  ``world`` -> ``robot_base`` (the free-flyer base pose, one name for every robot).
 - ``/scene/robot``: the links' visual meshes (binary STL, from the URDF's visual
   geometry) locked to the link frames; static, sent once.
 - ``/scene/terrain``: the undeformed terrain surface (the emulator's plane through the
@@ -43,6 +44,8 @@ from sbip.messages import load_schema
 from sbip.plane import plane_height, plane_normal
 
 FRAME_WORLD = "world"
+# The free-flyer base (q[:7]) under one name for every robot: what the layout follows.
+FRAME_BASE = "robot_base"
 VELOCITY_TOPIC = "/sbip/base_velocity"
 # Foot colours (config foot order), also used by the layout's force plot.
 FOOT_COLOURS = ((0.90, 0.30, 0.20), (0.20, 0.60, 0.90), (0.30, 0.75, 0.30), (0.85, 0.65, 0.10))
@@ -329,8 +332,17 @@ class SceneBuilder:
     def transforms(self, q: np.ndarray, stamp: int) -> fm.FrameTransforms:
         """``world`` -> every link at configuration ``q``."""
         ts = timestamp(stamp)
+        q = np.asarray(q, float)
+        base = fm.FrameTransform(
+            timestamp=ts,
+            parent_frame_id=FRAME_WORLD,
+            child_frame_id=FRAME_BASE,
+            translation=_vec(q[:3]),
+            rotation=_quat(q[3:7] / np.linalg.norm(q[3:7])),
+        )
         return fm.FrameTransforms(
-            transforms=[
+            transforms=[base]
+            + [
                 fm.FrameTransform(
                     timestamp=ts,
                     parent_frame_id=FRAME_WORLD,
