@@ -69,8 +69,12 @@ def check_transforms(model, data, q: np.ndarray, transforms) -> int:
         assert tf.parent_frame_id == "world"
         if tf.child_frame_id == "robot_base":
             r = tf.rotation
-            np.testing.assert_allclose([tf.translation.x, tf.translation.y, tf.translation.z], q[:3])
-            np.testing.assert_allclose(np.abs(np.dot([r.x, r.y, r.z, r.w], q[3:7])), 1.0, atol=1e-12)
+            np.testing.assert_allclose(
+                [tf.translation.x, tf.translation.y, tf.translation.z], q[:3]
+            )
+            np.testing.assert_allclose(
+                np.abs(np.dot([r.x, r.y, r.z, r.w], q[3:7])), 1.0, atol=1e-12
+            )
             continue
         pose = data.oMf[model.getFrameId(tf.child_frame_id, pin.FrameType.BODY)]
         t = np.array([tf.translation.x, tf.translation.y, tf.translation.z])
@@ -166,7 +170,7 @@ def test_export_transforms_are_pinocchio_forward_kinematics(exported):
     assert min(t for msgs in topics.values() for t, _, _ in msgs) < 10_000_000
     json_states = topics["/robot/state"]
     assert len(json_states) == len(states)
-    for log_time, msg, schema in json_states[:50]:
+    for log_time, msg, _schema in json_states[:50]:
         assert msg["header"]["stamp"] == log_time
         np.testing.assert_array_equal(msg["q"], states[log_time]["q"])
     q_schema = json.loads(json_states[0][2].data)["properties"]["q"]
@@ -177,7 +181,7 @@ def test_export_scene_shows_robot_terrain_forces_and_plan(exported):
     cfg = resolve("anymal_c")
     topics = _read_foxglove(exported)
     # Meshes: one entity per link with geometry, locked to the link, binary STL data.
-    (_, robot, _), = topics["/scene/robot"]
+    ((_, robot, _),) = topics["/scene/robot"]
     assert len(robot.entities) >= 30
     for entity in robot.entities:
         assert entity.frame_locked and entity.frame_id
@@ -186,7 +190,7 @@ def test_export_scene_shows_robot_terrain_forces_and_plan(exported):
             count = int.from_bytes(model.data[80:84], "little")
             assert count > 0 and len(model.data) == 84 + 50 * count
     # The undeformed surface: semi-transparent, its top face the plane z = 0 (no incline).
-    (_, terrain, _), = topics["/scene/terrain"]
+    ((_, terrain, _),) = topics["/scene/terrain"]
     cube = terrain.entities[0].cubes[0]
     assert cube.color.a == pytest.approx(cfg["view"]["surface_alpha"])
     assert cube.pose.position.z + cube.size.z / 2 == pytest.approx(0.0, abs=1e-12)
@@ -211,7 +215,9 @@ def test_export_scene_shows_robot_terrain_forces_and_plan(exported):
             top, bottom = (np.array([p.x, p.y, p.z]) for p in line.points)
             assert np.linalg.norm(top - bottom) == pytest.approx(truth["penetration"][f], rel=1e-9)
             assert top[2] == pytest.approx(0.0, abs=1e-9)  # on the undeformed surface
-            np.testing.assert_allclose(bottom, truth["foot_positions"][f] - [0, 0, radius], atol=1e-12)
+            np.testing.assert_allclose(
+                bottom, truth["foot_positions"][f] - [0, 0, radius], atol=1e-12
+            )
         arrows += len(entity.arrows)
         sinks += len(entity.lines)
     assert arrows > 100 and sinks > 100  # soft ground: the stance feet sink
@@ -221,7 +227,9 @@ def test_export_scene_shows_robot_terrain_forces_and_plan(exported):
     plan, entity = plans[log_time], update.entities[0]
     path = np.array([[p.x, p.y, p.z] for p in entity.lines[0].points])
     np.testing.assert_allclose(path, plan["base_position"], atol=1e-12)
-    holds = np.array([[c.pose.position.x, c.pose.position.y, c.pose.position.z] for c in entity.cylinders])
+    holds = np.array(
+        [[c.pose.position.x, c.pose.position.y, c.pose.position.z] for c in entity.cylinders]
+    )
     np.testing.assert_allclose(holds, plan["footholds"], atol=1e-12)
     zmp = np.array([[s.pose.position.x, s.pose.position.y] for s in entity.spheres])
     np.testing.assert_allclose(zmp, plan["zmp"], atol=1e-12)
@@ -278,10 +286,22 @@ def test_live_stack_in_foxglove_client(tmp_path):
     )
     stack = subprocess.run(
         sbip_cmd(
-            "up", "--robot", "solo12", "--duration", "2", "--record", str(record),
-            "--base-port", str(base), "--foxglove", str(port), "--no-kpi",
+            "up",
+            "--robot",
+            "solo12",
+            "--duration",
+            "2",
+            "--record",
+            str(record),
+            "--base-port",
+            str(base),
+            "--foxglove",
+            str(port),
+            "--no-kpi",
         ),
-        capture_output=True, text=True, timeout=400,
+        capture_output=True,
+        text=True,
+        timeout=400,
     )
     assert stack.returncode == 0, stack.stderr
     assert client.wait(timeout=60) == 0, client.stdout.read()
@@ -289,13 +309,25 @@ def test_live_stack_in_foxglove_client(tmp_path):
     assert not got["errors"], got["errors"]
     assert "time" in got["serverInfo"]["capabilities"]
     channels = {c["topic"]: c for c in got["channels"]}
-    for topic in ("/tf", "/scene/robot", "/scene/terrain", "/scene/contacts", "/scene/plan",
-                  "/scene/terrain_estimate"):
+    for topic in (
+        "/tf",
+        "/scene/robot",
+        "/scene/terrain",
+        "/scene/contacts",
+        "/scene/plan",
+        "/scene/terrain_estimate",
+    ):
         assert channels[topic]["encoding"] == "protobuf", topic
     assert channels["/tf"]["schemaName"] == "foxglove.FrameTransforms"
     assert channels["/scene/contacts"]["schemaName"] == "foxglove.SceneUpdate"
-    for key in ("robot/state", "robot/command", "sim/truth", "planner/plan",
-                "estimator/terrain", "sbip/base_velocity"):
+    for key in (
+        "robot/state",
+        "robot/command",
+        "sim/truth",
+        "planner/plan",
+        "estimator/terrain",
+        "sbip/base_velocity",
+    ):
         assert channels["/" + key]["encoding"] == "json", key
         assert channels["/" + key]["schemaEncoding"] == "jsonschema", key
     # JSON states: robot time as log time, every 5 ms, as the recording holds them.
@@ -326,7 +358,9 @@ def test_shipped_layout_is_built_from_the_scene_topics(exported):
     from sbip.foxglove_layout import layout_json
 
     shipped = (ROOT / "docs" / "foxglove-layout.json").read_text()
-    assert shipped == layout_json(), "regenerate: python -m sbip.foxglove_layout docs/foxglove-layout.json"
+    assert shipped == layout_json(), (
+        "regenerate: python -m sbip.foxglove_layout docs/foxglove-layout.json"
+    )
     topics = _read_foxglove(exported)
     layout = json.loads(shipped)
     text = json.dumps(layout)

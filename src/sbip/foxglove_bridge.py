@@ -150,8 +150,12 @@ def build_parser() -> argparse.ArgumentParser:
         "WebSocket > ws://127.0.0.1:8765 and import docs/foxglove-layout.json. On a secured "
         "stack: SBIP_CREDENTIALS=runs/<run>.logs/credentials sbip foxglove",
     )
-    p.add_argument("--port", type=int, default=None, help="WebSocket port (default config "
-                   "[foxglove] port; 0: any free port, printed)")
+    p.add_argument(
+        "--port",
+        type=int,
+        default=None,
+        help="WebSocket port (default config [foxglove] port; 0: any free port, printed)",
+    )
     p.add_argument("--host", default=None, help="WebSocket address (default config: loopback)")
     add_common_args(p)
     return p

@@ -107,7 +107,11 @@ def main(argv: list[str] | None = None) -> int:
     total = sum(v for k, v in counts.items() if k != "rejected")
     print(
         f"sbip export: {dst}: {total} messages on {len(counts) - 1} topics"
-        + (f" ({counts['rejected']} invalid recorded messages left out)" if counts["rejected"] else ""),
+        + (
+            f" ({counts['rejected']} invalid recorded messages left out)"
+            if counts["rejected"]
+            else ""
+        ),
         flush=True,
     )
     return 0

@@ -33,7 +33,10 @@ def load_link_visuals(robot_model: Any) -> list[LinkVisual]:
     model = robot_model.model
     share = robots_share_dir()
     geoms = pin.buildGeomFromUrdf(
-        model, robot_model.urdf_path, pin.GeometryType.VISUAL, package_dirs=[str(share.parent.parent)]
+        model,
+        robot_model.urdf_path,
+        pin.GeometryType.VISUAL,
+        package_dirs=[str(share.parent.parent)],
     )
     out = []
     for go in geoms.geometryObjects:
@@ -56,7 +59,10 @@ def _triangles(geometry: Any) -> tuple[np.ndarray, np.ndarray] | None:
     if hasattr(geometry, "num_tris") and geometry.num_tris:
         vertices = np.array(geometry.vertices(), dtype=float)
         triangles = np.array(
-            [[t[0], t[1], t[2]] for t in (geometry.tri_indices(i) for i in range(geometry.num_tris))],
+            [
+                [t[0], t[1], t[2]]
+                for t in (geometry.tri_indices(i) for i in range(geometry.num_tris))
+            ],
             dtype=np.int64,
         )
         return vertices, triangles

@@ -81,7 +81,10 @@ def build_layout(feet: list[str]) -> Any:
     return fl.Layout(
         content=fl.SplitContainer(
             direction="row",
-            items=[fl.SplitItem(proportion=3, content=scene), fl.SplitItem(proportion=2, content=plots)],
+            items=[
+                fl.SplitItem(proportion=3, content=scene),
+                fl.SplitItem(proportion=2, content=plots),
+            ],
         )
     )
 

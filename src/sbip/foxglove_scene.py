@@ -89,7 +89,9 @@ def _point(p: np.ndarray) -> fm.Point3:
 
 
 def _quat(q_xyzw: np.ndarray) -> fm.Quaternion:
-    return fm.Quaternion(x=float(q_xyzw[0]), y=float(q_xyzw[1]), z=float(q_xyzw[2]), w=float(q_xyzw[3]))
+    return fm.Quaternion(
+        x=float(q_xyzw[0]), y=float(q_xyzw[1]), z=float(q_xyzw[2]), w=float(q_xyzw[3])
+    )
 
 
 def _pose(position: np.ndarray, q_xyzw: np.ndarray = (0.0, 0.0, 0.0, 1.0)) -> fm.Pose:
@@ -137,9 +139,7 @@ def stl_bytes(vertices: np.ndarray, triangles: np.ndarray) -> bytes:
     n = np.cross(p1 - p0, p2 - p0)
     norm = np.linalg.norm(n, axis=1, keepdims=True)
     n = np.where(norm > 0, n / np.where(norm > 0, norm, 1.0), 0.0).astype(np.float32)
-    record = np.zeros(
-        len(tri), dtype=[("n", "<f4", 3), ("v", "<f4", (3, 3)), ("attr", "<u2")]
-    )
+    record = np.zeros(len(tri), dtype=[("n", "<f4", 3), ("v", "<f4", (3, 3)), ("attr", "<u2")])
     record["n"] = n
     record["v"] = np.stack([p0, p1, p2], axis=1)
     header = b"sbip link mesh".ljust(80, b" ")

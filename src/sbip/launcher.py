@@ -123,7 +123,15 @@ def stack_commands(
         cmds[name] = service_command(name, flags)
     wait = ["recorder", *CONTROLLERS]
     if foxglove_port is not None:
-        cmds[FOXGLOVE] = [sys.executable, "-m", "sbip", "foxglove", "--port", str(foxglove_port), *flags]
+        cmds[FOXGLOVE] = [
+            sys.executable,
+            "-m",
+            "sbip",
+            "foxglove",
+            "--port",
+            str(foxglove_port),
+            *flags,
+        ]
         wait.append(FOXGLOVE)
     # The "sim" slot runs whichever backend the config selects.
     cmds["sim"] = service_command("robot", [*flags, "--wait-for", ",".join(wait)])

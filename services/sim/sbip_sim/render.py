@@ -72,14 +72,20 @@ class Recorder:
         """Keep the footholds of a decoded ``planner/plan`` for the next frames."""
         self.footholds = np.array(plan["footholds"], dtype=float)
 
-    def _add_geom(self, scene: Any, kind: int, rgba: tuple, size=(0, 0, 0), pos=(0, 0, 0), mat=None):
+    def _add_geom(
+        self, scene: Any, kind: int, rgba: tuple, size=(0, 0, 0), pos=(0, 0, 0), mat=None
+    ):
         if scene.ngeom >= scene.maxgeom:
             return None
         geom = scene.geoms[scene.ngeom]
         mat = np.eye(3) if mat is None else mat
         mujoco.mjv_initGeom(
-            geom, kind, np.asarray(size, float), np.asarray(pos, float),
-            np.asarray(mat, float).ravel(), np.asarray(rgba, np.float32),
+            geom,
+            kind,
+            np.asarray(size, float),
+            np.asarray(pos, float),
+            np.asarray(mat, float).ravel(),
+            np.asarray(rgba, np.float32),
         )
         scene.ngeom += 1
         return geom
@@ -102,12 +108,18 @@ class Recorder:
             if depth > 0.0:
                 g = self._add_geom(scene, mujoco.mjtGeom.mjGEOM_CAPSULE, (0.9, 0.1, 0.1, 1.0))
                 if g is not None:
-                    mujoco.mjv_connector(g, mujoco.mjtGeom.mjGEOM_CAPSULE, 0.004, lowest + depth * n, lowest)
+                    mujoco.mjv_connector(
+                        g, mujoco.mjtGeom.mjGEOM_CAPSULE, 0.004, lowest + depth * n, lowest
+                    )
             if np.linalg.norm(force) > 1e-6:
                 g = self._add_geom(scene, mujoco.mjtGeom.mjGEOM_ARROW, colour)
                 if g is not None:
                     mujoco.mjv_connector(
-                        g, mujoco.mjtGeom.mjGEOM_ARROW, 0.01, lowest, lowest + self.force_scale * force
+                        g,
+                        mujoco.mjtGeom.mjGEOM_ARROW,
+                        0.01,
+                        lowest,
+                        lowest + self.force_scale * force,
                     )
         if self.footholds is not None:
             z_to_n = np.zeros(9)
@@ -118,7 +130,12 @@ class Recorder:
             for f, hold in enumerate(self.footholds):
                 colour = (*FOOT_COLOURS[f % len(FOOT_COLOURS)], 0.9)
                 self._add_geom(
-                    scene, mujoco.mjtGeom.mjGEOM_CYLINDER, colour, (r, r, 0.002), hold, z_to_n.reshape(3, 3)
+                    scene,
+                    mujoco.mjtGeom.mjGEOM_CYLINDER,
+                    colour,
+                    (r, 0.002, 0.0),
+                    hold,
+                    z_to_n.reshape(3, 3),
                 )
 
     def capture(self, emulator: Any) -> None:

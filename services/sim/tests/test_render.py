@@ -40,7 +40,6 @@ def test_render_draws_surface_sinks_forces_and_footholds(tmp_path):
     long as its penetration, and a disc per planned foothold."""
     import mujoco
     import numpy as np
-
     from sbip_sim.render import Recorder
 
     cfg = resolve("solo12", "soft_solo")
@@ -52,13 +51,22 @@ def test_render_draws_surface_sinks_forces_and_footholds(tmp_path):
     hold = emulator.hold_command()
     for _ in range(60):  # 0.3 s standing on soft ground: every foot loaded and sunk
         emulator.step_control(hold)
-    footholds = np.array([[0.2, 0.15, 0.0], [0.2, -0.15, 0.0], [-0.2, 0.15, 0.0], [-0.2, -0.15, 0.0]])
+    footholds = np.array(
+        [[0.2, 0.15, 0.0], [0.2, -0.15, 0.0], [-0.2, 0.15, 0.0], [-0.2, -0.15, 0.0]]
+    )
     recorder.on_plan({"footholds": footholds})
     recorder.capture(emulator)
     scene = recorder.renderer.scene
     # Copies (type, objtype, objid, size, pos, alpha): the scene's geoms are views.
     geoms = [
-        (int(g.type), int(g.objtype), int(g.objid), np.array(g.size), np.array(g.pos), float(g.rgba[3]))
+        (
+            int(g.type),
+            int(g.objtype),
+            int(g.objid),
+            np.array(g.size),
+            np.array(g.pos),
+            float(g.rgba[3]),
+        )
         for g in (scene.geoms[i] for i in range(scene.ngeom))
     ]
     truth = emulator.truth()
@@ -78,4 +86,5 @@ def test_render_draws_surface_sinks_forces_and_footholds(tmp_path):
     assert len(sinks) == int((depth > 0).sum()) == 4 and depth.min() > 0.005  # 400 N/m
     np.testing.assert_allclose(sorted(2 * g[3][2] for g in sinks), sorted(depth), rtol=1e-4)
     np.testing.assert_allclose(sorted(g[4][0] for g in discs), sorted(footholds[:, 0]), atol=1e-6)
+    assert all(g[3][1] < 0.01 for g in discs)  # flat: half height 2 mm
     recorder.close()
