@@ -66,6 +66,11 @@ class Recorder:
         self.surface_alpha = float(view["surface_alpha"])
         self.foot_radius = float(emulator.cfg["robot"]["foot_radius"])
         self.floor_geom = emulator.sim_model.floor_geom
+        # A mirror under a see-through floor doubles every foot: no reflection (materials
+        # are drawn only, the physics never reads them).
+        material = int(model.geom_matid[self.floor_geom])
+        if material >= 0:
+            model.mat_reflectance[material] = 0.0
         self.footholds: np.ndarray | None = None  # [nf, 3] of the latest plan, if any
 
     def on_plan(self, plan: dict[str, Any]) -> None:
@@ -133,7 +138,7 @@ class Recorder:
                     scene,
                     mujoco.mjtGeom.mjGEOM_CYLINDER,
                     colour,
-                    (r, 0.002, 0.0),
+                    (r, 0.002, 0.0),  # mjv_initGeom takes model sizes: radius, half height
                     hold,
                     z_to_n.reshape(3, 3),
                 )

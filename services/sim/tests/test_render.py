@@ -70,12 +70,14 @@ def test_render_draws_surface_sinks_forces_and_footholds(tmp_path):
         for g in (scene.geoms[i] for i in range(scene.ngeom))
     ]
     truth = emulator.truth()
-    floor = [g for g in geoms if g[1] == mujoco.mjtObj.mjOBJ_GEOM and g[2] == recorder.floor_geom]
+    floor = [
+        g for g in geoms if g[1] == int(mujoco.mjtObj.mjOBJ_GEOM) and g[2] == recorder.floor_geom
+    ]
     assert floor and floor[0][5] == pytest.approx(cfg["view"]["surface_alpha"])
-    user = [g for g in geoms if g[1] == mujoco.mjtObj.mjOBJ_UNKNOWN]
-    arrows = [g for g in user if g[0] == mujoco.mjtGeom.mjGEOM_ARROW]
-    sinks = [g for g in user if g[0] == mujoco.mjtGeom.mjGEOM_CAPSULE]
-    discs = [g for g in user if g[0] == mujoco.mjtGeom.mjGEOM_CYLINDER]
+    user = [g for g in geoms if g[1] == int(mujoco.mjtObj.mjOBJ_UNKNOWN)]
+    arrows = [g for g in user if g[0] == int(mujoco.mjtGeom.mjGEOM_ARROW)]
+    sinks = [g for g in user if g[0] == int(mujoco.mjtGeom.mjGEOM_CAPSULE)]
+    discs = [g for g in user if g[0] == int(mujoco.mjtGeom.mjGEOM_CYLINDER)]
     forces = np.linalg.norm(truth["contact_forces"], axis=1)
     assert len(arrows) == int((forces > 1e-6).sum()) == 4
     # mjv_connector: an arrow's size[2] is its length, a capsule's its half length.
@@ -86,5 +88,5 @@ def test_render_draws_surface_sinks_forces_and_footholds(tmp_path):
     assert len(sinks) == int((depth > 0).sum()) == 4 and depth.min() > 0.005  # 400 N/m
     np.testing.assert_allclose(sorted(2 * g[3][2] for g in sinks), sorted(depth), rtol=1e-4)
     np.testing.assert_allclose(sorted(g[4][0] for g in discs), sorted(footholds[:, 0]), atol=1e-6)
-    assert all(g[3][1] < 0.01 for g in discs)  # flat: half height 2 mm
+    assert all(g[3][2] < 0.01 < g[3][0] for g in discs)  # flat discs: half height 2 mm
     recorder.close()
