@@ -92,6 +92,10 @@ class Recorder:
             np.asarray(mat, float).ravel(),
             np.asarray(rgba, np.float32),
         )
+        # Not a model geom: the slot may hold a stale one's identity from an earlier frame.
+        geom.objtype = mujoco.mjtObj.mjOBJ_UNKNOWN
+        geom.objid = -1
+        geom.category = mujoco.mjtCatBit.mjCAT_DECOR
         scene.ngeom += 1
         return geom
 

@@ -79,7 +79,7 @@ def test_render_draws_surface_sinks_forces_and_footholds(tmp_path):
     sinks = [g for g in user if g[0] == int(mujoco.mjtGeom.mjGEOM_CAPSULE)]
     discs = [g for g in user if g[0] == int(mujoco.mjtGeom.mjGEOM_CYLINDER)]
     forces = np.linalg.norm(truth["contact_forces"], axis=1)
-    assert len(arrows) == int((forces > 1e-6).sum()) == 4
+    assert len(arrows) == int((forces > 1e-6).sum()) == 4, [g[:3] for g in user]
     # mjv_connector: an arrow's size[2] is its length, a capsule's its half length.
     np.testing.assert_allclose(
         sorted(g[3][2] for g in arrows), sorted(forces * cfg["view"]["force_scale"]), rtol=1e-5
