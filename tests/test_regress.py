@@ -7,7 +7,6 @@ caught and located (key, field, first diverging stamp).
 """
 
 import json
-import signal
 import subprocess
 from collections import Counter
 from pathlib import Path
@@ -18,17 +17,11 @@ from mcap.reader import make_reader
 
 from sbip.compare import compare_recordings
 from sbip.config import ConfigError
+from sbip.due import seconds_to_ns
 from sbip.mcap_io import read_messages, read_metadata, recorded_config
-from sbip.node import ServiceNode, due_stamp, seconds_to_ns
-from sbip.regress import (
-    Tolerances,
-    _Stream,
-    load_tolerances,
-    parse_set,
-    regress_targets,
-    run_live,
-    run_regress,
-)
+from sbip.regress import regress_targets, run_regress
+from sbip.regress_config import Tolerances, load_tolerances, parse_set
+from sbip.regress_live import run_live
 from sbip.testing import run_sbip
 
 GOLDEN_DIR = Path(__file__).parent / "golden"
@@ -179,38 +172,6 @@ def test_regress_rejects_bad_arguments(tmp_path):
     }
 
 
-def test_regress_due_rule_matches_service_node():
-    # The regress stream and the real node pick the same input for every tick, including
-    # a skipped producer stamp (newest older one) and the first ticks (none yet).
-    from sbip.config import resolve
-    from sbip.mcap_io import Recorded
-
-    cfg = resolve("solo12", "rigid", overrides={"timeouts": {"lockstep_wait": 0.05}})
-    handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
-    node = ServiceNode("wbc", cfg, namespace="regress-due", listen=[], connect=[])
-    try:
-        period, latency = 0.01, 0.01
-        node.add_input("planner/plan", period, latency)
-        stamps = [s * 10_000_000 for s in range(12) if s not in (3, 4, 7)]  # 30, 40, 70 ms lost
-        stream = _Stream("planner/plan")
-        for s in stamps:
-            stream.add(Recorded("planner/plan", b"", 0, s))
-            node._inputs["planner/plan"].history[s] = {"header": {"stamp": s}}
-        for t in range(0, 115_000_000, 5_000_000):
-            got = node.input_at("planner/plan", t)
-            want, missing = stream.due(t, seconds_to_ns(period), seconds_to_ns(latency))
-            assert not missing
-            assert (got["header"]["stamp"] if got else None) == want, t
-        # Past the last recorded stamp the node waits (and times out); regress stops.
-        t = 135_000_000
-        assert due_stamp(t, 10_000_000, 10_000_000) == 120_000_000 > stamps[-1]
-        assert stream.due(t, 10_000_000, 10_000_000) == (None, True)
-    finally:
-        node.bus.close()
-        for sig, handler in handlers.items():
-            signal.signal(sig, handler)
-
-
 def test_regress_live_service_process_reproduces_golden(tolerances):
     # The distributed path: `sbip service wbc` against `sbip replay` of the recorded
     # states, plans and terrain estimates, compared on what it publishes.
@@ -291,7 +252,7 @@ def test_compare_deltas_match_direct_computation():
     assert entry["mean_abs"] == pytest.approx(diff.mean(), rel=1e-12)
     assert report["kpis"]["terrain_kp"] == {"a": 400.0, "b": 1.0e6, "b_minus_a": 1.0e6 - 400.0}
     out = run_sbip("compare", str(a), str(b), "--json", "--no-kpi")
-    assert out.returncode == 0, out.stderr
+    assert out.returncode == 1, out.stderr  # the recordings differ
     assert json.loads(out.stdout)["counts"]["robot/state"] == {"a": 401, "b": 401}
 
 
@@ -358,3 +319,14 @@ def test_regress_fills_config_keys_added_after_recording(tmp_path, tolerances):
     result = run_regress(dst, "wbc", tolerances, max_ticks=10)
     assert result.ok, result.notes
     assert any("wbc.sigma" in n for n in result.notes)
+
+
+@pytest.mark.parametrize("service", ("state", *SERVICES))
+def test_regress_reproduces_the_state_estimate_golden(service, tolerances):
+    """anymal_soft_state: noise on, controllers fed by state/estimate (--state-source
+    estimate). The state service reproduces its estimates, and each controller its
+    outputs from the recorded estimates written over the base fields, as its node does."""
+    result = run_regress(golden("anymal_soft_state"), service, tolerances)
+    assert result.ok, [f.as_dict() for f in result.failures] + result.notes
+    assert result.ticks == result.compared == TICKS.get(service, 401)
+    assert max(f.max_abs for f in result.fields) <= 1e-9

@@ -29,10 +29,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
 from sbip.bench_context import RunContext
-from sbip.mcap_io import read_metadata
-from sbip.testing import free_port_block
+from sbip.mcap_io import open_recording, read_metadata
+from sbip.processes import free_port_block
 
 # Runs of one configuration differ by their seed through the initial joint angles (std
 # [rad]), as a robot put down by hand; sensor noise (--noise) stays off: see RESULTS.md.
@@ -194,7 +195,7 @@ def resumed_row(spec: RunSpec, out_dir: Path) -> dict[str, Any] | None:
     try:
         k = kpis_from_mcap(mcap)
         row.update({key: v for key, v in k.items() if key in RUN_FIELDS})
-    except (ValueError, FileNotFoundError) as exc:
+    except ValueError as exc:
         k, row["error"] = {}, str(exc)
     # A run stopped early (Ctrl-C) also has a clean file: keep only complete ones.
     if k and (k["t_end"] >= spec.duration - 0.01 or k["fell"] == 1.0):
@@ -212,7 +213,6 @@ def run_one(
 ) -> dict[str, Any]:
     """Run one configuration with ``sbip up`` (plus ``extra_args``) and score its recording
     (``preexec_fn``: run in the ``sbip up`` child before it starts)."""
-    from sbip.kpi_mcap import kpis_from_mcap
 
     mcap = out_dir / "runs" / f"{spec.name}.mcap"
     mcap.parent.mkdir(parents=True, exist_ok=True)
@@ -255,10 +255,7 @@ def run_one(
         "wall_s": time.monotonic() - t0,
     }
     row.pop("extra")
-    try:
-        row.update({k: v for k, v in kpis_from_mcap(mcap).items() if k in RUN_FIELDS})
-    except (ValueError, FileNotFoundError) as exc:
-        row["error"] = str(exc)
+    row.update(score(mcap))
     if proc.returncode != 0:
         row["error"] = (row.get("error", "") + " " + proc.stderr[-500:]).strip()
     return row
@@ -270,6 +267,23 @@ def _float(value: Any) -> float:
         return float(value) if value not in (None, "") else math.nan
     except ValueError:
         return math.nan
+
+
+def score(mcap: Path | str) -> dict[str, Any]:
+    """The KPIs of one run's recording, or ``error`` when it cannot be scored (missing,
+    corrupt, truncated: the shared rules of ``sbip.mcap_io``)."""
+    from sbip.kpi_mcap import kpis_from_mcap
+
+    try:
+        open_recording(mcap)
+        return {k: v for k, v in kpis_from_mcap(mcap).items() if k in RUN_FIELDS}
+    except ValueError as exc:  # RecordingError, or not a stack recording
+        return {"error": str(exc)}
+
+
+def is_valid(row: dict[str, Any]) -> bool:
+    """A run that exited cleanly and was scored from a complete recording."""
+    return int(row["exit"]) == 0 and not row.get("error")
 
 
 def _mean_std(values: list[float]) -> tuple[float, float]:
@@ -316,20 +330,23 @@ def baselines(summary: list[dict[str, Any]]) -> dict[tuple, dict[str, Any]]:
 
 
 def summarise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Mean and std of each KPI per (robot, terrain, incline, combo), with the relative
+    """Mean and std of each KPI per (robot, terrain, incline, combo) over the valid runs
+    (``runs``; ``failed`` counts the others, see :func:`is_valid`), with the relative
     change against RC+RP of the same scenario: (KPI - KPI_RCRP) / KPI_RCRP; NaN when the
     baseline fell (see ``comparable``)."""
     groups: dict[tuple, list[dict]] = {}
     for r in rows:
         groups.setdefault((r["robot"], r["terrain"], r["incline_deg"], r["combo"]), []).append(r)
     out = []
-    for (robot, terrain, incline, combo), rs in sorted(groups.items()):
+    for (robot, terrain, incline, combo), group in sorted(groups.items()):
+        rs = [r for r in group if is_valid(r)]
         entry: dict[str, Any] = {
             "robot": robot,
             "terrain": terrain,
             "incline_deg": incline,
             "combo": combo,
             "runs": len(rs),
+            "failed": len(group) - len(rs),
         }
         for k in KPIS:
             entry[f"{k}_mean"], entry[f"{k}_std"] = _mean_std([r.get(k) for r in rs])
@@ -359,6 +376,10 @@ def _fmt(x: float, digits: int = 4) -> str:
     return "n/a" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{digits}g}"
 
 
+def _runs(e: dict[str, Any]) -> str:
+    return f"{e['runs']} ({e['failed']} failed)" if e.get("failed") else str(e["runs"])
+
+
 def markdown_table(summary: list[dict[str, Any]], kpis: tuple[str, ...]) -> str:
     """Mean ± std of ``kpis`` per entry, with the relative change against RC+RP
     (``relative_text``); ``fell`` as the count of runs that fell."""
@@ -381,7 +402,7 @@ def markdown_table(summary: list[dict[str, Any]], kpis: tuple[str, ...]) -> str:
             cells.append(cell)
         lines.append(
             f"| {e['robot']} | {e['terrain']} | {e['incline_deg']:g} | {e['combo']} "
-            f"| {e['runs']} | " + " | ".join(cells) + " |"
+            f"| {_runs(e)} | " + " | ".join(cells) + " |"
         )
     return "\n".join(lines)
 
@@ -426,8 +447,6 @@ def write_outputs(name: str, rows: list[dict], out_dir: Path) -> list[dict]:
 
 def rescore(name: str, out_dir: Path) -> int:
     """Recompute every run's KPIs from its recording and rewrite the outputs."""
-    from sbip.kpi_mcap import kpis_from_mcap
-
     with (out_dir / "runs.csv").open() as f:
         rows = list(csv.DictReader(f))
     for r in rows:
@@ -435,10 +454,31 @@ def rescore(name: str, out_dir: Path) -> int:
             r[key] = int(r[key])
         for key in ("incline_deg", "vx", "duration", "wall_s"):
             r[key] = float(r[key])
-        r.update({k: v for k, v in kpis_from_mcap(r["mcap"]).items() if k in RUN_FIELDS})
+        r.pop("error", None)
+        r.update(score(r["mcap"]))
     write_outputs(name, rows, out_dir)
     print((out_dir / "summary.md").read_text())
-    return 0
+    return report_failed(rows)
+
+
+def report_failed(rows: list[dict[str, Any]]) -> int:
+    """List the runs that failed (exit, unreadable or truncated recording) on stderr; the
+    exit code of the experiment: 1 if any did."""
+    failed = [r for r in rows if not is_valid(r)]
+    for r in failed:
+        reason = (r.get("error") or "").strip().splitlines()
+        print(
+            f"sbip experiment: FAILED {r['name']} (exit {r['exit']})"
+            + (f": {reason[-1][:200]}" if reason else ""),
+            file=sys.stderr,
+        )
+    if failed:
+        print(
+            f"sbip experiment: {len(failed)} of {len(rows)} runs failed; the summary counts "
+            "only the valid ones",
+            file=sys.stderr,
+        )
+    return 1 if failed else 0
 
 
 def _run_local(
@@ -457,10 +497,16 @@ def _run_local(
 
 
 def main(argv: list[str] | None = None) -> int:
+    args_in = sys.argv[1:] if argv is None else argv
+    if args_in[:1] == ["state_estimator"]:  # its own flags: sbip.state_experiment
+        from sbip.state_experiment import main as state_main
+
+        return state_main(args_in[1:])
     p = argparse.ArgumentParser(
         prog="sbip experiment",
         description=__doc__.split("\n\n")[0],
-        epilog="example: sbip experiment table3 --runs 3 --out results/table3",
+        epilog="example: sbip experiment table3 --runs 3 --out results/table3 "
+        "(also: sbip experiment state_estimator --help)",
     )
     p.add_argument("name", choices=("table3", "fig8", "table4", "table5"))
     p.add_argument("--runs", type=int, default=3, help="runs per configuration (seeds 0..)")
@@ -534,20 +580,14 @@ def main(argv: list[str] | None = None) -> int:
     else:
         results = _run_local(specs, out_dir, args.timeout, args.resume, extra, args.jobs)
     try:
-        for i, row in enumerate(results, 1):
-            rows.append(row)
-            bar = "#" * int(30 * i / len(specs))
-            print(
-                f"\r[{bar:<30}] {i}/{len(specs)} runs, {time.monotonic() - t0:.0f} s "
-                f"(last: {row['name']}, exit {row['exit']})",
-                end="",
-                file=sys.stderr,
-                flush=True,
-            )
+        with tqdm(total=len(specs), unit="run", file=sys.stderr, disable=None) as bar:
+            for row in results:
+                rows.append(row)
+                bar.set_postfix_str(f"last {row['name']}, exit {row['exit']}")
+                bar.update()
     except ClusterError as exc:  # raised before any run is submitted
         print(f"sbip experiment: {exc}", file=sys.stderr)
         return 2
-    print(file=sys.stderr)
     rows.sort(key=lambda r: r["name"])
     write_outputs(args.name, rows, out_dir)
     context.write(out_dir / "context.json")  # machine, load, versions, commit, date
@@ -555,7 +595,4 @@ def main(argv: list[str] | None = None) -> int:
     print(
         f"sbip experiment: {len(rows)} runs in {time.monotonic() - t0:.0f} s; outputs in {out_dir}"
     )
-    failed = [r["name"] for r in rows if r["exit"] != 0]
-    if failed:
-        print(f"sbip experiment: runs that did not exit cleanly: {failed}", file=sys.stderr)
-    return 0
+    return report_failed(rows)

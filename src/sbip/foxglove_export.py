@@ -19,7 +19,14 @@ from typing import Any
 
 from mcap.exceptions import McapError
 
-from sbip.mcap_io import read_messages, recorded_config
+from sbip.mcap_io import (
+    RecordingError,
+    add_allow_truncated,
+    open_recording,
+    read_messages,
+    recorded_config,
+    recording_exit,
+)
 
 
 def export_config(recorded: dict[str, Any] | None, robot: str | None) -> dict[str, Any]:
@@ -91,11 +98,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("input", help="a recording (sbip up --record)")
     p.add_argument("output", help="the Foxglove MCAP file to write")
     p.add_argument("--robot", default=None, help="robot config, if the recording holds none")
+    add_allow_truncated(p)
     args = p.parse_args(argv)
     src, dst = Path(args.input), Path(args.output)
-    if not src.is_file():
-        print(f"sbip export: {src}: no such file", file=sys.stderr)
-        return 2
+    try:
+        open_recording(src, args.allow_truncated, prog="sbip export")
+    except RecordingError as exc:
+        return recording_exit("sbip export", exc)
     if src.resolve() == dst.resolve():
         print("sbip export: the output must be another file than the input", file=sys.stderr)
         return 2

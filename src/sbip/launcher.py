@@ -27,9 +27,19 @@ from pathlib import Path
 from typing import Any
 
 from sbip.config import ConfigError
+from sbip.manifest import services_with_role
 
-CONTROLLERS = ("estimator", "planner", "wbc")
 FOXGLOVE = "foxglove"  # the optional live-view bridge: not on the control path
+
+
+def controllers(cfg: dict[str, Any]) -> tuple[str, ...]:
+    """The controller-side services of a run (their manifests' role), in port order:
+    started after the recorder, before the backend. The state estimator (role ``state``)
+    comes first when the controllers take their base state from it
+    (``state.source = "estimate"``) or it is asked for (``state.run``, ``--with-state``)."""
+    wanted = cfg["state"]["source"] == "estimate" or bool(cfg["state"]["run"])
+    state = services_with_role("state") if wanted else ()
+    return (*state, *services_with_role("controller"))
 
 
 def backend_targets() -> dict[str, str]:
@@ -39,7 +49,7 @@ def backend_targets() -> dict[str, str]:
 
 def backend_target(cfg: dict[str, Any]) -> str:
     """The ``module:function`` of the backend that ``backend.entry`` selects."""
-    name = cfg.get("backend", {}).get("entry", "mujoco")
+    name = cfg["backend"]["entry"]
     targets = backend_targets()
     if name not in targets:
         raise ConfigError(
@@ -52,7 +62,7 @@ def backend_target(cfg: dict[str, Any]) -> str:
 
 def backend_service(cfg: dict[str, Any]) -> str:
     """The service name the configured backend announces (liveliness, status key)."""
-    return str(cfg.get("backend", {}).get("service", "sim"))
+    return str(cfg["backend"]["service"])
 
 
 def run_backend(argv: list[str]) -> int:
@@ -107,21 +117,26 @@ def recorder_command(
 ) -> list[str]:
     """The recorder's command line; ``standby``: the warm spare that takes over the next
     segment (told which on its stdin) when the recorder dies."""
-    expect = ",".join((*CONTROLLERS, backend_service(cfg)))
+    expect = ",".join((*controllers(cfg), backend_service(cfg)))
     extra = ["--standby"] if standby else []
     return service_command("recorder", [*flags, "--record", record, "--expect", expect, *extra])
 
 
 def stack_commands(
-    cfg: dict[str, Any], flags: list[str], record: str, foxglove_port: int | None = None
+    cfg: dict[str, Any],
+    flags: list[str],
+    record: str,
+    sim_flags: list[str] | None = None,
+    foxglove_port: int | None = None,
 ) -> dict[str, list[str]]:
-    """Every service of the stack and its command line, in start order; with
-    ``foxglove_port`` also the Foxglove bridge (``sbip foxglove``), which the robot waits
-    for like the others so a viewer sees the run from its first state."""
+    """Every service of the stack and its command line, in start order; ``sim_flags`` go
+    to the backend only (``--render FILE``, ``--viewer``); with ``foxglove_port`` also the
+    Foxglove bridge (``sbip foxglove``), which the robot waits for like the others so a
+    viewer sees the run from its first state."""
     cmds = {"recorder": recorder_command(flags, record, cfg)}
-    for name in CONTROLLERS:
+    for name in controllers(cfg):
         cmds[name] = service_command(name, flags)
-    wait = ["recorder", *CONTROLLERS]
+    wait = ["recorder", *controllers(cfg)]
     if foxglove_port is not None:
         cmds[FOXGLOVE] = [
             sys.executable,
@@ -134,7 +149,9 @@ def stack_commands(
         ]
         wait.append(FOXGLOVE)
     # The "sim" slot runs whichever backend the config selects.
-    cmds["sim"] = service_command("robot", [*flags, "--wait-for", ",".join(wait)])
+    cmds["sim"] = service_command(
+        "robot", [*flags, *(sim_flags or []), "--wait-for", ",".join(wait)]
+    )
     return cmds
 
 
@@ -197,6 +214,8 @@ def run_stack(
     log_dir: Path | None = None,
     quiet: bool = False,
     wrap: Callable[[str, list[str]], list[str]] | None = None,
+    sim_flags: list[str] | None = None,
+    progress: bool | None = False,
     foxglove_port: int | None = None,
 ) -> int:
     """Run the stack until the backend exits; return 0 if every service ended cleanly.
@@ -209,8 +228,12 @@ def run_stack(
     exit code non-zero. A controller that dies is named once; in lockstep the run ends
     (the clock cannot advance without it), in realtime the backend stays up in its safe
     mode (its command watchdog) until ``--duration`` or Ctrl-C, as a robot must.
+
+    ``progress``: a bar of robot time, real-time factor, distance and a fall
+    (``sbip.progress``); None shows it on a terminal only.
     """
-    cmds = stack_commands(cfg, flags, record, foxglove_port)
+    cmds = stack_commands(cfg, flags, record, sim_flags, foxglove_port)
+    run_controllers = controllers(cfg)
     from sbip.security import stack_environment
 
     # [security] enabled: this run's credentials (SBIP_CREDENTIALS) for every process.
@@ -219,7 +242,7 @@ def run_stack(
     logs = []
     interrupted = False
     realtime = cfg["mode"] == "realtime"
-    max_restarts = int(cfg.get("supervision", {}).get("recorder_restarts", 5))
+    max_restarts = int(cfg["supervision"]["recorder_restarts"])
 
     def _on_sigint(signum: int, frame: Any) -> None:
         nonlocal interrupted
@@ -249,9 +272,14 @@ def run_stack(
 
     old = signal.signal(signal.SIGINT, _on_sigint)
     spare: Proc | None = None
+    bar = None
     try:
         for name, cmd in cmds.items():
             procs.append(_spawn(name, cmd, name))
+        if progress is not False:
+            from sbip.progress import open_progress
+
+            bar = open_progress(cfg, env, progress)
         by_name = {p.name: p for p in procs}
         failed: list[str] = []
         reported: set[str] = set()
@@ -259,6 +287,8 @@ def run_stack(
         spare = _spare(1)
         while not interrupted:
             time.sleep(0.05)
+            if bar is not None:
+                bar.update()
             sim_code = by_name["sim"].popen.poll()
             rec = by_name["recorder"]
             if rec.popen.poll() is not None and sim_code is None:
@@ -289,7 +319,7 @@ def run_stack(
             # anything else is a death.
             dead = [
                 n
-                for n in CONTROLLERS
+                for n in run_controllers
                 if by_name[n].popen.poll() not in (None, 0) and n not in reported
             ]
             for name in dead:
@@ -322,9 +352,13 @@ def run_stack(
                     reason = _last_line(log_dir, "sim")
                     failed.append(f"sim (exit {sim_code}{': ' + reason if reason else ''})")
                 break
+        if bar is not None:
+            bar.close()
+            bar = None
         viewers = [by_name[FOXGLOVE]] if FOXGLOVE in by_name else []
-        _stop([by_name[n] for n in CONTROLLERS] + [by_name["sim"], *viewers], signal.SIGINT, 10.0)
-        for name in CONTROLLERS:
+        stopped = [by_name[n] for n in run_controllers] + [by_name["sim"], *viewers]
+        _stop(stopped, signal.SIGINT, 10.0)
+        for name in run_controllers:
             code = by_name[name].popen.returncode
             if code not in (0, -signal.SIGINT) and name not in reported:
                 failed.append(f"{name} (exit {code})")
@@ -352,6 +386,8 @@ def run_stack(
         return 130 if interrupted else 0
     finally:
         signal.signal(signal.SIGINT, old)
+        if bar is not None:
+            bar.close()
         if spare is not None:
             procs.append(spare)
         for p in procs:

@@ -1,6 +1,7 @@
 """The thin I/O shell every service shares: inputs, lockstep timing, status, shutdown.
 
-A service subclasses nothing: it builds a ``ServiceNode``, declares its inputs, and calls
+A service subclasses nothing: it builds a ``ServiceNode``, declares its inputs (from its
+manifest: ``add_manifest_inputs``), and calls
 ``run_ticks`` with a pure ``tick`` function. The node decodes and validates inputs at the
 boundary (a bad message is counted, logged once, and never reaches ``tick``), waits for the
 inputs that lockstep mode makes due, times every tick, publishes ``<service>/status``, and
@@ -15,8 +16,7 @@ on its own wall-clock timer with the latest inputs.
 Example (an estimator-like service)::
 
     node = ServiceNode("estimator", cfg)
-    node.add_input("planner/plan", period=1 / cfg["rates"]["mpc_hz"],
-                   latency=cfg["latency"]["plan"])
+    node.add_manifest_inputs()  # planner/plan: rates.mpc_hz, latency.plan
     def tick(t_ns, state, inputs):
         out = core.step(state["q"], inputs["planner/plan"])
         return {"estimator/terrain": ("terrain_estimate", out)}
@@ -41,25 +41,11 @@ import numpy as np
 import zenoh
 
 from sbip.bus import Bus, bus_settings
+from sbip.due import NS_PER_S, Due, DueInput, due_stamp, seconds_to_ns  # noqa: F401 (re-exported)
 from sbip.messages import MessageError, decode, encode, make_header, type_for_key
 from sbip.realtime import GcScheduler, apply_rt
 
 log = logging.getLogger("sbip")
-
-NS_PER_S = 1_000_000_000
-
-
-def seconds_to_ns(seconds: float) -> int:
-    """Exact integer nanoseconds of a period or latency given in seconds."""
-    return int(round(seconds * NS_PER_S))
-
-
-def due_stamp(t_ns: int, period_ns: int, latency_ns: int) -> int | None:
-    """Stamp of the producer output a consumer uses at ``t_ns`` (None before the first)."""
-    ready = t_ns - latency_ns
-    if ready < 0:
-        return None
-    return (ready // period_ns) * period_ns
 
 
 class LockstepTimeoutError(RuntimeError):
@@ -70,8 +56,7 @@ class LockstepTimeoutError(RuntimeError):
 class _Input:
     key: str
     msg_type: str
-    period_ns: int
-    latency_ns: int
+    rule: DueInput
     history: collections.OrderedDict
     latest: dict | None = None
 
@@ -136,11 +121,11 @@ class ServiceNode:
         self.name = name
         self.cfg = cfg
         self.mode = cfg["mode"]
-        rt_cfg = cfg.get("realtime", {})
+        rt_cfg = cfg["realtime"]
         self.rt_cfg = rt_cfg
         # Before the session opens: CPU set and scheduling policy are per thread on Linux
         # and Zenoh's threads inherit them only if they are created after.
-        self.rt_note = apply_rt(name, rt_cfg) if rt_cfg.get("rt") else ""
+        self.rt_note = apply_rt(name, rt_cfg) if rt_cfg["rt"] else ""
         if self.rt_note:
             log.info("%s: %s", name, self.rt_note)
         self.bus = Bus(bus_settings(cfg["bus"], name, namespace, listen, connect), name)
@@ -151,16 +136,15 @@ class ServiceNode:
         self.seq: dict[str, int] = {}
         self.stop_event = threading.Event()
         self._inputs: dict[str, _Input] = {}
+        self._state_source = "mocap"
         self._cond = threading.Condition()
         self._states: queue.Queue = queue.Queue()
-        self._wait_s = float(cfg.get("timeouts", {}).get("lockstep_wait", 30.0))
+        self._wait_s = float(cfg["timeouts"]["lockstep_wait"])
         self._status_period = 0.5
         # After the backend left, a state queue empty this long [s] ends the run.
         self._drain_s = 0.5
         self._say_waiting_s = 2.0  # [s wall] a lockstep wait this long is logged, once
-        self.gc = GcScheduler(
-            int(rt_cfg.get("gc_every_ticks", 0)), float(rt_cfg.get("gc_idle_budget", 0.0))
-        )
+        self.gc = GcScheduler(int(rt_cfg["gc_every_ticks"]), float(rt_cfg["gc_idle_budget"]))
         self._cpu_start = 0.0
         self._backend_gone = threading.Event()
         self._watch = None
@@ -202,7 +186,7 @@ class ServiceNode:
         """Who publishes ``key``, for messages that say what a service waits for."""
         from sbip.manifest import ManifestError, producer_of
 
-        backend = str(self.cfg.get("backend", {}).get("service", "sim"))
+        backend = str(self.cfg["backend"]["service"])
         try:
             name = producer_of(key, backend)
         except (ManifestError, OSError):
@@ -214,8 +198,7 @@ class ServiceNode:
         entry = _Input(
             key,
             type_for_key(key),
-            seconds_to_ns(period),
-            seconds_to_ns(latency),
+            DueInput.from_seconds(period, latency),
             collections.OrderedDict(),
         )
         self._inputs[key] = entry
@@ -232,6 +215,25 @@ class ServiceNode:
                 self._cond.notify_all()
 
         self.bus.subscribe(key, _on)
+
+    def add_manifest_inputs(self) -> None:
+        """Declare the lockstep inputs the service's manifest lists for its config
+        (``state/estimate`` too, with ``state.source = "estimate"``: its ``when``)."""
+        from sbip.manifest import service_manifest
+
+        inputs = service_manifest(self.name).lockstep_inputs(self.cfg)
+        for key, (period, latency) in inputs.items():
+            self.add_input(key, period, latency)
+
+    def use_state_source(self) -> None:
+        """Take the base pose and twist from ``state/estimate`` when the config says
+        ``state.source = "estimate"`` (see ``sbip.state_source``; the manifest declares the
+        input); call after ``add_manifest_inputs``, before run_ticks."""
+        from sbip.state_source import ESTIMATE_KEY
+
+        self._state_source = str(self.cfg["state"]["source"])
+        if self._state_source == "estimate" and ESTIMATE_KEY not in self._inputs:
+            raise RuntimeError(f"{self.name}: its manifest does not declare {ESTIMATE_KEY}")
 
     def subscribe_state(self) -> None:
         """Queue every valid ``robot/state`` (lockstep ticks on them in order)."""
@@ -250,7 +252,7 @@ class ServiceNode:
         entry = self._inputs[key]
         if self.mode == "realtime":
             return entry.latest
-        stamp = due_stamp(t_ns, entry.period_ns, entry.latency_ns)
+        stamp = entry.rule.stamp(t_ns)
         if stamp is None:
             return None
         started = time.monotonic()
@@ -279,16 +281,14 @@ class ServiceNode:
                     )
                     self.stop_event.set()
                     return None
-                newer = [s for s in entry.history if s > stamp]
-                if newer and stamp < next(iter(entry.history)):
+                choice = entry.rule.choose(t_ns, sorted(entry.history))
+                if choice.due is Due.BEHIND:
                     raise LockstepTimeoutError(
                         f"{self.name}: {key} at stamp {stamp} ns is older than the "
                         f"{len(entry.history)} messages kept: this service fell behind"
                     )
-                if newer:
-                    # The exact stamp was skipped by its producer: use the newest older one.
-                    older = [s for s in entry.history if s < stamp]
-                    return entry.history[older[-1]] if older else None
+                if choice.due is Due.OLDER:  # its producer skipped the due stamp
+                    return entry.history[choice.stamp]
                 left = deadline - time.monotonic()
                 if left <= 0:
                     raise LockstepTimeoutError(
@@ -326,6 +326,7 @@ class ServiceNode:
             "deadline_misses": self.stats.deadline_misses,
             "rejected": dict(self.rejected),
             "published": dict(self.bus.published),
+            "subscribed": dict(self.bus.subscribed),
             "note": "; ".join(n for n in (self.note, self.rt_note) if n),
             "cpu_s": time.process_time() - self._cpu_start,
             **self.stats.summary(),
@@ -376,7 +377,7 @@ class ServiceNode:
         """Stop this node when the robot backend's liveliness token goes away after it was
         seen (the run is over), once the states already received are ticked: a service
         started by hand exits with its run instead of waiting forever."""
-        backend = str(self.cfg.get("backend", {}).get("service", "sim"))
+        backend = str(self.cfg["backend"]["service"])
         if backend == self.name:
             return
 
@@ -425,6 +426,13 @@ class ServiceNode:
         inputs = {key: self.input_at(key, t_ns) for key in self._inputs}
         if self.stop_event.is_set():
             return
+        if self._state_source == "estimate":
+            from sbip.state_source import ESTIMATE_KEY, with_estimate
+
+            estimate = inputs.pop(ESTIMATE_KEY)
+            if estimate is None:  # realtime, before the first estimate: nothing to act on
+                return
+            state = with_estimate(state, estimate)
         outputs = tick(t_ns, state, inputs)
         for key, fields in outputs.items():
             self.publish(key, fields, t_ns, input_stamp=state["header"]["stamp"])

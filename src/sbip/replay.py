@@ -25,7 +25,14 @@ from pathlib import Path
 from sbip.args import endpoint_list
 from sbip.bus import Bus, bus_settings
 from sbip.config import resolve
-from sbip.mcap_io import Recorded, read_messages
+from sbip.mcap_io import (
+    Recorded,
+    RecordingError,
+    add_allow_truncated,
+    open_recording,
+    read_messages,
+    recording_exit,
+)
 
 
 def is_wall_stamped(key: str) -> bool:
@@ -159,18 +166,19 @@ def main(argv: list[str] | None = None) -> int:
         help="also watch it in Foxglove: run the bridge (sbip foxglove) on this WebSocket port "
         "(default config [foxglove] port) and play once it is up",
     )
+    add_allow_truncated(p)
     args = p.parse_args(argv)
     if args.rate < 0:
         print("sbip replay: --rate must be >= 0", file=sys.stderr)
         return 2
     path = Path(args.file)
     try:
+        open_recording(path, args.allow_truncated, prog="sbip replay")
         messages = select(
             list(read_messages(path)), args.topics, args.exclude, args.start, args.end
         )
-    except FileNotFoundError as exc:
-        print(f"sbip replay: {exc}", file=sys.stderr)
-        return 2
+    except RecordingError as exc:
+        return recording_exit("sbip replay", exc)
     if not messages:
         print(f"sbip replay: no messages of {path} selected", file=sys.stderr)
         return 1
@@ -180,7 +188,7 @@ def main(argv: list[str] | None = None) -> int:
     listen = endpoint_list(args.listen) or []
     viewer_link = None
     if args.foxglove is not None:  # the bridge connects to a loopback port of ours
-        from sbip.testing import free_port_block
+        from sbip.processes import free_port_block
 
         viewer_link = f"tcp/127.0.0.1:{free_port_block(1)}"
         listen = [*listen, viewer_link]

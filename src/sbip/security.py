@@ -34,7 +34,7 @@ import shutil
 import stat
 import sys
 import tempfile
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -357,8 +357,8 @@ def _check_private(path: Path) -> None:
         )
 
 
-def _pick_identity(directory: Path, name: str | None) -> str:
-    wanted = os.environ.get(IDENTITY_ENV)
+def _pick_identity(directory: Path, name: str | None, environ: Mapping[str, str]) -> str:
+    wanted = environ.get(IDENTITY_ENV)
     if wanted:
         return wanted
     if name and (directory / f"{name}.pem").is_file():
@@ -371,8 +371,11 @@ def _pick_identity(directory: Path, name: str | None) -> str:
     raise SecurityError(f"no identity for {name!r} in {directory} (set {IDENTITY_ENV})")
 
 
-def load_identity(directory: Path, name: str | None, namespace: str) -> Identity:
-    """The identity a session named ``name`` in ``namespace`` uses from ``directory``."""
+def load_identity(
+    directory: Path, name: str | None, namespace: str, environ: Mapping[str, str] | None = None
+) -> Identity:
+    """The identity a session named ``name`` in ``namespace`` uses from ``directory``
+    (``SBIP_IDENTITY`` of ``environ``, default the process environment, first)."""
     directory = Path(directory)
     if not (directory / STACK_FILE).is_file():
         raise SecurityError(
@@ -385,7 +388,7 @@ def load_identity(directory: Path, name: str | None, namespace: str) -> Identity
         raise SecurityError(
             f"the credentials in {directory} are for namespace {stack_ns!r}, not {namespace!r}"
         )
-    ident = _pick_identity(directory, name)
+    ident = _pick_identity(directory, name, os.environ if environ is None else environ)
     key = directory / f"{ident}.key"
     for path in (key, directory / ACCESS_FILE):
         _check_private(path)
@@ -411,17 +414,24 @@ def _is_loopback(endpoint: str) -> bool:
         return False
 
 
-def session_identity(namespace: str, name: str | None, endpoints: Iterable[str]) -> Identity | None:
-    """The identity of a session from the environment, None for an open session.
+def session_identity(
+    namespace: str,
+    name: str | None,
+    endpoints: Iterable[str],
+    environ: Mapping[str, str] | None = None,
+) -> Identity | None:
+    """The identity of a session from the environment (``environ``, default the
+    process's), None for an open session.
 
     An open session (no ``SBIP_CREDENTIALS``) may listen on and connect to loopback only,
     unless ``SBIP_SECURITY=off``: across hosts the stack is secured or explicitly not.
     """
-    directory = os.environ.get(CREDENTIALS_ENV)
+    environ = os.environ if environ is None else environ
+    directory = environ.get(CREDENTIALS_ENV)
     if directory:
-        return load_identity(Path(directory), name, namespace)
+        return load_identity(Path(directory), name, namespace, environ)
     exposed = [ep for ep in endpoints if not _is_loopback(ep)]
-    if exposed and os.environ.get(SECURITY_ENV, "").lower() != "off":
+    if exposed and environ.get(SECURITY_ENV, "").lower() != "off":
         raise SecurityError(
             f"endpoint {', '.join(exposed)} is not loopback and there are no credentials: "
             f"set {CREDENTIALS_ENV} to a folder made by 'sbip certs DIR' (mutual TLS; or "
@@ -446,8 +456,8 @@ def stack_environment(
     or a temporary folder, unless the caller's environment already names a folder);
     without, no credentials at all."""
     env = dict(env)
-    sec = cfg.get("security", {})
-    if not sec.get("enabled", True):
+    sec = cfg["security"]
+    if not sec["enabled"]:
         env.pop(CREDENTIALS_ENV, None)
         return env
     if env.get(CREDENTIALS_ENV):
@@ -464,7 +474,7 @@ def stack_environment(
         directory,
         namespace,
         stack_manifests(backend_service(cfg)),
-        days=float(sec.get("cert_days", 30.0)),
+        days=float(sec["cert_days"]),
     )
     env[CREDENTIALS_ENV] = str(directory)
     if not quiet:
@@ -519,9 +529,7 @@ def main(argv: list[str] | None = None) -> int:
             f"sbip certs: {directory / CA_KEY} is missing: cannot add identities", file=sys.stderr
         )
         return 2
-    days = (
-        args.days if args.days is not None else float(cfg.get("security", {}).get("cert_days", 30))
-    )
+    days = args.days if args.days is not None else float(cfg["security"]["cert_days"])
     extra = {n: Manifest(n, (), ()) for n in args.identity or [] if n not in manifests}
     if extra:
         print(

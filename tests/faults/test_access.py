@@ -293,6 +293,7 @@ def test_rules_allow_each_key_to_its_declared_writer_only():
             "clock",
             "planner/plan",
             "estimator/terrain",
+            "state/estimate",
             "operator/cmd_vel",
         )
     }
@@ -303,6 +304,7 @@ def test_rules_allow_each_key_to_its_declared_writer_only():
         "clock": ["sim"],
         "planner/plan": ["planner"],
         "estimator/terrain": ["estimator"],
+        "state/estimate": ["state"],
         "operator/cmd_vel": ["operator"],
     }
     assert "observer-put-in" not in rules  # read-only
@@ -344,7 +346,7 @@ def test_client_mode_connects_to_the_router_only():
     s = bus_settings({**cfg, "router": ["tcp/10.0.0.1:7447"]}, "wbc")
     assert (s.mode, s.listen, s.connect) == ("client", (), ("tcp/10.0.0.1:7447",))
     peer = bus_settings({**cfg, "mode": "peer"}, "wbc")
-    assert peer.listen == ("tcp/127.0.0.1:7453",) and len(peer.connect) == 4
+    assert peer.listen == ("tcp/127.0.0.1:7453",) and len(peer.connect) == 5  # the other 5 slots
 
 
 def test_credentials_of_another_stack_are_refused(tmp_path, monkeypatch):

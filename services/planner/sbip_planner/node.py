@@ -159,13 +159,9 @@ def main(argv: list[str] | None = None) -> int:
         cfg["rates"]["mpc_hz"],
         p.n_samples,
         cfg["rates"]["control_hz"],
-        cfg["planner"].get("mpc_dynamics", "hard"),
+        cfg["planner"]["mpc_dynamics"],
     )
-    if tick.kind == "soft":
-        node.add_input(
-            "estimator/terrain",
-            period=1.0 / cfg["rates"]["control_hz"],
-            latency=cfg["latency"]["terrain"],
-        )
+    node.add_manifest_inputs()  # the terrain estimate for the soft planner only
     node.bus.subscribe("operator/cmd_vel", tick.on_cmd_vel)
+    node.use_state_source()  # state.source: mocap (robot/state) or state/estimate
     return node.run_ticks(period=1.0 / cfg["rates"]["mpc_hz"], tick=tick)
