@@ -369,3 +369,13 @@ def test_shipped_layout_is_built_from_the_scene_topics(exported):
     named = set(re.findall(r'"(/[a-z_]+/[a-z_]+)', text))  # topics of plot paths and the scene
     assert named and named <= set(topics) | {"/wbc/status"}, named - set(topics)
     assert {"/sbip/base_velocity", "/sim/truth", "/wbc/status", "/scene/contacts"} <= named
+
+
+def test_export_refuses_a_truncated_recording(tmp_path):
+    cut = tmp_path / "cut.mcap"
+    data = GOLDEN.read_bytes()
+    cut.write_bytes(data[: len(data) // 2])  # no footer: what a killed recorder leaves
+    out = tmp_path / "out.mcap"
+    result = run_sbip("export", "--foxglove", str(cut), str(out), timeout=120)
+    assert result.returncode == 3 and "truncated" in result.stderr, result.stderr
+    assert not out.exists() and len(result.stderr.strip().splitlines()) == 1
