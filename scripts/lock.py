@@ -6,7 +6,7 @@ Run after changing a dependency in any pyproject.toml, once the tests pass:
     .venv/bin/python scripts/lock.py        # rewrites constraints.txt
 
 It reads the requirements that the repository's pyproject.toml files declare (sbip with
-its model, plots and dev extras, and the four services) and follows them through the
+its model, plots, dev and cluster extras, and the services) and follows them through the
 installed distributions' metadata, so tools installed by hand into the venv but not
 required by the project are left out.
 ``scripts/setup.sh`` installs with ``pip install -c constraints.txt``.
@@ -24,8 +24,8 @@ from packaging.utils import canonicalize_name
 
 REPO = Path(__file__).resolve().parent.parent
 OUT = REPO / "constraints.txt"
-OWN = {"sbip", "sbip-sim", "sbip-wbc", "sbip-planner", "sbip-estimator"}
-EXTRAS = ("model", "plots", "dev")  # what scripts/setup.sh installs
+OWN = {"sbip", "sbip-sim", "sbip-wbc", "sbip-planner", "sbip-estimator", "sbip-state"}
+EXTRAS = ("model", "plots", "dev", "cluster")  # what scripts/setup.sh installs
 
 
 def direct_requirements() -> list[Requirement]:
