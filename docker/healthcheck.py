@@ -18,13 +18,14 @@ import sys
 import time
 
 from sbip.args import add_common_args, config_from_args, endpoint_list
-from sbip.bus import SERVICES, Bus, bus_settings, service_endpoint
+from sbip.bus import Bus, bus_settings, service_endpoint
 from sbip.launcher import backend_service
+from sbip.manifest import stack_services
 
 
 def main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="sbip-healthcheck", description=__doc__)
-    parser.add_argument("slot", choices=SERVICES, help="the service's slot in the stack")
+    parser.add_argument("slot", choices=stack_services(), help="the service's slot in the stack")
     parser.add_argument("--timeout", type=float, default=5.0, help="[s] give up after this")
     add_common_args(parser)
     args, _ = parser.parse_known_args(argv)

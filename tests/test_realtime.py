@@ -54,7 +54,7 @@ def test_rt_applies_what_the_os_allows_and_says_what_it_refused():
     assert got["cpus"] == one and f"cpus {one}" in got["note"]
     # Root may get SCHED_FIFO, an unprivileged user is refused: the note says which.
     assert got["fifo"] == ("SCHED_FIFO 5" in got["note"] and "refused" not in got["note"])
-    bad = _rt_probe({"cpus": {"wbc": [4095]}})
+    bad = _rt_probe({"cpus": {"wbc": [4095]}, "priority": {}})
     assert "refused" in bad["note"] and bad["cpus"] == sorted(__import__("os").sched_getaffinity(0))
 
 
