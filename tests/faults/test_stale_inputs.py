@@ -22,9 +22,11 @@ def test_realtime_dead_planner_holds_then_damps(tmp_path, base_port, fault_repor
     path = tmp_path / "stale.mcap"
     # --rt: on 2 cores the robot's side needs the CPU first to walk in realtime at all
     # (docs/decisions.md); without it a loaded CI host can fell the robot before the kill.
-    # 14 s: the kill waits for 500 recorded states, and under --rt the recorder (lowest
-    # priority) lags the robot by seconds, so the kill may come late in robot time.
-    proc = start_stack(path, base_port, "--mode", "realtime", "--rt", "--duration", "14")
+    # 20 s: the kill waits for 500 recorded states, and under --rt the recorder (lowest
+    # priority) lags the robot by seconds (8.5 s seen on a loaded CI host: the kill at
+    # 11 s robot time), so the kill may come late in robot time; 20 s leaves >= 5 s after.
+    duration = 20.0
+    proc = start_stack(path, base_port, "--mode", "realtime", "--rt", "--duration", f"{duration:g}")
     try:
         wait_recorded_states(path, 500)  # 2.5 s of robot time: walking since command.start_time
         killed = kill_matching(f"service planner.*--base-port {base_port}")
@@ -35,7 +37,7 @@ def test_realtime_dead_planner_holds_then_damps(tmp_path, base_port, fault_repor
     plans = [m.stamp for m in read_messages(path, {"planner/plan"})]
     last_plan = plans[-1] / 1e9  # robot time of the last plan (its header stamp)
     states = [(m.stamp / 1e9, m.decode()["q"]) for m in read_messages(path, {"robot/state"})]
-    assert states[-1][0] >= 13.9  # the backend ran to --duration
+    assert states[-1][0] >= duration - 0.1  # the backend ran to --duration
     fell = [m.stamp / 1e9 for m in read_messages(path, {"sim/truth"}) if m.decode()["base_contact"]]
     assert not fell or fell[0] > last_plan, (
         f"the robot fell at {fell[0]:.2f} s, before the planner was killed: realtime walking "
