@@ -10,6 +10,8 @@ Examples:
     sbip teleop                              # drive from the keyboard
     sbip info run.mcap                       # what a recording holds
     sbip kpi run.mcap --json                 # KPIs from a recording alone
+    sbip up ... --foxglove 8765              # live view in Foxglove (docs/foxglove.md)
+    sbip export --foxglove run.mcap out.mcap # a recording Foxglove opens
 """
 
 from __future__ import annotations
@@ -93,6 +95,16 @@ def _up_parser() -> argparse.ArgumentParser:
     v.add_argument(
         "--viewer", action="store_true", help="MuJoCo's interactive viewer (needs a display)"
     )
+    v.add_argument(
+        "--foxglove",
+        nargs="?",
+        type=int,
+        const=-1,
+        default=None,
+        metavar="PORT",
+        help="live view: also run the Foxglove bridge on this WebSocket port (default config "
+        "[foxglove] port, 8765); docs/foxglove.md",
+    )
     return p
 
 
@@ -109,7 +121,8 @@ def cmd_up(argv: list[str]) -> int:
     record = args.record or f"runs/{datetime.now():%Y%m%d-%H%M%S}-{cfg['robot']['name']}.mcap"
     Path(record).parent.mkdir(parents=True, exist_ok=True)
     sim_only = {"render", "viewer"}
-    flags = forwarded_flags(parser, args, skip={"record", "log_dir", "no_kpi", "quiet", *sim_only})
+    skip = {"record", "log_dir", "no_kpi", "quiet", "foxglove", *sim_only}
+    flags = forwarded_flags(parser, args, skip=skip)
     sim_flags = forwarded_flags(parser, args, skip=set(vars(args)) - sim_only)
     if args.viewer and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
         print(
@@ -118,6 +131,14 @@ def cmd_up(argv: list[str]) -> int:
             file=sys.stderr,
         )
         return 2
+    foxglove_port = None
+    if args.foxglove is not None:
+        foxglove_port = int(cfg["foxglove"]["port"]) if args.foxglove < 0 else args.foxglove
+        print(
+            f"sbip up: Foxglove live view on ws://{cfg['foxglove']['host']}:{foxglove_port} "
+            "(layout docs/foxglove-layout.json)",
+            flush=True,
+        )
     log_dir = Path(args.log_dir) if args.log_dir else Path(record).with_suffix(".logs")
     print(
         f"sbip up: {cfg['robot']['name']} on {cfg['terrain']['name']} "
@@ -134,6 +155,7 @@ def cmd_up(argv: list[str]) -> int:
         log_dir=log_dir,
         sim_flags=sim_flags,
         progress=False if args.quiet else None,
+        foxglove_port=foxglove_port,
     )
     print(
         f"sbip up: finished in {time.monotonic() - t0:.1f} s wall, exit {code}; "
@@ -203,6 +225,8 @@ COMMANDS = {
     "warmup": (_delegate("sbip.warmup:main"), "compile the services' numba kernels once"),
     "certs": (_delegate("sbip.security:main"), "make a stack's credentials (docs/security.md)"),
     "router": (_delegate("sbip.router:main"), "a Zenoh router across hosts (docs/deployment.md)"),
+    "foxglove": (_delegate("sbip.foxglove_bridge:main"), "live Foxglove view of a stack"),
+    "export": (_delegate("sbip.foxglove_export:main"), "a recording for Foxglove (--foxglove)"),
 }
 
 

@@ -518,6 +518,49 @@ class State(Section, kw_only=True):
     initial_orientation_std: Annotated[Pos, doc("[rad]")] = 0.01
 
 
+class View(Section, kw_only=True):
+    """What the Foxglove scene (sbip foxglove, sbip export --foxglove) and the --render video
+    draw (docs/foxglove.md)."""
+
+    scene_hz: Annotated[
+        Pos,
+        doc(
+            "[Hz robot time] transforms, contacts and plan drawn at most this often "
+            "(every message still goes out as JSON)"
+        ),
+    ] = 50.0
+    force_scale: Annotated[Pos, doc("[m/N] length of a contact-force arrow")] = 0.002
+    surface_size: Annotated[
+        Pos, doc("[m] side of the undeformed terrain surface drawn (centred on the origin)")
+    ] = 30.0
+    surface_alpha: Annotated[
+        Fraction, doc("opacity of the undeformed surface (feet sinking below it stay visible)")
+    ] = 0.45
+    estimate_size: Annotated[
+        Pos, doc("[m] side of the estimated-plane patch (centred on the filtered contact points)")
+    ] = 1.2
+
+
+class Foxglove(Section, kw_only=True):
+    """The live bridge (src/sbip/foxglove_bridge.py, docs/foxglove.md)."""
+
+    port: Annotated[
+        Annotated[int, Meta(ge=1, le=65535)],
+        doc("--foxglove without a port: Foxglove's default WebSocket port"),
+    ] = 8765
+    host: Annotated[
+        str,
+        doc("the WebSocket has no client authentication: loopback unless SBIP_SECURITY=off"),
+    ] = "127.0.0.1"
+    queue_limit: Annotated[
+        PosInt,
+        doc(
+            "messages waiting in the bridge, at most; beyond: dropped and counted "
+            "(a viewer never slows the stack)"
+        ),
+    ] = 2000
+
+
 class Config(Section, kw_only=True):
     """One run's configuration (what `sbip.config.resolve` returns, as a dict)."""
 
@@ -542,3 +585,5 @@ class Config(Section, kw_only=True):
     wbc: Wbc
     estimator: Estimator = msgspec.field(default_factory=Estimator)
     state: State = msgspec.field(default_factory=State)
+    view: View = msgspec.field(default_factory=View)
+    foxglove: Foxglove = msgspec.field(default_factory=Foxglove)

@@ -29,6 +29,8 @@ from typing import Any
 from sbip.config import ConfigError
 from sbip.manifest import services_with_role
 
+FOXGLOVE = "foxglove"  # the optional live-view bridge: not on the control path
+
 
 def controllers(cfg: dict[str, Any]) -> tuple[str, ...]:
     """The controller-side services of a run (their manifests' role), in port order:
@@ -121,16 +123,34 @@ def recorder_command(
 
 
 def stack_commands(
-    cfg: dict[str, Any], flags: list[str], record: str, sim_flags: list[str] | None = None
+    cfg: dict[str, Any],
+    flags: list[str],
+    record: str,
+    sim_flags: list[str] | None = None,
+    foxglove_port: int | None = None,
 ) -> dict[str, list[str]]:
     """Every service of the stack and its command line, in start order; ``sim_flags`` go
-    to the backend only (``--render FILE``, ``--viewer``)."""
+    to the backend only (``--render FILE``, ``--viewer``); with ``foxglove_port`` also the
+    Foxglove bridge (``sbip foxglove``), which the robot waits for like the others so a
+    viewer sees the run from its first state."""
     cmds = {"recorder": recorder_command(flags, record, cfg)}
     for name in controllers(cfg):
         cmds[name] = service_command(name, flags)
+    wait = ["recorder", *controllers(cfg)]
+    if foxglove_port is not None:
+        cmds[FOXGLOVE] = [
+            sys.executable,
+            "-m",
+            "sbip",
+            "foxglove",
+            "--port",
+            str(foxglove_port),
+            *flags,
+        ]
+        wait.append(FOXGLOVE)
     # The "sim" slot runs whichever backend the config selects.
     cmds["sim"] = service_command(
-        "robot", [*flags, *(sim_flags or []), "--wait-for", "recorder," + ",".join(controllers(cfg))]
+        "robot", [*flags, *(sim_flags or []), "--wait-for", ",".join(wait)]
     )
     return cmds
 
@@ -196,6 +216,7 @@ def run_stack(
     wrap: Callable[[str, list[str]], list[str]] | None = None,
     sim_flags: list[str] | None = None,
     progress: bool | None = False,
+    foxglove_port: int | None = None,
 ) -> int:
     """Run the stack until the backend exits; return 0 if every service ended cleanly.
 
@@ -211,7 +232,7 @@ def run_stack(
     ``progress``: a bar of robot time, real-time factor, distance and a fall
     (``sbip.progress``); None shows it on a terminal only.
     """
-    cmds = stack_commands(cfg, flags, record, sim_flags)
+    cmds = stack_commands(cfg, flags, record, sim_flags, foxglove_port)
     run_controllers = controllers(cfg)
     from sbip.security import stack_environment
 
@@ -314,6 +335,18 @@ def run_stack(
                 )
             if dead and not realtime:
                 break
+            viewer = by_name.get(FOXGLOVE)
+            if viewer is not None and viewer.popen.poll() not in (None, 0):
+                if FOXGLOVE not in reported:  # a viewer that dies ends nothing
+                    reported.add(FOXGLOVE)
+                    reason = _last_line(log_dir, FOXGLOVE)
+                    print(
+                        f"sbip up: the Foxglove bridge died (exit {viewer.popen.returncode})"
+                        + (f": {reason}" if reason else "")
+                        + "; the run goes on",
+                        file=sys.stderr,
+                        flush=True,
+                    )
             if sim_code is not None:
                 if sim_code != 0:
                     reason = _last_line(log_dir, "sim")
@@ -322,7 +355,9 @@ def run_stack(
         if bar is not None:
             bar.close()
             bar = None
-        _stop([by_name[n] for n in run_controllers] + [by_name["sim"]], signal.SIGINT, 10.0)
+        viewers = [by_name[FOXGLOVE]] if FOXGLOVE in by_name else []
+        stopped = [by_name[n] for n in run_controllers] + [by_name["sim"], *viewers]
+        _stop(stopped, signal.SIGINT, 10.0)
         for name in run_controllers:
             code = by_name[name].popen.returncode
             if code not in (0, -signal.SIGINT) and name not in reported:

@@ -2,8 +2,8 @@
 
 A manifest is a TOML file, ``services/<name>/manifest.toml`` for the services and
 ``src/sbip/manifests/<name>.toml`` for the runtime's own identities (recorder, read-only
-tools, operator, replay); docs/services.md documents the format and is generated from
-them (``python -m sbip.manifest_doc``)::
+tools, operator, replay, the Foxglove bridge); docs/services.md documents the format and is
+generated from them (``python -m sbip.manifest_doc``)::
 
     name = "wbc"
     rate = "rates.control_hz"      # optional: the config key of its tick rate [Hz]
@@ -44,7 +44,7 @@ from typing import Any
 _PACKAGE_DIR = Path(__file__).resolve().parent
 
 # Processes whose manifest ships with the runtime, not with a service package.
-BUILTIN = ("recorder", "observer", "operator", "replay")
+BUILTIN = ("recorder", "observer", "operator", "replay", "foxglove")
 
 
 class ManifestError(ValueError):

@@ -15,6 +15,8 @@ from __future__ import annotations
 import argparse
 import fnmatch
 import math
+import signal
+import subprocess
 import sys
 import time
 from dataclasses import dataclass
@@ -154,6 +156,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--wait-for", default="", help="services to wait for before playing")
     p.add_argument("--linger", type=float, default=0.3, help="[s] wait after the last message")
     p.add_argument("--quiet", action="store_true", help="no progress line")
+    p.add_argument(
+        "--foxglove",
+        nargs="?",
+        type=int,
+        const=-1,
+        default=None,
+        metavar="PORT",
+        help="also watch it in Foxglove: run the bridge (sbip foxglove) on this WebSocket port "
+        "(default config [foxglove] port) and play once it is up",
+    )
     add_allow_truncated(p)
     args = p.parse_args(argv)
     if args.rate < 0:
@@ -173,20 +185,31 @@ def main(argv: list[str] | None = None) -> int:
     cfg = resolve(
         "anymal_c", overrides={"bus": {"base_port": args.base_port}} if args.base_port else None
     )
+    listen = endpoint_list(args.listen) or []
+    viewer_link = None
+    if args.foxglove is not None:  # the bridge connects to a loopback port of ours
+        from sbip.processes import free_port_block
+
+        viewer_link = f"tcp/127.0.0.1:{free_port_block(1)}"
+        listen = [*listen, viewer_link]
     try:
-        settings = bus_settings(
-            cfg["bus"],
-            None,
-            args.remap,
-            endpoint_list(args.listen) or [],
-            endpoint_list(args.connect),
-        )
+        settings = bus_settings(cfg["bus"], None, args.remap, listen, endpoint_list(args.connect))
     except ValueError as exc:
         print(f"sbip replay: {exc}", file=sys.stderr)
         return 2
     bus = Bus(settings, "replay")
     bus.announce()
+    viewer = None
     try:
+        if viewer_link is not None:
+            port = int(cfg["foxglove"]["port"]) if args.foxglove < 0 else args.foxglove
+            from sbip.mcap_io import recorded_config
+
+            robot = (recorded_config(path) or {}).get("robot", {}).get("name", "anymal_c")
+            viewer = _start_viewer(port, settings.namespace, viewer_link, robot)
+            if not bus.wait_for_peers(["foxglove"], 60.0):
+                print("sbip replay: the Foxglove bridge did not come up", file=sys.stderr)
+                return 1
         wait = endpoint_list(args.wait_for)
         if wait and not bus.wait_for_peers(wait, 60.0):
             print(f"sbip replay: {wait} not up", file=sys.stderr)
@@ -203,4 +226,16 @@ def main(argv: list[str] | None = None) -> int:
         pass
     finally:
         bus.close()
+        if viewer is not None:
+            viewer.send_signal(signal.SIGINT)
+            try:
+                viewer.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                viewer.kill()
     return 0
+
+
+def _start_viewer(port: int, namespace: str, link: str, robot: str) -> subprocess.Popen:
+    """``sbip foxglove`` for ``robot`` on ``namespace``, connected to the replay's ``link``."""
+    cmd = [sys.executable, "-m", "sbip", "foxglove", "--port", str(port), "--robot", robot]
+    return subprocess.Popen([*cmd, "--namespace", namespace, "--connect", link])

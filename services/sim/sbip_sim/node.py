@@ -374,6 +374,20 @@ class SimNode:
         return msg, None
 
 
+def _plan_listener(render: Any):
+    """A bus callback handing each valid plan to the renderer (others are ignored: the
+    video only shows them)."""
+    from sbip.messages import MessageError, decode
+
+    def on(key: str, payload: bytes, t_recv: int) -> None:
+        try:
+            render.on_plan(decode("plan", payload))
+        except MessageError:
+            pass
+
+    return on
+
+
 def build_parser() -> argparse.ArgumentParser:
     """Flags of ``sbip service sim``."""
     parser = argparse.ArgumentParser(
@@ -422,6 +436,8 @@ def main(argv: list[str] | None = None) -> int:
 
             render = Outputs(render, Viewer(emulator))
         sim = SimNode(node, cfg, emulator, render)
+        if render is not None:  # the video draws the planned footholds (sim manifest)
+            node.bus.subscribe("planner/plan", _plan_listener(render))
         node.start()
         wait_for = endpoint_list(args.wait_for) or []
         if wait_for and not node.bus.wait_for_peers(wait_for, args.wait_timeout):
