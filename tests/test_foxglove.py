@@ -18,6 +18,7 @@ import hashlib
 import json
 import math
 import os
+import re
 import shutil
 import subprocess
 from pathlib import Path
@@ -297,6 +298,8 @@ def test_live_stack_in_foxglove_client(tmp_path):
             str(base),
             "--foxglove",
             str(port),
+            "--wait-viewer",
+            "120",
             "--no-kpi",
         ),
         capture_output=True,
@@ -304,6 +307,10 @@ def test_live_stack_in_foxglove_client(tmp_path):
         timeout=400,
     )
     assert stack.returncode == 0, stack.stderr
+    # The robot waited for the viewer (a 2 s lockstep run would be over before a client
+    # that connects late on a loaded host subscribes).
+    bridge_log = (record.with_suffix(".logs") / "foxglove.log").read_text()
+    assert "a viewer subscribed; the robot may start" in bridge_log, bridge_log
     assert client.wait(timeout=60) == 0, client.stdout.read()
     got = json.loads(seen.read_text())
     assert not got["errors"], got["errors"]
@@ -338,7 +345,9 @@ def test_live_stack_in_foxglove_client(tmp_path):
         assert msg["header"]["stamp"] == int(m["log_time"])
         np.testing.assert_array_equal(msg["q"], recorded[int(m["log_time"])]["q"])
         states[int(m["log_time"])] = np.array(msg["q"])
-    assert len(states) > 0.8 * len(recorded)  # 2 s at 200 Hz: the client saw the run
+    # Subscribed before the first state: it saw every one, but those the bridge dropped.
+    dropped = int(re.search(r"(\d+) dropped \(queue full\)", bridge_log).group(1))
+    assert len(states) >= len(recorded) - dropped > 0.8 * len(recorded), (len(states), dropped)
     # Transforms, decoded with the schema the server advertised, are FK of those states.
     tf = channels["/tf"]
     cls = protobuf_class(tf["schemaName"], base64.b64decode(tf["schema"]))

@@ -105,6 +105,14 @@ def _up_parser() -> argparse.ArgumentParser:
         help="live view: also run the Foxglove bridge on this WebSocket port (default config "
         "[foxglove] port, 8765); docs/foxglove.md",
     )
+    v.add_argument(
+        "--wait-viewer",
+        type=float,
+        default=0.0,
+        metavar="SECONDS",
+        help="with --foxglove: the robot waits (at most SECONDS) until a viewer subscribes, "
+        "so a lockstep run faster than real time is seen from its first state",
+    )
     return p
 
 
@@ -121,7 +129,7 @@ def cmd_up(argv: list[str]) -> int:
     record = args.record or f"runs/{datetime.now():%Y%m%d-%H%M%S}-{cfg['robot']['name']}.mcap"
     Path(record).parent.mkdir(parents=True, exist_ok=True)
     sim_only = {"render", "viewer"}
-    skip = {"record", "log_dir", "no_kpi", "quiet", "foxglove", *sim_only}
+    skip = {"record", "log_dir", "no_kpi", "quiet", "foxglove", "wait_viewer", *sim_only}
     flags = forwarded_flags(parser, args, skip=skip)
     sim_flags = forwarded_flags(parser, args, skip=set(vars(args)) - sim_only)
     if args.viewer and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
@@ -130,6 +138,12 @@ def cmd_up(argv: list[str]) -> int:
             "use --render FILE.gif for a video",
             file=sys.stderr,
         )
+        return 2
+    if args.wait_viewer and args.foxglove is None:
+        print("sbip up: --wait-viewer needs --foxglove (the viewer it waits for)", file=sys.stderr)
+        return 2
+    if not 0 <= args.wait_viewer < 3600:
+        print(f"sbip up: --wait-viewer {args.wait_viewer:g} is not in [0, 3600) s", file=sys.stderr)
         return 2
     foxglove_port = None
     if args.foxglove is not None:
@@ -156,6 +170,7 @@ def cmd_up(argv: list[str]) -> int:
         sim_flags=sim_flags,
         progress=False if args.quiet else None,
         foxglove_port=foxglove_port,
+        wait_viewer=args.wait_viewer,
     )
     print(
         f"sbip up: finished in {time.monotonic() - t0:.1f} s wall, exit {code}; "

@@ -55,6 +55,9 @@ class Latency(Section, kw_only=True):
 class Timeouts(Section, kw_only=True):
     command: Annotated[Pos, doc("[s] a command older than this sends the sim to joint damping")]
     lockstep_wait: Annotated[Pos, doc("[s wall] longest wait for an input in lockstep")]
+    startup: Annotated[
+        Pos, doc("[s wall] longest wait of the robot for the services' liveliness (--wait-for)")
+    ]
 
 
 class Realtime(Section, kw_only=True):
@@ -470,16 +473,18 @@ class State(Section, kw_only=True):
         Literal["mocap", "estimate"],
         doc("where planner, wbc and estimator take the base pose and twist (--state-source)"),
     ] = "mocap"
-    run: Annotated[
-        bool, doc("start the state service with sbip up even when source = mocap")
-    ] = False
+    run: Annotated[bool, doc("start the state service with sbip up even when source = mocap")] = (
+        False
+    )
     contact_model: Annotated[
         Literal["soft", "rigid"],
         doc("soft: stance feet sink (terrain spring-damper) | rigid: stance feet still"),
     ] = "soft"
     force_model: Annotated[
         Literal["dynamic", "quasi_static"],
-        doc("foot forces from the torques: inverse dynamics (IMU, differenced velocities) or static"),
+        doc(
+            "foot forces from the torques: inverse dynamics (IMU, differenced velocities) or static"
+        ),
     ] = "dynamic"
     terrain_source: Annotated[
         Literal["config", "estimate"],
@@ -559,6 +564,13 @@ class Foxglove(Section, kw_only=True):
             "(a viewer never slows the stack)"
         ),
     ] = 2000
+    viewer_settle_s: Annotated[
+        Pos,
+        doc(
+            "[s wall] --wait-viewer: after a viewer's first subscription, for the rest of its "
+            "subscriptions to arrive before the robot starts"
+        ),
+    ] = 0.5
 
 
 class Config(Section, kw_only=True):

@@ -61,6 +61,7 @@ class Bridge:
 
         from sbip.foxglove_io import FoxgloveChannels, load_link_visuals
         from sbip.foxglove_scene import SceneBuilder
+        from sbip.manifest import stack_services
         from sbip.robot_model import build_robot_model
 
         robot_model = build_robot_model(cfg["robot"])
@@ -71,9 +72,11 @@ class Bridge:
         self.rejected = 0
         self.robot_ns = 0  # latest robot time seen [ns]
         self.stop = threading.Event()
+        self.viewer = threading.Event()  # a viewer subscribed to something
         self._resend_static = threading.Event()
         self.context = foxglove.Context()
         self.channels = FoxgloveChannels(self.context)
+        self.channels.declare_stack(list(stack_services()))
         self.server = foxglove.start_server(
             name=f"sbip {bus.settings.namespace}",
             host=host,
@@ -85,6 +88,7 @@ class Bridge:
 
     # ServerListener: a new viewer of the static scene gets it again.
     def on_subscribe(self, client: Any, channel: Any) -> None:
+        self.viewer.set()
         if channel.topic in STATIC_TOPICS:
             self._resend_static.set()
 
@@ -138,6 +142,19 @@ class Bridge:
         self.server.stop()
 
 
+def wait_for_viewer(bridge: Bridge, timeout: float, settle: float) -> bool:
+    """Block until a viewer subscribes (plus ``settle`` for the rest of its burst of
+    subscriptions) or ``timeout`` [s wall] passes; say which."""
+    import time
+
+    if bridge.viewer.wait(timeout):
+        time.sleep(settle)
+        print("sbip foxglove: a viewer subscribed; the robot may start", flush=True)
+        return True
+    print(f"sbip foxglove: no viewer in {timeout:g} s; the robot starts anyway", flush=True)
+    return False
+
+
 def build_parser() -> argparse.ArgumentParser:
     from sbip.args import add_common_args
 
@@ -157,6 +174,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="WebSocket port (default config [foxglove] port; 0: any free port, printed)",
     )
     p.add_argument("--host", default=None, help="WebSocket address (default config: loopback)")
+    p.add_argument(
+        "--wait-viewer",
+        type=float,
+        default=0.0,
+        metavar="SECONDS",
+        help="hold a robot that waits for this bridge (sbip up) until a viewer subscribes, "
+        "at most SECONDS; then it starts anyway (default 0: no wait)",
+    )
     add_common_args(p)
     return p
 
@@ -200,12 +225,14 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     bridge.stop = stop
     bus.subscribe("**", bridge.on_sample)
-    bus.announce()  # after the subscription: a robot that waits for us loses nothing
     print(
         f"sbip foxglove: ws://{host}:{bridge.server.port} serving {settings.namespace}/** "
         "(Foxglove: Open connection > Foxglove WebSocket; layout docs/foxglove-layout.json)",
         flush=True,
     )
+    if args.wait_viewer > 0:
+        wait_for_viewer(bridge, args.wait_viewer, float(cfg["foxglove"]["viewer_settle_s"]))
+    bus.announce()  # after the subscription: a robot that waits for us loses nothing
     try:
         bridge.run()
     finally:

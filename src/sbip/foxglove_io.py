@@ -111,17 +111,35 @@ class FoxgloveChannels:
     def channel(self, topic: str, message: Any) -> Any:
         ch = self.channels.get(topic)
         if ch is None:
-            if isinstance(message, dict):
-                from foxglove import Channel
-
-                schema = json_topic_schema(topic) or {"type": "object", "title": topic}
-                ch = Channel(topic, schema=schema, context=self.context)
-            else:
-                import foxglove.channels as fc
-
-                ch = getattr(fc, f"{type(message).__name__}Channel")(topic, context=self.context)
-            self.channels[topic] = ch
+            ch = self.declare(topic, None if isinstance(message, dict) else type(message).__name__)
         return ch
+
+    def declare(self, topic: str, message_type: str | None) -> Any:
+        """The channel of ``topic``: JSON (``message_type`` None) or the SDK's typed channel
+        of ``message_type`` (e.g. ``"SceneUpdate"``)."""
+        if message_type is None:
+            from foxglove import Channel
+
+            schema = json_topic_schema(topic) or {"type": "object", "title": topic}
+            ch = Channel(topic, schema=schema, context=self.context)
+        else:
+            import foxglove.channels as fc
+
+            ch = getattr(fc, f"{message_type}Channel")(topic, context=self.context)
+        self.channels[topic] = ch
+        return ch
+
+    def declare_stack(self, services: list[str]) -> None:
+        """Every topic a stack of ``services`` can send, before its first message."""
+        from sbip.foxglove_scene import SCENE_TOPICS, VELOCITY_TOPIC
+        from sbip.messages import KEY_TYPES
+
+        for topic, message_type in SCENE_TOPICS.items():
+            self.declare(topic, message_type)
+        for topic in [VELOCITY_TOPIC, *("/" + k for k in KEY_TYPES)]:
+            self.declare(topic, None)
+        for name in services:
+            self.declare(f"/{name}/status", None)
 
     def wanted(self, topic: str) -> bool:
         """Whether a sink listens on ``topic`` (always true before its channel exists)."""

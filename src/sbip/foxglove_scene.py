@@ -47,6 +47,16 @@ FRAME_WORLD = "world"
 # The free-flyer base (q[:7]) under one name for every robot: what the layout follows.
 FRAME_BASE = "robot_base"
 VELOCITY_TOPIC = "/sbip/base_velocity"
+# The scene's Foxglove topics and the message each carries (declared up front so a
+# viewer can subscribe before the first message: sbip foxglove --wait-viewer).
+SCENE_TOPICS = {
+    "/tf": "FrameTransforms",
+    "/scene/robot": "SceneUpdate",
+    "/scene/terrain": "SceneUpdate",
+    "/scene/contacts": "SceneUpdate",
+    "/scene/plan": "SceneUpdate",
+    "/scene/terrain_estimate": "SceneUpdate",
+}
 # Foot colours (config foot order), also used by the layout's force plot.
 FOOT_COLOURS = ((0.90, 0.30, 0.20), (0.20, 0.60, 0.90), (0.30, 0.75, 0.30), (0.85, 0.65, 0.10))
 

@@ -128,11 +128,13 @@ def stack_commands(
     record: str,
     sim_flags: list[str] | None = None,
     foxglove_port: int | None = None,
+    wait_viewer: float = 0.0,
 ) -> dict[str, list[str]]:
     """Every service of the stack and its command line, in start order; ``sim_flags`` go
     to the backend only (``--render FILE``, ``--viewer``); with ``foxglove_port`` also the
     Foxglove bridge (``sbip foxglove``), which the robot waits for like the others so a
-    viewer sees the run from its first state."""
+    viewer sees the run from its first state; ``wait_viewer`` [s] holds the robot until a
+    viewer subscribes to it (the bridge announces itself only then)."""
     cmds = {"recorder": recorder_command(flags, record, cfg)}
     for name in controllers(cfg):
         cmds[name] = service_command(name, flags)
@@ -145,13 +147,16 @@ def stack_commands(
             "foxglove",
             "--port",
             str(foxglove_port),
+            *(["--wait-viewer", f"{wait_viewer:g}"] if wait_viewer > 0 else []),
             *flags,
         ]
         wait.append(FOXGLOVE)
-    # The "sim" slot runs whichever backend the config selects.
-    cmds["sim"] = service_command(
-        "robot", [*flags, *(sim_flags or []), "--wait-for", ",".join(wait)]
-    )
+    # The "sim" slot runs whichever backend the config selects; the bridge's wait for a
+    # viewer adds to its wait for the services' liveliness.
+    wait_flags = ["--wait-for", ",".join(wait)]
+    if wait_viewer > 0:
+        wait_flags += ["--wait-timeout", f"{cfg['timeouts']['startup'] + wait_viewer:g}"]
+    cmds["sim"] = service_command("robot", [*flags, *(sim_flags or []), *wait_flags])
     return cmds
 
 
@@ -217,6 +222,7 @@ def run_stack(
     sim_flags: list[str] | None = None,
     progress: bool | None = False,
     foxglove_port: int | None = None,
+    wait_viewer: float = 0.0,
 ) -> int:
     """Run the stack until the backend exits; return 0 if every service ended cleanly.
 
@@ -232,7 +238,7 @@ def run_stack(
     ``progress``: a bar of robot time, real-time factor, distance and a fall
     (``sbip.progress``); None shows it on a terminal only.
     """
-    cmds = stack_commands(cfg, flags, record, sim_flags, foxglove_port)
+    cmds = stack_commands(cfg, flags, record, sim_flags, foxglove_port, wait_viewer)
     run_controllers = controllers(cfg)
     from sbip.security import stack_environment
 

@@ -401,7 +401,12 @@ def build_parser() -> argparse.ArgumentParser:
         default="",
         help="comma-separated services to wait for (liveliness) before the first state",
     )
-    parser.add_argument("--wait-timeout", type=float, default=60.0, help="[s wall] for --wait-for")
+    parser.add_argument(
+        "--wait-timeout",
+        type=float,
+        default=None,
+        help="[s wall] for --wait-for (default config timeouts.startup)",
+    )
     parser.add_argument(
         "--render", default=None, help="write an offscreen video of the run (.gif or .mp4)"
     )
@@ -440,9 +445,10 @@ def main(argv: list[str] | None = None) -> int:
             node.bus.subscribe("planner/plan", _plan_listener(render))
         node.start()
         wait_for = endpoint_list(args.wait_for) or []
-        if wait_for and not node.bus.wait_for_peers(wait_for, args.wait_timeout):
+        wait_s = cfg["timeouts"]["startup"] if args.wait_timeout is None else args.wait_timeout
+        if wait_for and not node.bus.wait_for_peers(wait_for, wait_s):
             missing = sorted(set(wait_for) - set(node.bus.alive_services()))
-            log.error("sim: services not up after %.0f s: %s", args.wait_timeout, missing)
+            log.error("sim: services not up after %.0f s: %s", wait_s, missing)
             node.note = f"services not up: {missing}"
             return EXIT_LOCKSTEP_TIMEOUT
         log.info(
