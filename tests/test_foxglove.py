@@ -9,6 +9,8 @@
   lockstep) watched by Foxglove's own Node client (``@foxglove/ws-protocol``, installed
   by npm into a cache folder on first use): advertised channels, schemas, robot-time
   stamps, server time, transforms against forward kinematics. ~40-60 s.
+- ``test_replay_in_foxglove_client``: ``sbip replay GOLDEN --foxglove PORT --wait-viewer``
+  watched by the same client: every state of the file, in order, in robot time. ~20-40 s.
 """
 
 from __future__ import annotations
@@ -388,3 +390,52 @@ def test_export_refuses_a_truncated_recording(tmp_path):
     result = run_sbip("export", "--foxglove", str(cut), str(out), timeout=120)
     assert result.returncode == 3 and "truncated" in result.stderr, result.stderr
     assert not out.exists() and len(result.stderr.strip().splitlines()) == 1
+
+
+def test_replay_in_foxglove_client(tmp_path):
+    """``sbip replay FILE --foxglove PORT --wait-viewer S``: a recording played at twice
+    its speed reaches a viewer that subscribed before the first message, every robot state
+    in robot time, equal to the file's (but what the bridge reports it dropped)."""
+    script = node_client()
+    base = free_port_block(10)
+    port = base + 8
+    golden, seen = GOLDEN, tmp_path / "seen.json"
+    client = subprocess.Popen(
+        ["node", str(script), f"ws://127.0.0.1:{port}", str(seen), "120", "2000"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    replay = subprocess.run(
+        sbip_cmd(
+            "replay",
+            str(golden),
+            "--rate",
+            "2",
+            "--quiet",
+            "--base-port",
+            str(base),
+            "--foxglove",
+            str(port),
+            "--wait-viewer",
+            "60",
+        ),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert replay.returncode == 0, replay.stderr
+    assert client.wait(timeout=60) == 0, client.stdout.read()
+    assert "a viewer subscribed; the robot may start" in replay.stdout, replay.stdout
+    dropped = int(re.search(r"(\d+) dropped \(queue full\)", replay.stdout).group(1))
+    got = json.loads(seen.read_text())
+    assert not got["errors"], got["errors"]
+    recorded = {m.stamp: m.decode()["q"] for m in read_messages(golden, {"robot/state"})}
+    stamps = []
+    for m in got["topics"]["/robot/state"]["messages"]:
+        msg = json.loads(base64.b64decode(m["data"]))
+        stamps.append(int(m["log_time"]))
+        np.testing.assert_array_equal(msg["q"], recorded[stamps[-1]])
+    assert stamps == sorted(stamps)
+    assert len(stamps) >= len(recorded) - dropped, (len(stamps), dropped)
+    assert len(stamps) > 0.8 * len(recorded), (len(stamps), dropped)

@@ -166,10 +166,20 @@ def main(argv: list[str] | None = None) -> int:
         help="also watch it in Foxglove: run the bridge (sbip foxglove) on this WebSocket port "
         "(default config [foxglove] port) and play once it is up",
     )
+    p.add_argument(
+        "--wait-viewer",
+        type=float,
+        default=0.0,
+        metavar="SECONDS",
+        help="with --foxglove: play once a viewer has subscribed (at most SECONDS)",
+    )
     add_allow_truncated(p)
     args = p.parse_args(argv)
     if args.rate < 0:
         print("sbip replay: --rate must be >= 0", file=sys.stderr)
+        return 2
+    if args.wait_viewer and args.foxglove is None:
+        print("sbip replay: --wait-viewer needs --foxglove", file=sys.stderr)
         return 2
     path = Path(args.file)
     try:
@@ -206,12 +216,12 @@ def main(argv: list[str] | None = None) -> int:
             from sbip.mcap_io import recorded_config
 
             robot = (recorded_config(path) or {}).get("robot", {}).get("name", "anymal_c")
-            viewer = _start_viewer(port, settings.namespace, viewer_link, robot)
-            if not bus.wait_for_peers(["foxglove"], 60.0):
+            viewer = _start_viewer(port, settings.namespace, viewer_link, robot, args.wait_viewer)
+            if not bus.wait_for_peers(["foxglove"], cfg["timeouts"]["startup"] + args.wait_viewer):
                 print("sbip replay: the Foxglove bridge did not come up", file=sys.stderr)
                 return 1
         wait = endpoint_list(args.wait_for)
-        if wait and not bus.wait_for_peers(wait, 60.0):
+        if wait and not bus.wait_for_peers(wait, cfg["timeouts"]["startup"]):
             print(f"sbip replay: {wait} not up", file=sys.stderr)
             return 1
         time.sleep(0.3)
@@ -235,7 +245,11 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def _start_viewer(port: int, namespace: str, link: str, robot: str) -> subprocess.Popen:
-    """``sbip foxglove`` for ``robot`` on ``namespace``, connected to the replay's ``link``."""
+def _start_viewer(
+    port: int, namespace: str, link: str, robot: str, wait_viewer: float
+) -> subprocess.Popen:
+    """``sbip foxglove`` for ``robot`` on ``namespace``, connected to the replay's ``link``
+    (announcing itself once a viewer subscribed, with ``wait_viewer`` > 0)."""
     cmd = [sys.executable, "-m", "sbip", "foxglove", "--port", str(port), "--robot", robot]
+    cmd += ["--wait-viewer", f"{wait_viewer:g}"]
     return subprocess.Popen([*cmd, "--namespace", namespace, "--connect", link])
