@@ -313,3 +313,20 @@ def test_initial_joint_perturbation_is_seeded_and_keeps_feet_on_the_terrain():
     assert np.abs(q1[7:] - q2[7:]).max() > 0.01
     # The lowest foot just touches: no foot starts inside the rigid terrain.
     assert truth1["penetration"].max() < 1e-6
+
+
+@pytest.mark.parametrize("kernel", ["compiled", "reference"])
+def test_non_finite_terrain_forces_end_the_run_as_diverged(kernel):
+    """A stance foot's anchor corrupted to NaN gives NaN terrain forces: both physics paths
+    stop with SimulationDivergedError (the node's exit EXIT_DIVERGED) at that step instead
+    of stepping on with a non-finite state."""
+    from sbip_sim.emulator import SimulationDivergedError
+
+    em = Emulator(resolve("anymal_c", "soft_anymal", overrides={"sim": {"physics_kernel": kernel}}))
+    em.step_control(em.hold_command())
+    assert np.isfinite(em.truth()["contact_forces"]).all() and em.terrain.anchored.all()
+    t0 = em.time
+    em.terrain.anchor[0] = np.nan
+    with pytest.raises(SimulationDivergedError, match="non-finite"):
+        em.step_control(em.hold_command())
+    assert em.time == pytest.approx(t0 + em.dt)  # the first step with NaN forces
