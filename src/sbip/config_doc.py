@@ -16,6 +16,7 @@ import msgspec
 
 from sbip.config import _read_toml, robot_names
 from sbip.config_schema import Config, Section
+from sbip.generated_doc import write_or_check
 from sbip.paths import data_dir
 
 DOC = Path(__file__).resolve().parents[2] / "docs" / "configuration.md"
@@ -146,14 +147,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--check", action="store_true", help="exit 1 if the file is stale")
     args = parser.parse_args(argv)
-    text = render()
-    if args.check:
-        if not DOC.is_file() or DOC.read_text() != text:
-            print(f"{DOC} is stale: run python -m sbip.config_doc", file=sys.stderr)
-            return 1
-        return 0
-    DOC.write_text(text)
-    return 0
+    return write_or_check({DOC: render()}, "python -m sbip.config_doc", args.check)
 
 
 if __name__ == "__main__":

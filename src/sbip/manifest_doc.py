@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 
 from sbip.config import resolve
+from sbip.generated_doc import write_or_check
 from sbip.manifest import BUILTIN, Manifest, Port, manifest_path, service_manifest, stack_services
 
 DOC = Path(__file__).resolve().parents[2] / "docs" / "services.md"
@@ -131,14 +132,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--check", action="store_true", help="exit 1 if the file is stale")
     args = parser.parse_args(argv)
-    text = render()
-    if args.check:
-        if not DOC.is_file() or DOC.read_text() != text:
-            print(f"{DOC} is stale: run python -m sbip.manifest_doc", file=sys.stderr)
-            return 1
-        return 0
-    DOC.write_text(text)
-    return 0
+    return write_or_check({DOC: render()}, "python -m sbip.manifest_doc", args.check)
 
 
 if __name__ == "__main__":
