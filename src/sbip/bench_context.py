@@ -23,6 +23,8 @@ from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 # The distributions whose versions a figure depends on (PyPI names).
 LIBRARIES = ("numpy", "mujoco", "pin", "piqp", "numba", "eclipse-zenoh", "msgspec")
 
@@ -114,6 +116,16 @@ class BenchContext(RunContext):
     def report(self, figures: dict[str, Any]) -> dict[str, Any]:
         """``{"bench", "context", **figures}``: the figures' keys are unchanged."""
         return {"bench": self.bench, "context": self.context(), **figures}
+
+
+def quantiles_us(seconds: Any) -> dict[str, float]:
+    """p50, p99 and max of durations in seconds, in microseconds: every benchmark's figures."""
+    a = np.asarray(seconds, dtype=float) * 1e6
+    return {
+        "p50_us": float(np.percentile(a, 50)),
+        "p99_us": float(np.percentile(a, 99)),
+        "max_us": float(a.max()),
+    }
 
 
 def add_output_args(parser: argparse.ArgumentParser) -> None:

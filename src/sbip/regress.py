@@ -44,6 +44,7 @@ from typing import Any
 from sbip.compare import FieldDelta, fields_of
 from sbip.config import ConfigError
 from sbip.due import Due, DueInput, seconds_to_ns
+from sbip.manifest import service_manifest
 from sbip.mcap_io import (
     Recorded,
     RecordingError,
@@ -89,6 +90,26 @@ class RegressTarget:
     tick: Callable[[int, dict, dict[str, dict | None]], dict[str, dict[str, Any]]]
     feed: Callable[[str, bytes], None] | None = None
     async_inputs: tuple[str, ...] = ()
+
+    @classmethod
+    def from_manifest(
+        cls,
+        service: str,
+        cfg: dict[str, Any],
+        tick: Callable[[int, dict, dict[str, dict | None]], dict[str, dict[str, Any]]],
+        **extra: Any,
+    ) -> RegressTarget:
+        """The target of ``service`` with its manifest's period, lockstep inputs and
+        outputs (the same the node takes), ticking ``tick``; ``extra``: feed, async_inputs."""
+        manifest = service_manifest(service)
+        return cls(
+            service=service,
+            period=manifest.period(cfg),
+            inputs=manifest.lockstep_inputs(cfg),
+            outputs=manifest.output_keys,
+            tick=tick,
+            **extra,
+        )
 
 
 def regress_targets() -> dict[str, str]:

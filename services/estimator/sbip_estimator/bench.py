@@ -22,19 +22,10 @@ from typing import Any
 
 import numpy as np
 
-from sbip.bench_context import BenchContext, add_output_args, emit
+from sbip.bench_context import BenchContext, add_output_args, emit, quantiles_us
 from sbip.config import resolve
 from sbip_estimator.core import GRAVITY
 from sbip_estimator.node import EstimatorTick
-
-
-def _quantiles(values: list[float]) -> dict[str, float]:
-    a = np.asarray(values) * 1e6
-    return {
-        "p50_us": float(np.percentile(a, 50)),
-        "p99_us": float(np.percentile(a, 99)),
-        "max_us": float(a.max()),
-    }
 
 
 def _reference_tick(cfg: dict[str, Any]) -> EstimatorTick:
@@ -100,8 +91,8 @@ def run_case(cfg: dict[str, Any], ticks: int, compare: bool) -> dict[str, Any]:
             times[label]["cpu"].append(time.thread_time() - c0)
     return {
         label: {
-            "tick": _quantiles(times[label]["wall"][WARMUP_TICKS:]),
-            "tick_cpu": _quantiles(times[label]["cpu"][WARMUP_TICKS:]),
+            "tick": quantiles_us(times[label]["wall"][WARMUP_TICKS:]),
+            "tick_cpu": quantiles_us(times[label]["cpu"][WARMUP_TICKS:]),
             "ticks": ticks,
             "rls_updates": ticks_by_label[label].core.rls.n_updates,
             "failures": ticks_by_label[label].failures,

@@ -9,18 +9,10 @@ from __future__ import annotations
 
 from typing import Any
 
-from sbip.manifest import service_manifest
 from sbip.regress import RegressTarget
 from sbip_estimator.node import EstimatorTick
 
 
 def regress_target(cfg: dict[str, Any]) -> RegressTarget:
     """A fresh estimator (state as at the start of a run) for ``cfg``."""
-    manifest = service_manifest("estimator")
-    return RegressTarget(
-        service="estimator",
-        period=manifest.period(cfg),
-        inputs=manifest.lockstep_inputs(cfg),
-        outputs=manifest.output_keys,
-        tick=EstimatorTick(None, cfg),
-    )
+    return RegressTarget.from_manifest("estimator", cfg, EstimatorTick(None, cfg))

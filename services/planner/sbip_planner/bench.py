@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from sbip.bench_context import BenchContext, add_output_args, emit
+from sbip.bench_context import BenchContext, add_output_args, emit, quantiles_us
 from sbip.config import resolve
 from sbip.robot_model import build_robot_model
 from sbip_planner.lip import GRAVITY, lip_matrices
@@ -35,15 +35,6 @@ CASES = [
     ("soft", "soft", "linearised"),
     ("soft", "hard", "time_varying"),
 ]
-
-
-def _quantiles(values: list[float]) -> dict[str, float]:
-    a = np.asarray(values) * 1e6
-    return {
-        "p50_us": float(np.percentile(a, 50)),
-        "p99_us": float(np.percentile(a, 99)),
-        "max_us": float(a.max()),
-    }
 
 
 def reference_planner_class() -> type:
@@ -111,9 +102,9 @@ def run_case(
         s = s @ a.T + np.outer(u, b)
     return {
         label: {
-            "mpc_both_axes": _quantiles(times[label]["mpc"][10:]),
-            "planner_step": _quantiles(times[label]["wall"][10:]),
-            "planner_step_cpu": _quantiles(times[label]["cpu"][10:]),
+            "mpc_both_axes": quantiles_us(times[label]["mpc"][10:]),
+            "planner_step": quantiles_us(times[label]["wall"][10:]),
+            "planner_step_cpu": quantiles_us(times[label]["cpu"][10:]),
             "ticks": ticks,
             "mpc_failures": planners[label].info.mpc_failures,
         }

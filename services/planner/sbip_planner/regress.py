@@ -11,7 +11,6 @@ from __future__ import annotations
 
 from typing import Any
 
-from sbip.manifest import service_manifest
 from sbip.regress import RegressTarget
 from sbip_planner.node import PlannerTick
 
@@ -19,13 +18,10 @@ from sbip_planner.node import PlannerTick
 def regress_target(cfg: dict[str, Any]) -> RegressTarget:
     """A fresh planner (state as at the start of a run) for ``cfg``."""
     planner = PlannerTick(None, cfg)
-    manifest = service_manifest("planner")
-    return RegressTarget(
-        service="planner",
-        period=manifest.period(cfg),
-        inputs=manifest.lockstep_inputs(cfg),
-        outputs=manifest.output_keys,
-        tick=planner,
+    return RegressTarget.from_manifest(
+        "planner",
+        cfg,
+        planner,
         feed=lambda key, payload: planner.on_cmd_vel(key, payload, 0),
         async_inputs=("operator/cmd_vel",),
     )

@@ -15,19 +15,10 @@ from typing import Any
 
 import numpy as np
 
-from sbip.bench_context import BenchContext, add_output_args, emit
+from sbip.bench_context import BenchContext, add_output_args, emit, quantiles_us
 from sbip.config import resolve
 from sbip.robot_model import build_robot_model
 from sbip_state.node import StateTick
-
-
-def _quantiles(values: list[float]) -> dict[str, float]:
-    a = np.asarray(values) * 1e6
-    return {
-        "p50_us": float(np.percentile(a, 50)),
-        "p99_us": float(np.percentile(a, 99)),
-        "max_us": float(a.max()),
-    }
 
 
 def scripted(cfg: dict[str, Any], ticks: int):
@@ -82,8 +73,8 @@ def run_case(cfg: dict[str, Any], ticks: int) -> dict[str, Any]:
         stance.append(int(out["state/estimate"]["contact"].sum()))
     skip = min(10, ticks // 10)  # first ticks: imports and caches
     return {
-        "tick": _quantiles(wall[skip:]),
-        "tick_cpu": _quantiles(cpu[skip:]),
+        "tick": quantiles_us(wall[skip:]),
+        "tick_cpu": quantiles_us(cpu[skip:]),
         "mean_stance_feet": float(np.mean(stance)),
     }
 

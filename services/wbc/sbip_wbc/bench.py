@@ -34,21 +34,12 @@ import numpy as np
 import pinocchio as pin
 
 from sbip import messages
-from sbip.bench_context import BenchContext, add_output_args, emit
+from sbip.bench_context import BenchContext, add_output_args, emit, quantiles_us
 from sbip.config import resolve
 from sbip.robot_model import build_robot_model
 from sbip_wbc.node import WbcTicker
 
 GRAVITY = 9.81
-
-
-def _quantiles(values: list[float]) -> dict[str, float]:
-    a = np.asarray(values) * 1e6
-    return {
-        "p50_us": float(np.percentile(a, 50)),
-        "p99_us": float(np.percentile(a, 99)),
-        "max_us": float(a.max()),
-    }
 
 
 class ScriptedTrot:
@@ -232,12 +223,12 @@ def run_case(
     if raw:
         extra["_raw"] = {"tick": tick_t, "cpu": cpu_t, "hqp": qp_t, "codec": codec_t}
     return extra | {
-        "tick": _quantiles(tick_t),
-        "tick_cpu": _quantiles(cpu_t),
-        "hqp": _quantiles(qp_t),
-        "codec": _quantiles(codec_t),
-        "model_and_levels": _quantiles(rest),
-        "plan_decode_per_mpc_tick": _quantiles(plan_t),
+        "tick": quantiles_us(tick_t),
+        "tick_cpu": quantiles_us(cpu_t),
+        "hqp": quantiles_us(qp_t),
+        "codec": quantiles_us(codec_t),
+        "model_and_levels": quantiles_us(rest),
+        "plan_decode_per_mpc_tick": quantiles_us(plan_t),
         "ticks": ticks,
         "failures": failures,
         "level_modes": modes,
@@ -263,11 +254,11 @@ def _compare(
             for m, c in r["level_modes"].items():
                 modes[m] = modes.get(m, 0) + c
         out[label] = {
-            "tick": _quantiles(raw["tick"]),
-            "tick_cpu": _quantiles(raw["cpu"]),
-            "hqp": _quantiles(raw["hqp"]),
-            "codec": _quantiles(raw["codec"]),
-            "model_and_levels": _quantiles(rest),
+            "tick": quantiles_us(raw["tick"]),
+            "tick_cpu": quantiles_us(raw["cpu"]),
+            "hqp": quantiles_us(raw["hqp"]),
+            "codec": quantiles_us(raw["codec"]),
+            "model_and_levels": quantiles_us(rest),
             "plan_decode_per_mpc_tick": runs[0]["plan_decode_per_mpc_tick"],
             "ticks": 2 * half,
             "failures": sum(r["failures"] for r in runs),

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 from typing import Any
 
-from sbip.manifest import service_manifest
 from sbip.regress import RegressTarget
 from sbip_wbc.node import WbcTicker
 
@@ -17,16 +16,9 @@ from sbip_wbc.node import WbcTicker
 def regress_target(cfg: dict[str, Any]) -> RegressTarget:
     """A fresh WBC (state as at the start of a run) for ``cfg``."""
     ticker = WbcTicker(cfg)
-    manifest = service_manifest("wbc")
 
     def tick(t_ns: int, state: dict, inputs: dict[str, dict | None]) -> dict:
         fields = ticker.tick(t_ns, state, inputs["planner/plan"], inputs["estimator/terrain"])
         return {"robot/command": fields}
 
-    return RegressTarget(
-        service="wbc",
-        period=manifest.period(cfg),
-        inputs=manifest.lockstep_inputs(cfg),
-        outputs=manifest.output_keys,
-        tick=tick,
-    )
+    return RegressTarget.from_manifest("wbc", cfg, tick)
