@@ -1,6 +1,7 @@
 """The generated docs are what the generator makes from results/ now, and its figures are
 the files' (tools/make_results.py: docs/RESULTS.md, the README status, the discussion's
-references). Cost: under a second (reads JSON, no runs)."""
+references and claims, the template blocks of docs/ and the services' READMEs, see
+sbip.doc_template). Cost: about a second (reads JSON, no runs)."""
 
 from __future__ import annotations
 
@@ -19,7 +20,17 @@ make_results = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(make_results)
 
 
-@pytest.mark.parametrize("doc", ["docs/RESULTS.md", "README.md", "services/planner/README.md"])
+GENERATED = sorted(str(p.relative_to(ROOT)) for p in make_results.generated())
+
+
+def test_every_document_with_figures_is_generated():
+    assert {"docs/RESULTS.md", "README.md", "services/planner/README.md"} <= set(GENERATED)
+    for doc in ("docs/perf/sim.md", "docs/perf/wbc.md", "docs/perf/planner.md"):
+        assert doc in GENERATED, doc
+    assert {"docs/perf/estimator.md", "docs/security.md"} <= set(GENERATED)
+
+
+@pytest.mark.parametrize("doc", GENERATED)
 def test_generated_doc_is_what_the_generator_makes_now(doc):
     wanted = make_results.generated()[ROOT / doc]
     have = (ROOT / doc).read_text()
@@ -127,3 +138,83 @@ def test_the_cli_check_passes_on_this_revision():
         timeout=60,
     )
     assert res.returncode == 0, res.stderr
+
+
+def test_discussion_claims_about_every_run_are_checked():
+    """A sentence of the discussion that says every run walks (or falls) carries a
+    ``{{check ...}}`` reference, which fails the generator when the results disagree."""
+    text = re.sub(
+        r"<!--.*?-->", "", (ROOT / "docs" / "results_discussion.md").read_text(), flags=re.S
+    )
+    claim = re.compile(
+        r"(walks?|falls?)( in)? every( [\w-]+)? run|[Ee]very (\w+ )*run\w* (\w+ )?walks"
+    )
+    found = 0
+    for part in re.split(r"\n(?=- )|\n\n|(?<=\.) ", text):
+        for m in claim.finditer(part):
+            found += 1
+            rest = part[m.start() : m.end() + 120]
+            assert "{{check " in rest, f"unchecked claim: {rest!r}"
+    assert found >= 5
+
+
+def test_a_false_claim_fails_the_generator():
+    assert make_results.figure("check table3,fig8 anymal_c/*/SC+SP walks") == ""
+    summary = json.loads((ROOT / "results" / "table3" / "summary.json").read_text())
+    fell = next(e for e in summary if e["fell_mean"] > 0)
+    where = f"{fell['robot']}/{fell['terrain']}/{fell['combo']}"
+    with pytest.raises(ValueError, match="is false"):
+        make_results.figure(f"check table3 {where} walks")
+    walked = next(e for e in summary if e["fell_mean"] == 0)
+    where = f"{walked['robot']}/{walked['terrain']}/{walked['combo']}"
+    with pytest.raises(ValueError, match="is false"):
+        make_results.figure(f"check table3 {where} falls")
+    with pytest.raises(ValueError):
+        make_results.figure("check table3 */*/* walk")  # malformed
+
+
+@pytest.mark.parametrize("doc", ["docs/perf/*.md", "docs/security.md"])
+def test_figure_tables_are_generated(doc):
+    """Every table row holding a figure stands in a template block (no pasted timings)."""
+    for path in ROOT.glob(doc):
+        text = path.read_text()
+        outside = re.sub(r"<!-- figures from .*?<!-- figures: end -->", "", text, flags=re.S)
+        rows = [r for r in outside.splitlines() if r.startswith("|") and re.search(r"\d", r)]
+        assert not rows, f"{path.relative_to(ROOT)}: hand-written figures: {rows[:3]}"
+
+
+def test_template_blocks_expand_paths_ranges_changes_and_rows(tmp_path):
+    from sbip import doc_template
+
+    data = {
+        "context": {"cpu_model": "cpu", "cores": 2, "load_start": [1.0], "load_end": [2.0]},
+        "cases": {"a ref": {"t": 200.0}, "a new": {"t": 50.0}, "b ref": {"t": 10.0},
+                  "b new": {"t": 20.0}},
+        "list": [{"x": 1.25}, {"x": 3.5}],
+        "bad": None,
+    }  # fmt: skip
+    (tmp_path / "r.json").write_text(json.dumps(data))
+    template = (
+        "@each c in cases ~ (.*) ref: | $c | {cases[$c ref].t:.0f} -> {cases[$c new].t:.0f} "
+        "({cases[$c ref].t % cases[$c new].t:+.0f} %, {cases[$c ref].t / cases[$c new].t:.1f}x) |\n"
+        "range {list[*].x:.1f}, one {list[1].x:g}, none {bad:.1f}, {{braces}}\n"
+        "@require list[*].x <= 3.5\n"
+        "on {@context}"
+    )
+    doc = f"head\n<!-- figures from r.json\n{template}\n-->\nstale text\n<!-- figures: end -->\ntail\n"
+    out = doc_template.expand(doc, tmp_path, "doc.md")
+    body = out.split("-->\n", 1)[1].split("<!-- figures: end -->")[0]
+    assert body.splitlines() == [
+        "| a | 200 -> 50 (-75 %, 4.0x) |",
+        "| b | 10 -> 20 (+100 %, 0.5x) |",
+        "range 1.2-3.5, one 3.5, none n/a, {braces}",
+        "on cpu, 2 cores, load 1.0 -> 2.0 (1 min), ?, commit unknown",
+    ]
+    assert out.startswith("head\n") and out.endswith("<!-- figures: end -->\ntail\n")
+    assert doc_template.expand(out, tmp_path, "doc.md") == out  # stable
+    for bad in ("{cases[c ref].t}", "@require list[*].x < 3.5", "{list[*].x % bad}"):
+        broken = doc.replace(template, bad)
+        with pytest.raises(ValueError, match="doc.md: block from r.json"):
+            doc_template.expand(broken, tmp_path, "doc.md")
+    with pytest.raises(ValueError, match="no missing.json"):
+        doc_template.expand(doc.replace("r.json", "missing.json"), tmp_path, "doc.md")

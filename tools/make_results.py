@@ -7,7 +7,12 @@ Every figure the generated text quotes comes from a file the code wrote: the exp
 ``results/<name>/summary.json`` (with ``context.json``: date, commit, machine) and the
 benchmarks' ``results/bench/*.json`` (``sbip bench ... --out``, with machine and load).
 ``docs/results_discussion.md`` writes its figures as references, ``{{EXPERIMENT SELECTOR
-KEY FORMAT}}``, expanded here (see :func:`figure`).
+KEY FORMAT}}``, and its claims about every run as ``{{check EXPERIMENTS SELECTOR
+walks|falls}}``, expanded here (see :func:`figure`, :func:`claim`). Any other document
+(README.md, docs/*.md, docs/perf/*.md, services/*/README.md) quotes figures of one JSON
+file through a template block, ``<!-- figures from results/bench/x.json ... -->``
+(:mod:`sbip.doc_template`), expanded here too: a new benchmark table needs its file and a
+block, no code.
 """
 
 from __future__ import annotations
@@ -22,7 +27,9 @@ import textwrap
 import tomllib
 from pathlib import Path
 
+from sbip import doc_template
 from sbip.experiments import baselines, comparable, fall_count, relative_text, summary_markdown
+from sbip.generated_doc import write_or_check
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -333,6 +340,8 @@ def figure(ref: str) -> str:
     range: ``0.046-0.060``, ``+11 % to +53 %``.
     """
     words = ref.split()
+    if words[:1] == ["check"]:
+        return claim(ref)
     if len(words) != 4:
         raise ValueError(f"{{{{{ref}}}}}: want EXPERIMENT SELECTOR KEY FORMAT")
     name, selector, key, fmt = words
@@ -349,6 +358,34 @@ def figure(ref: str) -> str:
     if fmt.startswith("±") or fmt == "falls":
         raise ValueError(f"{{{{{ref}}}}}: {len(entries)} entries match; {fmt} needs one")
     return f"{texts[0]} to {texts[-1]}" if fmt == "pct" else f"{texts[0]}-{texts[-1]}"
+
+
+def claim(ref: str) -> str:
+    """``check EXPERIMENTS SELECTOR walks|falls``: a claim of the prose about every run.
+
+    EXPERIMENTS is a comma-separated list of results/ folders. ``walks``: no run of any
+    matching entry fell; ``falls``: every run of every matching entry fell. Expands to
+    nothing when the claim holds; ValueError (the generator fails) when it does not."""
+    words = ref.split()
+    if len(words) != 4 or words[3] not in ("walks", "falls"):
+        raise ValueError(f"{{{{{ref}}}}}: want check EXPERIMENTS SELECTOR walks|falls")
+    _, names, selector, what = words
+    entries = []
+    for name in names.split(","):
+        summary = load_summary(name)
+        if summary is None:
+            raise ValueError(f"{{{{{ref}}}}}: no results/{name}/summary.json")
+        entries += [(name, e) for e in _select(summary, selector)]
+    if not entries:
+        raise ValueError(f"{{{{{ref}}}}}: no entry matches {selector}")
+    for name, e in entries:
+        n = round(e["fell_mean"] * e["runs"])
+        if (what == "walks" and n != 0) or (what == "falls" and n != e["runs"]):
+            raise ValueError(
+                f"{{{{{ref}}}}} is false: {name} {e['robot']}/{e['terrain']}/{e['combo']} "
+                f"@{e['incline_deg']:g} fell in {n} of {e['runs']} runs"
+            )
+    return ""
 
 
 def expand_figures(text: str) -> str:
@@ -650,6 +687,15 @@ def compare_vertical_block() -> str:
     return "\n".join([begin, *(_wrap(r) if not r.startswith("|") else r for r in rows), end])
 
 
+# Documents with template blocks (sbip.doc_template): figures from a named JSON file.
+TEMPLATE_DOCS = ("README.md", "docs/*.md", "docs/perf/*.md", "services/*/README.md")
+
+
+def template_docs() -> list[Path]:
+    """The Markdown files that may hold template blocks."""
+    return sorted({p for pattern in TEMPLATE_DOCS for p in ROOT.glob(pattern)})
+
+
 def generated() -> dict[Path, str]:
     """Each generated document and the text it should have now."""
     readme = ROOT / "README.md"
@@ -660,15 +706,16 @@ def generated() -> dict[Path, str]:
     ):
         begin, end = markers(name)
         planner = with_block(planner, block(), begin, end)
-    return {
+    docs = {
         ROOT / "docs" / "RESULTS.md": results_md(),
         readme: with_block(readme.read_text(), readme_status()),
         PLANNER_README: planner,
     }
-
-
-def _shown(path: Path) -> str:
-    return str(path.relative_to(ROOT)) if path.is_relative_to(ROOT) else str(path)
+    for path in template_docs():
+        text = docs.get(path) or path.read_text()
+        if doc_template.has_blocks(text):
+            docs[path] = doc_template.expand(text, ROOT, str(path.relative_to(ROOT)))
+    return docs
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -682,19 +729,7 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         print(f"make_results: {exc}", file=sys.stderr)
         return 2
-    stale = [path for path, text in docs.items() if path.read_text() != text]
-    if args.check:
-        for path in stale:
-            print(
-                f"make_results: {_shown(path)} is out of date: run "
-                ".venv/bin/python tools/make_results.py",
-                file=sys.stderr,
-            )
-        return 1 if stale else 0
-    for path in stale:
-        path.write_text(docs[path])
-        print(f"wrote {_shown(path)}")
-    return 0
+    return write_or_check(docs, ".venv/bin/python tools/make_results.py", args.check)
 
 
 if __name__ == "__main__":

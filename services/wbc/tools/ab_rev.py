@@ -8,11 +8,15 @@ the HQP's time. The revision's numba kernels compile on first use (minutes; cach
 directory, which ``--dir`` keeps between runs).
 
     .venv/bin/python services/wbc/tools/ab_rev.py 79e67f6 --chunks 10 --ticks 200
+
+``--out FILE`` also writes the medians as JSON with the machine facts
+(``sbip.bench_context``) and the revision's full commit, for a document to quote.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import re
 import subprocess
@@ -54,7 +58,16 @@ def main(argv: list[str] | None = None) -> int:
         "--cases", default="soft/trot,rigid/trot,soft/stand,rigid/stand", help="kind/gait,..."
     )
     parser.add_argument("--dir", help="where to write the revision's package (kept)")
+    parser.add_argument("--out", metavar="FILE", help="also write the medians as JSON to FILE")
     args = parser.parse_args(argv)
+    from sbip.bench_context import RunContext
+
+    argv_shown = argv if argv is not None else sys.argv[1:]
+    ctx = RunContext(" ".join(["python services/wbc/tools/ab_rev.py", *argv_shown]))
+    commit = subprocess.run(
+        ["git", "rev-parse", args.rev], capture_output=True, text=True, check=True
+    ).stdout.strip()
+    report: dict = {}
     root = Path(args.dir or tempfile.mkdtemp(prefix="sbip_wbc_rev_"))
     _export(args.rev, root)
     sys.path.insert(0, str(root))
@@ -83,9 +96,23 @@ def main(argv: list[str] | None = None) -> int:
         for key in ("cpu", "rest", "hqp"):
             o = float(np.median(res["old"][key])) * 1e6
             n = float(np.median(res["new"][key])) * 1e6
+            for label, value in (("old", o), ("new", n)):
+                report.setdefault(case, {}).setdefault(label, {})[f"{key}_p50_us"] = value
             print(f"{case:11s} {key:4s} p50 {args.rev} {o:6.0f} -> new {n:6.0f} us "
                   f"({(n - o) / o * 100:+5.1f} %)", flush=True)  # fmt: skip
     print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores; package in {root}")
+    if args.out:
+        out = {
+            "bench": "wbc_ab_rev",
+            "context": ctx.context(),
+            "rev": args.rev,
+            "rev_commit": commit,
+            "chunks": args.chunks,
+            "ticks_per_chunk": args.ticks,
+            "cases": report,
+        }
+        Path(args.out).write_text(json.dumps(out, indent=2) + "\n")
+        print(f"wrote {args.out}", file=sys.stderr)
     return 0
 
 
