@@ -54,3 +54,31 @@ def test_a_real_benchmark_writes_its_figures_with_the_context(tmp_path):
     tick = report["cases"]["anymal_c"]["tick"]
     assert 0 < tick["p50_us"] <= tick["p99_us"] <= tick["max_us"]
     assert "estimator benchmark" in res.stdout  # without --json the table is still printed
+
+
+def test_time_ticks_alternates_the_order_and_skips_the_warm_up():
+    """Each input goes to every labelled function, A B then B A, and the figures count
+    the ticks after ``skip`` only (with one tick left, its p50 is its max)."""
+    from sbip.bench_context import time_ticks
+
+    calls, seen = [], []
+
+    def make(label):
+        def tick(i):
+            calls.append((label, i))
+            return i * 10
+
+        return tick
+
+    out = time_ticks(
+        {"a": make("a"), "b": make("b")},
+        [(i,) for i in range(6)],
+        skip=5,
+        on_output=lambda label, value: seen.append((label, value)),
+    )
+    assert calls[:4] == [("a", 0), ("b", 0), ("b", 1), ("a", 1)]
+    assert len(calls) == 12 and seen == [(label, i * 10) for label, i in calls]
+    for label in ("a", "b"):
+        assert set(out[label]) == {"tick", "tick_cpu"}
+        for q in out[label].values():
+            assert q["p50_us"] == q["p99_us"] == q["max_us"]  # one tick after the skip

@@ -18,6 +18,7 @@ import platform
 import subprocess
 import sys
 import time
+from collections.abc import Callable, Iterable
 from datetime import UTC, datetime
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
@@ -125,6 +126,37 @@ def quantiles_us(seconds: Any) -> dict[str, float]:
         "p50_us": float(np.percentile(a, 50)),
         "p99_us": float(np.percentile(a, 99)),
         "max_us": float(a.max()),
+    }
+
+
+def time_ticks(
+    ticks: dict[str, Callable[..., Any]],
+    inputs: Iterable[tuple[Any, ...]],
+    skip: int,
+    on_output: Callable[[str, Any], None] | None = None,
+) -> dict[str, dict[str, dict[str, float]]]:
+    """Wall and thread-CPU time of each labelled per-tick function on the same inputs.
+
+    Every input is given to every function, in turn A B, then B A, ... so that the load of
+    a shared machine falls on all alike (one label: a plain loop). The first ``skip``
+    ticks (caches, allocations) are not counted. ``on_output(label, output)`` sees each
+    result. Returns ``{label: {"tick": quantiles_us, "tick_cpu": quantiles_us}}``."""
+    labels = list(ticks)
+    times: dict[str, dict[str, list[float]]] = {k: {"wall": [], "cpu": []} for k in labels}
+    for i, args in enumerate(inputs):
+        for label in labels if i % 2 == 0 else labels[::-1]:
+            c0, w0 = time.thread_time(), time.perf_counter()
+            out = ticks[label](*args)
+            times[label]["wall"].append(time.perf_counter() - w0)
+            times[label]["cpu"].append(time.thread_time() - c0)
+            if on_output is not None:
+                on_output(label, out)
+    return {
+        label: {
+            "tick": quantiles_us(times[label]["wall"][skip:]),
+            "tick_cpu": quantiles_us(times[label]["cpu"][skip:]),
+        }
+        for label in labels
     }
 
 

@@ -16,13 +16,12 @@ from __future__ import annotations
 import argparse
 import math
 import sys
-import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from sbip.bench_context import BenchContext, add_output_args, emit, quantiles_us
+from sbip.bench_context import BenchContext, add_output_args, emit, time_ticks
 from sbip.config import resolve
 from sbip_estimator.core import GRAVITY
 from sbip_estimator.node import EstimatorTick
@@ -78,26 +77,18 @@ def run_case(cfg: dict[str, Any], ticks: int, compare: bool) -> dict[str, Any]:
     ticks_by_label = {"": EstimatorTick(None, cfg)}
     if compare:
         ticks_by_label = {" before": _reference_tick(cfg), " after": EstimatorTick(None, cfg)}
-    labels = list(ticks_by_label)
-    rm = ticks_by_label[labels[-1]].robot_model
-    times = {label: {"wall": [], "cpu": []} for label in labels}
-    for i, (t_ns, state, inputs) in enumerate(
-        scripted_inputs(cfg, rm.q_standing, rm.model.nv, ticks)
-    ):
-        for label in labels if i % 2 == 0 else labels[::-1]:
-            c0, w0 = time.thread_time(), time.perf_counter()
-            ticks_by_label[label](t_ns, state, inputs)
-            times[label]["wall"].append(time.perf_counter() - w0)
-            times[label]["cpu"].append(time.thread_time() - c0)
+    rm = ticks_by_label[list(ticks_by_label)[-1]].robot_model
+    timed = time_ticks(
+        ticks_by_label, scripted_inputs(cfg, rm.q_standing, rm.model.nv, ticks), WARMUP_TICKS
+    )
     return {
         label: {
-            "tick": quantiles_us(times[label]["wall"][WARMUP_TICKS:]),
-            "tick_cpu": quantiles_us(times[label]["cpu"][WARMUP_TICKS:]),
+            **timed[label],
             "ticks": ticks,
-            "rls_updates": ticks_by_label[label].core.rls.n_updates,
-            "failures": ticks_by_label[label].failures,
+            "rls_updates": tick.core.rls.n_updates,
+            "failures": tick.failures,
         }
-        for label in labels
+        for label, tick in ticks_by_label.items()
     }
 
 

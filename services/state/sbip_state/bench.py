@@ -10,12 +10,11 @@ largest update). Prints p50, p99 and max in microseconds, wall and thread CPU ti
 from __future__ import annotations
 
 import argparse
-import time
 from typing import Any
 
 import numpy as np
 
-from sbip.bench_context import BenchContext, add_output_args, emit, quantiles_us
+from sbip.bench_context import BenchContext, add_output_args, emit, time_ticks
 from sbip.config import resolve
 from sbip.robot_model import build_robot_model
 from sbip_state.node import StateTick
@@ -62,21 +61,16 @@ def scripted(cfg: dict[str, Any], ticks: int):
 
 
 def run_case(cfg: dict[str, Any], ticks: int) -> dict[str, Any]:
-    tick = StateTick(None, cfg)
     inputs = list(scripted(cfg, ticks))
-    wall, cpu, stance = [], [], []
-    for t_ns, state, inp in inputs:
-        w0, c0 = time.perf_counter(), time.thread_time()
-        out = tick(t_ns, state, inp)
-        cpu.append(time.thread_time() - c0)
-        wall.append(time.perf_counter() - w0)
-        stance.append(int(out["state/estimate"]["contact"].sum()))
+    stance: list[int] = []
     skip = min(10, ticks // 10)  # first ticks: imports and caches
-    return {
-        "tick": quantiles_us(wall[skip:]),
-        "tick_cpu": quantiles_us(cpu[skip:]),
-        "mean_stance_feet": float(np.mean(stance)),
-    }
+    timed = time_ticks(
+        {"": StateTick(None, cfg)},
+        inputs,
+        skip,
+        lambda _, out: stance.append(int(out["state/estimate"]["contact"].sum())),
+    )
+    return {**timed[""], "mean_stance_feet": float(np.mean(stance))}
 
 
 def main(argv: list[str] | None = None) -> int:
