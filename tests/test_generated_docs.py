@@ -20,10 +20,25 @@ make_results = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(make_results)
 
 
-GENERATED = sorted(str(p.relative_to(ROOT)) for p in make_results.generated())
+# Listed without expanding them (a missing source then fails a test, not the collection).
+GENERATED = sorted(
+    {"docs/RESULTS.md", "README.md", "services/planner/README.md"}
+    | {
+        str(p.relative_to(ROOT))
+        for p in make_results.template_docs()
+        if make_results.doc_template.has_blocks(p.read_text())
+    }
+)
 
 
-def test_every_document_with_figures_is_generated():
+@pytest.fixture(scope="module")
+def docs():
+    """What the generator makes now, once for the tests of this module."""
+    return make_results.generated()
+
+
+def test_every_document_with_figures_is_generated(docs):
+    assert set(GENERATED) == {str(p.relative_to(ROOT)) for p in docs}
     assert {"docs/RESULTS.md", "README.md", "services/planner/README.md"} <= set(GENERATED)
     for doc in ("docs/perf/sim.md", "docs/perf/wbc.md", "docs/perf/planner.md"):
         assert doc in GENERATED, doc
@@ -31,8 +46,8 @@ def test_every_document_with_figures_is_generated():
 
 
 @pytest.mark.parametrize("doc", GENERATED)
-def test_generated_doc_is_what_the_generator_makes_now(doc):
-    wanted = make_results.generated()[ROOT / doc]
+def test_generated_doc_is_what_the_generator_makes_now(doc, docs):
+    wanted = docs[ROOT / doc]
     have = (ROOT / doc).read_text()
     if have != wanted:
         diff = [
@@ -143,19 +158,20 @@ def test_the_cli_check_passes_on_this_revision():
 def test_discussion_claims_about_every_run_are_checked():
     """A sentence of the discussion that says every run walks (or falls) carries a
     ``{{check ...}}`` reference, which fails the generator when the results disagree."""
-    text = re.sub(
-        r"<!--.*?-->", "", (ROOT / "docs" / "results_discussion.md").read_text(), flags=re.S
-    )
+    text = (ROOT / "docs" / "results_discussion.md").read_text()
+    text = re.sub(r"<!--.*?-->", "", text, flags=re.S)
     claim = re.compile(
-        r"(walks?|falls?)( in)? every( [\w-]+)? run|[Ee]very (\w+ )*run\w* (\w+ )?walks"
+        r"\b(walks?|falls?)\*?( in)? every( [\w+-]+)? run"
+        r"|\b[Ee]very ([\w+-]+ )*?run\w*\*?( with \w+)? walks"
     )
     found = 0
-    for part in re.split(r"\n(?=- )|\n\n|(?<=\.) ", text):
+    for part in re.split(r"\n(?=- )|\n\n", text):
+        part = " ".join(part.split())
         for m in claim.finditer(part):
             found += 1
-            rest = part[m.start() : m.end() + 120]
-            assert "{{check " in rest, f"unchecked claim: {rest!r}"
-    assert found >= 5
+            after = part[m.end() : m.end() + 40]
+            assert "{{check " in after, f"unchecked claim: {part[m.start() : m.end() + 40]!r}"
+    assert found >= 6
 
 
 def test_a_false_claim_fails_the_generator():

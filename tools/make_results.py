@@ -534,6 +534,8 @@ def _realtime_lines(reports: dict[str, dict]) -> list[str]:
 def _component_line(reports: dict[str, dict]) -> list[str]:
     parts = []
     for stem, r in reports.items():
+        if "--compare" in r["context"]["command"]:
+            continue  # a before/after file (docs/perf/), not today's figure
         cases = r.get("cases")
         if r.get("bench") == "wbc" and "soft/trot" in cases:
             t = cases["soft/trot"]["tick"]
