@@ -191,11 +191,16 @@ def test_a_false_claim_fails_the_generator():
 
 @pytest.mark.parametrize("doc", ["docs/perf/*.md", "docs/security.md"])
 def test_figure_tables_are_generated(doc):
-    """Every table row holding a figure stands in a template block (no pasted timings)."""
+    """Every table cell that is a figure (``631``, ``5018 -> 1444 (3.5x)``, ``161 us``)
+    stands in a template block: no pasted timings."""
     for path in ROOT.glob(doc):
         text = path.read_text()
         outside = re.sub(r"<!-- figures from .*?<!-- figures: end -->", "", text, flags=re.S)
-        rows = [r for r in outside.splitlines() if r.startswith("|") and re.search(r"\d", r)]
+        cells = [c.strip() for r in outside.splitlines() if r.startswith("|") for c in r.split("|")]
+        figures = [
+            c for c in cells if re.fullmatch(r"[\d.+\-x%()<>=/ usm]*\d[\d.+\-x%()<>=/ usm]*", c)
+        ]
+        rows = figures
         assert not rows, f"{path.relative_to(ROOT)}: hand-written figures: {rows[:3]}"
 
 
