@@ -107,6 +107,40 @@ def test_recorder_clean_shutdown_writes_summary(tmp_path, base_port):
         assert json.loads(meta["config"]["json"])["robot"]["name"] == "anymal_c"
 
 
+def test_recorder_drains_in_batches_with_receive_times_of_arrival(tmp_path, base_port):
+    # The recorder's writer takes what waits every recorder.drain_period (here 0.4 s):
+    # messages 50 ms apart land in one batch, yet each keeps the time it arrived, and a
+    # burst larger than a batch is written whole and in order.
+    config = tmp_path / "drain.toml"
+    config.write_text("[recorder]\ndrain_period = 0.4\n")
+    proc, path = start_recorder(tmp_path, base_port, "sbip", "--config", str(config))
+    bus = Bus(BusSettings("sbip", (), (f"tcp/127.0.0.1:{base_port + 4}",)), "tester")
+    try:
+        wait_alive(bus, "recorder")
+        sent = []
+        for i in range(8):
+            sent.append(time.time_ns())
+            bus.publish("operator/cmd_vel", cmd_vel(i))
+            time.sleep(0.05)
+        for i in range(8, 2008):
+            bus.publish("operator/cmd_vel", cmd_vel(i))
+        time.sleep(1.0)
+        proc.send_signal(signal.SIGINT)
+        proc.wait(timeout=20)
+    finally:
+        bus.close()
+        proc.kill()
+    assert proc.returncode == 0, proc.stdout.read()
+    recs = list(read_messages(path, {"operator/cmd_vel"}))
+    assert [r.stamp for r in recs] == [i * 1000 for i in range(2008)]
+    gaps_ms = np.diff([r.log_time for r in recs[:8]]) / 1e6
+    # Sent 50 ms apart (give or take the sender's sleep and the bus' jitter): stamps taken
+    # when a batch is written would be 0 apart within a batch.
+    assert np.median(gaps_ms) > 25.0, gaps_ms
+    received_after_send = np.array([r.log_time for r in recs[:8]]) - np.array(sent)
+    assert np.all(received_after_send >= 0) and np.all(received_after_send < 1e9)
+
+
 def test_recorder_sigkill_leaves_readable_file(tmp_path, base_port):
     proc, path = start_recorder(tmp_path, base_port)
     bus = Bus(BusSettings("sbip", (), (f"tcp/127.0.0.1:{base_port + 4}",)), "tester")

@@ -188,6 +188,13 @@ class Recorder(Section, kw_only=True):
         PosInt,
         doc("messages waiting to be written, at most (~20 MB); beyond: dropped and counted"),
     ] = 20000
+    drain_period: Annotated[
+        Pos,
+        doc(
+            "[s] the writer takes the messages waiting every this often, in one batch "
+            "(receive times are taken on arrival)"
+        ),
+    ] = 0.01
 
 
 class Sim(Section, kw_only=True):

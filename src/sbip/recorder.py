@@ -12,9 +12,9 @@ it published (its last status): a gap is reported and makes the exit code non-ze
 from __future__ import annotations
 
 import argparse
+import collections
 import json
 import logging
-import queue
 import signal
 import sys
 import threading
@@ -79,6 +79,7 @@ class McapSink:
         self._writer.start(profile="", library="sbip-recorder")
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
+        self._max_bytes: dict[str, int] = {}  # per key: its type's largest payload
         self.counts: dict[str, int] = {}
         self.rejected = 0
         self.oversize = 0
@@ -110,12 +111,15 @@ class McapSink:
         """Record one message; False (and counted) if it has no readable header or is
         larger than its type allows. A header stamp outside [0, 2^63) ns is recorded with
         the receive time as publish time and counted in ``bad_stamps``."""
-        try:
-            msg_type = type_for_key(key)
-        except MessageError:
-            self.rejected += 1
-            return False
-        if len(payload) > load_schema(msg_type).max_bytes:
+        limit = self._max_bytes.get(key)
+        if limit is None:  # first message on this key: its type's size cap, once
+            try:
+                limit = load_schema(type_for_key(key)).max_bytes
+            except MessageError:
+                self.rejected += 1
+                return False
+            self._max_bytes[key] = limit
+        if len(payload) > limit:
             self.oversize += 1
             return False
         header = peek_header(payload)
@@ -126,8 +130,11 @@ class McapSink:
         if stamp is None:
             self.bad_stamps += 1
             stamp = recv_ns
+        channel = self._channels.get(key)
+        if channel is None:
+            channel = self._channel(key, type_for_key(key))
         self._writer.add_message(
-            self._channel(key, msg_type),
+            channel,
             log_time=recv_ns,
             data=payload,
             publish_time=stamp,
@@ -197,19 +204,22 @@ def run(
         namespace=bus.settings.namespace,
     )
     # The callback never blocks Zenoh (a slow recorder must not stall the robot's
-    # publishers); past ``queue_limit`` waiting messages it drops and counts instead, so
-    # memory stays bounded.
+    # publishers): it stamps the receive time and appends to a deque (atomic, no lock, no
+    # wake-up); past ``queue_limit`` waiting messages it drops and counts instead, so
+    # memory stays bounded. The main loop drains the deque in batches every
+    # ``drain_period``: one wake-up per batch instead of a queue hand-over per message.
     rec_cfg = cfg["recorder"]
     flush_period = float(rec_cfg["flush_period"]) if flush_period is None else flush_period
     queue_limit = int(rec_cfg["queue_limit"]) if queue_limit is None else queue_limit
-    inbox: queue.Queue = queue.Queue(maxsize=queue_limit)
+    drain_period = float(rec_cfg["drain_period"])
+    inbox: collections.deque = collections.deque()
     statuses: dict[str, dict] = {}
     dropped = [0]
 
     def _on(key: str, payload: bytes, t: int) -> None:
-        try:
-            inbox.put_nowait((key, payload, t))
-        except queue.Full:
+        if len(inbox) < queue_limit:
+            inbox.append((key, payload, t))
+        else:
             dropped[0] += 1
 
     bus.subscribe("**", _on)
@@ -218,24 +228,27 @@ def run(
     last_flush = time.monotonic()
     cpu_start = time.process_time()
     code = 0
+    write, pop = sink.write, inbox.popleft
     try:
         while True:
-            try:
-                key, payload, t = inbox.get(timeout=0.05)
-            except queue.Empty:
-                if stop.is_set():
-                    break
-                key = None
-            if key is not None and not key.startswith("alive/"):
-                if sink.write(key, payload, t) and key.endswith("/status"):
+            stopping = stop.is_set()  # read before draining: what came before it is written
+            drained = len(inbox)
+            while inbox:
+                key, payload, t = pop()
+                if key.startswith("alive/"):
+                    continue
+                if write(key, payload, t) and key.endswith("/status"):
                     try:
                         st = msgpack.unpackb(payload, raw=False)
                         statuses[st["service"]] = st
                     except (KeyError, TypeError, ValueError, msgpack.UnpackException):
                         pass
+            if stopping and not drained:  # stopped, and a quiet drain period: done
+                break
             if time.monotonic() - last_flush > flush_period:
                 sink.flush()
                 last_flush = time.monotonic()
+            time.sleep(drain_period)
         gaps = check_counts(sink.counts, {k: v for k, v in statuses.items() if not v.get("alive")})
         if cfg["mode"] == "lockstep" and gaps and not segment:
             for gap in gaps:

@@ -112,8 +112,9 @@ def wait_alive(bus, name: str, timeout: float = 15.0) -> None:
     assert bus.wait_for_peers([name], timeout), f"{name} never came up"
 
 
-def start_recorder(tmp_path, base_port: int, ns: str = "sbip"):
-    """A recorder process recording ``ns`` to ``tmp_path/rec.mcap``: (process, path)."""
+def start_recorder(tmp_path, base_port: int, ns: str = "sbip", *flags: str):
+    """A recorder process recording ``ns`` to ``tmp_path/rec.mcap`` (more ``flags`` for
+    ``sbip service recorder``): (process, path)."""
     path = tmp_path / "rec.mcap"
     proc = subprocess.Popen(
         sbip_cmd(
@@ -125,6 +126,7 @@ def start_recorder(tmp_path, base_port: int, ns: str = "sbip"):
             str(base_port),
             "--namespace",
             ns,
+            *flags,
         ),
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
