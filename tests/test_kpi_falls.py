@@ -43,9 +43,11 @@ def rewrite_without(
     topics: set[str],
     metadata: set[str] = frozenset(),
     config: dict | None = None,
+    keep=None,
 ) -> None:
     """Copy an MCAP file without the channels ``topics`` and the metadata ``metadata``;
-    ``config``: record this configuration instead of the recorded one."""
+    ``config``: record this configuration instead of the recorded one; ``keep(topic,
+    stamp)``: False drops that message."""
     with src.open("rb") as fi, dst.open("wb") as fo:
         reader = make_reader(fi)
         summary = reader.get_summary()
@@ -71,7 +73,9 @@ def rewrite_without(
                 channel.metadata,
             )
         for _, channel, message in reader.iter_messages(log_time_order=False):
-            if channel.id in channel_ids:
+            if channel.id in channel_ids and (
+                keep is None or keep(channel.topic, message.publish_time)
+            ):
                 writer.add_message(
                     channel_ids[channel.id],
                     message.log_time,
@@ -218,6 +222,26 @@ def test_fallen_run_scores_the_same_without_truth(tmp_path, base_port):
     assert with_truth["fell"] == 1.0
     swing = recorded_config(path)["gait"]["swing_duration"]
     assert abs(without["fall_time"] - with_truth["fall_time"]) <= swing, (with_truth, without)
+
+
+def test_decimated_truth_scores_on_the_states_it_covers(tmp_path):
+    """sim.truth_every = 4 (every 4th tick's truth recorded): the KPIs still come from
+    sim/truth, on the states it covers, and agree with the full truth's."""
+    golden = GOLDEN / "anymal_soft.mcap"
+    cfg = recorded_config(golden)
+    period = round(1e9 / cfg["rates"]["control_hz"])
+    cfg["sim"]["truth_every"] = 4
+    sparse = tmp_path / "sparse.mcap"
+    rewrite_without(
+        golden, sparse, set(), config=cfg,
+        keep=lambda topic, stamp: topic != "sim/truth" or (stamp // period) % 4 == 0,
+    )  # fmt: skip
+    full, decimated = kpis_from_mcap(golden), kpis_from_mcap(sparse)
+    assert decimated["source"] == "sim/truth" and decimated["fall_source"] == "truth"
+    assert decimated["fell"] == full["fell"] == 0.0
+    for key in ("h_rmse", "l_rmse", "progress", "slip"):
+        assert decimated[key] == pytest.approx(full[key], rel=0.1), key
+    assert math.isfinite(decimated["slip"])
 
 
 def test_fall_is_unknown_without_truth_or_a_robot_model(tmp_path):

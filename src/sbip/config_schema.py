@@ -254,6 +254,13 @@ class Sim(Section, kw_only=True):
     realtime_publish_tolerance: Annotated[
         NonNeg, doc("[s] realtime: a state published later than this counts its period missed")
     ] = 0.001
+    truth_every: Annotated[
+        PosInt,
+        doc(
+            "sim/truth at every this many control ticks (1: every state; its base/leg "
+            "contact and tau_clamped flags cover every period since the last one)"
+        ),
+    ] = 1
     friction_stiffness: Annotated[
         Pos, doc("[N/m] tangential stick anchor (eq. (5): rigid tangentially)")
     ] = 1.0e5

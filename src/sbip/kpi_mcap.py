@@ -1,6 +1,7 @@
 """``sbip kpi FILE``: KPIs of a recording alone (sim or hardware).
 
-Streams used, aligned on the robot/state stamps:
+Streams used, aligned on the robot/state stamps (with a decimated truth,
+``sim.truth_every`` > 1 in the recorded config, on the states it covers):
 - measured base velocity and orientation: ``sim/truth`` if recorded (emulator ground
   truth), else ``robot/state`` (motion capture on hardware);
 - foot velocities and contact flags (slip): ``sim/truth`` (on hardware slip is NaN unless
@@ -127,8 +128,13 @@ def kpis_from_mcap(path: str | Path, mass: float | None = None, **window: Any) -
     """All KPIs of a recording (see ``sbip.kpi.compute_kpis`` for definitions)."""
     streams = load_streams(path)
     states = streams["states"]
-    t_ns = np.array([s["header"]["stamp"] for s in states])
+    cfg = recorded_config(path)
     truth_by_stamp = {m["header"]["stamp"]: m for m in streams["truths"]}
+    if cfg is not None and int(cfg.get("sim", {}).get("truth_every", 1)) > 1:
+        # A decimated sim/truth (sim.truth_every): score at the states it covers.
+        covered = [s for s in states if s["header"]["stamp"] in truth_by_stamp]
+        states = covered if len(covered) >= 2 else states
+    t_ns = np.array([s["header"]["stamp"] for s in states])
     use_truth = bool(truth_by_stamp) and all(s in truth_by_stamp for s in t_ns)
     q = np.array([s["q"] for s in states])
     v = np.array([s["v"] for s in states])
@@ -148,7 +154,6 @@ def kpis_from_mcap(path: str | Path, mass: float | None = None, **window: Any) -
         contact = np.zeros((len(states), 4), bool)
         tau = np.array([s["tau_measured"] for s in states])
         base_contact = leg_contact = None
-    cfg = recorded_config(path)
     fallen = None if use_truth or cfg is None else state_falls(cfg, q)
     fall_source = "truth" if use_truth else ("state" if fallen is not None else None)
     cmd = np.zeros((len(states), 3))

@@ -3,8 +3,8 @@
 The sim is the hardware: it speaks the hardware contract (``robot/state`` and
 ``robot/command``), and in lockstep mode it is the clock of the whole stack.
 
-Lockstep (default): at every control tick t_k the node publishes ``clock``,
-``robot/state`` and ``sim/truth`` stamped t_k, waits for the ``robot/command`` whose
+Lockstep (default): at every control tick t_k the node publishes ``robot/state``,
+``clock`` and ``sim/truth`` stamped t_k (truth at every ``sim.truth_every``-th tick), waits for the ``robot/command`` whose
 ``header.input_stamp`` is t_k, and plays one control period with it. A command that is
 rejected at decoding (NaN, wrong shape, wrong version) still answers its tick, in safe
 mode. No command within ``timeouts.lockstep_wait`` seconds (wall) ends the run with exit
@@ -195,6 +195,8 @@ class SimNode:
         self.spin_s = float(sim["realtime_spin_s"])
         self.batch_steps = int(sim["realtime_batch_steps"])
         self.publish_tolerance = float(sim["realtime_publish_tolerance"])
+        self.truth_every = int(sim["truth_every"])
+        self._truth_sent = True  # the flags start clear
         # Realtime bookkeeping: publish wall time [ns, time.time_ns like the bus's receive
         # stamps] of the last states by stamp, and the overrun counters.
         self.published_ns: collections.OrderedDict[int, int] = collections.OrderedDict()
@@ -207,9 +209,9 @@ class SimNode:
 
     # ---- outputs --------------------------------------------------------------------
     def publish_tick(self, t_ns: int) -> None:
-        """Publish clock, state and truth stamped ``t_ns``."""
+        """Publish state, clock and truth stamped ``t_ns`` (truth every ``truth_every``
+        ticks and with the last state)."""
         node = self.node
-        node.publish("clock", {"dt": self.period_ns / NS_PER_S}, t_ns)
         state = self.em.state()
         with self.commands.cond:
             self.commands.now_ns = t_ns  # commands may answer this state from now on
@@ -217,10 +219,27 @@ class SimNode:
             self.published_ns[t_ns] = time.time_ns()
             while len(self.published_ns) > 256:
                 self.published_ns.popitem(last=False)
+        # The state first: it starts the controllers' tick (the critical path of a
+        # lockstep cycle); clock and truth go out while they compute.
         node.publish("robot/state", state, t_ns)
-        node.publish("sim/truth", self.em.truth(), t_ns)
+        node.publish("clock", {"dt": self.period_ns / NS_PER_S}, t_ns)
+        if self.truth_due(t_ns):
+            node.publish("sim/truth", self.em.truth(), t_ns)
+            self._truth_sent = True
         if self.render is not None:
             self.render.capture(self.em)
+
+    def truth_due(self, t_ns: int) -> bool:
+        """sim/truth goes out at every ``sim.truth_every``-th tick and at the end."""
+        tick = t_ns // self.period_ns
+        return tick % self.truth_every == 0 or t_ns >= self.duration_ns
+
+    def _new_flag_period(self) -> bool:
+        """Whether the next control period starts new latched flags (base/leg contact,
+        tau_clamped): only after a truth went out, so a decimated truth reports every
+        contact since the one before."""
+        sent, self._truth_sent = self._truth_sent, False
+        return sent
 
     def _report(self, safe: bool, reason: str | None) -> None:
         node = self.node
@@ -281,7 +300,7 @@ class SimNode:
             if node.stop_event.is_set():
                 break
             answered = time.perf_counter()
-            info = em.step_control(command_fields(msg))
+            info = em.step_control(command_fields(msg), clear_flags=self._new_flag_period())
             node.stats.add(time.perf_counter() - answered, period_s, answered - published)
             self._report(info["safe_mode"], reason or info["reason"])
 
@@ -335,7 +354,8 @@ class SimNode:
                 if msg is not None and self.commands.latest_stamp != self._applied_stamp:
                     latency = self._command_latency()
                 first = done % steps_per_period == 0
-                info = em.step_control(command_fields(msg), batch * em.dt, clear_flags=first)
+                clear = first and self._new_flag_period()
+                info = em.step_control(command_fields(msg), batch * em.dt, clear_flags=clear)
                 if first:
                     self._report(info["safe_mode"], reason or info["reason"])
                 busy += clock() - t0

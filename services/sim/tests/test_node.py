@@ -155,6 +155,53 @@ def test_lockstep_run_matches_the_in_process_emulator(base_port):
     assert final[-1]["published"]["robot/state"] == n_ticks + 1
 
 
+def test_decimated_truth_reports_every_period_since_the_last(base_port, tmp_path):
+    # sim.truth_every = 4: truth at ticks 0, 4, 8, ... and with the last state; its latched
+    # tau_clamped covers the four periods since the one before (a clamp at tick 5 is in the
+    # truth of tick 8, not in the one of tick 12). States and clock stay at every tick.
+    namespace, duration, clamp_tick = "simtest_truth_every", 0.07, 5
+    config = tmp_path / "truth.toml"
+    config.write_text("[sim]\ntruth_every = 4\n")
+    wbc = FakeWbc(namespace, base_port)
+    sim = start_sim(
+        namespace,
+        base_port,
+        "--duration",
+        str(duration),
+        "--wait-for",
+        "wbc",
+        "--config",
+        str(config),
+    )
+    reference = Emulator(resolve(ROBOT, TERRAIN))
+    try:
+        n_ticks = round(duration * reference.control_hz)
+        for k in range(n_ticks + 1):
+            stamp = wbc.states.get(timeout=60)["header"]["stamp"]
+            if k == n_ticks:
+                break
+            fields = reference.hold_command()
+            if k == clamp_tick:  # above the drive limit (below 10x it): clamped, not refused
+                limit = float(resolve(ROBOT, TERRAIN)["robot"]["torque_limit"])
+                fields["tau"] = np.full(12, 2.0 * limit)
+            wbc.command(fields, stamp, k)
+        out, _ = sim.communicate(timeout=60)
+        assert sim.returncode == 0, out
+        time.sleep(0.3)
+    finally:
+        if sim.poll() is None:
+            sim.kill()
+        wbc.close()
+    with wbc.lock:
+        states = list(wbc.received["robot/state"])
+        truths = list(wbc.received["sim/truth"])
+        clocks = list(wbc.received["clock"])
+    period = 5_000_000
+    assert len(states) == len(clocks) == n_ticks + 1
+    assert [t["header"]["stamp"] // period for t in truths] == [0, 4, 8, 12, 14]
+    assert [t["tau_clamped"] for t in truths] == [False, False, True, False, False]
+
+
 def test_realtime_holds_the_last_command_then_times_out(base_port):
     namespace = "simtest_realtime"
     wbc = FakeWbc(namespace, base_port)
