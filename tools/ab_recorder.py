@@ -1,0 +1,91 @@
+"""The recorder's CPU per message, a commit's code against this tree's, alternately.
+
+Each round runs ``sbip.bench_bus.recorder_figures`` (a real recorder process, N
+robot_state messages published as fast as the bus takes them, the recorder's own CPU
+time divided by the messages it recorded) once with REV's ``src`` on ``PYTHONPATH`` and
+once with this tree's, in alternating order, so both sides see the same load.
+
+Example:
+    .venv/bin/python tools/ab_recorder.py 3427f23 --rounds 3 --out results/bench/recorder_ab.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tarfile
+import tempfile
+from io import BytesIO
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+FIGURES = "from sbip.bench_bus import recorder_figures; import json; print(json.dumps(recorder_figures({n})))"
+
+
+def _extract(rev: str, into: Path) -> Path:
+    """REV's src, schemas and config (what a recorder reads) under ``into``."""
+    data = subprocess.run(
+        ["git", "-C", str(ROOT), "archive", rev, "src", "schemas", "config"],
+        check=True,
+        capture_output=True,
+    ).stdout
+    with tarfile.open(fileobj=BytesIO(data)) as tar:
+        tar.extractall(into, filter="data")
+    return into / "src"
+
+
+def _run(src: Path, n: int) -> dict:
+    env = dict(os.environ, PYTHONPATH=str(src))
+    out = subprocess.run(
+        [sys.executable, "-c", FIGURES.format(n=n)], env=env, capture_output=True, text=True
+    )
+    if out.returncode != 0:
+        raise RuntimeError(out.stderr.strip().splitlines()[-1] if out.stderr else "failed")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("rev", help="the commit whose recorder is 'before'")
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--n", type=int, default=10000, help="messages per run")
+    parser.add_argument("--out", default=None, help="write the JSON report here")
+    args = parser.parse_args(argv)
+    sys.path.insert(0, str(ROOT / "src"))
+    from sbip.bench_context import BenchContext
+
+    ctx = BenchContext("recorder_ab", sys.argv[1:] if argv is None else argv)
+    runs: dict[str, list[dict]] = {"before": [], "after": []}
+    with tempfile.TemporaryDirectory(prefix="sbip-ab-") as tmp:
+        trees = {"before": _extract(args.rev, Path(tmp)), "after": ROOT / "src"}
+        for r in range(args.rounds):
+            order = ("before", "after") if r % 2 == 0 else ("after", "before")
+            for side in order:
+                runs[side].append(_run(trees[side], args.n))
+                print(side, runs[side][-1], file=sys.stderr, flush=True)
+    cases = {
+        side: {
+            "cpu_per_message_us": statistics.median(r["cpu_per_message_us"] for r in rs),
+            "cpu_per_message_us_all": [r["cpu_per_message_us"] for r in rs],
+            "recorded": [r["recorded"] for r in rs],
+            "published": args.n,
+        }
+        for side, rs in runs.items()
+    }
+    report = ctx.report({"rev": args.rev, "rounds": args.rounds, "cases": cases})
+    report["context"]["command"] = " ".join(
+        [".venv/bin/python tools/ab_recorder.py", *(sys.argv[1:] if argv is None else argv)]
+    )
+    text = json.dumps(report, indent=2)
+    if args.out:
+        Path(args.out).write_text(text + "\n")
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
