@@ -468,6 +468,10 @@ class Emulator:
             self.contact.update_kinematics(d)
         positions = self.contact.positions.copy()
         forces = self.terrain.forces.copy()
+        # Never publish NaN forces (the node's trusted encode does not re-check them):
+        # once seen in a loaded realtime run with a finite state; origin unknown.
+        if not np.isfinite(forces).all():
+            raise SimulationDivergedError(f"non-finite terrain forces at t = {self.time:.4f} s")
         return {
             "base_position": d.qpos[0:3].copy(),
             "base_quaternion": np.array([d.qpos[4], d.qpos[5], d.qpos[6], d.qpos[3]]),

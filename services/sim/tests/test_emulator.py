@@ -330,3 +330,16 @@ def test_non_finite_terrain_forces_end_the_run_as_diverged(kernel):
     with pytest.raises(SimulationDivergedError, match="non-finite"):
         em.step_control(em.hold_command())
     assert em.time == pytest.approx(t0 + em.dt)  # the first step with NaN forces
+
+
+def test_truth_with_non_finite_forces_is_refused_not_published():
+    """The forces truth() reports are checked: NaN there (whatever its origin) ends the run
+    as diverged instead of going out on sim/truth unchecked by the trusted encoder."""
+    from sbip_sim.emulator import SimulationDivergedError
+
+    em = Emulator(resolve("anymal_c", "soft_anymal"))
+    em.step_control(em.hold_command())
+    assert np.isfinite(em.truth()["contact_forces"]).all()
+    em.terrain.forces[1, 2] = np.nan
+    with pytest.raises(SimulationDivergedError, match="non-finite terrain forces"):
+        em.truth()
