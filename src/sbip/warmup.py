@@ -18,6 +18,7 @@ WARM_UPS = (
     "sbip_sim.kernels:warm_up",
     "sbip_planner.kernels:warm_up",
     "sbip_wbc.node:warm_up",
+    "sbip_state.kernels:warm_up",
 )
 
 

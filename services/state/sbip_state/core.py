@@ -35,7 +35,9 @@ from typing import Any
 
 import numpy as np
 
-from sbip_state.lie import cross, matrix_to_quat, skew, so3_exp, so3_left_jacobian, so3_log
+from sbip_state.kernels import N_PARAMS, ekf_step, world_covariance
+from sbip_state.kernels import matrix_to_quat as kernel_matrix_to_quat
+from sbip_state.lie import cross, skew, so3_exp, so3_left_jacobian, so3_log
 
 GRAVITY = 9.81  # [m/s^2]
 CONTACT_MODELS = ("soft", "rigid")
@@ -87,6 +89,20 @@ class StateParams:
             contact_force_min=float(s["contact_force_ratio"]) * mass * GRAVITY,
             **values,
         )
+
+
+    def kernel_vector(self) -> np.ndarray:
+        """The float parameters in the order of ``sbip_state.kernels`` (P_* indices)."""
+        v = np.array(
+            [
+                self.gyro_std, self.accel_std, self.contact_walk_std,
+                self.sink_velocity_std_ratio, self.kinematics_std, self.foot_velocity_std,
+                self.imu_tilt_std, self.imu_yaw_std, self.ground_std, self.swing_position_std,
+                self.contact_force_min,
+            ]
+        )  # fmt: skip
+        assert len(v) == N_PARAMS
+        return v
 
 
 # ---- the group and its error coordinates ---------------------------------------------
@@ -270,7 +286,7 @@ def sink_step(delta: float, force: float, kp: float, kd: float, dt: float) -> tu
 # ---- the filter -----------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class FootMeasurements:
     """What the kinematics give for one tick (base frame, from encoders and torques).
 
@@ -289,7 +305,7 @@ class FootMeasurements:
     force: np.ndarray
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class Estimate:
     """One tick's output (world frame, as ``sim/truth``)."""
 
@@ -308,6 +324,10 @@ class Estimate:
 class ContactEKF:
     """The invariant EKF with soft (or rigid) stance feet.
 
+    The arithmetic of a step is the functions above (the specification), compiled as one
+    kernel (``sbip_state.kernels.ekf_step``) on state arrays this object owns: ``x`` holds
+    views of them, updated in place.
+
     Args:
         params: filter parameters.
         n_feet: number of feet.
@@ -322,7 +342,11 @@ class ContactEKF:
         self.stance = np.zeros(n_feet, dtype=bool)
         self.plane_normal = np.array([0.0, 0.0, 1.0])
         self.plane_offset = 0.0
-        self._last_accel_world: np.ndarray | None = None
+        self._prm = params.kernel_vector()
+        self._soft = params.contact_model == "soft"
+        self._last_accel = np.zeros(4)  # world specific force of the last tick, set flag
+        self._normal_force = np.zeros(n_feet)
+        self._u = np.zeros((n_feet, 3))
 
     @property
     def initialised(self) -> bool:
@@ -340,8 +364,8 @@ class ContactEKF:
         p = self.params
         feet_world = feet.position @ rotation.T
         position = np.array([base_xy[0], base_xy[1], foot_height - feet_world[:, 2].mean()])
-        contacts = feet_world + position
-        self.x = GroupState(rotation.copy(), np.zeros(3), position, contacts)
+        contacts = np.ascontiguousarray(feet_world + position)
+        self.x = GroupState(np.array(rotation, dtype=float), np.zeros(3), position, contacts)
         self.plane_normal, self.plane_offset = fit_plane(contacts)
         sig = np.concatenate(
             [
@@ -353,23 +377,7 @@ class ContactEKF:
         )
         self.cov = np.diag(sig**2)
         self.stance[:] = True
-
-    def sink_velocities(
-        self, normal_force: np.ndarray, normal: np.ndarray, kp: float, kd: float, dt: float
-    ) -> np.ndarray:
-        """Advance every foot's penetration under its estimated normal force and return the
-        feet's sink velocities [n, 3] (zero for the rigid model). The penetration follows
-        the force, not the schedule: a foot the plan has lifted may still be in the ground
-        (late lift-off), and one the plan puts down at a new step starts from 0 only once
-        its force has let the old penetration relax (f = 0 gives delta_dot = -kp/kd delta).
-        """
-        u = np.zeros((self.n, 3))
-        if self.params.contact_model == "rigid":
-            return u
-        for i in range(self.n):
-            self.delta[i], rate = sink_step(self.delta[i], normal_force[i], kp, kd, dt)
-            u[i] = -normal * rate
-        return u
+        self._last_accel[:] = 0.0
 
     def step(
         self,
@@ -385,57 +393,34 @@ class ContactEKF:
     ) -> Estimate:
         """One tick: predict with the IMU, then update with the stance feet and the IMU
         orientation. ``scheduled`` is the plan's contact set, confirmed here by the
-        estimated normal force; ``normal`` the terrain normal (world); kp, kd the terrain."""
+        estimated normal force (> ``contact_force_min``); ``normal`` the terrain normal
+        (world); kp, kd the terrain.
+
+        Penetration: every foot's delta follows its estimated normal force
+        (:func:`sink_step`, zero sink velocity for the rigid model), not the schedule: a
+        foot the plan has lifted may still be in the ground (late lift-off). The world
+        specific force is the trapezoid of this tick's and the last one's. A swing foot's
+        contact point is forgotten (its covariance reset to ``swing_position_std``) and
+        follows the foot, so that a touchdown starts where the kinematics put it. Array
+        arguments are float64 (bool for ``scheduled``), C-contiguous and writable.
+        """
         if self.x is None:
             raise RuntimeError("ContactEKF.step before initialise")
-        p = self.params
-        normal_force = feet.force @ normal
-        stance = np.asarray(scheduled, dtype=bool) & (normal_force > p.contact_force_min)
-        u = self.sink_velocities(normal_force, normal, kp, kd, dt)
-        accel_world = self.x.rotation @ accel
-        # Trapezoid of the world specific force over the tick (first tick: the current one).
-        prev = accel_world if self._last_accel_world is None else self._last_accel_world
-        self._last_accel_world = accel_world
-        self._predict(gyro, 0.5 * (prev + accel_world), u, stance, dt)
-        # A swing foot's contact point follows the foot (forgotten in _predict), so that a
-        # touchdown starts from where the kinematics put it.
-        swing = ~stance
-        self.x.contacts[swing] = self.x.position + feet.position[swing] @ self.x.rotation.T
-        self._update(feet, stance, u, imu_rotation)
+        if not dt > 0.0:  # the sink rate divides by dt (0 made every state NaN for good)
+            raise ValueError(f"step of {dt} s: states must have increasing stamps")
+        x = self.x
+        u = np.empty((self.n, 3))
+        normal_force = np.empty(self.n)
+        stance = np.empty(self.n, dtype=bool)
+        ekf_step(
+            x.rotation, x.velocity, x.position, x.contacts, self.cov, self.delta,
+            self._last_accel, float(dt), gyro, accel, imu_rotation, feet.position,
+            feet.position_cov, feet.velocity, feet.velocity_cov, feet.force, scheduled,
+            normal, float(kp), float(kd), self._soft, self.plane_normal, self.plane_offset,
+            self.params.ground_update, self._prm, stance, normal_force, u,
+        )  # fmt: skip
         self.stance = stance
         return self._estimate(gyro, stance, normal_force, u)
-
-    # ---- internals ------------------------------------------------------------------
-    def _predict(
-        self,
-        gyro: np.ndarray,
-        accel_world: np.ndarray,
-        u: np.ndarray,
-        stance: np.ndarray,
-        dt: float,
-    ) -> None:
-        p = self.params
-        phi = transition_matrix(self.n, u, dt)
-        self.x = propagate_mean(self.x, gyro, accel_world, u, dt)
-        ad = adjoint(self.x)
-        q_body = np.zeros(dim(self.n))
-        q_body[0:3] = (p.gyro_std * dt) ** 2
-        q_body[3:6] = (p.accel_std * dt) ** 2
-        q_body[6:9] = (0.5 * p.accel_std * dt * dt) ** 2
-        noise = (ad * q_body) @ ad.T
-        for i in range(self.n):
-            j = 9 + 3 * i
-            noise[j : j + 3, j : j + 3] += (p.contact_walk_std**2 * dt) * np.eye(3)
-            noise[j : j + 3, j : j + 3] += self.sink_covariance(u[i]) * dt * dt
-        self.cov = phi @ self.cov @ phi.T + noise
-        # A foot in swing has no contact point: forget it (uncorrelated, uninformed).
-        for i in range(self.n):
-            if stance[i]:
-                continue
-            j = 9 + 3 * i
-            self.cov[j : j + 3, :] = 0.0
-            self.cov[:, j : j + 3] = 0.0
-            self.cov[j : j + 3, j : j + 3] = np.eye(3) * p.swing_position_std**2
 
     def sink_covariance(self, u: np.ndarray) -> np.ndarray:
         """World covariance [m^2/s^2] of a predicted sink velocity ``u``: a standard
@@ -445,44 +430,6 @@ class ContactEKF:
             return np.zeros((3, 3))
         return self.params.sink_velocity_std_ratio**2 * np.outer(u, u)
 
-    def _update(
-        self, feet: FootMeasurements, stance: np.ndarray, u: np.ndarray, imu_rotation: np.ndarray
-    ) -> None:
-        p = self.params
-        x = self.x
-        rows_r, rows_h, blocks_n = [], [], []
-        r_mat = x.rotation
-        for i in np.flatnonzero(stance):
-            rows_r.append(kinematic_residual(x, i, feet.position[i]))
-            rows_h.append(kinematic_jacobian(self.n, i))
-            cov_b = feet.position_cov[i] + np.eye(3) * p.kinematics_std**2
-            blocks_n.append(r_mat @ cov_b @ r_mat.T)
-            rows_r.append(velocity_residual(x, feet.velocity[i], u[i]))
-            rows_h.append(velocity_jacobian(self.n, u[i]))
-            cov_v = feet.velocity_cov[i] + np.eye(3) * p.foot_velocity_std**2
-            blocks_n.append(r_mat @ cov_v @ r_mat.T + self.sink_covariance(u[i]))
-            if p.ground_update:
-                rows_r.append(
-                    np.array(
-                        [ground_residual(x, i, self.plane_normal, self.plane_offset, self.delta[i])]
-                    )
-                )
-                rows_h.append(ground_jacobian(x, i, self.plane_normal))
-                blocks_n.append(np.array([[p.ground_std**2]]))
-        rows_r.append(orientation_residual(x, imu_rotation))
-        rows_h.append(orientation_jacobian(self.n))
-        blocks_n.append(np.diag([p.imu_tilt_std**2, p.imu_tilt_std**2, p.imu_yaw_std**2]))
-        r = np.concatenate(rows_r)
-        h = np.vstack(rows_h)
-        noise = block_diag(blocks_n)
-        ph = self.cov @ h.T
-        s = h @ ph + noise
-        gain = np.linalg.solve(s, ph.T).T
-        self.x = retract(x, gain @ r)
-        ikh = np.eye(dim(self.n)) - gain @ h
-        cov = ikh @ self.cov @ ikh.T + gain @ noise @ gain.T  # Joseph form
-        self.cov = 0.5 * (cov + cov.T)
-
     def current(self, gyro: np.ndarray, normal_force: np.ndarray) -> Estimate:
         """The estimate as it stands (after ``initialise``, before the first step)."""
         return self._estimate(gyro, self.stance, normal_force, np.zeros((self.n, 3)))
@@ -490,14 +437,9 @@ class ContactEKF:
     def world_covariance(self) -> np.ndarray:
         """Covariance [9, 9] of (position, orientation, velocity) errors in the world:
         p - p_hat = -p_hat x theta + xi_p, v - v_hat = -v_hat x theta + xi_v."""
-        x = self.x
-        g = np.zeros((9, dim(self.n)))
-        g[0:3, 0:3] = -skew(x.position)
-        g[0:3, 6:9] = np.eye(3)
-        g[3:6, 0:3] = np.eye(3)
-        g[6:9, 0:3] = -skew(x.velocity)
-        g[6:9, 3:6] = np.eye(3)
-        return g @ self.cov @ g.T
+        out = np.empty((9, 9))
+        world_covariance(self.x.position, self.x.velocity, self.cov, out)
+        return out
 
     def _estimate(
         self, gyro: np.ndarray, stance: np.ndarray, normal_force: np.ndarray, u: np.ndarray
@@ -505,7 +447,7 @@ class ContactEKF:
         x = self.x
         return Estimate(
             position=x.position.copy(),
-            quaternion=matrix_to_quat(x.rotation),
+            quaternion=kernel_matrix_to_quat(x.rotation),
             rotation=x.rotation.copy(),
             velocity=x.velocity.copy(),
             angular_velocity=x.rotation @ gyro,

@@ -14,7 +14,7 @@ import numpy as np
 
 from sbip.robot_model import RobotModel
 from sbip_state.core import FootMeasurements
-from sbip_state.lie import cross, matrix_to_quat
+from sbip_state.kernels import foot_measurements, matrix_to_quat
 
 
 class LegKinematics:
@@ -55,8 +55,12 @@ class LegKinematics:
         self.var_q = encoder_std**2
         self.var_dq = encoder_velocity_std**2
         self.var_gyro = gyro_std**2
+        self._columns = np.array(self.leg_columns, dtype=np.int64)
         self._q = np.zeros(self.model.nq)
         self._v = np.zeros(self.model.nv)
+        self._jacobians = np.zeros((self.n, 3, self.model.nv))
+        self._translations = np.zeros((self.n, 3))
+        self._lwa = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 
     def measure(
         self,
@@ -71,7 +75,8 @@ class LegKinematics:
         """Foot measurements at base orientation ``rotation`` (base to world), base velocity
         [m/s] and gyro [rad/s] in the base frame (for the velocity-dependent torques).
         ``acceleration``: the generalized acceleration [nv] (Pinocchio convention) whose
-        inertial torques are removed before the forces are solved for (None: quasi-static)."""
+        inertial torques are removed before the forces are solved for (None: quasi-static).
+        Arrays: float64, C-contiguous (the node's own buffers)."""
         pin = self._pin
         q, v = self._q, self._v
         q[0:3] = 0.0
@@ -80,37 +85,25 @@ class LegKinematics:
         v[0:3] = velocity_in_base
         v[3:6] = gyro
         v[6:] = joint_v
+        # One kinematics pass (joint placements and Jacobians); the inverse dynamics make
+        # their own; per foot only its Jacobian and placement (not all ~150 frames).
         pin.computeJointJacobians(self.model, self.data, q)
-        pin.updateFramePlacements(self.model, self.data)
         if acceleration is None:
             h = pin.nonLinearEffects(self.model, self.data, q, v)[6:]
         else:
             h = pin.rnea(self.model, self.data, q, v, acceleration)[6:]
-        positions = np.empty((self.n, 3))
-        position_cov = np.empty((self.n, 3, 3))
-        velocities = np.empty((self.n, 3))
-        velocity_cov = np.empty((self.n, 3, 3))
-        forces = np.empty((self.n, 3))
-        rt = rotation.T
+        jac, trans = self._jacobians, self._translations
         for i, fid in enumerate(self.frames):
-            jw = pin.getFrameJacobian(
-                self.model, self.data, fid, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
-            )[0:3]
-            cols = self.leg_columns[i]
-            j_leg_world = jw[:, 6 + cols]
-            j_leg = rt @ j_leg_world
-            r_base = rt @ self.data.oMf[fid].translation
-            positions[i] = r_base
-            position_cov[i] = self.var_q * (j_leg @ j_leg.T)
-            velocities[i] = cross(gyro, r_base) + j_leg @ joint_v[cols]
-            r_skew = np.array(
-                [[0.0, -r_base[2], r_base[1]], [r_base[2], 0.0, -r_base[0]],
-                 [-r_base[1], r_base[0], 0.0]]
-            )  # fmt: skip
-            velocity_cov[i] = self.var_dq * (j_leg @ j_leg.T) + self.var_gyro * (r_skew @ r_skew.T)
-            rhs = h[cols] - tau[cols]
-            try:
-                forces[i] = np.linalg.solve(j_leg_world.T, rhs)
-            except np.linalg.LinAlgError:  # a stretched leg: least squares
-                forces[i] = np.linalg.lstsq(j_leg_world.T, rhs, rcond=None)[0]
-        return FootMeasurements(positions, position_cov, velocities, velocity_cov, forces)
+            jac[i] = pin.getFrameJacobian(self.model, self.data, fid, self._lwa)[0:3]
+            trans[i] = pin.updateFramePlacement(self.model, self.data, fid).translation
+        n = self.n
+        out = FootMeasurements(
+            np.empty((n, 3)), np.empty((n, 3, 3)), np.empty((n, 3)), np.empty((n, 3, 3)),
+            np.empty((n, 3)),
+        )  # fmt: skip
+        foot_measurements(
+            rotation, jac, trans, self._columns, gyro, joint_v, h, tau, self.var_q,
+            self.var_dq, self.var_gyro, out.position, out.position_cov, out.velocity,
+            out.velocity_cov, out.force,
+        )  # fmt: skip
+        return out

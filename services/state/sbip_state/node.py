@@ -23,8 +23,9 @@ from sbip.args import config_from_args, service_args
 from sbip.node import NS_PER_S, ServiceNode, all_finite, setup_logging
 from sbip.robot_model import build_robot_model
 from sbip_state.core import GRAVITY, ContactEKF, Estimate, StateParams
+from sbip_state.kernels import quat_to_matrix
 from sbip_state.kinematics import LegKinematics
-from sbip_state.lie import cross, quat_to_matrix
+from sbip_state.lie import cross
 
 log = logging.getLogger("sbip")
 
@@ -77,6 +78,9 @@ class StateTick:
         self.foot_height = float(cfg["robot"]["foot_radius"])
         self.period_s = 1.0 / float(cfg["rates"]["control_hz"])
         self.all_contact = np.ones(self.n_feet, dtype=bool)
+        nj = robot_model.model.nv - 6
+        self._gyro, self._accel = np.zeros(3), np.zeros(3)
+        self._joint_q, self._joint_v, self._tau = np.zeros(nj), np.zeros(nj), np.zeros(nj)
         self.last_stamp: int | None = None
         self.last: dict[str, Any] | None = None
         self.failures = 0
@@ -112,9 +116,17 @@ class StateTick:
             return self._fallback()
         scheduled = self.schedule(inputs.get("planner/plan"), t_ns / NS_PER_S)
         normal, kp, kd = self.terrain(inputs.get("estimator/terrain"))
-        gyro = state["imu_angular_velocity"]
-        imu_rotation = quat_to_matrix(state["imu_orientation"])
-        joint_q, joint_v, tau = state["q"][7:], state["v"][6:], state["tau_measured"]
+        # The decoded state is checked at the boundary (sbip.messages): copy it into the
+        # tick's own float64 buffers (the kernels' argument types), no second check.
+        gyro, accel = self._gyro, self._accel
+        joint_q, joint_v, tau = self._joint_q, self._joint_v, self._tau
+        gyro[:] = state["imu_angular_velocity"]
+        accel[:] = state["imu_linear_acceleration"]
+        joint_q[:] = state["q"][7:]
+        joint_v[:] = state["v"][6:]
+        tau[:] = state["tau_measured"]
+        imu_rotation = quat_to_matrix(np.asarray(state["imu_orientation"], dtype=float))
+        scheduled = np.ascontiguousarray(scheduled, dtype=bool)
         ekf = self.filter
         try:
             if not ekf.initialised:
@@ -133,8 +145,8 @@ class StateTick:
                     self._acceleration(state, x.rotation, x.rotation.T @ x.velocity, dt),
                 )  # fmt: skip
                 est = ekf.step(
-                    dt, gyro, state["imu_linear_acceleration"], imu_rotation, feet, scheduled,
-                    normal, kp, kd,
+                    dt, gyro, accel, imu_rotation, feet, scheduled,
+                    np.ascontiguousarray(normal, dtype=float), kp, kd,
                 )  # fmt: skip
         except (ValueError, np.linalg.LinAlgError) as exc:
             self._fail("robot/state", f"state filter step failed: {exc}")
