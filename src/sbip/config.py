@@ -148,6 +148,11 @@ def _cross_checks(cfg: dict[str, Any]) -> None:
     sim = cfg["sim"]
     if sim["realtime_batch_steps"] > sim["realtime_max_catchup"]:
         raise ConfigError("sim.realtime_batch_steps must be <= sim.realtime_max_catchup")
+    if not cfg["backend"]["base_measured"] and cfg["state"]["source"] != "estimate":
+        raise ConfigError(
+            "backend.base_measured = false (no motion capture): the controllers need "
+            '--state-source estimate (state.source = "estimate")'
+        )
     feet = cfg["robot"]["feet"]
     for pair in cfg["robot"]["diagonal_pairs"]:
         unknown = [f for f in pair if f not in feet]

@@ -85,6 +85,13 @@ class Backend(Section, kw_only=True):
 
     entry: Annotated[str, doc("an 'sbip.backends' entry point: mujoco = the emulator")]
     service: Annotated[str, doc("the name it announces: alive/<service>, <service>/status")]
+    base_measured: Annotated[
+        bool,
+        doc(
+            "it measures the base pose and twist (robot/state q[0:7], v[0:6]: motion capture);"
+            " false: those fields are placeholders and state.source must be estimate"
+        ),
+    ] = True
 
 
 class Bus(Section, kw_only=True):

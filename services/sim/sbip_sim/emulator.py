@@ -119,6 +119,7 @@ class Emulator:
         self.normal = self.terrain.normal
         self.gravity = np.array(self.model.opt.gravity, dtype=float)
         self._noise = bool(sim["noise"])
+        self._base_measured = bool(cfg["backend"]["base_measured"])
         self._noise_std = {
             key: float(sim[key])
             for key in (
@@ -442,12 +443,17 @@ class Emulator:
             gyro += rng.normal(0.0, std["imu_angular_velocity_noise"], 3)
             specific_force += rng.normal(0.0, std["imu_linear_acceleration_noise"], 3)
             v[3:6] = gyro
+        imu_orientation = q[3:7].copy()
+        if not self._base_measured:  # a robot without motion capture (docs/hardware.md)
+            q[0:3] = 0.0
+            q[3:7] = imu_orientation
+            v[0:6] = 0.0
         return {
             "q": q,
             "v": v,
             "imu_angular_velocity": gyro,
             "imu_linear_acceleration": specific_force,
-            "imu_orientation": q[3:7].copy(),
+            "imu_orientation": imu_orientation,
             "tau_measured": self.tau_applied.copy(),
             "robot": str(self.cfg["robot"]["name"]),
         }
