@@ -90,7 +90,6 @@ class StateParams:
             **values,
         )
 
-
     def kernel_vector(self) -> np.ndarray:
         """The float parameters in the order of ``sbip_state.kernels`` (P_* indices)."""
         v = np.array(

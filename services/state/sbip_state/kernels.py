@@ -58,9 +58,7 @@ def so3_exp(theta):
     k = skew(theta)
     if angle < _SMALL:
         return np.eye(3) + k + 0.5 * k @ k
-    return (
-        np.eye(3) + (math.sin(angle) / angle) * k + ((1.0 - math.cos(angle)) / angle**2) * k @ k
-    )
+    return np.eye(3) + (math.sin(angle) / angle) * k + ((1.0 - math.cos(angle)) / angle**2) * k @ k
 
 
 @njit(cache=True)

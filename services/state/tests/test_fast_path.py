@@ -80,7 +80,8 @@ CASES = {
     "solo12_soft_dynamic": ("solo12", {}),
     "solo12_rigid": ("solo12", {"contact_model": "rigid"}),
     "anymal_quasi_static_no_ground": (
-        "anymal_c", {"force_model": "quasi_static", "ground_update": False},
+        "anymal_c",
+        {"force_model": "quasi_static", "ground_update": False},
     ),  # fmt: skip
 }
 
