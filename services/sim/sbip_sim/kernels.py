@@ -839,13 +839,18 @@ def ncon_view(data: mujoco.MjData) -> np.ndarray:
     """A one-element int32 array aliasing ``data.ncon`` (the bindings expose no view).
 
     The field's offset in mjData is found by writing two sentinels through the bindings
-    on a scratch copy of the struct layout and searching for them after ``solver_niter``
-    (ncon follows the statistics arrays).
+    on a scratch copy of the struct layout and searching for them between ``solver_niter``
+    and ``energy`` (ncon lies between the statistics arrays and the global properties).
+    The search stays inside the struct: reading past it (a fixed 16 kB window before)
+    could touch unmapped memory (a segfault in memcpy) or a freed scratch struct that
+    still holds a sentinel (two hits: "cannot locate").
     """
     scratch = mujoco.MjData(data.model) if hasattr(data, "model") else None
     probe = scratch if scratch is not None else data
     start = probe.solver_niter.ctypes.data
-    window = 16384
+    window = probe.energy.ctypes.data - start
+    if not 0 < window <= 4096:
+        raise RuntimeError("cannot locate mjData.ncon (unexpected mjData layout)")
     found = None
     for sentinel in (0x5B1D_0C0A, 0x1234_5678):
         saved = probe.ncon

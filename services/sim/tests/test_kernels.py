@@ -275,3 +275,20 @@ def test_command_validation_fast_check_agrees_with_reference():
     ]
     for command, reason in cases:
         assert validate_command(command, n) == reason
+
+
+def test_ncon_view_aliases_mjdata_ncon_on_a_fresh_struct_every_time():
+    """The compiled path reads MuJoCo's contact count through a view found by a sentinel
+    search inside mjData (between solver_niter and energy). It must alias ``data.ncon``
+    on every new struct (many emulators per process), follow it through mj_forward, and
+    find exactly one hit each time."""
+    model = Emulator(resolve("anymal_c", "rigid")).model
+    for _ in range(50):
+        data = mujoco.MjData(model)
+        view = kernels.ncon_view(data)
+        data.qpos[2] = 0.05  # base box through the floor: contacts
+        mujoco.mj_forward(model, data)
+        assert data.ncon > 0 and int(view[0]) == data.ncon
+        data.qpos[2] = 2.0  # in the air: none
+        mujoco.mj_forward(model, data)
+        assert int(view[0]) == data.ncon == 0
