@@ -1,4 +1,5 @@
-# One image per service of the stack: targets sim, estimator, planner, wbc, recorder.
+# One image per service of the stack: targets sim, estimator, planner, wbc, recorder, and
+# router (sbip router, which joins them on the compose network).
 #
 #   docker compose build                       # what docker-compose.yml does, or by hand:
 #   docker build -f docker/Dockerfile --target wbc -t sbip-wbc .
@@ -125,6 +126,11 @@ FROM runtime AS recorder
 COPY --from=build /opt/sbip /opt/sbip
 COPY --from=build-recorder /opt/sbip-local /opt/sbip-local
 CMD ["service", "recorder", "--record", "/runs/run.mcap"]
+
+# The Zenoh router the services connect to in client mode (sbip router): the runtime
+# alone, so the recorder's layers exactly (no build of its own).
+FROM recorder AS router
+CMD ["router", "--listen", "tcp/0.0.0.0:7447"]
 
 FROM runtime AS estimator
 COPY --from=deps-model /opt/sbip /opt/sbip

@@ -12,14 +12,29 @@ See docs/deployment.md.
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import signal
 import sys
+from pathlib import Path
 
 from sbip.args import endpoint_list
 from sbip.bus import BusError, BusSettings, open_session
-from sbip.security import ROUTER, SecurityError, session_identity
+from sbip.security import CREDENTIALS_ENV, ROUTER, STACK_FILE, SecurityError, session_identity
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"  # Zenoh's usual router port
+DEFAULT_NAMESPACE = "sbip"
+
+
+def default_namespace() -> str:
+    """SBIP_NAMESPACE, else the namespace the credentials were made for (a container or a
+    host given only its credentials serves their stack), else the stack default."""
+    if os.environ.get("SBIP_NAMESPACE"):
+        return os.environ["SBIP_NAMESPACE"]
+    stack = Path(os.environ.get(CREDENTIALS_ENV) or "/nonexistent") / STACK_FILE
+    if stack.is_file():
+        return str(json.loads(stack.read_text())["namespace"])
+    return DEFAULT_NAMESPACE
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -33,10 +48,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--connect", default="", help="other routers, comma-separated endpoints")
     p.add_argument(
         "--namespace",
-        default="sbip",
-        help="the stack's namespace (its credentials must be for it)",
+        default=None,
+        help="the stack's namespace (its credentials must be for it); default "
+        f"SBIP_NAMESPACE, else the credentials', else {DEFAULT_NAMESPACE!r}",
     )
     args = p.parse_args(argv)
+    if args.namespace is None:
+        args.namespace = default_namespace()
     listen, connect = endpoint_list(args.listen) or [], endpoint_list(args.connect) or []
     if not listen:
         print("sbip router: --listen needs at least one endpoint", file=sys.stderr)
