@@ -253,6 +253,52 @@ def test_services_meet_through_the_router_on_an_internal_network():
     assert recorder["tmpfs"] == "/runs/credentials"
 
 
+def test_router_serves_its_credentials_namespace_and_its_health_check_sees_it(tmp_path):
+    """The router container's two programs for real, on loopback: ``sbip router`` given
+    only its credentials serves their namespace (the compose router gets no
+    --namespace), and ``sbip-healthcheck router`` passes through mutual TLS as the
+    observer, and fails (one line, exit 1) where no router answers."""
+    from sbip.testing import free_port_block, stop_process
+
+    ns = "sbip/compose-router-test"
+    creds = tmp_path / "credentials"
+    made = subprocess.run(
+        [sys.executable, "-m", "sbip", "certs", str(creds), "--split", "--quiet",
+         "--namespace", ns], capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert made.returncode == 0, made.stderr
+    port = free_port_block()
+    env = {k: v for k, v in os.environ.items() if not k.startswith("SBIP_")}
+    router = subprocess.Popen(
+        [sys.executable, "-m", "sbip", "router", "--listen", f"tcp/127.0.0.1:{port}"],
+        env={**env, "SBIP_CREDENTIALS": str(creds / "router")},
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )  # fmt: skip
+    try:
+        line = router.stdout.readline()
+        assert f"listening on tcp/127.0.0.1:{port} (mutual TLS" in line, line
+
+        def check(slot: str, at: int, *flags: str) -> subprocess.CompletedProcess:
+            return subprocess.run(
+                [sys.executable, str(ROOT / "docker" / "healthcheck.py"), slot,
+                 "--namespace", ns, "--timeout", "2", *flags],
+                env={**env, "SBIP_CREDENTIALS": str(creds / "observer"),
+                     "SBIP_BUS_MODE": "client", "SBIP_CONNECT": f"tcp/127.0.0.1:{at}"},
+                capture_output=True, text=True, timeout=60,
+            )  # fmt: skip
+
+        ok = check(ROUTER, port)
+        assert ok.returncode == 0, ok.stderr
+        # No router there: exit 1 with one line, no traceback.
+        down = check(ROUTER, port + 1)
+        assert down.returncode == 1 and len(down.stderr.strip().splitlines()) == 1, down.stderr
+        # Through the router, a service that is not up is not healthy.
+        absent = check("wbc", port)
+        assert absent.returncode == 1 and "wbc not alive" in absent.stderr, absent.stderr
+    finally:
+        stop_process(router)
+
+
 def _grace_s(text: str) -> float:
     m = re.fullmatch(r"(\d+(?:\.\d+)?)(ms|s|m)", text)
     assert m, text
@@ -402,7 +448,7 @@ def test_images_hold_only_their_services_dependencies(images):
     }
     for service, modules in want.items():
         out = _run(
-            ["docker", "run", "--rm", "--network", "host", "--entrypoint", "python",
+            ["docker", "run", "--rm", "--network", "none", "--entrypoint", "python",
              f"sbip-{service}:{_env()['SBIP_TAG']}", "-c", probe],
             _env(),
             timeout=120,
