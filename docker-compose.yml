@@ -62,9 +62,12 @@ x-service: &service
   restart: "no"
   stop_grace_period: 30s
 
+# Each check is `exec`ed: on its timeout the engine kills the check itself (a shell's
+# child would live on, and checks that outlive their timeout pile up under load). The
+# timeout is generous because a check starts a Python process on a loaded machine.
 x-healthcheck: &healthcheck
   interval: 2s
-  timeout: 10s
+  timeout: 30s
   retries: 30
 
 networks:
@@ -102,7 +105,7 @@ services:
       # A client's mutual TLS handshake with the router, as the read-only identity.
       test: >-
         SBIP_CREDENTIALS=/stack-credentials/observer
-        sbip-healthcheck router --robot ${SBIP_ROBOT:-anymal_c} ${SBIP_ARGS:-}
+        exec sbip-healthcheck router --robot ${SBIP_ROBOT:-anymal_c} ${SBIP_ARGS:-}
 
   recorder:
     <<: *service
@@ -122,7 +125,7 @@ services:
       --record /runs/${SBIP_RECORD:-run.mcap} --expect estimator,planner,wbc,sim
     healthcheck:
       <<: *healthcheck
-      test: "sbip-healthcheck recorder --robot ${SBIP_ROBOT:-anymal_c} ${SBIP_ARGS:-}"
+      test: "exec sbip-healthcheck recorder --robot ${SBIP_ROBOT:-anymal_c} ${SBIP_ARGS:-}"
     depends_on:
       router:
         condition: service_healthy
@@ -139,7 +142,7 @@ services:
     command: service estimator --robot ${SBIP_ROBOT:-anymal_c} ${SBIP_ARGS:-}
     healthcheck:
       <<: *healthcheck
-      test: "sbip-healthcheck estimator --robot ${SBIP_ROBOT:-anymal_c} ${SBIP_ARGS:-}"
+      test: "exec sbip-healthcheck estimator --robot ${SBIP_ROBOT:-anymal_c} ${SBIP_ARGS:-}"
     depends_on:
       router:
         condition: service_healthy
@@ -158,7 +161,7 @@ services:
     command: service planner --robot ${SBIP_ROBOT:-anymal_c} ${SBIP_ARGS:-}
     healthcheck:
       <<: *healthcheck
-      test: "sbip-healthcheck planner --robot ${SBIP_ROBOT:-anymal_c} ${SBIP_ARGS:-}"
+      test: "exec sbip-healthcheck planner --robot ${SBIP_ROBOT:-anymal_c} ${SBIP_ARGS:-}"
     depends_on:
       router:
         condition: service_healthy
@@ -177,7 +180,7 @@ services:
     command: service wbc --robot ${SBIP_ROBOT:-anymal_c} ${SBIP_ARGS:-}
     healthcheck:
       <<: *healthcheck
-      test: "sbip-healthcheck wbc --robot ${SBIP_ROBOT:-anymal_c} ${SBIP_ARGS:-}"
+      test: "exec sbip-healthcheck wbc --robot ${SBIP_ROBOT:-anymal_c} ${SBIP_ARGS:-}"
     depends_on:
       router:
         condition: service_healthy
@@ -200,7 +203,7 @@ services:
       --wait-for recorder,estimator,planner,wbc
     healthcheck:
       <<: *healthcheck
-      test: "sbip-healthcheck sim --robot ${SBIP_ROBOT:-anymal_c} ${SBIP_ARGS:-}"
+      test: "exec sbip-healthcheck sim --robot ${SBIP_ROBOT:-anymal_c} ${SBIP_ARGS:-}"
     depends_on:
       router:
         condition: service_healthy

@@ -200,12 +200,14 @@ def test_health_checks_look_at_the_same_stack(env, argv, record):
     compose = load_compose()
     # The router's: a client handshake as the read-only identity, with the stack's flags.
     check = shlex.split(interpolate(compose["services"][ROUTER]["healthcheck"]["test"], env))
-    assert check[:3] == ["SBIP_CREDENTIALS=/stack-credentials/observer", "sbip-healthcheck", ROUTER]
-    assert check[3:] == router_script(compose["services"][ROUTER], env)[2]
+    observer = "SBIP_CREDENTIALS=/stack-credentials/observer"
+    assert check[:4] == [observer, "exec", "sbip-healthcheck", ROUTER]
+    assert check[4:] == router_script(compose["services"][ROUTER], env)[2]
     for name, svc in stack_services_of(compose).items():
         check = shlex.split(interpolate(svc["healthcheck"]["test"], env))
-        assert check[:2] == ["sbip-healthcheck", name]
-        flags = vars(service_parser().parse_args(["service", name, *check[2:]]))
+        # exec: the engine's timeout then kills the check itself, not only a shell.
+        assert check[:3] == ["exec", "sbip-healthcheck", name]
+        flags = vars(service_parser().parse_args(["service", name, *check[3:]]))
         command = parsed(shlex.split(interpolate(svc["command"], env)))
         # The same scenario and bus flags; the slot names the service (sim: the backend).
         for key in ("name", "record", "expect", "wait_for"):
