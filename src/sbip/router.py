@@ -31,9 +31,9 @@ def default_namespace() -> str:
     host given only its credentials serves their stack), else the stack default."""
     if os.environ.get("SBIP_NAMESPACE"):
         return os.environ["SBIP_NAMESPACE"]
-    stack = Path(os.environ.get(CREDENTIALS_ENV) or "/nonexistent") / STACK_FILE
-    if stack.is_file():
-        return str(json.loads(stack.read_text())["namespace"])
+    directory = os.environ.get(CREDENTIALS_ENV)
+    if directory and (Path(directory) / STACK_FILE).is_file():
+        return str(json.loads((Path(directory) / STACK_FILE).read_text())["namespace"])
     return DEFAULT_NAMESPACE
 
 
