@@ -6,23 +6,27 @@ import math
 
 import pytest
 
-from sbip.experiments import markdown_table, plan_runs, relative_text, summarise
+from sbip.experiments import markdown_table, plan_runs, relative_text, strongest, summarise
 from sbip.mcap_io import recorded_config
 from sbip.testing import run_sbip
 
 
 def test_plans_have_the_papers_configurations():
     t3 = plan_runs("table3", 3)
-    assert len(t3) == 2 * 2 * 2 * 3
     assert {(r.robot, r.terrain) for r in t3} == {
         ("anymal_c", "rigid"),
         ("anymal_c", "soft_anymal"),
         ("solo12", "rigid"),
         ("solo12", "soft_solo"),
     }
-    assert {r.combo for r in t3} == {"RC+RP", "SC+SP"} and {r.vx for r in t3} == {0.15}
+    assert {r.combo for r in t3} == {"RC+RP", "RC+RPcp", "SC+SP"} and {r.vx for r in t3} == {0.15}
+    assert len(t3) == 2 * 2 * 3 * 3
+    # The two baselines differ only by the ground RP plans on.
+    rp, cp = (next(r for r in t3 if r.combo == c and r.seed == 0) for c in ("RC+RP", "RC+RPcp"))
+    assert cp.flags()[-2:] == ["--rigid-ground", "stance_feet"]
+    assert cp.flags()[:-2] == rp.flags()
     f8 = plan_runs("fig8", 3)
-    assert len(f8) == 2 * 4 * 3 and {r.vx for r in f8} == {0.2}
+    assert len(f8) == 2 * 5 * 3 and {r.vx for r in f8} == {0.2}
     t4 = plan_runs("table4", 1)
     assert all(r.ramp_step == 0.1 and "--stop-on-fall" in r.flags() for r in t4)
     t5 = plan_runs("table5", 3)
@@ -64,7 +68,53 @@ def test_summary_mean_std_and_relative_change_against_rcrp():
     assert summary["RC+RP"]["h_rmse_rel"] == pytest.approx(0.0)
     assert math.isnan(summary["SC+SP"]["slip_mean"])  # KPI missing from the rows
     table = markdown_table(list(summary.values()), ("h_rmse",))
-    assert "-25 %" in table
+    assert "-25 % vs RC+RP" in table
+
+
+def test_relative_change_is_against_the_stronger_baseline_on_each_kpi():
+    """RC+RP (undeformed plane) and RC+RPcp (contact plane): each wins one KPI, and a
+    baseline that fell is passed over, for every KPI but the fall ones."""
+    rows = [
+        row("RC+RP", 0, 0.10, 2.0),
+        row("RC+RP", 1, 0.10, 2.0),
+        row("RC+RPcp", 0, 0.05, 1.0),
+        row("RC+RPcp", 1, 0.05, 1.0),
+        row("SC+SP", 0, 0.06, 4.0),
+        row("SC+SP", 1, 0.06, 4.0),
+    ]
+    by = {e["combo"]: e for e in summarise(rows)}
+    sc, rp, cp = by["SC+SP"], by["RC+RP"], by["RC+RPcp"]
+    # h_rmse: lower is better, RC+RPcp wins; cot_paper (progress per torque^2): higher
+    # is better, RC+RP wins.
+    assert strongest([rp, cp], "h_rmse") is cp and strongest([rp, cp], "cot_paper") is rp
+    assert (sc["h_rmse_base"], sc["cot_paper_base"]) == ("RC+RPcp", "RC+RP")
+    assert sc["h_rmse_rel"] == pytest.approx((0.06 - 0.05) / 0.05)
+    assert sc["cot_paper_rel"] == pytest.approx((4.0 - 2.0) / 2.0)
+    assert relative_text(sc, [rp, cp], "h_rmse") == "+20 % vs RC+RPcp"
+    assert relative_text(sc, [rp, cp], "cot_paper") == "+100 % vs RC+RP"
+    # A KPI with no better direction takes the h_rmse pick; a tie goes to the paper's RC+RP.
+    assert strongest([rp, cp], "mean_speed") is cp
+    assert strongest([cp, dict(rp, h_rmse_mean=0.05)], "h_rmse")["combo"] == "RC+RP"
+    table = markdown_table(list(by.values()), ("h_rmse", "cot_paper"))
+    sc_line = next(line for line in table.splitlines() if "SC+SP" in line)
+    assert "(+20 % vs RC+RPcp)" in sc_line and "(+100 % vs RC+RP)" in sc_line
+    assert "vs" not in next(line for line in table.splitlines() if "RC+RPcp" in line)
+    # RC+RPcp falls in one run: RC+RP is the only one compared on h_rmse, and for the
+    # fall time the one that stood longer.
+    rows[2].update(fell=1.0, fall_time=2.0)
+    rows[0].update(fell=1.0, fall_time=1.0)
+    rows[1].update(fell=1.0, fall_time=1.0)
+    rows[3].update(fell=1.0, fall_time=4.0)
+    by = {e["combo"]: e for e in summarise(rows)}
+    sc, bases = by["SC+SP"], [by["RC+RP"], by["RC+RPcp"]]
+    assert strongest(bases, "fall_time")["combo"] == "RC+RPcp"  # 3 s against 1 s
+    assert relative_text(sc, bases, "h_rmse") == "n/a (RC+RP fell 2/2; RC+RPcp fell 2/2)"
+    rows[0].update(fell=0.0)
+    rows[1].update(fell=0.0)
+    by = {e["combo"]: e for e in summarise(rows)}
+    sc, bases = by["SC+SP"], [by["RC+RP"], by["RC+RPcp"]]
+    assert strongest(bases, "h_rmse")["combo"] == "RC+RP"
+    assert relative_text(sc, bases, "h_rmse") == "-40 % vs RC+RP"
 
 
 def test_no_relative_change_against_a_baseline_that_fell():
@@ -85,10 +135,10 @@ def test_no_relative_change_against_a_baseline_that_fell():
     assert math.isnan(sc["h_rmse_rel"]) and math.isnan(sc["cot_paper_rel"])
     assert sc["fall_time_rel"] == pytest.approx((3.4 - 1.7) / 1.7)
     assert relative_text(sc, rc, "h_rmse") == "n/a (baseline fell 2/3)"
-    assert relative_text(sc, rc, "fall_time") == "+100 %"
+    assert relative_text(sc, rc, "fall_time") == "+100 % vs RC+RP"
     table = markdown_table(summary, ("h_rmse", "fall_time", "fell"))
     sc_line = next(line for line in table.splitlines() if "SC+SP" in line)
-    assert "| 0.04 ± 0 (n/a (baseline fell 2/3)) | 3.4 ± 0 (+100 %) | 1/3 |" in sc_line
+    assert "| 0.04 ± 0 (n/a (baseline fell 2/3)) | 3.4 ± 0 (+100 % vs RC+RP) | 1/3 |" in sc_line
     assert "| 2/3 |" in table and "| 1/3 |" in table
     # A summary written before the fall counts existed: fell_mean x runs.
     old = {k: v for k, v in rc.items() if k not in ("falls", "falls_unknown")}
@@ -101,7 +151,7 @@ def test_no_relative_change_against_a_baseline_that_fell():
     # A baseline that walked every run: a percentage.
     rows[2]["fell"] = 0.0
     by = {e["combo"]: e for e in summarise(rows)}
-    assert relative_text(by["SC+SP"], by["RC+RP"], "h_rmse") == "-91 %"
+    assert relative_text(by["SC+SP"], by["RC+RP"], "h_rmse") == "-91 % vs RC+RP"
 
 
 def test_an_ablation_experiment_runs_its_subset_with_its_config(tmp_path):

@@ -111,13 +111,15 @@ def test_figure_references_resolve_to_the_summary_values():
     assert make_results.figure("table3 anymal_c/soft_anymal/SC+SP h_rmse_mean .3f") == (
         f"{sc['h_rmse_mean']:.3f}"
     )
-    # RC+RP fell in every soft ANYmal C run: no percentage; on rigid ground it walked.
-    assert make_results.figure("table3 anymal_c/soft_anymal/SC+SP h_rmse_rel pct") == (
-        "n/a (baseline fell 3/3)"
-    )
-    rigid_sc = t3[("anymal_c", "rigid", "SC+SP")]
-    assert make_results.figure("table3 anymal_c/rigid/SC+SP h_rmse_rel pct") == (
-        f"{rigid_sc['h_rmse_rel'] * 100:+.0f} %"
+    # Against RC+RP*, the stronger baseline on that KPI, named.
+    for terrain in ("soft_anymal", "rigid"):
+        e = t3[("anymal_c", terrain, "SC+SP")]
+        assert make_results.figure(f"table3 anymal_c/{terrain}/SC+SP h_rmse_rel pct") == (
+            f"{e['h_rmse_rel'] * 100:+.0f} % vs {e['h_rmse_base']}"
+        )
+    # Both baselines fell in every Table IV run: no percentage of a walk KPI.
+    assert make_results.figure("table4 anymal_c/soft_anymal/SC+SP h_rmse_rel pct") == (
+        "n/a (RC+RP fell 3/3; RC+RPcp fell 3/3)"
     )
     rigid = sorted(e["h_rmse_mean"] for k, e in t3.items() if k[1] == "rigid")
     assert make_results.figure("table3 */rigid/* h_rmse_mean .3f") == (
@@ -239,3 +241,32 @@ def test_template_blocks_expand_paths_ranges_changes_and_rows(tmp_path):
             doc_template.expand(broken, tmp_path, "doc.md")
     with pytest.raises(ValueError, match="no missing.json"):
         doc_template.expand(doc.replace("r.json", "missing.json"), tmp_path, "doc.md")
+
+
+def test_table3_text_names_the_baseline_of_each_cell():
+    """Synthetic table3 summary: RC+RPcp wins h_RMSE, RC+RP wins l_RMSE; the soft-ground
+    RC+RP fell, so there RC+RPcp is the baseline of every cell."""
+
+    def entry(terrain, combo, h, l, falls=0):
+        e = {"robot": "anymal_c", "terrain": terrain, "incline_deg": 0.0, "combo": combo}
+        e.update(runs=3, falls=falls, falls_unknown=0)
+        for k, v in (("h_rmse", h), ("l_rmse", l), ("slip", 1.0), ("cot_tau2", 2.0)):
+            e[f"{k}_mean"] = v
+        return e
+
+    summary = [
+        entry("rigid", "RC+RP", 0.05, 0.02),
+        entry("rigid", "RC+RPcp", 0.04, 0.03),
+        entry("rigid", "SC+SP", 0.044, 0.025),
+        entry("soft_anymal", "RC+RP", 0.7, 0.7, falls=3),
+        entry("soft_anymal", "RC+RPcp", 0.03, 0.04),
+        entry("soft_anymal", "SC+SP", 0.036, 0.03),
+    ]
+    lines = make_results.table3(summary).splitlines()
+    assert "fell (RC+RP / RC+RPcp / SC+SP)" in lines[0]
+    rigid = next(line for line in lines if line.startswith("| rigid"))
+    assert "| 0/3 / 0/3 / 0/3 | +10 % vs RC+RPcp (paper +3 %) | +25 % vs RC+RP (paper +4 %) |" in (
+        rigid
+    )
+    soft = next(line for line in lines if line.startswith("| soft_anymal"))
+    assert "| 3/3 / 0/3 / 0/3 | +20 % vs RC+RPcp (paper -12 %) | -25 % vs RC+RPcp" in soft

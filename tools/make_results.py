@@ -28,7 +28,15 @@ import tomllib
 from pathlib import Path
 
 from sbip import doc_template
-from sbip.experiments import baselines, comparable, fall_count, relative_text, summary_markdown
+from sbip.experiments import (
+    BASELINES,
+    baselines,
+    fall_count,
+    relative_change,
+    relative_text,
+    strongest,
+    summary_markdown,
+)
 from sbip.generated_doc import write_or_check
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -45,22 +53,34 @@ def num(x: float) -> str:
     return "n/a" if x is None or math.isnan(x) else f"{x:.4g}"
 
 
+def _falls(entries: list[dict]) -> str:
+    """``0/3 / 3/3 / 0/3``: the runs that fell, of each entry."""
+    return " / ".join(f"{fall_count(e):.0f}/{e['runs']}" for e in entries)
+
+
+def _fell_head(bases: list[dict]) -> str:
+    return "fell (" + " / ".join([*(b["combo"] for b in bases), "SC+SP"]) + ")"
+
+
 def table3(summary: list[dict]) -> str:
+    by = {(e["robot"], e["terrain"], e["combo"]): e for e in summary}
+    base = baselines(summary)
+    heads = {_fell_head(b) for b in base.values()}
+    head = heads.pop() if len(heads) == 1 else "fell (baselines / SC+SP)"
     rows = [
-        "| terrain - robot | runs | fell (RC+RP / SC+SP) | h_RMSE ours (paper) | "
+        f"| terrain - robot | runs | {head} | h_RMSE ours (paper) | "
         "l_RMSE ours (paper) | slip ours (paper) | CoT ours (paper) |",
         "|---|---|---|---|---|---|---|",
     ]
-    by = {(e["robot"], e["terrain"], e["combo"]): e for e in summary}
     for (robot, terrain), paper in PAPER_T3.items():
-        sc, rc = by.get((robot, terrain, "SC+SP")), by.get((robot, terrain, "RC+RP"))
+        sc, rc = by.get((robot, terrain, "SC+SP")), base.get((robot, terrain, 0.0))
         if sc is None or rc is None:
             continue
         cells = [
-            f"{relative_text(sc, rc, k)} ({p:+g} %)"
+            f"{relative_text(sc, rc, k)} (paper {p:+g} %)"
             for k, p in zip(("h_rmse", "l_rmse", "slip", "cot_tau2"), paper, strict=True)
         ]
-        fell = f"{fall_count(rc):.0f}/{rc['runs']} / {fall_count(sc):.0f}/{sc['runs']}"
+        fell = _falls([*rc, sc])
         rows.append(f"| {terrain} - {robot} | {sc['runs']} | {fell} | " + " | ".join(cells) + " |")
     return "\n".join(rows)
 
@@ -70,40 +90,52 @@ PAPER_T5 = {0.0: (-69, -80, -27), 5.0: (-29, -58, -25), 10.0: (-13, 3, -10)}
 
 
 def table4(summary: list[dict]) -> str:
-    rows = [
-        "| terrain | runs | SC+SP ours (paper) | RC+RP ours (paper) |",
-        "|---|---|---|---|",
-    ]
     by = {(e["terrain"], e["combo"]): e for e in summary}
+    present = [c for c in BASELINES if any(e["combo"] == c for e in summary)]
+    rows = [
+        "| terrain | runs | SC+SP ours (paper) | "
+        + " | ".join(f"{c} ours{' (paper)' if c == 'RC+RP' else ''}" for c in present)
+        + " |",
+        "|---|---|---|" + "---|" * len(present),
+    ]
+
+    def speed(e: dict) -> str:
+        return f"{e['cmd_speed_at_fall_mean']:.2f} ± {e['cmd_speed_at_fall_std']:.2f} m/s"
+
     for terrain, (p_sc, p_rc) in PAPER_T4.items():
-        sc, rc = by.get((terrain, "SC+SP")), by.get((terrain, "RC+RP"))
-        if sc and rc:
-            rows.append(
-                f"| {terrain} | {sc['runs']} | {sc['cmd_speed_at_fall_mean']:.2f} ± "
-                f"{sc['cmd_speed_at_fall_std']:.2f} m/s ({p_sc} m/s) | "
-                f"{rc['cmd_speed_at_fall_mean']:.2f} ± {rc['cmd_speed_at_fall_std']:.2f} m/s "
-                f"({p_rc} m/s) |"
-            )
+        sc = by.get((terrain, "SC+SP"))
+        if sc is None or (terrain, "RC+RP") not in by:
+            continue
+        cells = [
+            f"{speed(by[(terrain, c)])}{f' ({p_rc} m/s)' if c == 'RC+RP' else ''}"
+            if (terrain, c) in by
+            else "not run"
+            for c in present
+        ]
+        rows.append(
+            f"| {terrain} | {sc['runs']} | {speed(sc)} ({p_sc} m/s) | " + " | ".join(cells) + " |"
+        )
     return "\n".join(rows)
 
 
 def table5(summary: list[dict]) -> str:
+    by = {(e["incline_deg"], e["combo"]): e for e in summary}
+    base = {inc: b for (_, _, inc), b in baselines(summary).items()}
+    heads = {_fell_head(b) for b in base.values()}
+    head = heads.pop() if len(heads) == 1 else "fell (baselines / SC+SP)"
     rows = [
-        "| incline | fell (RC+RP / SC+SP) | h_RMSE ours (paper) | l_RMSE ours (paper) | "
-        "CoT ours (paper) |",
+        f"| incline | {head} | h_RMSE ours (paper) | l_RMSE ours (paper) | CoT ours (paper) |",
         "|---|---|---|---|---|",
     ]
-    by = {(e["incline_deg"], e["combo"]): e for e in summary}
     for inc, paper in PAPER_T5.items():
-        sc, rc = by.get((inc, "SC+SP")), by.get((inc, "RC+RP"))
+        sc, rc = by.get((inc, "SC+SP")), base.get(inc)
         if sc is None or rc is None:
             continue
         cells = [
-            f"{relative_text(sc, rc, k)} ({p:+g} %)"
+            f"{relative_text(sc, rc, k)} (paper {p:+g} %)"
             for k, p in zip(("h_rmse", "l_rmse", "cot_tau2"), paper, strict=True)
         ]
-        fell = f"{fall_count(rc):.0f}/{rc['runs']} / {fall_count(sc):.0f}/{sc['runs']}"
-        rows.append(f"| {inc:g} deg | {fell} | " + " | ".join(cells) + " |")
+        rows.append(f"| {inc:g} deg | {_falls([*rc, sc])} | " + " | ".join(cells) + " |")
     return "\n".join(rows)
 
 
@@ -225,6 +257,13 @@ def state_estimator() -> list[str]:
     ]
 
 
+AGAINST_STAR = (
+    "against RC+RP*, the stronger of the two baselines on each KPI (RC+RP plans on the "
+    "undeformed initial plane, the paper's literal baseline; RC+RPcp on the contact plane "
+    "under its last stance feet; each cell names the one it was; n/a when both fell)"
+)
+
+
 def results_md() -> str:
     """The text of docs/RESULTS.md."""
     parts = [Path(ROOT / "docs" / "results_intro.md").read_text()]
@@ -244,7 +283,7 @@ def results_md() -> str:
         ]
         if name == "table3":
             section += [
-                "Relative change of SC+SP against RC+RP, ours beside the paper's "
+                f"Relative change of SC+SP {AGAINST_STAR}, ours beside the paper's "
                 "Table III. CoT here is the inverse of (63) as printed (sum of squared "
                 "torques per metre of progress, lower is better), the reading under "
                 "which the paper's negative CoT changes are improvements.\n",
@@ -262,7 +301,7 @@ def results_md() -> str:
         if name == "table5":
             section += [
                 "SOLO12 on the foam-like terrain (kp 1000, kd 20: our choice of "
-                "damping), relative change of SC+SP against RC+RP beside the paper's "
+                f"damping), relative change of SC+SP {AGAINST_STAR} beside the paper's "
                 "Table V (which comes from hardware experiments).\n",
                 table5(summary),
                 "",
@@ -316,9 +355,9 @@ def _select(summary: list[dict], selector: str) -> list[dict]:
 def _one(e: dict, key: str, fmt: str, summary: list[dict]) -> tuple[float, str]:
     if fmt == "pct":  # a relative change, as the tables print it (n/a against a fall)
         kpi = key.removesuffix("_rel")
-        base = baselines(summary).get((e["robot"], e["terrain"], e["incline_deg"]))
-        ok = base is not None and comparable(base, kpi) and not math.isnan(e[key])
-        return (e[key] if ok else math.nan), relative_text(e, base, kpi)
+        bases = baselines(summary).get((e["robot"], e["terrain"], e["incline_deg"]), [])
+        rel = relative_change(e, strongest(bases, kpi), kpi)
+        return rel, relative_text(e, bases, kpi)
     if fmt.startswith("±"):  # mean ± std of the KPI
         spec = fmt[1:]
         return e[f"{key}_mean"], f"{e[f'{key}_mean']:{spec}} ± {e[f'{key}_std']:{spec}}"

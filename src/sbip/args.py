@@ -29,6 +29,12 @@ def add_common_args(parser: argparse.ArgumentParser) -> None:
         help="soft = SBIP planner (SP), rigid = LIP planner (RP)",
     )
     g.add_argument(
+        "--rigid-ground",
+        default=None,
+        help="the ground RP plans on: initial_plane (the undeformed plane, default), zero or "
+        "stance_feet (the contact plane under the last stance feet: the RC+RPcp baseline)",
+    )
+    g.add_argument(
         "--wbc",
         choices=("soft", "rigid"),
         default=None,
@@ -120,6 +126,7 @@ def overrides_from_args(args: argparse.Namespace) -> dict[str, Any]:
         "mu": ("terrain", "mu"),
         "incline_deg": ("terrain", "incline_deg"),
         "planner": ("planner", "kind"),
+        "rigid_ground": ("planner", "rigid_ground"),
         "wbc": ("wbc", "kind"),
         "state_source": ("state", "source"),
         "contact_model": ("state", "contact_model"),

@@ -10,6 +10,11 @@ Definitions (``../shared/paper/parameters.md``):
 - ``table4``: ANYmal C, (2000, 100) and (1500, 75), SC+SP vs RC+RP, the command rises by
   0.1 m/s every 10 s from 0 until the base touches the terrain.
 - ``table5``: SOLO12 on foam (1000 N/m) inclined 0, 5, 10 deg, SC+SP vs RC+RP, 0.1 m/s.
+
+Every experiment runs two baselines: RC+RP, whose RP plans on the undeformed initial plane
+(the paper's literal baseline), and RC+RPcp, whose RP plans on the contact plane under the
+last stance feet. Relative changes are against the stronger of the two on each KPI,
+"RC+RP*" (:func:`strongest`; ``docs/decisions.md``).
 """
 
 from __future__ import annotations
@@ -40,6 +45,7 @@ from sbip.processes import free_port_block
 INITIAL_JOINT_STD = 0.03
 COMBOS = {
     "RC+RP": ("rigid", "rigid"),
+    "RC+RPcp": ("rigid", "rigid"),
     "SC+RP": ("soft", "rigid"),
     "RC+SP": ("rigid", "soft"),
     "SC+SP": ("soft", "soft"),
@@ -64,6 +70,23 @@ KPIS = (
 FALL_KPIS = ("fell", "fall_time", "cmd_speed_at_fall")
 # Per-run fields kept beside the KPIs (not averaged).
 RUN_FIELDS = (*KPIS, "fall_source")
+# The baselines, the paper's literal one first (it wins ties), and the flags that make them.
+BASELINES = ("RC+RP", "RC+RPcp")
+COMBO_FLAGS = {"RC+RPcp": ("--rigid-ground", "stance_feet")}
+# Which way a KPI improves (-1: lower is better), for picking the stronger baseline; KPIs
+# with no better direction (distance, mean_speed) take the baseline picked for h_rmse.
+BETTER = {
+    "h_rmse": -1,
+    "l_rmse": -1,
+    "slip": -1,
+    "slip_per_m": -1,
+    "cot_paper": 1,
+    "cot_tau2": -1,
+    "cot_mech": -1,
+    "fell": -1,
+    "fall_time": 1,
+    "cmd_speed_at_fall": 1,
+}
 
 
 @dataclass(frozen=True)
@@ -117,7 +140,7 @@ class RunSpec:
                 str(self.ramp_period),
                 "--stop-on-fall",
             ]
-        return out + list(self.extra)
+        return out + list(COMBO_FLAGS.get(self.combo, ())) + list(self.extra)
 
 
 def plan_runs(name: str, runs: int, duration: float | None = None) -> list[RunSpec]:
@@ -130,7 +153,7 @@ def plan_runs(name: str, runs: int, duration: float | None = None) -> list[RunSp
             ("solo12", ("rigid", "soft_solo")),
         ):
             for terrain in terrains:
-                for combo in ("RC+RP", "SC+SP"):
+                for combo in (*BASELINES, "SC+SP"):
                     specs += [
                         RunSpec(name, robot, terrain, combo, s, 0.15, duration or 10.0)
                         for s in seeds
@@ -144,7 +167,7 @@ def plan_runs(name: str, runs: int, duration: float | None = None) -> list[RunSp
                 ]
     elif name == "table4":
         for terrain in ("soft_anymal", "table4_t2"):
-            for combo in ("RC+RP", "SC+SP"):
+            for combo in (*BASELINES, "SC+SP"):
                 # Command 0 for the first 10 s, then +0.1 m/s every 10 s (up to 1.2 m/s).
                 specs += [
                     RunSpec(
@@ -163,7 +186,7 @@ def plan_runs(name: str, runs: int, duration: float | None = None) -> list[RunSp
                 ]
     elif name == "table5":
         for incline in (0.0, 5.0, 10.0):
-            for combo in ("RC+RP", "SC+SP"):
+            for combo in (*BASELINES, "SC+SP"):
                 specs += [
                     RunSpec(
                         name, "solo12", "foam", combo, s, 0.1, duration or 10.0, incline_deg=incline
@@ -308,32 +331,84 @@ def comparable(baseline: dict[str, Any], kpi: str) -> bool:
     return kpi in FALL_KPIS or fall_count(baseline) == 0.0
 
 
-def relative_text(entry: dict[str, Any], baseline: dict[str, Any] | None, kpi: str) -> str:
-    """The relative change of ``kpi`` against ``baseline`` as a table shows it: ``+12 %``,
-    ``n/a (baseline fell 3/3)`` or ``n/a``."""
-    if baseline is None:
+def _as_list(bases: dict[str, Any] | list[dict[str, Any]] | None) -> list[dict[str, Any]]:
+    if bases is None:
+        return []
+    return [bases] if isinstance(bases, dict) else list(bases)
+
+
+def strongest(
+    bases: dict[str, Any] | list[dict[str, Any]] | None, kpi: str
+) -> dict[str, Any] | None:
+    """RC+RP* for ``kpi``: of the baseline entries of a scenario (one entry or several),
+    the best mean of ``kpi`` among those it may be compared with (:func:`comparable`, a
+    finite mean); the paper's RC+RP wins a tie. KPIs with no better direction take the
+    baseline picked for h_rmse. None when no baseline may be compared."""
+    bases = sorted(
+        _as_list(bases),
+        key=lambda b: BASELINES.index(b["combo"]) if b["combo"] in BASELINES else len(BASELINES),
+    )
+    if kpi not in BETTER:
+        return strongest(bases, "h_rmse")
+    ok = [b for b in bases if comparable(b, kpi) and math.isfinite(_float(b[f"{kpi}_mean"]))]
+    if not ok:
+        return None
+    return max(ok, key=lambda b: BETTER[kpi] * _float(b[f"{kpi}_mean"]))  # first max wins
+
+
+def relative_change(entry: dict[str, Any], baseline: dict[str, Any] | None, kpi: str) -> float:
+    """(KPI - KPI_base) / |KPI_base| of the means; NaN without a comparable baseline."""
+    if baseline is None or not comparable(baseline, kpi):
+        return math.nan
+    b, v = _float(baseline[f"{kpi}_mean"]), _float(entry[f"{kpi}_mean"])
+    if b == 0.0 or math.isnan(b):
+        return math.nan
+    return (v - b) / abs(b)
+
+
+def _fell_text(b: dict[str, Any]) -> str:
+    falls = fall_count(b)
+    return "falls unknown" if math.isnan(falls) else f"fell {falls:.0f}/{b['runs']}"
+
+
+def relative_text(
+    entry: dict[str, Any], bases: dict[str, Any] | list[dict[str, Any]] | None, kpi: str
+) -> str:
+    """The relative change of ``kpi`` against RC+RP* (:func:`strongest` of ``bases``, one
+    baseline entry or the scenario's list) as a table shows it: ``+12 % vs RC+RPcp``;
+    ``n/a (baseline fell 3/3)`` when every baseline fell (one ``;``-separated note each
+    when there are several); ``n/a`` when there is none."""
+    bases = _as_list(bases)
+    if not bases:
         return "n/a"
-    if not comparable(baseline, kpi):
-        falls = fall_count(baseline)
-        if math.isnan(falls):
-            return "n/a (baseline falls unknown)"
-        return f"n/a (baseline fell {falls:.0f}/{baseline['runs']})"
-    rel = entry[f"{kpi}_rel"]
-    return "n/a" if rel is None or math.isnan(rel) else f"{rel * 100:+.0f} %"
+    base = strongest(bases, kpi)
+    if base is None:
+        fallen = [b for b in bases if not comparable(b, kpi)]
+        if not fallen:
+            return "n/a"
+        if len(bases) == 1:
+            return f"n/a (baseline {_fell_text(bases[0])})"
+        return "n/a (" + "; ".join(f"{b['combo']} {_fell_text(b)}" for b in fallen) + ")"
+    rel = relative_change(entry, base, kpi)
+    return "n/a" if math.isnan(rel) else f"{rel * 100:+.0f} % vs {base['combo']}"
 
 
-def baselines(summary: list[dict[str, Any]]) -> dict[tuple, dict[str, Any]]:
-    """The RC+RP entry of each (robot, terrain, incline) scenario."""
-    return {
-        (e["robot"], e["terrain"], e["incline_deg"]): e for e in summary if e["combo"] == "RC+RP"
-    }
+def baselines(summary: list[dict[str, Any]]) -> dict[tuple, list[dict[str, Any]]]:
+    """The baseline entries (RC+RP, RC+RPcp: those present) of each (robot, terrain,
+    incline) scenario."""
+    out: dict[tuple, list[dict[str, Any]]] = {}
+    for e in summary:
+        if e["combo"] in BASELINES:
+            out.setdefault((e["robot"], e["terrain"], e["incline_deg"]), []).append(e)
+    return out
 
 
 def summarise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """Mean and std of each KPI per (robot, terrain, incline, combo) over the valid runs
     (``runs``; ``failed`` counts the others, see :func:`is_valid`), with the relative
-    change against RC+RP of the same scenario: (KPI - KPI_RCRP) / KPI_RCRP; NaN when the
-    baseline fell (see ``comparable``)."""
+    change against RC+RP* of the same scenario (``KPI_rel``: (KPI - KPI_base) /
+    |KPI_base|, NaN when every baseline fell, see ``comparable``) and which baseline that
+    was (``KPI_base``, :func:`strongest`)."""
     groups: dict[tuple, list[dict]] = {}
     for r in rows:
         groups.setdefault((r["robot"], r["terrain"], r["incline_deg"], r["combo"]), []).append(r)
@@ -358,17 +433,11 @@ def summarise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
         out.append(entry)
     base = baselines(out)
     for e in out:
-        b = base.get((e["robot"], e["terrain"], e["incline_deg"]))
+        bases = base.get((e["robot"], e["terrain"], e["incline_deg"]), [])
         for k in KPIS:
-            rel = math.nan
-            if (
-                b is not None
-                and comparable(b, k)
-                and b[f"{k}_mean"] != 0.0
-                and not math.isnan(b[f"{k}_mean"])
-            ):
-                rel = (e[f"{k}_mean"] - b[f"{k}_mean"]) / abs(b[f"{k}_mean"])
-            e[f"{k}_rel"] = rel
+            b = strongest(bases, k)
+            e[f"{k}_rel"] = relative_change(e, b, k)
+            e[f"{k}_base"] = None if b is None else b["combo"]
     return out
 
 
@@ -381,13 +450,14 @@ def _runs(e: dict[str, Any]) -> str:
 
 
 def markdown_table(summary: list[dict[str, Any]], kpis: tuple[str, ...]) -> str:
-    """Mean ± std of ``kpis`` per entry, with the relative change against RC+RP
-    (``relative_text``); ``fell`` as the count of runs that fell."""
+    """Mean ± std of ``kpis`` per entry, with the relative change against RC+RP*
+    (``relative_text``: the change and which baseline); ``fell`` as the count of runs
+    that fell."""
     head = "| robot | terrain | incline | combo | runs | " + " | ".join(kpis) + " |"
     lines = [head, "|" + "---|" * (5 + len(kpis))]
     base = baselines(summary)
     for e in summary:
-        b = base.get((e["robot"], e["terrain"], e["incline_deg"]))
+        b = base.get((e["robot"], e["terrain"], e["incline_deg"]), [])
         cells = []
         for k in kpis:
             if k == "fell":
@@ -395,7 +465,7 @@ def markdown_table(summary: list[dict[str, Any]], kpis: tuple[str, ...]) -> str:
                 cells.append("n/a" if math.isnan(falls) else f"{falls:.0f}/{e['runs']}")
                 continue
             cell = f"{_fmt(e[f'{k}_mean'])} ± {_fmt(e[f'{k}_std'], 2)}"
-            if e["combo"] != "RC+RP":
+            if e["combo"] not in BASELINES:
                 rel = relative_text(e, b, k)
                 if rel != "n/a":
                     cell += f" ({rel})"
@@ -415,14 +485,15 @@ def summary_markdown(name: str, summary: list[dict[str, Any]]) -> str:
         else ("h_rmse", "l_rmse", "slip", "slip_per_m", "cot_tau2", "cot_mech", "fell")
     )
     return (
-        f"# {name}\n\nMean ± std over runs; (relative change vs RC+RP; n/a where RC+RP "
-        "fell in a run: a walk compared with a fall); fell: runs that fell.\n\n"
-        + markdown_table(summary, kpis)
-        + "\n"
+        f"# {name}\n\nMean ± std over runs; (relative change vs RC+RP*, the stronger "
+        "baseline on that KPI: RC+RP plans on the undeformed plane, RC+RPcp on the contact "
+        "plane; n/a where every baseline fell in a run: a walk compared with a fall); fell: "
+        "runs that fell.\n\n" + markdown_table(summary, kpis) + "\n"
     )
 
 
-def write_outputs(name: str, rows: list[dict], out_dir: Path) -> list[dict]:
+def write_tables(name: str, rows: list[dict], out_dir: Path) -> list[dict]:
+    """runs.csv, summary.csv, summary.md and summary.json of ``rows`` (no plots)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     keys = sorted({k for r in rows for k in r})
     with (out_dir / "runs.csv").open("w", newline="") as f:
@@ -436,6 +507,12 @@ def write_outputs(name: str, rows: list[dict], out_dir: Path) -> list[dict]:
         w.writerows(summary)
     (out_dir / "summary.md").write_text(summary_markdown(name, summary))
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
+    return summary
+
+
+def write_outputs(name: str, rows: list[dict], out_dir: Path) -> list[dict]:
+    """The tables of :func:`write_tables` and the experiment's plots (from the MCAPs)."""
+    summary = write_tables(name, rows, out_dir)
     try:
         from sbip.plots import experiment_plots
 
@@ -445,15 +522,23 @@ def write_outputs(name: str, rows: list[dict], out_dir: Path) -> list[dict]:
     return summary
 
 
-def rescore(name: str, out_dir: Path) -> int:
-    """Recompute every run's KPIs from its recording and rewrite the outputs."""
-    with (out_dir / "runs.csv").open() as f:
+def read_runs(path: Path) -> list[dict[str, Any]]:
+    """The rows of a runs.csv with their numbers as numbers (KPIs NaN where empty)."""
+    with path.open() as f:
         rows = list(csv.DictReader(f))
     for r in rows:
         for key in ("seed", "exit"):
             r[key] = int(r[key])
-        for key in ("incline_deg", "vx", "duration", "wall_s"):
-            r[key] = float(r[key])
+        for key in ("incline_deg", "vx", "duration", "wall_s", *KPIS):
+            if key in r:
+                r[key] = _float(r[key])
+    return rows
+
+
+def rescore(name: str, out_dir: Path) -> int:
+    """Recompute every run's KPIs from its recording and rewrite the outputs."""
+    rows = read_runs(out_dir / "runs.csv")
+    for r in rows:
         r.pop("error", None)
         r.update(score(r["mcap"]))
     write_outputs(name, rows, out_dir)
