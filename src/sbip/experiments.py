@@ -68,6 +68,8 @@ KPIS = (
 # IV's runs all end in a fall). Every other KPI of a baseline that fell in any run averages
 # a walk with a fall: its relative change is not computed (n/a, with the fall count).
 FALL_KPIS = ("fell", "fall_time", "cmd_speed_at_fall")
+# Per-run fields of an envelope cell (sbip.envelope.EnvelopeSpec), numbers in runs.csv.
+ENVELOPE_FIELDS = ("kp", "kd", "heading_deg", "speed")
 # Per-run fields kept beside the KPIs (not averaged).
 RUN_FIELDS = (*KPIS, "fall_source")
 # The baselines, the paper's literal one first (it wins ties), and the flags that make them.
@@ -529,19 +531,24 @@ def read_runs(path: Path) -> list[dict[str, Any]]:
     for r in rows:
         for key in ("seed", "exit"):
             r[key] = int(r[key])
-        for key in ("incline_deg", "vx", "duration", "wall_s", *KPIS):
+        for key in ("incline_deg", "vx", "duration", "wall_s", *KPIS, *ENVELOPE_FIELDS):
             if key in r:
                 r[key] = _float(r[key])
     return rows
 
 
-def rescore(name: str, out_dir: Path) -> int:
-    """Recompute every run's KPIs from its recording and rewrite the outputs."""
+def rescore(name: str, out_dir: Path, grid: tuple[str, Any] | None = None) -> int:
+    """Recompute every run's KPIs from its recording and rewrite the outputs (``grid``:
+    the name and grid of an envelope, whose maps are rewritten too)."""
     rows = read_runs(out_dir / "runs.csv")
     for r in rows:
         r.pop("error", None)
         r.update(score(r["mcap"]))
-    write_outputs(name, rows, out_dir)
+    summary = write_outputs(name, rows, out_dir)
+    if grid is not None:
+        from sbip.envelope import write_envelope
+
+        write_envelope(*grid, rows, summary, out_dir)
     print((out_dir / "summary.md").read_text())
     return report_failed(rows)
 
@@ -593,9 +600,29 @@ def main(argv: list[str] | None = None) -> int:
         epilog="example: sbip experiment table3 --runs 3 --out results/table3 "
         "(also: sbip experiment state_estimator --help)",
     )
-    p.add_argument("name", choices=("table3", "fig8", "table4", "table5"))
-    p.add_argument("--runs", type=int, default=3, help="runs per configuration (seeds 0..)")
-    p.add_argument("--out", default=None, help="output folder (default results/NAME)")
+    p.add_argument("name", choices=("table3", "fig8", "table4", "table5", "envelope"))
+    p.add_argument(
+        "--runs",
+        type=int,
+        default=None,
+        help="runs per configuration (seeds 0..; default 3, an envelope's from its grid)",
+    )
+    p.add_argument(
+        "--out",
+        default=None,
+        help="output folder (default results/NAME, results/envelope_GRID for an envelope)",
+    )
+    p.add_argument("--robot", default=None, help="envelope: the robot (its grid by default)")
+    p.add_argument(
+        "--grid",
+        default=None,
+        help="envelope: the table of --grid-file to run (default: the robot's name)",
+    )
+    p.add_argument(
+        "--grid-file",
+        default=None,
+        help="envelope: the grid file (default config/experiments/envelope.toml)",
+    )
     p.add_argument(
         "--jobs",
         type=int,
@@ -630,7 +657,7 @@ def main(argv: list[str] | None = None) -> int:
         help="TOML file layered into every run (an ablation); use with its own --out",
     )
     args = p.parse_args(argv)
-    if args.runs < 1 or args.jobs < 1:
+    if (args.runs is not None and args.runs < 1) or args.jobs < 1:
         print("sbip experiment: --runs and --jobs must be >= 1", file=sys.stderr)
         return 2
     extra: tuple[str, ...] = ()
@@ -639,10 +666,35 @@ def main(argv: list[str] | None = None) -> int:
             print(f"sbip experiment: no config file {args.config}", file=sys.stderr)
             return 2
         extra = ("--config", str(Path(args.config).resolve()))
-    out_dir = Path(args.out or f"results/{args.name}")
+    grid = None
+    if args.name == "envelope":
+        from sbip.envelope import plan
+
+        grid_name = args.grid or args.robot
+        if grid_name is None:
+            print("sbip experiment envelope: give --robot or --grid", file=sys.stderr)
+            return 2
+        try:
+            g, specs = plan(grid_name, args.runs, args.duration, args.grid_file)
+        except ValueError as exc:
+            print(f"sbip experiment envelope: {exc}", file=sys.stderr)
+            return 2
+        if args.robot is not None and specs[0].robot != args.robot:
+            print(
+                f"sbip experiment envelope: grid {grid_name!r} is for {specs[0].robot}",
+                file=sys.stderr,
+            )
+            return 2
+        grid = (grid_name, g)
+        out_dir = Path(args.out or f"results/envelope_{grid_name}")
+    else:
+        if args.robot or args.grid or args.grid_file:
+            print("sbip experiment: --robot/--grid/--grid-file are for envelope", file=sys.stderr)
+            return 2
+        out_dir = Path(args.out or f"results/{args.name}")
+        specs = plan_runs(args.name, args.runs or 3, args.duration)
     if args.rescore:
-        return rescore(args.name, out_dir)
-    specs = plan_runs(args.name, args.runs, args.duration)
+        return rescore(args.name, out_dir, grid)
     if args.combos is not None:
         wanted = {c.strip() for c in args.combos.split(",") if c.strip()}
         known = {s.combo for s in specs}
@@ -674,7 +726,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"sbip experiment: {exc}", file=sys.stderr)
         return 2
     rows.sort(key=lambda r: r["name"])
-    write_outputs(args.name, rows, out_dir)
+    summary = write_outputs(args.name, rows, out_dir)
+    if grid is not None:
+        from sbip.envelope import write_envelope
+
+        write_envelope(*grid, rows, summary, out_dir)
     context.write(out_dir / "context.json")  # machine, load, versions, commit, date
     print((out_dir / "summary.md").read_text())
     print(

@@ -139,3 +139,73 @@ def experiment_plots(name: str, rows: list[dict], summary: list[dict], out_dir: 
     if name == "table3":
         fig4_fig5(rows, "anymal_c", out_dir)
         fig6_support(rows, "anymal_c", out_dir)
+
+
+ENVELOPE_PANELS = (
+    ("falls", "runs that fell", "Reds"),
+    ("h_rmse", "heading RMSE [m/s] (walked)", "viridis"),
+    ("l_rmse", "lateral RMSE [m/s] (walked)", "viridis"),
+)
+
+
+def envelope_png_name(fixed: dict[str, float], slices: int) -> str:
+    """``envelope.png`` for a grid of one slice, else one name per slice."""
+    if slices == 1:
+        return "envelope.png"
+    return (
+        "envelope-" + "-".join(f"{k.removesuffix('_deg')}{v:g}" for k, v in fixed.items()) + ".png"
+    )
+
+
+def envelope_heatmaps(tables: dict[str, Any], out_dir: Path) -> list[Path]:
+    """One PNG per slice of an envelope (``sbip.envelope.envelope_tables``): a row per
+    combination, panels walk/fall (the runs that fell of the runs) and h/l RMSE of the
+    cells that walked every run (blank where a run fell), over its two grid axes."""
+    x_name, y_name = tables["axes"]
+    xs, ys = tables[x_name], tables[y_name]
+    paths = []
+    for sl in tables["slices"]:
+        combos = sl["combos"]
+        fig, axes = plt.subplots(
+            len(combos),
+            len(ENVELOPE_PANELS),
+            figsize=(3.2 * len(ENVELOPE_PANELS) + 0.8, 2.4 * len(combos) + 0.8),
+            squeeze=False,
+        )
+        for i, (combo, mats) in enumerate(combos.items()):
+            runs = np.array(mats["runs"], float)
+            falls = np.array(mats["falls"], float)
+            walked = (falls == 0) & (runs > 0)
+            for j, (key, label, cmap) in enumerate(ENVELOPE_PANELS):
+                ax = axes[i][j]
+                data = np.array(mats[key], float)
+                if key == "falls":
+                    shown = np.where(runs > 0, falls / np.maximum(runs, 1), np.nan)
+                    im = ax.imshow(shown, cmap=cmap, vmin=0, vmax=1, origin="lower", aspect="auto")
+                else:
+                    shown = np.where(walked, data, np.nan)
+                    im = ax.imshow(shown, cmap=cmap, origin="lower", aspect="auto")
+                for (r, c), v in np.ndenumerate(data):
+                    if key == "falls" and runs[r, c] > 0:
+                        text = f"{falls[r, c]:.0f}/{runs[r, c]:.0f}"
+                    elif key != "falls" and walked[r, c] and math.isfinite(v):
+                        text = f"{v:.3f}"
+                    else:
+                        text = "fell" if runs[r, c] > 0 and key != "falls" else ""
+                    ax.text(c, r, text, ha="center", va="center", fontsize=7)
+                ax.set_xticks(range(len(xs)), [f"{v:g}" for v in xs], fontsize=7)
+                ax.set_yticks(range(len(ys)), [f"{v:g}" for v in ys], fontsize=7)
+                ax.set_xlabel(x_name, fontsize=8)
+                ax.set_ylabel(y_name, fontsize=8)
+                ax.set_title(f"{combo}: {label}", fontsize=8)
+                fig.colorbar(im, ax=ax, shrink=0.8)
+        fixed = ", ".join(f"{k} {v:g}" for k, v in sl["fixed"].items())
+        fig.suptitle(
+            f"{tables['robot']} envelope ({tables['duration']:g} s runs; {fixed})", fontsize=9
+        )
+        fig.tight_layout()
+        path = out_dir / envelope_png_name(sl["fixed"], len(tables["slices"]))
+        fig.savefig(path, dpi=90)
+        plt.close(fig)
+        paths.append(path)
+    return paths
