@@ -166,6 +166,16 @@ def envelope_heatmaps(tables: dict[str, Any], out_dir: Path) -> list[Path]:
     paths = []
     for sl in tables["slices"]:
         combos = sl["combos"]
+        # One RMSE colour scale per slice, over the cells that walked, so combos compare.
+        walked_values = [
+            v
+            for m in combos.values()
+            for key in ("h_rmse", "l_rmse")
+            for row_v, row_f, row_n in zip(m[key], m["falls"], m["runs"], strict=True)
+            for v, f, n in zip(row_v, row_f, row_n, strict=True)
+            if n and f == 0 and v is not None and math.isfinite(v)
+        ]
+        vmax = max(walked_values, default=0.1)
         fig, axes = plt.subplots(
             len(combos),
             len(ENVELOPE_PANELS),
@@ -184,7 +194,9 @@ def envelope_heatmaps(tables: dict[str, Any], out_dir: Path) -> list[Path]:
                     im = ax.imshow(shown, cmap=cmap, vmin=0, vmax=1, origin="lower", aspect="auto")
                 else:
                     shown = np.where(walked, data, np.nan)
-                    im = ax.imshow(shown, cmap=cmap, origin="lower", aspect="auto")
+                    im = ax.imshow(
+                        shown, cmap=cmap, vmin=0, vmax=vmax, origin="lower", aspect="auto"
+                    )
                 for (r, c), v in np.ndenumerate(data):
                     if key == "falls" and runs[r, c] > 0:
                         text = f"{falls[r, c]:.0f}/{runs[r, c]:.0f}"
@@ -192,7 +204,9 @@ def envelope_heatmaps(tables: dict[str, Any], out_dir: Path) -> list[Path]:
                         text = f"{v:.3f}"
                     else:
                         text = "fell" if runs[r, c] > 0 and key != "falls" else ""
-                    ax.text(c, r, text, ha="center", va="center", fontsize=7)
+                    dark = key == "falls" and runs[r, c] > 0 and falls[r, c] / runs[r, c] > 0.5
+                    color = "white" if dark else "black"
+                    ax.text(c, r, text, ha="center", va="center", fontsize=7, color=color)
                 ax.set_xticks(range(len(xs)), [f"{v:g}" for v in xs], fontsize=7)
                 ax.set_yticks(range(len(ys)), [f"{v:g}" for v in ys], fontsize=7)
                 ax.set_xlabel(x_name, fontsize=8)
