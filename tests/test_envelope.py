@@ -114,6 +114,7 @@ def test_envelope_2x1_grid_end_to_end(tmp_path):
     (sl,) = env["slices"]
     mats = sl["combos"]["SC+SP"]
     assert mats["runs"] == [[1, 1]] and len(mats["falls"][0]) == 2
+    assert mats["h_rmse_base"] == [[None, None]]  # no baseline in this grid: no change
     assert all(h is not None and 0.0 < h < 1.0 for h in mats["h_rmse"][0])
     assert env["goal"]["walk_cells"] == 2 and env["goal"]["l_rmse"] == "not run"
     summary = json.loads((out / "summary.json").read_text())

@@ -213,11 +213,17 @@ def ablations() -> list[str]:
     return parts
 
 
-def _envelope_grid(tables: dict, sl: dict, combo: str) -> str:
+def _envelope_grid(tables: dict, sl: dict, combo: str, relative: bool = False) -> str:
     """One combination of one envelope slice as a table: a row per y value, a column per
-    x value, each cell ``h/l`` RMSE [m/s] when every run walked, else ``fell n/m``."""
+    x value, each cell ``h/l`` RMSE [m/s] when every run walked (``relative``: their
+    change against RC+RP*, with the baseline), else ``fell n/m``."""
     x, y = tables["axes"]
     m = sl["combos"][combo]
+
+    def rel(k: str, i: int, j: int) -> str:
+        v, base = m[f"{k}_rel"][i][j], m[f"{k}_base"][i][j]
+        return "n/a" if v is None else f"{v * 100:+.0f} % vs {base}"
+
     rows = [f"| {y} \\ {x} | " + " | ".join(f"{v:g}" for v in tables[x]) + " |"]
     rows.append("|---|" + "---|" * len(tables[x]))
     for i, yv in enumerate(tables[y]):
@@ -228,6 +234,8 @@ def _envelope_grid(tables: dict, sl: dict, combo: str) -> str:
                 cells.append("not run")
             elif falls:
                 cells.append(f"fell {falls:.0f}/{runs}")
+            elif relative:
+                cells.append(f"{rel('h_rmse', i, j)} / {rel('l_rmse', i, j)}")
             else:
                 cells.append(f"{m['h_rmse'][i][j]:.3f}/{m['l_rmse'][i][j]:.3f}")
         rows.append(f"| {yv:g} | " + " | ".join(cells) + " |")
@@ -278,6 +286,12 @@ def envelopes() -> list[str]:
             fixed = ", ".join(f"{k} {v:g}" for k, v in sl["fixed"].items())
             for combo in sl["combos"]:
                 section += [f"{combo}, {fixed}:\n", _envelope_grid(tables, sl, combo), ""]
+            for combo in (c for c in sl["combos"] if c not in BASELINES):
+                section += [
+                    f"{combo} h/l RMSE against RC+RP*, {fixed} (n/a: both baselines fell):\n",
+                    _envelope_grid(tables, sl, combo, relative=True),
+                    "",
+                ]
         for png in sorted(folder.glob("envelope*.png")):
             section.append(f"![{png.stem}](../results/{folder.name}/{png.name})\n")
         parts.append("\n".join(section))

@@ -22,6 +22,17 @@ from sbip.experiments import COMBOS, RunSpec
 from sbip.paths import data_dir
 
 DIMS = ("kp", "kd", "incline_deg", "heading_deg", "speed")
+# Per slice and combination, matrices [y][x] of these (envelope.json).
+MATRICES = (
+    "runs",
+    "falls",
+    "h_rmse",
+    "l_rmse",
+    "h_rmse_rel",
+    "h_rmse_base",
+    "l_rmse_rel",
+    "l_rmse_base",
+)
 GRID_FILE = "experiments/envelope.toml"  # under config/
 
 
@@ -152,8 +163,9 @@ def envelope_tables(
     grid_name: str, grid: Grid, rows: list[dict[str, Any]], summary: list[dict[str, Any]]
 ) -> dict[str, Any]:
     """The content of envelope.json: per slice of the grid, per combination, matrices
-    [y][x] of runs, falls and mean h/l RMSE (NaN where a cell has no valid run), and the
-    goal with the cells that miss it."""
+    [y][x] of runs, falls, mean h/l RMSE (NaN where a cell has no valid run) and their
+    change against RC+RP* with the baseline it was (``MATRICES``), and the goal with the
+    cells that miss it."""
     cells = _cells(summary, rows)
     x, y = map_axes(grid)
     rest = [d for d in DIMS if d not in (x, y)]
@@ -162,11 +174,9 @@ def envelope_tables(
         where = dict(zip(rest, fixed, strict=True))
         combos = {}
         for combo in grid.combos:
-            mats: dict[str, list[list[float]]] = {
-                k: [] for k in ("runs", "falls", "h_rmse", "l_rmse")
-            }
+            mats: dict[str, list[list[Any]]] = {k: [] for k in MATRICES}
             for yv in getattr(grid, y):
-                line: dict[str, list[float]] = {k: [] for k in mats}
+                line: dict[str, list[Any]] = {k: [] for k in mats}
                 for xv in getattr(grid, x):
                     p = {**where, x: xv, y: yv}
                     e = cells.get((*(p[d] for d in DIMS), combo))
@@ -174,6 +184,9 @@ def envelope_tables(
                     line["falls"].append(float(e["falls"]) if e else math.nan)
                     line["h_rmse"].append(e["h_rmse_mean"] if e else math.nan)
                     line["l_rmse"].append(e["l_rmse_mean"] if e else math.nan)
+                    for k in ("h_rmse", "l_rmse"):  # against RC+RP* (sbip.experiments)
+                        line[f"{k}_rel"].append(e[f"{k}_rel"] if e else math.nan)
+                        line[f"{k}_base"].append(e[f"{k}_base"] if e else None)
                 for k in mats:
                     mats[k].append(line[k])
             combos[combo] = mats
