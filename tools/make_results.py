@@ -28,7 +28,15 @@ import tomllib
 from pathlib import Path
 
 from sbip import doc_template
-from sbip.experiments import baselines, comparable, fall_count, relative_text, summary_markdown
+from sbip.experiments import (
+    BASELINES,
+    baselines,
+    fall_count,
+    relative_change,
+    relative_text,
+    strongest,
+    summary_markdown,
+)
 from sbip.generated_doc import write_or_check
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -45,22 +53,34 @@ def num(x: float) -> str:
     return "n/a" if x is None or math.isnan(x) else f"{x:.4g}"
 
 
+def _falls(entries: list[dict]) -> str:
+    """``0/3 / 3/3 / 0/3``: the runs that fell, of each entry."""
+    return " / ".join(f"{fall_count(e):.0f}/{e['runs']}" for e in entries)
+
+
+def _fell_head(bases: list[dict]) -> str:
+    return "fell (" + " / ".join([*(b["combo"] for b in bases), "SC+SP"]) + ")"
+
+
 def table3(summary: list[dict]) -> str:
+    by = {(e["robot"], e["terrain"], e["combo"]): e for e in summary}
+    base = baselines(summary)
+    heads = {_fell_head(b) for b in base.values()}
+    head = heads.pop() if len(heads) == 1 else "fell (baselines / SC+SP)"
     rows = [
-        "| terrain - robot | runs | fell (RC+RP / SC+SP) | h_RMSE ours (paper) | "
+        f"| terrain - robot | runs | {head} | h_RMSE ours (paper) | "
         "l_RMSE ours (paper) | slip ours (paper) | CoT ours (paper) |",
         "|---|---|---|---|---|---|---|",
     ]
-    by = {(e["robot"], e["terrain"], e["combo"]): e for e in summary}
     for (robot, terrain), paper in PAPER_T3.items():
-        sc, rc = by.get((robot, terrain, "SC+SP")), by.get((robot, terrain, "RC+RP"))
+        sc, rc = by.get((robot, terrain, "SC+SP")), base.get((robot, terrain, 0.0))
         if sc is None or rc is None:
             continue
         cells = [
-            f"{relative_text(sc, rc, k)} ({p:+g} %)"
+            f"{relative_text(sc, rc, k)} (paper {p:+g} %)"
             for k, p in zip(("h_rmse", "l_rmse", "slip", "cot_tau2"), paper, strict=True)
         ]
-        fell = f"{fall_count(rc):.0f}/{rc['runs']} / {fall_count(sc):.0f}/{sc['runs']}"
+        fell = _falls([*rc, sc])
         rows.append(f"| {terrain} - {robot} | {sc['runs']} | {fell} | " + " | ".join(cells) + " |")
     return "\n".join(rows)
 
@@ -70,40 +90,52 @@ PAPER_T5 = {0.0: (-69, -80, -27), 5.0: (-29, -58, -25), 10.0: (-13, 3, -10)}
 
 
 def table4(summary: list[dict]) -> str:
-    rows = [
-        "| terrain | runs | SC+SP ours (paper) | RC+RP ours (paper) |",
-        "|---|---|---|---|",
-    ]
     by = {(e["terrain"], e["combo"]): e for e in summary}
+    present = [c for c in BASELINES if any(e["combo"] == c for e in summary)]
+    rows = [
+        "| terrain | runs | SC+SP ours (paper) | "
+        + " | ".join(f"{c} ours{' (paper)' if c == 'RC+RP' else ''}" for c in present)
+        + " |",
+        "|---|---|---|" + "---|" * len(present),
+    ]
+
+    def speed(e: dict) -> str:
+        return f"{e['cmd_speed_at_fall_mean']:.2f} ± {e['cmd_speed_at_fall_std']:.2f} m/s"
+
     for terrain, (p_sc, p_rc) in PAPER_T4.items():
-        sc, rc = by.get((terrain, "SC+SP")), by.get((terrain, "RC+RP"))
-        if sc and rc:
-            rows.append(
-                f"| {terrain} | {sc['runs']} | {sc['cmd_speed_at_fall_mean']:.2f} ± "
-                f"{sc['cmd_speed_at_fall_std']:.2f} m/s ({p_sc} m/s) | "
-                f"{rc['cmd_speed_at_fall_mean']:.2f} ± {rc['cmd_speed_at_fall_std']:.2f} m/s "
-                f"({p_rc} m/s) |"
-            )
+        sc = by.get((terrain, "SC+SP"))
+        if sc is None or (terrain, "RC+RP") not in by:
+            continue
+        cells = [
+            f"{speed(by[(terrain, c)])}{f' ({p_rc} m/s)' if c == 'RC+RP' else ''}"
+            if (terrain, c) in by
+            else "not run"
+            for c in present
+        ]
+        rows.append(
+            f"| {terrain} | {sc['runs']} | {speed(sc)} ({p_sc} m/s) | " + " | ".join(cells) + " |"
+        )
     return "\n".join(rows)
 
 
 def table5(summary: list[dict]) -> str:
+    by = {(e["incline_deg"], e["combo"]): e for e in summary}
+    base = {inc: b for (_, _, inc), b in baselines(summary).items()}
+    heads = {_fell_head(b) for b in base.values()}
+    head = heads.pop() if len(heads) == 1 else "fell (baselines / SC+SP)"
     rows = [
-        "| incline | fell (RC+RP / SC+SP) | h_RMSE ours (paper) | l_RMSE ours (paper) | "
-        "CoT ours (paper) |",
+        f"| incline | {head} | h_RMSE ours (paper) | l_RMSE ours (paper) | CoT ours (paper) |",
         "|---|---|---|---|---|",
     ]
-    by = {(e["incline_deg"], e["combo"]): e for e in summary}
     for inc, paper in PAPER_T5.items():
-        sc, rc = by.get((inc, "SC+SP")), by.get((inc, "RC+RP"))
+        sc, rc = by.get((inc, "SC+SP")), base.get(inc)
         if sc is None or rc is None:
             continue
         cells = [
-            f"{relative_text(sc, rc, k)} ({p:+g} %)"
+            f"{relative_text(sc, rc, k)} (paper {p:+g} %)"
             for k, p in zip(("h_rmse", "l_rmse", "cot_tau2"), paper, strict=True)
         ]
-        fell = f"{fall_count(rc):.0f}/{rc['runs']} / {fall_count(sc):.0f}/{sc['runs']}"
-        rows.append(f"| {inc:g} deg | {fell} | " + " | ".join(cells) + " |")
+        rows.append(f"| {inc:g} deg | {_falls([*rc, sc])} | " + " | ".join(cells) + " |")
     return "\n".join(rows)
 
 
@@ -181,6 +213,91 @@ def ablations() -> list[str]:
     return parts
 
 
+def _envelope_grid(tables: dict, sl: dict, combo: str, relative: bool = False) -> str:
+    """One combination of one envelope slice as a table: a row per y value, a column per
+    x value, each cell ``h/l`` RMSE [m/s] when every run walked (``relative``: their
+    change against RC+RP*, with the baseline), else ``fell n/m``."""
+    x, y = tables["axes"]
+    m = sl["combos"][combo]
+
+    def rel(k: str, i: int, j: int) -> str:
+        v, base = m[f"{k}_rel"][i][j], m[f"{k}_base"][i][j]
+        return "n/a" if v is None else f"{v * 100:+.0f} % vs {base}"
+
+    rows = [f"| {y} \\ {x} | " + " | ".join(f"{v:g}" for v in tables[x]) + " |"]
+    rows.append("|---|" + "---|" * len(tables[x]))
+    for i, yv in enumerate(tables[y]):
+        cells = []
+        for j in range(len(tables[x])):
+            runs, falls = m["runs"][i][j], m["falls"][i][j]
+            if not runs:
+                cells.append("not run")
+            elif falls:
+                cells.append(f"fell {falls:.0f}/{runs}")
+            elif relative:
+                cells.append(f"{rel('h_rmse', i, j)} / {rel('l_rmse', i, j)}")
+            else:
+                cells.append(f"{m['h_rmse'][i][j]:.3f}/{m['l_rmse'][i][j]:.3f}")
+        rows.append(f"| {yv:g} | " + " | ".join(cells) + " |")
+    return "\n".join(rows)
+
+
+def _goal_lines(goal: dict) -> list[str]:
+    def cells(failing: list[dict]) -> str:
+        return "; ".join(
+            f"kp {c['kp']:g}, kd {c['kd']:g}, heading {c['heading_deg']:g}"
+            + (f" (l_RMSE {c['l_rmse']:.3f})" if c.get("l_rmse") is not None else "")
+            for c in failing
+        )
+
+    walk = (
+        f"- SC+SP walks every run on kp >= {goal['kp_min']:g} N/m with kd >= "
+        f"{goal['kd_min']:g} N s/m at {goal['speed']:g} m/s (flat; the goal asks 10 s, these "
+        f"runs last {goal['duration']:g} s): **{goal['walk']}** ({goal['walk_cells']} cells run"
+    )
+    walk += f"; falls on {cells(goal['walk_failing'])})." if goal["walk_failing"] else ")."
+    lat = (
+        f"- SC+SP lateral velocity RMSE <= {goal['l_rmse_max']:g} m/s on "
+        f"{goal['l_rmse_incline_deg']:g} deg slopes at every heading: **{goal['l_rmse']}** "
+        f"({goal['l_rmse_cells']} cells run"
+    )
+    lat += f"; missed on {cells(goal['l_rmse_failing'])})." if goal["l_rmse_failing"] else ")."
+    return [walk, lat]
+
+
+def envelopes() -> list[str]:
+    """One section per ``sbip experiment envelope`` folder (results/envelope_*)."""
+    parts = []
+    for path in sorted((ROOT / "results").glob("envelope_*/envelope.json")):
+        tables = json.loads(path.read_text())
+        folder = path.parent
+        command = _context(folder.name).get("command") or "sbip experiment envelope"
+        section = [
+            f"## Envelope: {ROBOTS.get(tables['robot'], tables['robot'])} "
+            f"(grid `{tables['grid']}`)\n",
+            f"Command: `{command}` (grid in `config/experiments/envelope.toml`; "
+            f"{_machine(_context(folder.name))})\n",
+            "Per cell: heading/lateral velocity RMSE [m/s] when every run walked its "
+            f"{tables['duration']:g} s, else the runs that fell.\n",
+            *_goal_lines(tables["goal"]),
+            "",
+        ]
+        for sl in tables["slices"]:
+            fixed = ", ".join(f"{k} {v:g}" for k, v in sl["fixed"].items())
+            for combo in sl["combos"]:
+                section += [f"{combo}, {fixed}:\n", _envelope_grid(tables, sl, combo), ""]
+            for combo in (c for c in sl["combos"] if c not in BASELINES):
+                section += [
+                    f"{combo} h/l RMSE against RC+RP*, {fixed} (n/a: both baselines fell):\n",
+                    _envelope_grid(tables, sl, combo, relative=True),
+                    "",
+                ]
+        for png in sorted(folder.glob("envelope*.png")):
+            section.append(f"![{png.stem}](../results/{folder.name}/{png.name})\n")
+        parts.append("\n".join(section))
+    return parts
+
+
 def state_estimator() -> list[str]:
     """The proprioceptive state estimator's validation (results/state_estimator)."""
     path = ROOT / "results" / "state_estimator" / "summary.json"
@@ -225,6 +342,13 @@ def state_estimator() -> list[str]:
     ]
 
 
+AGAINST_STAR = (
+    "against RC+RP*, the stronger of the two baselines on each KPI (RC+RP plans on the "
+    "undeformed initial plane, the paper's literal baseline; RC+RPcp on the contact plane "
+    "under its last stance feet; each cell names the one it was; n/a when both fell)"
+)
+
+
 def results_md() -> str:
     """The text of docs/RESULTS.md."""
     parts = [Path(ROOT / "docs" / "results_intro.md").read_text()]
@@ -244,7 +368,7 @@ def results_md() -> str:
         ]
         if name == "table3":
             section += [
-                "Relative change of SC+SP against RC+RP, ours beside the paper's "
+                f"Relative change of SC+SP {AGAINST_STAR}, ours beside the paper's "
                 "Table III. CoT here is the inverse of (63) as printed (sum of squared "
                 "torques per metre of progress, lower is better), the reading under "
                 "which the paper's negative CoT changes are improvements.\n",
@@ -262,7 +386,7 @@ def results_md() -> str:
         if name == "table5":
             section += [
                 "SOLO12 on the foam-like terrain (kp 1000, kd 20: our choice of "
-                "damping), relative change of SC+SP against RC+RP beside the paper's "
+                f"damping), relative change of SC+SP {AGAINST_STAR} beside the paper's "
                 "Table V (which comes from hardware experiments).\n",
                 table5(summary),
                 "",
@@ -279,6 +403,7 @@ def results_md() -> str:
             section.append(f"![{png.stem}](../results/{name}/{png.name})\n")
         parts.append("\n".join(section))
     parts += ablations()
+    parts += envelopes()
     parts += state_estimator()
     discussion = Path(ROOT / "docs" / "results_discussion.md").read_text()
     discussion = re.sub(r"<!--.*?-->\n*", "", discussion, flags=re.S)  # notes for its editors
@@ -316,9 +441,9 @@ def _select(summary: list[dict], selector: str) -> list[dict]:
 def _one(e: dict, key: str, fmt: str, summary: list[dict]) -> tuple[float, str]:
     if fmt == "pct":  # a relative change, as the tables print it (n/a against a fall)
         kpi = key.removesuffix("_rel")
-        base = baselines(summary).get((e["robot"], e["terrain"], e["incline_deg"]))
-        ok = base is not None and comparable(base, kpi) and not math.isnan(e[key])
-        return (e[key] if ok else math.nan), relative_text(e, base, kpi)
+        bases = baselines(summary).get((e["robot"], e["terrain"], e["incline_deg"]), [])
+        rel = relative_change(e, strongest(bases, kpi), kpi)
+        return rel, relative_text(e, bases, kpi)
     if fmt.startswith("±"):  # mean ± std of the KPI
         spec = fmt[1:]
         return e[f"{key}_mean"], f"{e[f'{key}_mean']:{spec}} ± {e[f'{key}_std']:{spec}}"
