@@ -4,14 +4,11 @@ without their sim/truth channel (what a robot without the emulator records)."""
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 
 import numpy as np
 import pytest
-from mcap.reader import make_reader
-from mcap.writer import Writer
 
 from sbip.falls import (
     FallLimits,
@@ -22,7 +19,7 @@ from sbip.falls import (
 )
 from sbip.kpi_mcap import kpis_from_mcap
 from sbip.mcap_io import recorded_config
-from sbip.testing import run_sbip
+from sbip.testing import rewrite_without, run_sbip
 
 GOLDEN = Path(__file__).parent / "golden"
 LIMITS = FallLimits(
@@ -35,60 +32,6 @@ RADIUS = 0.03
 FEET_IN_BASE = np.array(
     [[0.36, 0.25, -0.53], [-0.36, 0.25, -0.53], [0.36, -0.25, -0.53], [-0.36, -0.25, -0.53]]
 )
-
-
-def rewrite_without(
-    src: Path,
-    dst: Path,
-    topics: set[str],
-    metadata: set[str] = frozenset(),
-    config: dict | None = None,
-    keep=None,
-) -> None:
-    """Copy an MCAP file without the channels ``topics`` and the metadata ``metadata``;
-    ``config``: record this configuration instead of the recorded one; ``keep(topic,
-    stamp)``: False drops that message."""
-    with src.open("rb") as fi, dst.open("wb") as fo:
-        reader = make_reader(fi)
-        summary = reader.get_summary()
-        writer = Writer(fo)
-        header = reader.get_header()
-        writer.start(header.profile, header.library)
-        schema_ids: dict[int, int] = {}
-        channel_ids: dict[int, int] = {}
-        for channel in summary.channels.values():
-            if channel.topic in topics:
-                continue
-            schema = summary.schemas.get(channel.schema_id)
-            if channel.schema_id not in schema_ids:
-                schema_ids[channel.schema_id] = (
-                    writer.register_schema(schema.name, schema.encoding, schema.data)
-                    if schema
-                    else 0
-                )
-            channel_ids[channel.id] = writer.register_channel(
-                channel.topic,
-                channel.message_encoding,
-                schema_ids[channel.schema_id],
-                channel.metadata,
-            )
-        for _, channel, message in reader.iter_messages(log_time_order=False):
-            if channel.id in channel_ids and (
-                keep is None or keep(channel.topic, message.publish_time)
-            ):
-                writer.add_message(
-                    channel_ids[channel.id],
-                    message.log_time,
-                    message.data,
-                    message.publish_time,
-                    message.sequence,
-                )
-        for record in reader.iter_metadata():
-            if record.name == "config" and config is not None:
-                writer.add_metadata("config", {**record.metadata, "json": json.dumps(config)})
-            elif record.name not in metadata:
-                writer.add_metadata(record.name, record.metadata)
-        writer.finish()
 
 
 def rotation_and_quat(roll: float, pitch: float, yaw: float) -> tuple[np.ndarray, np.ndarray]:

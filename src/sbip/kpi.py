@@ -28,7 +28,8 @@ touched the ground, or a ``fallen`` flag was set, else 0.0; NaN when no fall fla
 given: unknown, never 0), ``fall_time`` [s] (first such sample, NaN if none) and
 ``cmd_speed_at_fall`` [m/s] (NaN if none; Table IV's "velocity reached"). ``fall_source``
 names where the flags came from (``"truth"``: the emulator's contacts, ``"state"``: the
-measured state, ``sbip.falls``; None: unknown).
+measured state, ``sbip.falls``; ``"estimate"``: the same on ``state/estimate`` for a
+backend without motion capture; None: unknown).
 
 Integrals use each sample's hold time ``dt_i = t_{i+1} - t_i`` (0 for the last sample),
 so a quantity constant over ``[t_a, t_b]`` integrates to exactly ``value * (t_b - t_a)``.

@@ -3,7 +3,9 @@
 Streams used, aligned on the robot/state stamps (with a decimated truth,
 ``sim.truth_every`` > 1 in the recorded config, on the states it covers):
 - measured base velocity and orientation: ``sim/truth`` if recorded (emulator ground
-  truth), else ``robot/state`` (motion capture on hardware);
+  truth), else ``robot/state`` (motion capture on hardware), or ``state/estimate`` on a
+  backend without motion capture (``backend.base_measured = false``: the base fields of
+  robot/state are placeholders; scored on the states an estimate answers);
 - foot velocities and contact flags (slip): ``sim/truth`` (on hardware slip is NaN unless
   an adapter publishes a truth-like key);
 - torques: ``sim/truth.tau_applied``, else ``robot/state.tau_measured``;
@@ -39,12 +41,13 @@ from sbip.mcap_io import (
 from sbip.messages import MessageError
 from sbip.rotations import rotate_by_quaternion
 
-KEYS = {"robot/state", "sim/truth", "planner/plan", "operator/cmd_vel"}
+KEYS = {"robot/state", "sim/truth", "planner/plan", "operator/cmd_vel", "state/estimate"}
 
 
 def load_streams(path: str | Path) -> dict[str, Any]:
     """Decoded arrays of the streams the KPIs need, keyed by stream and field."""
     states, truths, cmds = [], [], []
+    estimates: dict[int, dict[str, Any]] = {}  # by the robot/state stamp they answer
     rejected = 0
     for rec in read_messages(path, KEYS):
         try:
@@ -58,12 +61,15 @@ def load_streams(path: str | Path) -> dict[str, Any]:
             truths.append(msg)
         elif rec.key == "planner/plan":
             cmds.append((msg["header"]["stamp"], msg["cmd_vel"]))
+        elif rec.key == "state/estimate":
+            estimates[msg["header"]["input_stamp"]] = msg
     if not states:
         raise ValueError(f"{path}: no robot/state messages: not a stack recording?")
     return {
         "states": states,
         "truths": truths,
         "cmds": sorted(cmds, key=lambda c: c[0]),
+        "estimates": estimates,
         "rejected": rejected,
     }
 
@@ -136,6 +142,19 @@ def kpis_from_mcap(path: str | Path, mass: float | None = None, **window: Any) -
         states = covered if len(covered) >= 2 else states
     t_ns = np.array([s["header"]["stamp"] for s in states])
     use_truth = bool(truth_by_stamp) and all(s in truth_by_stamp for s in t_ns)
+    use_estimate = False
+    if not use_truth and cfg is not None and not cfg.get("backend", {}).get("base_measured", 1):
+        # No motion capture: the base of robot/state is a placeholder; the estimate is
+        # the only measured base motion.
+        estimates = streams["estimates"]
+        states = [s for s in states if s["header"]["stamp"] in estimates]
+        if len(states) < 2:
+            raise ValueError(
+                f"{path}: backend.base_measured = false and no sim/truth, and fewer than 2 "
+                "states have a state/estimate: the base motion is unknown"
+            )
+        t_ns = np.array([s["header"]["stamp"] for s in states])
+        use_estimate = True
     q = np.array([s["q"] for s in states])
     v = np.array([s["v"] for s in states])
     if use_truth:
@@ -147,6 +166,17 @@ def kpis_from_mcap(path: str | Path, mass: float | None = None, **window: Any) -
         tau = np.array([m["tau_applied"] for m in truths])
         base_contact = np.array([m["base_contact"] for m in truths])
         leg_contact = np.array([m["leg_contact"] for m in truths])
+    elif use_estimate:
+        est = [streams["estimates"][s] for s in t_ns]
+        quat = np.array([m["base_quaternion"] for m in est])
+        base_vel = np.array([m["base_velocity"] for m in est])  # world frame, as the truth
+        q = q.copy()
+        q[:, 0:3] = np.array([m["base_position"] for m in est])
+        q[:, 3:7] = quat
+        foot_v = np.zeros((len(states), 4, 3))
+        contact = np.zeros((len(states), 4), bool)
+        tau = np.array([s["tau_measured"] for s in states])
+        base_contact = leg_contact = None
     else:
         quat = q[:, 3:7]
         base_vel = rotate_by_quaternion(quat, v[:, :3])  # v is in the base frame (Pinocchio)
@@ -155,7 +185,11 @@ def kpis_from_mcap(path: str | Path, mass: float | None = None, **window: Any) -
         tau = np.array([s["tau_measured"] for s in states])
         base_contact = leg_contact = None
     fallen = None if use_truth or cfg is None else state_falls(cfg, q)
-    fall_source = "truth" if use_truth else ("state" if fallen is not None else None)
+    fall_source = (
+        "truth"
+        if use_truth
+        else (("estimate" if use_estimate else "state") if fallen is not None else None)
+    )
     cmd = np.zeros((len(states), 3))
     cmds = streams["cmds"]
     if cmds:
@@ -190,7 +224,9 @@ def kpis_from_mcap(path: str | Path, mass: float | None = None, **window: Any) -
     # so relative changes are compared on this one.
     cot = result["cot_paper"]
     result["cot_tau2"] = 1.0 / cot if cot > 0 else math.nan
-    result["source"] = "sim/truth" if use_truth else "robot/state"
+    result["source"] = (
+        "sim/truth" if use_truth else ("state/estimate" if use_estimate else "robot/state")
+    )
     result["rejected_messages"] = float(streams["rejected"])
     if cfg is not None:
         result["robot"] = cfg["robot"]["name"]
@@ -266,7 +302,7 @@ def format_kpis(k: dict[str, Any]) -> str:
         value = k.get(key, math.nan)
         lines.append(f"  {label:<78} {value:.6g}")
     lines.append(
-        f"  {'fall detected from (truth: sim/truth contacts, state: robot/state)':<78} "
+        f"  {'fall detected from (truth: sim/truth, state: robot/state, estimate)':<78} "
         f"{k.get('fall_source') or 'unknown'}"
     )
     return "\n".join(lines)

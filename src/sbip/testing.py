@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import subprocess
+from pathlib import Path
 
 # Re-exported: production code takes them from sbip.processes, never from this module.
 from sbip.processes import free_port_block, sbip_cmd  # noqa: F401
@@ -185,3 +186,63 @@ def decoded_messages(path, key: str) -> list[tuple[int, dict]]:
         except MessageError:
             pass
     return out
+
+
+def rewrite_without(
+    src: Path,
+    dst: Path,
+    topics: set[str],
+    metadata: set[str] = frozenset(),
+    config: dict | None = None,
+    keep=None,
+) -> None:
+    """Copy an MCAP file without the channels ``topics`` and the metadata ``metadata`` (what
+    a recording without, e.g., ``sim/truth`` would hold), with the mcap library;
+    ``config``: record this configuration instead of the recorded one; ``keep(topic,
+    stamp)``: False drops that message."""
+    import json
+
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    with Path(src).open("rb") as fi, Path(dst).open("wb") as fo:
+        reader = make_reader(fi)
+        summary = reader.get_summary()
+        writer = Writer(fo)
+        header = reader.get_header()
+        writer.start(header.profile, header.library)
+        schema_ids: dict[int, int] = {}
+        channel_ids: dict[int, int] = {}
+        for channel in summary.channels.values():
+            if channel.topic in topics:
+                continue
+            schema = summary.schemas.get(channel.schema_id)
+            if channel.schema_id not in schema_ids:
+                schema_ids[channel.schema_id] = (
+                    writer.register_schema(schema.name, schema.encoding, schema.data)
+                    if schema
+                    else 0
+                )
+            channel_ids[channel.id] = writer.register_channel(
+                channel.topic,
+                channel.message_encoding,
+                schema_ids[channel.schema_id],
+                channel.metadata,
+            )
+        for _, channel, message in reader.iter_messages(log_time_order=False):
+            if channel.id in channel_ids and (
+                keep is None or keep(channel.topic, message.publish_time)
+            ):
+                writer.add_message(
+                    channel_ids[channel.id],
+                    message.log_time,
+                    message.data,
+                    message.publish_time,
+                    message.sequence,
+                )
+        for record in reader.iter_metadata():
+            if record.name == "config" and config is not None:
+                writer.add_metadata("config", {**record.metadata, "json": json.dumps(config)})
+            elif record.name not in metadata:
+                writer.add_metadata(record.name, record.metadata)
+        writer.finish()

@@ -13,7 +13,7 @@ from conformance_harness import EMULATOR_NAMES, Setup
 
 from sbip.kpi_mcap import kpis_from_mcap
 from sbip.mcap_io import read_messages
-from sbip.testing import run_sbip
+from sbip.testing import rewrite_without, run_sbip
 
 NO_MOCAP = "[backend]\nbase_measured = false\n"
 VX, START, END = 0.15, 0.5, 4.0
@@ -80,3 +80,13 @@ def test_stack_walks_on_the_estimate_without_motion_capture(
     assert k["l_rmse"] <= RMSE_FACTOR * MEASURED_L_RMSE, k
     assert k["progress"] >= PROGRESS_FACTOR * MEASURED_PROGRESS, k
     assert k["progress"] <= 1.1 * VX * (END - START), k
+    # What a robot without motion capture records (no sim/truth): scored from the
+    # estimate, not the placeholders (those would give no progress and no tilt).
+    bare = tmp_path / "no_truth.mcap"
+    rewrite_without(path, bare, {"sim/truth"})
+    e = kpis_from_mcap(bare)
+    assert e["source"] == "state/estimate" and e["fall_source"] == "estimate", e
+    assert e["fell"] == 0.0
+    assert e["progress"] == pytest.approx(k["progress"], rel=0.1), (e, k)
+    assert e["h_rmse"] == pytest.approx(k["h_rmse"], rel=0.25), (e, k)
+    assert e["l_rmse"] == pytest.approx(k["l_rmse"], rel=0.25), (e, k)
