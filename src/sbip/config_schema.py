@@ -153,6 +153,14 @@ class Robot(Section, kw_only=True):
     foot_radius: Annotated[Pos, doc("[m] sphere at the foot frame")]
     torque_limit: Annotated[Pos, doc("[N m]")]
     velocity_limit: Annotated[Pos, doc("[rad/s]")]
+    drive_max_speed: Annotated[
+        Pos,
+        doc(
+            "[rad/s] the emulated drive gives no torque in a joint's direction of motion above "
+            "this speed (a motor's back-EMF limit; braking is kept): an ideal torque source "
+            "spins a free leg until MuJoCo diverges (docs/hardware.md)"
+        ),
+    ]
     base_height: Annotated[Pos, doc("[m] nominal h_CoM")]
     base_box: Annotated[Vec3, doc("[m] base collision box for fall detection (x, y, z)")]
     leg_radius: Annotated[Pos, doc("[m] leg capsule radius (emulator fall detection)")]

@@ -32,7 +32,7 @@ log = logging.getLogger("sbip")
 
 
 class SimulationDivergedError(RuntimeError):
-    """The physics produced a non-finite state."""
+    """The physics produced a non-finite state (or one beyond ``kernels.MAX_STATE``)."""
 
 
 def validate_command(command: Any, n_joints: int) -> str | None:
@@ -112,6 +112,7 @@ class Emulator:
         self.control_hz = float(cfg["rates"]["control_hz"])
         self.n_joints = len(sm.joint_names)
         self.torque_limit = float(cfg["robot"]["torque_limit"])
+        self.max_speed = float(cfg["robot"]["drive_max_speed"])
         self.damping_gain = float(sim["damping_gain"])
         self.params = TerrainParams.from_config(cfg)
         self.terrain = Terrain(self.params, len(sm.foot_sites), sm.foot_radius)
@@ -172,7 +173,13 @@ class Emulator:
         sm = self.sim_model
         t0 = time.perf_counter()
         fast = FastContact(
-            self.model, self.data, self.contact, sm.qpos_index, sm.dof_index, self.torque_limit
+            self.model,
+            self.data,
+            self.contact,
+            sm.qpos_index,
+            sm.dof_index,
+            self.torque_limit,
+            self.max_speed,
         )
         drive = fast.drive
         self._q_des, self._v_des, self._kp, self._kd = drive.q_des, drive.v_des, drive.kp, drive.kd
@@ -366,7 +373,9 @@ class Emulator:
             self.base_contact = True
         status = flags[kernels.F_STATUS]
         if status == kernels.STATUS_DIVERGED:
-            raise SimulationDivergedError(f"non-finite state at t = {self.time:.4f} s")
+            raise SimulationDivergedError(
+                f"state diverged (non-finite or >= 1e10) at t = {self.time:.4f} s"
+            )
         if status == kernels.STATUS_SINGULAR:
             raise np.linalg.LinAlgError("Singular matrix")
 
@@ -384,6 +393,11 @@ class Emulator:
         if np.any(np.abs(tau) > limit):
             np.clip(tau, -limit, limit, out=tau)
             self.tau_clamped = True
+        # Above max_speed no torque in the direction of motion (braking is kept).
+        runaway = (np.abs(v) > self.max_speed) & (tau * v > 0.0)
+        if runaway.any():
+            tau[runaway] = 0.0
+            self.tau_clamped = True
         self.tau_applied[:] = tau
         self._qfrc[:] = 0.0
         self._qfrc[sm.dof_index] = tau
@@ -391,8 +405,13 @@ class Emulator:
         mujoco.mj_step2(m, d)
         mujoco.mj_step1(m, d)
         self.step_count += 1
-        if not (np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all()):
-            raise SimulationDivergedError(f"non-finite state at t = {self.time:.4f} s")
+        if (
+            not (np.abs(d.qpos) < kernels.MAX_STATE).all()
+            or not (np.abs(d.qvel) < kernels.MAX_STATE).all()
+        ):
+            raise SimulationDivergedError(
+                f"state diverged (non-finite or >= 1e10) at t = {self.time:.4f} s"
+            )
         # The only MuJoCo contacts are base box / floor (feet and legs do not collide);
         # leg contact is checked geometrically once per control period.
         if d.ncon:

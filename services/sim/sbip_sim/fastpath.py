@@ -88,6 +88,7 @@ class FastContact:
         contact: the reference contact (its terrain's and its own arrays are shared).
         qpos_index, dof_index: joint coordinates driven by ``Drive`` (may be empty).
         torque_limit: drive clamp [N m].
+        max_speed: [rad/s] no drive torque in a joint's direction of motion above it.
     """
 
     def __init__(
@@ -98,6 +99,7 @@ class FastContact:
         qpos_index: np.ndarray,
         dof_index: np.ndarray,
         torque_limit: float,
+        max_speed: float,
     ) -> None:
         reason = kernels.load_error()
         if reason is not None:
@@ -137,7 +139,8 @@ class FastContact:
         )
         z = np.zeros
         self.drive = Drive(
-            z(nj), z(nj), z(nj), z(nj), z(nj), z(nj), z(nv), z(nj), np.array([torque_limit])
+            z(nj), z(nj), z(nj), z(nj), z(nj), z(nj), z(nv), z(nj),
+            np.array([torque_limit, max_speed]),
         )
         self.ws = _work(n, nv)
         self.flags = np.zeros(4, dtype=np.int64)
@@ -218,7 +221,7 @@ def warm_up_block() -> None:
     mujoco.mj_forward(model, data)
     terrain = Terrain(TerrainParams(kp=1000.0, kd=10.0, mu=1.0), 1, 0.05)
     contact = TerrainContact(model, np.arange(1), terrain)
-    fast = FastContact(model, data, contact, np.zeros(0, int), np.zeros(0, int), 1.0)
+    fast = FastContact(model, data, contact, np.zeros(0, int), np.zeros(0, int), 1.0, 1.0)
     fast.steps(2)
     fast.apply(np.zeros(model.nv))
     fast.kinematics()

@@ -184,7 +184,7 @@ class Drive(NamedTuple):
     tau: np.ndarray
     qfrc: np.ndarray
     tau_applied: np.ndarray
-    limit: np.ndarray
+    limit: np.ndarray  # [torque limit, max speed]
 
 
 class Work(NamedTuple):
@@ -224,6 +224,9 @@ class Work(NamedTuple):
 ROW_MAJOR, COL_MAJOR = np.int32(101), np.int32(102)
 NO_TRANS, TRANS = np.int32(111), np.int32(112)
 STATUS_OK, STATUS_DIVERGED, STATUS_SINGULAR = 0, 1, 2
+# A state coordinate this large has diverged: MuJoCo's mjMAXVAL, past which it warns
+# "Nan, Inf or huge value" and (autoreset off) goes on integrating garbage.
+MAX_STATE = 1e10
 # flags[] written by physics_steps
 F_STEPS, F_STATUS, F_CLAMPED, F_NCON = 0, 1, 2, 3
 
@@ -635,15 +638,16 @@ def contact_apply(mp, dp, mjd, sites, qfrc_other, tp, st, ct, ws):
 def physics_steps(mp, dp, steps, mjd, ncon, em, drive, tp, st, ct, ws, flags):  # noqa: PLR0913
     """``steps`` of Emulator.physics_step with the loaded drive command.
 
-    flags: [steps done, status, tau clamped, base contact (ncon > 0 after a step)].
-    Stops early on a non-finite state (status STATUS_DIVERGED) or a singular contact
+    flags: [steps done, status, tau clamped (torque limit or drive speed), base contact
+    (ncon > 0 after a step)]. Stops early on a state that is non-finite or beyond
+    MAX_STATE (status STATUS_DIVERGED) or a singular contact
     system (STATUS_SINGULAR).
     """
     qpos, qvel = mjd.qpos, mjd.qvel
     qi, di = em.qpos_index, em.dof_index
     nj = qi.shape[0]
     tau, qfrc = drive.tau, drive.qfrc
-    limit = drive.limit[0]
+    limit, max_speed = drive.limit[0], drive.limit[1]
     flags[F_STATUS] = STATUS_OK
     for s in range(steps):
         clamp = False
@@ -660,6 +664,12 @@ def physics_steps(mp, dp, steps, mjd, ncon, em, drive, tp, st, ct, ws, flags):  
                 tau[j] = t if t < limit else limit
             flags[F_CLAMPED] = 1
         for j in range(nj):
+            # Above max_speed no torque in the direction of motion (braking is kept).
+            vj = qvel[di[j]]
+            if (vj > max_speed and tau[j] > 0.0) or (vj < -max_speed and tau[j] < 0.0):
+                tau[j] = 0.0
+                flags[F_CLAMPED] = 1
+        for j in range(nj):
             drive.tau_applied[j] = tau[j]
         for j in range(qfrc.shape[0]):
             qfrc[j] = 0.0
@@ -671,11 +681,11 @@ def physics_steps(mp, dp, steps, mjd, ncon, em, drive, tp, st, ct, ws, flags):  
             return
         _mj_step2(mp, dp)
         _mj_step1(mp, dp)
-        finite = True
+        finite = True  # (NaN fails the comparison)
         for j in range(qpos.shape[0]):
-            finite &= np.isfinite(qpos[j])
+            finite &= abs(qpos[j]) < MAX_STATE
         for j in range(qvel.shape[0]):
-            finite &= np.isfinite(qvel[j])
+            finite &= abs(qvel[j]) < MAX_STATE
         if not finite:
             flags[F_STEPS] += s + 1
             flags[F_STATUS] = STATUS_DIVERGED
@@ -774,7 +784,7 @@ def run_table(table, scalars, steps, flags):
         _f64(table, 22, nj),
         _f64(table, 23, nv),
         _f64(table, 24, nj),
-        _f64(table, 25, 1),
+        _f64(table, 25, 2),
     )
     tp = TerrainConst(
         _f64(table, 26, 3),

@@ -343,3 +343,48 @@ def test_truth_with_non_finite_forces_is_refused_not_published():
     em.terrain.forces[1, 2] = np.nan
     with pytest.raises(SimulationDivergedError, match="non-finite terrain forces"):
         em.truth()
+
+
+@pytest.mark.parametrize("kernel", ["compiled", "reference"])
+def test_drive_gives_no_torque_in_the_direction_of_motion_above_max_speed(kernel):
+    """The drive's speed envelope, on one physics step: above robot.drive_max_speed the
+    torque that would speed a joint up is zero, the one braking it is kept, joints below
+    the speed are untouched; tau_clamped reports the cut."""
+    em = Emulator(resolve("solo12", "rigid", overrides={"sim": {"physics_kernel": kernel}}))
+    limit, top = em.torque_limit, em.max_speed
+    assert top == 60.0  # config/robots/solo12.toml
+    v = np.array([1.5, -1.5, 1.5, -1.5, 0.5, -0.5] * 2) * top  # above, above, ..., below
+    tau = np.array([1.0, -1.0, -1.0, 1.0, 1.0, -1.0] * 2) * 0.5 * limit
+    em.data.qvel[em.sim_model.dof_index] = v
+    em.step_control({"tau": tau}, dt_control=em.dt)
+    accelerating = (np.abs(v) > top) & (tau * v > 0)
+    assert accelerating.sum() == 4
+    np.testing.assert_array_equal(em.truth()["tau_applied"], np.where(accelerating, 0.0, tau))
+    assert em.truth()["tau_clamped"]
+
+
+@pytest.mark.parametrize("kernel", ["compiled", "reference"])
+def test_a_torque_pumping_command_in_the_air_stays_bounded_not_diverged(kernel):
+    """A valid command that pumps energy (tau = +-limit along each joint's velocity, the
+    sign-flipping saturated output a WBC gave a SOLO12 thrown in the air after a link
+    loss) spins the free legs; with the drive's speed envelope the run stays bounded for
+    1 s. Without it (max speed 1e6) the same command diverges within 0.4 s, and the state
+    check catches the huge-but-finite values MuJoCo goes on integrating (1e185 once)."""
+    from sbip_sim.emulator import SimulationDivergedError
+
+    def pump(max_speed: float | None) -> float:
+        overrides: dict = {"sim": {"physics_kernel": kernel}}
+        if max_speed is not None:
+            overrides["robot"] = {"drive_max_speed": max_speed}
+        em = Emulator(resolve("solo12", "soft_solo", overrides=overrides))
+        em.data.qpos[2] += 20.0  # no ground within the second
+        fastest = 0.0
+        for _ in range(200):
+            v = em.state()["v"][6:]
+            em.step_control({"tau": em.torque_limit * np.where(v >= 0.0, 1.0, -1.0)})
+            fastest = max(fastest, float(np.abs(em.data.qvel).max()))
+        return fastest
+
+    assert pump(None) < 1000.0  # measured ~400 rad/s (coupled legs, base spin)
+    with pytest.raises(SimulationDivergedError, match="diverged"):
+        pump(1e6)

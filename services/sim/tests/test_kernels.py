@@ -129,7 +129,7 @@ def test_terrain_kernel_equals_terrain_on_random_contacts(n_feet, scheme):
     from sbip_sim.contact import TerrainContact
 
     fast = FastContact(model, data, TerrainContact(model, np.arange(n_feet), fast_terrain),
-                       np.zeros(0, int), np.zeros(0, int), 1.0)  # fmt: skip
+                       np.zeros(0, int), np.zeros(0, int), 1.0, 1.0)  # fmt: skip
     dt = float(model.opt.timestep)
     branches = set()
     for trial in range(1500):
@@ -186,7 +186,7 @@ def test_compiled_contact_apply_equals_reference_on_blocks(make_block, scheme):
                       offsets=np.array([[0.1, 0.1, 0], [-0.1, 0.1, 0], [0, -0.1, 0]]),
                       scheme=scheme)  # fmt: skip
     fast = FastContact(twin.model, twin.data, twin.contact, np.zeros(0, int),
-                       np.zeros(0, int), 1.0)  # fmt: skip
+                       np.zeros(0, int), 1.0, 1.0)  # fmt: skip
     for block in (ref, twin):
         block.place([0.0, 0.0, 0.015], velocity=[0.5, 0.2, -0.3])
     rng = np.random.default_rng(11)
