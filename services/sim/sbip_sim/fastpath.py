@@ -138,10 +138,8 @@ class FastContact:
             np.asarray(contact.sites, dtype=np.int64),
         )
         z = np.zeros
-        self.drive = Drive(
-            z(nj), z(nj), z(nj), z(nj), z(nj), z(nj), z(nv), z(nj),
-            np.array([torque_limit, max_speed]),
-        )
+        limits = np.array([torque_limit, max_speed])
+        self.drive = Drive(z(nj), z(nj), z(nj), z(nj), z(nj), z(nj), z(nv), z(nj), limits)
         self.ws = _work(n, nv)
         self.flags = np.zeros(4, dtype=np.int64)
         self.qfrc_other = np.zeros(nv)
