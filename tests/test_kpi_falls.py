@@ -152,12 +152,13 @@ def test_walking_golden_scores_the_same_without_truth(tmp_path, name):
 
 
 def test_fallen_run_scores_the_same_without_truth(tmp_path, base_port):
-    """ANYmal C with RC+RP on kp 2000 ground: its knee touches the ground at about 1.15 s
-    (sim/truth); from its state alone the fall is found within one trot step (0.2 s)."""
+    """ANYmal C with RC+RP on kp 2000 ground: its knee touches the ground at about 1.5 s
+    (sim/truth; 1.15 s before the drives' speed envelope, when its joints spun to 338
+    rad/s); from its state alone the fall is found within one trot step (0.2 s)."""
     path = tmp_path / "fall.mcap"
     out = run_sbip(
         "up", "--robot", "anymal_c", "--terrain", "soft_anymal", "--wbc", "rigid",
-        "--planner", "rigid", "--vx", "0.15", "--start-time", "0.5", "--duration", "1.6",
+        "--planner", "rigid", "--vx", "0.15", "--start-time", "0.5", "--duration", "2.6",
         "--record", str(path), "--base-port", str(base_port), "--no-kpi",
     )  # fmt: skip
     assert out.returncode == 0, out.stdout + out.stderr
