@@ -141,6 +141,49 @@ def test_recorder_drains_in_batches_with_receive_times_of_arrival(tmp_path, base
     assert np.all(received_after_send >= 0) and np.all(received_after_send < 1e9)
 
 
+def test_recorder_writes_the_tail_that_arrives_after_its_stop(tmp_path, base_port):
+    """The stop reaches the recorder while a lagging link still delivers (a recorder
+    starved under --rt was seconds behind): bursts 0.3 s apart after the SIGINT, then the
+    publisher's final status. The recorder writes on until that status is in
+    (recorder.stop_quiet_s), so nothing sent is lost; it used to close at the first empty
+    drain (10 ms) and lose the bursts."""
+    from sbip.node import TickStats
+
+    proc, path = start_recorder(tmp_path, base_port, "sbip", "--expect", "wbc")
+    bus = Bus(BusSettings("sbip", (), (f"tcp/127.0.0.1:{base_port + 4}",)), "tester")
+    try:
+        wait_alive(bus, "recorder")
+        for i in range(100):
+            bus.publish("operator/cmd_vel", cmd_vel(i))
+        time.sleep(0.5)
+        proc.send_signal(signal.SIGINT)
+        for burst in range(3):
+            time.sleep(0.3)
+            for i in range(100 + 50 * burst, 150 + 50 * burst):
+                bus.publish("operator/cmd_vel", cmd_vel(i))
+        time.sleep(0.3)
+        final = {
+            "header": make_header("status", time.time_ns(), 0),
+            "service": "wbc", "alive": False, "mode": "realtime", "state": "done",
+            "ticks": 0, "deadline_misses": 0, "rejected": {}, "subscribed": {}, "note": "",
+            "published": {"operator/cmd_vel": 250, "wbc/status": 1}, "cpu_s": 0.0,
+            **TickStats().summary(),
+        }  # fmt: skip
+        bus.publish("wbc/status", encode("status", final))
+        proc.wait(timeout=20)
+    finally:
+        bus.close()
+        proc.kill()
+    assert proc.returncode == 0, proc.stdout.read()
+    assert [r.stamp for r in read_messages(path, {"operator/cmd_vel"})] == [
+        i * 1000 for i in range(250)
+    ]
+    with path.open("rb") as f:
+        meta = {m.name: m.metadata for m in make_reader(f).iter_metadata()}
+    assert json.loads(meta["recording"]["final_status_missing"]) == []
+    assert json.loads(meta["recording"]["gaps"]) == []
+
+
 def test_recorder_sigkill_leaves_readable_file(tmp_path, base_port):
     proc, path = start_recorder(tmp_path, base_port)
     bus = Bus(BusSettings("sbip", (), (f"tcp/127.0.0.1:{base_port + 4}",)), "tester")

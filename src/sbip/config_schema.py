@@ -210,6 +210,14 @@ class Recorder(Section, kw_only=True):
             "(receive times are taken on arrival)"
         ),
     ] = 0.01
+    stop_quiet_s: Annotated[
+        Pos,
+        doc(
+            "[s] after a stop the recorder writes on until the final status of every "
+            "expected service is in, or nothing arrived for this long (a lagging link's "
+            "tail still lands; the launcher kills it 20 s after the stop)"
+        ),
+    ] = 1.0
 
 
 class Sim(Section, kw_only=True):

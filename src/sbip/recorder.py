@@ -62,6 +62,11 @@ def peek_header(payload: bytes) -> tuple[int | None, int] | None:
     return stamp, seq
 
 
+# After a stop the recorder writes on for at most this long, then closes the file: half
+# the launcher's kill timeout, so a talkative bus never costs the summary.
+STOP_BUDGET_S = 10.0
+
+
 class McapSink:
     """Writes (key, payload, receive time) records to an MCAP file."""
 
@@ -212,6 +217,7 @@ def run(
     flush_period = float(rec_cfg["flush_period"]) if flush_period is None else flush_period
     queue_limit = int(rec_cfg["queue_limit"]) if queue_limit is None else queue_limit
     drain_period = float(rec_cfg["drain_period"])
+    quiet_s = float(rec_cfg["stop_quiet_s"])
     inbox: collections.deque = collections.deque()
     statuses: dict[str, dict] = {}
     dropped = [0]
@@ -229,10 +235,15 @@ def run(
     cpu_start = time.process_time()
     code = 0
     write, pop = sink.write, inbox.popleft
+    waiting_for = set(expect or [])  # services whose final status is not in yet
+    last_arrival = time.monotonic()
+    stopped_at = 0.0
     try:
         while True:
             stopping = stop.is_set()  # read before draining: what came before it is written
             drained = len(inbox)
+            if drained:
+                last_arrival = time.monotonic()
             while inbox:
                 key, payload, t = pop()
                 if key.startswith("alive/"):
@@ -241,10 +252,22 @@ def run(
                     try:
                         st = msgpack.unpackb(payload, raw=False)
                         statuses[st["service"]] = st
+                        if not st.get("alive"):
+                            waiting_for.discard(st["service"])
                     except (KeyError, TypeError, ValueError, msgpack.UnpackException):
                         pass
-            if stopping and not drained:  # stopped, and a quiet drain period: done
-                break
+            # Stopped: done once a drain finds nothing and every final status is in, or
+            # nothing came for quiet_s (a publisher died without one). The tail of a
+            # lagging link arrives after the stop; a single quiet drain period lost it.
+            if stopping and not drained:
+                now = time.monotonic()
+                stopped_at = stopped_at or now
+                if (
+                    not waiting_for
+                    or now - last_arrival > quiet_s
+                    or now - stopped_at > STOP_BUDGET_S
+                ):
+                    break
             if time.monotonic() - last_flush > flush_period:
                 sink.flush()
                 last_flush = time.monotonic()
