@@ -4,9 +4,12 @@ Every figure comes from the run's recording (``sbip up`` records every key):
 
 - per service, from its last status: ticks done against the ticks its rate asks for over
   the run, missed periods in % of those, tick time p50/p99/max;
-- state -> command latency p50/p99/max: for every ``robot/command``, the recorder's receive
-  time minus its receive time of the ``robot/state`` it answers (``input_stamp``), both on
-  one clock;
+- state -> command latency p50/p99/max. Lockstep: for every ``robot/command``, the
+  recorder's receive time minus its receive time of the ``robot/state`` it answers
+  (``input_stamp``), both on one clock. Realtime: the backend's own figure (command
+  received minus its state sent, on the backend's clock): the recorder runs behind the
+  robot there (lowest priority under ``--rt``), so its receive times are not send times
+  (they gave negative latencies);
 - start-up: wall time from the launch to the first recorded ``robot/state``;
 - real-time factor: sim time covered by the states over the wall time between the first
   and the last (lockstep may run faster than real time; realtime should read 1.0);
@@ -104,6 +107,12 @@ def stack_figures(record: str | Path, cfg: dict[str, Any], launched_ns: int) -> 
                 "max": st.get("latency_max_us"),
             },
         }
+    latency, source = _pct(np.array(latencies)), "recorder receive times"
+    sim = services.get("sim")
+    if cfg["mode"] == "realtime":
+        latency, source = {"p50": float("nan"), "p99": float("nan"), "max": float("nan")}, "none"
+        if sim is not None and sim["latency_us"]["p50"]:
+            latency, source = dict(sim["latency_us"]), "backend"
     recording = read_metadata(record).get("recording", {})
     if "cpu_s" in recording:
         services["recorder"] = {"cpu_s": float(recording["cpu_s"])}
@@ -117,7 +126,8 @@ def stack_figures(record: str | Path, cfg: dict[str, Any], launched_ns: int) -> 
         "startup_s": (first_state.log_time - launched_ns) / 1e9,
         "wall_s": wall_span,
         "real_time_factor": sim_span / wall_span if wall_span > 0 else float("nan"),
-        "state_to_command_us": _pct(np.array(latencies)),
+        "state_to_command_us": latency,
+        "state_to_command_source": source,
         "commands_matched": len(latencies),
         "services": services,
         "fell": kpis.get("fell") == 1.0,  # NaN (unknown) is not a fall
@@ -132,16 +142,7 @@ def format_figures(f: dict[str, Any]) -> str:
         f"  start-up {f['startup_s']:.2f} s, real-time factor {f['real_time_factor']:.2f}, "
         f"fell: {'yes' if f['fell'] else 'no'}",
         f"  state->command [us]: p50 {lat['p50']:.0f}  p99 {lat['p99']:.0f}  max {lat['max']:.0f}"
-        f"  ({f['commands_matched']} commands, recorder's receive times)",
-        *(
-            [
-                f"  state->command applied, measured by the backend [us]: p50 "
-                f"{sim['latency_us']['p50']:.0f}  p99 {sim['latency_us']['p99']:.0f}  max "
-                f"{sim['latency_us']['max'] or float('nan'):.0f}"
-            ]
-            if (sim := f["services"].get("sim")) and sim["latency_us"]["p50"]
-            else []
-        ),
+        f"  ({f['state_to_command_source']}; {f['commands_matched']} commands recorded)",
         f"  {'service':<10} {'ticks/expected':>15} {'ticked':>8} {'missed':>8} "
         f"{'tick p50/p99/max [us]':>24} {'cpu [s]':>8}",
     ]
