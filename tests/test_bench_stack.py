@@ -21,9 +21,7 @@ def bench(tmp_path, base_port: int, *flags: str) -> dict:
     return json.loads(out.read_text())
 
 
-def test_lockstep_counts_every_tick_and_times_commands_on_the_recorders_clock(
-    tmp_path, base_port
-):
+def test_lockstep_counts_every_tick_and_times_commands_on_the_recorders_clock(tmp_path, base_port):
     f = bench(tmp_path, base_port, "--mode", "lockstep", "--duration", "2")
     assert f["duration_s"] == 2.0 and not f["fell"]
     sim, wbc = f["services"]["sim"], f["services"]["wbc"]
