@@ -126,3 +126,17 @@ def test_reference_lists_every_key():
         assert f"## [{section}]" in text
         for field in msgspec.structs.fields(model):
             assert f"| `{field.name}` |" in text, f"{section}.{field.name}"
+
+
+def test_schema_default_is_what_complete_fills_in_for_a_missing_key():
+    """An old recording's config lacks a newer key: its readers take the schema's default,
+    the same value ``complete`` gives a config without it."""
+    from sbip.config import schema_default
+
+    for section, key in (("backend", "base_measured"), ("recorder", "stop_quiet_s")):
+        cfg = resolve("anymal_c")
+        del cfg[section][key]
+        assert complete(cfg)[section][key] == schema_default(section, key)
+    assert schema_default("backend", "base_measured") is True
+    with pytest.raises(KeyError, match="robot.name has no default"):
+        schema_default("robot", "name")

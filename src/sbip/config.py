@@ -115,6 +115,16 @@ def _fields(model: type) -> dict[str, Any]:
     return {f.name: f.type for f in msgspec.structs.fields(model)}
 
 
+def schema_default(section: str, key: str) -> Any:
+    """The schema's default of ``[section] key``, for a recording made before the key
+    existed (its recorded config lacks it); KeyError if the key has no default."""
+    model = typing.get_type_hints(Config)[section]
+    for f in msgspec.structs.fields(model):
+        if f.name == key and f.default is not msgspec.NODEFAULT:
+            return copy.deepcopy(f.default)
+    raise KeyError(f"{section}.{key} has no default")
+
+
 def _unknown_keys(raw: dict[str, Any], model: type, prefix: str = "") -> None:
     # One line naming the first unknown key and the nearest valid one, before msgspec's
     # own check (which names the key but suggests nothing).

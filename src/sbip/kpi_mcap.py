@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from sbip.config import schema_default
 from sbip.falls import fall_limits, fallen_from_state, ground_from_feet
 from sbip.kpi import compute_kpis
 from sbip.mcap_io import (
@@ -143,7 +144,10 @@ def kpis_from_mcap(path: str | Path, mass: float | None = None, **window: Any) -
     t_ns = np.array([s["header"]["stamp"] for s in states])
     use_truth = bool(truth_by_stamp) and all(s in truth_by_stamp for s in t_ns)
     use_estimate = False
-    if not use_truth and cfg is not None and not cfg.get("backend", {}).get("base_measured", 1):
+    measured = (cfg or {}).get("backend", {}).get("base_measured")
+    if measured is None:  # recorded before the key existed
+        measured = schema_default("backend", "base_measured")
+    if not use_truth and cfg is not None and not measured:
         # No motion capture: the base of robot/state is a placeholder; the estimate is
         # the only measured base motion.
         estimates = streams["estimates"]
