@@ -111,7 +111,9 @@ MESSAGES = {
                 "stance set used: scheduled by the plan and confirmed by the estimated normal force",
                 "bool",
             ),
-            "normal_force": arr(["nf"], "foot normal force estimated from the measured torques [N]"),
+            "normal_force": arr(
+                ["nf"], "foot normal force estimated from the measured torques [N]"
+            ),
             "penetration": arr(
                 ["nf"],
                 "the filter's penetration of each stance foot [m] (0 for the rigid contact model)",

@@ -296,9 +296,7 @@ def run_regress(
     # and twist before the tick (sbip.node.ServiceNode.use_state_source); so does this.
     from sbip.state_source import ESTIMATE_KEY, with_estimate
 
-    on_estimate = (
-        cfg["state"]["source"] == "estimate" and ESTIMATE_KEY not in target.outputs
-    )
+    on_estimate = cfg["state"]["source"] == "estimate" and ESTIMATE_KEY not in target.outputs
     inputs_timing = dict(target.inputs)
     if on_estimate:
         inputs_timing[ESTIMATE_KEY] = (1.0 / cfg["rates"]["control_hz"], cfg["latency"]["state"])
