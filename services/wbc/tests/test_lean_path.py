@@ -22,13 +22,20 @@ from sbip.robot_model import build_robot_model
 
 
 def _trot_run(
-    robot_name: str, kind: str, ticks: int, early: float, backend: str = "piqp", tight=False
+    robot_name: str,
+    kind: str,
+    ticks: int,
+    early: float,
+    backend: str = "piqp",
+    tight=False,
+    terrain: str | None = None,
 ):
     """Lean and reference tickers side by side on a scripted trot of the controller's own
     model (the plant follows the lean ticker; both see the same states). ``tight``: the
-    reference's piqp tolerances 1000x tighter than the defaults."""
+    reference's piqp tolerances 1000x tighter than the defaults; ``terrain``: the preset
+    whose kp, kd the WBC takes (default: the robot's)."""
     over = {"kind": kind, "early_contact_phase": early, "qp_backend": backend}
-    cfg = resolve(robot_name, overrides={"wbc": over})
+    cfg = resolve(robot_name, terrain, overrides={"wbc": over})
     robot = build_robot_model(cfg["robot"])
     lean, ref = WbcTicker(cfg, robot), WbcTicker(cfg, robot, reference=True)
     if tight:
@@ -90,6 +97,26 @@ def test_compiled_tick_agrees_with_the_reference(robot_name, kind, early):
     assert np.median(rel) < 1e-8
     assert np.percentile(rel, 90) < 1e-6
     assert max(rel) < 1e-2
+
+
+@pytest.mark.xfail(
+    strict=True,
+    raises=AssertionError,
+    reason="open bug: the compiled HQP and piqp end the soft WBC's tracking level on rigid "
+    "ground (kp 1e6) at points up to ~90 N m apart in tau with no freedom left below it; "
+    "closed loop SC+SP's CoT doubles (docs/RESULTS.md, Reproduction status)",
+)
+def test_compiled_tick_agrees_with_the_reference_soft_wbc_on_rigid_ground():
+    """The regime the test above does not cover: measured max |dtau| 91 N m on 8 of 240
+    ticks, the first at tick 1 (median 4e-7). When the compiled path is mended this
+    passes and the strict xfail says so."""
+    dtau = [
+        np.abs(a["tau"] - b["tau"]).max()
+        for _, _, a, b in _trot_run(
+            "anymal_c", "soft", 120, 0.5, "compiled", tight=True, terrain="rigid"
+        )
+    ]
+    assert max(dtau) < 1e-2 * 80.0  # 1 % of the torque limit
 
 
 def test_plan_cursor_equals_reference_at():
