@@ -155,9 +155,6 @@ def _cross_checks(cfg: dict[str, Any]) -> None:
     for key in ("vx", "vy", "yaw_rate", "start_time", "ramp_step"):
         if not math.isfinite(cfg["command"][key]):
             raise ConfigError(f"command.{key} must be a finite number, got {cfg['command'][key]}")
-    sim = cfg["sim"]
-    if sim["realtime_batch_steps"] > sim["realtime_max_catchup"]:
-        raise ConfigError("sim.realtime_batch_steps must be <= sim.realtime_max_catchup")
     if not cfg["backend"]["base_measured"] and cfg["state"]["source"] != "estimate":
         raise ConfigError(
             "backend.base_measured = false (no motion capture): the controllers need "

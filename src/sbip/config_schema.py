@@ -271,9 +271,6 @@ class Sim(Section, kw_only=True):
             "spin: on 2 cores a spinning emulator takes the controllers' CPU)"
         ),
     ] = 0.0
-    realtime_batch_steps: Annotated[
-        PosInt, doc("realtime: physics steps per wake-up at least (fewer wake-ups, less CPU)")
-    ] = 2
     realtime_publish_tolerance: Annotated[
         NonNeg, doc("[s] realtime: a state published later than this counts its period missed")
     ] = 0.001

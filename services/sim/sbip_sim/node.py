@@ -11,12 +11,15 @@ mode. No command within ``timeouts.lockstep_wait`` seconds (wall) ends the run w
 code 3. The run stops after the state at ``duration`` has been published.
 
 Realtime: physics steps on its own schedule of absolute deadlines (step k starts at
-start + k dt, wall); the latest command is held (zero-order hold). The node sleeps to
-``sim.realtime_spin_s`` before a deadline and spins the rest. After a late wake-up it
-catches up by running the due steps in one batch, at most ``sim.realtime_max_catchup``
-steps per wake-up; steps beyond that are dropped (the schedule shifts, sim time falls
-behind wall time) and counted. ``deadline_misses`` on ``sim/status`` counts the control
-periods with late steps plus the periods dropped; the note has both counts. The latency
+start + k dt, wall); the latest command is held (zero-order hold). The node wakes at the
+deadline of the next state and when a command arrives (sleeping, with the last
+``sim.realtime_spin_s`` spun), runs every step whose start time has passed with the command
+held until then, and takes the new one for the steps after it: physics never runs ahead
+of the wall clock, and a control period costs two wake-ups, not one per step. At most
+``sim.realtime_max_catchup`` steps run per wake-up; steps beyond that are dropped (the
+schedule shifts, sim time falls behind wall time) and counted. ``deadline_misses`` on
+``sim/status`` counts the control periods whose state went out late plus the periods
+dropped; the note has both counts and the worst lag of physics behind its schedule. The latency
 of every command applied (wall time from publishing the ``robot/state`` stamped S to
 receiving the command whose input_stamp is S) goes into the status' latency figures;
 the note has its maximum. A command older than ``timeouts.command`` (sim time since the
@@ -193,14 +196,14 @@ class SimNode:
         sim = cfg["sim"]
         self.max_catchup = int(sim["realtime_max_catchup"])
         self.spin_s = float(sim["realtime_spin_s"])
-        self.batch_steps = int(sim["realtime_batch_steps"])
         self.publish_tolerance = float(sim["realtime_publish_tolerance"])
         self.truth_every = int(sim["truth_every"])
         self._truth_sent = True  # the flags start clear
         # Realtime bookkeeping: publish wall time [ns, time.time_ns like the bus's receive
         # stamps] of the last states by stamp, and the overrun counters.
         self.published_ns: collections.OrderedDict[int, int] = collections.OrderedDict()
-        self.late_steps = 0
+        self.lag_max_s = 0.0  # physics behind its wall schedule at a wake-up, worst
+        self.command_wakeups = 0
         self.late_periods = 0
         self.dropped_steps = 0
         self.latency_max_s = 0.0
@@ -246,8 +249,9 @@ class SimNode:
         rt = ""
         if node.mode == "realtime":
             rt = (
-                f"realtime: {self.late_steps} late steps in {self.late_periods} periods, "
-                f"{self.dropped_steps} steps dropped, state->command max "
+                f"realtime: {self.late_periods} periods late, {self.dropped_steps} steps "
+                f"dropped, physics lag max {1e3 * self.lag_max_s:.2f} ms, "
+                f"{self.command_wakeups} wake-ups on a command, state->command max "
                 f"{1e3 * self.latency_max_s:.2f} ms"
             )
         if safe:
@@ -305,6 +309,10 @@ class SimNode:
             self._report(info["safe_mode"], reason or info["reason"])
 
     def run_realtime(self) -> None:
+        """Physics on a schedule of absolute deadlines (step k starts at start + k dt), run
+        in bursts: the node wakes at a state's deadline or when a command arrives, runs
+        every step whose start time has passed with the command held until then, and takes
+        the new command for the steps that follow (see ``_wait_for_event``)."""
         em, node = self.em, self.node
         period_s = self.period_ns / NS_PER_S
         steps_per_period = self.period_ns // em.dt_ns
@@ -314,6 +322,7 @@ class SimNode:
         busy = 0.0  # compute time of the current control period (sleeps excluded) [s]
         latency: float | None = None
         last_tick: int | None = None
+        held: tuple[dict | None, int | None] = (None, None)  # (command, its stamp)
         while not node.stop_event.is_set():
             t_ns = em.time_ns
             t0 = clock()
@@ -344,24 +353,57 @@ class SimNode:
                 start += dropped * em.dt
                 due = self.max_catchup
             if due >= 1:
-                to_tick = steps_per_period - (done % steps_per_period)
-                # At least realtime_batch_steps per wake-up (never past the next state):
-                # fewer wake-ups cost less CPU; physics runs at most that far ahead.
-                batch = min(max(due, self.batch_steps), to_tick)
-                if due > 1:  # steps starting more than a step after their start time
-                    self.late_steps += min(batch, due - 1)
-                msg, reason = self._fresh_command(t_ns)
-                if msg is not None and self.commands.latest_stamp != self._applied_stamp:
-                    latency = self._command_latency()
+                # The steps that started before this wake-up, with the command held until
+                # it (a command that arrived during them applies from the next step on),
+                # never past the next state.
+                batch = min(due, steps_per_period - (done % steps_per_period))
+                self.lag_max_s = max(self.lag_max_s, t0 - (start + done * em.dt))
+                msg, reason = self._held_command(held, t_ns)
                 first = done % steps_per_period == 0
                 clear = first and self._new_flag_period()
                 info = em.step_control(command_fields(msg), batch * em.dt, clear_flags=clear)
                 if first:
                     self._report(info["safe_mode"], reason or info["reason"])
-                busy += clock() - t0
-                continue
+            # A command that arrived before now applies from the next step on.
+            with self.commands.cond:
+                newest = (self.commands.latest, self.commands.latest_stamp)
+            if newest[1] != held[1]:
+                held = newest
+                latency = self._command_latency()
             busy += clock() - t0
-            self._sleep_until(start + done * em.dt)
+            if due >= 1:
+                continue
+            next_state = start + (steps_per_period - done % steps_per_period + done) * em.dt
+            self._wait_for_event(next_state, held[1])
+
+    def _held_command(
+        self, held: tuple[dict | None, int | None], t_ns: int
+    ) -> tuple[dict | None, str | None]:
+        """The held command if it is still fresh at robot time ``t_ns``."""
+        msg, stamp = held
+        if msg is None or stamp is None:
+            return None, "no command received yet"
+        age = t_ns - stamp
+        if age < 0 or age > self.timeout_ns:  # (ahead of robot time is refused on arrival)
+            return None, f"latest command is {age / 1e6:.0f} ms old (> {self.timeout_ns / 1e6:.0f})"
+        return msg, None
+
+    def _wait_for_event(self, deadline: float, held_stamp: int | None) -> None:
+        """Sleep until ``deadline`` (perf_counter; the last ``spin_s`` spun) or until a
+        command newer than ``held_stamp`` arrives: two wake-ups per control period
+        instead of one per physics step, and no physics run ahead of the wall clock."""
+        cmds = self.commands
+        with cmds.cond:
+            while cmds.latest_stamp == held_stamp:
+                left = deadline - time.perf_counter() - self.spin_s
+                if left <= 0:
+                    break
+                cmds.cond.wait(left)
+            else:
+                self.command_wakeups += 1
+                return
+        while time.perf_counter() < deadline:
+            pass
 
     def _command_latency(self) -> float | None:
         """Latency of the newest command (first application): receive - state publish."""
@@ -374,24 +416,6 @@ class SimNode:
         latency = (recv_ns - published) / NS_PER_S
         self.latency_max_s = max(self.latency_max_s, latency)
         return latency
-
-    def _sleep_until(self, deadline: float) -> None:
-        """Sleep to ``spin_s`` before ``deadline`` (perf_counter), then spin."""
-        left = deadline - time.perf_counter() - self.spin_s
-        if left > 0:
-            time.sleep(left)
-        while time.perf_counter() < deadline:
-            pass
-
-    def _fresh_command(self, t_ns: int) -> tuple[dict | None, str | None]:
-        with self.commands.cond:
-            msg, stamp = self.commands.latest, self.commands.latest_stamp
-        if msg is None:
-            return None, "no command received yet"
-        age = t_ns - stamp
-        if age < 0 or age > self.timeout_ns:  # (ahead of robot time is refused on arrival)
-            return None, f"latest command is {age / 1e6:.0f} ms old (> {self.timeout_ns / 1e6:.0f})"
-        return msg, None
 
 
 def _plan_listener(render: Any):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import queue
+import re
 import subprocess
 import threading
 import time
@@ -243,6 +244,10 @@ def test_realtime_holds_the_last_command_then_times_out(base_port):
     assert after and all(after)  # stale command: joint damping
     final = [s for s in status if not s["alive"]]
     assert final and "safe mode" in final[-1]["note"] and "old" in final[-1]["note"]
+    # The emulator woke for the commands (it sleeps to the next state's deadline or to a
+    # command's arrival, whichever comes first), not only at the states' deadlines.
+    woken = re.search(r"(\d+) wake-ups on a command", final[-1]["note"])
+    assert woken and int(woken.group(1)) >= k // 2, final[-1]["note"]
 
 
 def test_lockstep_without_commands_exits_with_timeout(base_port, tmp_path):
