@@ -275,6 +275,7 @@ class HierarchicalQP:
             adds sigma only on the null space of A_p Z, where (32) would be singular: Q
             is positive definite as (32) wants, the tasks are solved exactly (the
             sigma -> 0 limit), and the leftover freedom still gets the minimum norm.
+            Both backends solve either rule.
         rank_tol: singular values below rank_tol * max singular value count as zero when
             computing null spaces.
         feas_tol: absolute tolerance added to carried inequality bounds (35) so that the
@@ -431,8 +432,8 @@ class HierarchicalQP:
         :func:`sbip_wbc.hqp_reference.solve_reference` (bit for bit), without its per-tick
         overhead: the first level's identity basis and zero start are not multiplied out,
         the carried-row buffers are reused across solves, and the LAPACK kernels are called
-        without numpy's per-call wrappers. The projector method and full regularisation
-        (tests only) run the reference.
+        without numpy's per-call wrappers. The projector method (tests only), and full
+        regularisation with the piqp backend, run the reference.
 
         Args:
             levels: the priority levels; all share the variable dimension n.
@@ -444,7 +445,9 @@ class HierarchicalQP:
         Returns:
             A Solution; never raises on infeasibility or solver failure.
         """
-        if self.method == "projector" or self.regularization == "full":
+        if self.method == "projector" or (
+            self.regularization == "full" and self.backend != "compiled"
+        ):
             from sbip_wbc.hqp_reference import solve_reference  # tests only
 
             return solve_reference(self, levels, n, check)
@@ -492,6 +495,7 @@ class HierarchicalQP:
             packed.upper,
             packed.ca,
             self.sigma,
+            self.regularization == "full",
             self.feas_tol,
             self.rank_tol,
             self.active_tol,

@@ -560,6 +560,7 @@ def hqp_solve(
     hi_all,
     ca,
     sigma,
+    full_reg,
     tol,
     rank_tol,
     active_tol,
@@ -652,10 +653,33 @@ def hqp_solve(
                         dmax = max(dmax, L[j, j])
                     if dmin > 1e-3 * dmax:
                         have_H = True
-                        H = Hn
                         rank = r
-                        z_unc = _chol_solve(L, _tmatvec(AB, res))
-            if not have_H:
+                        if full_reg:  # (32) as printed: sigma on the whole Hessian
+                            H = Hn.copy()
+                            for j in range(r):
+                                H[j, j] += sigma
+                            z_unc = _chol_solve(_cholesky(H), _tmatvec(AB, res))
+                        else:
+                            H = Hn
+                            z_unc = _chol_solve(L, _tmatvec(AB, res))
+            if not have_H and full_reg:
+                # The reference's filtered SVD: z = V s / (s^2 + sigma) U' res, so a
+                # direction the task barely sees (s^2 << sigma) is not moved along.
+                U, sv, Vt = np.linalg.svd(AB)
+                k = sv.size
+                smax = sv[0] if k else 0.0
+                floor = rank_tol * max(smax, 1e-300)
+                rank = 0
+                for j in range(k):
+                    if sv[j] > floor:
+                        rank += 1
+                w = _tmatvec(U[:, :k].copy(), res)
+                for j in range(k):
+                    w[j] *= sv[j] / (sv[j] * sv[j] + sigma)
+                z_unc = _tmatvec(Vt[:k].copy(), w)
+                Qn = Vt[rank:].T.copy()
+                have_null = True
+            elif not have_H:
                 Q, R, perm = _qr_pivot(AB.T.copy())
                 rank = _rank(R, rank_tol)
                 z_unc = _min_norm_ls(Q, R, perm, rank, res)
@@ -741,7 +765,11 @@ def hqp_solve(
                     mode = M_HARD
                     found = True
             if not found and ok_c and not have_H:
-                if me:
+                if me and full_reg:
+                    H = _gram(AB)
+                    for a in range(r):
+                        H[a, a] += sigma
+                elif me:
                     H = _gram(AB)
                     kn = Qn.shape[1]
                     for a in range(r):

@@ -29,12 +29,19 @@ def _trot_run(
     backend: str = "piqp",
     tight=False,
     terrain: str | None = None,
+    regularization: str = "null",
 ):
     """Lean and reference tickers side by side on a scripted trot of the controller's own
     model (the plant follows the lean ticker; both see the same states). ``tight``: the
     reference's piqp tolerances 1000x tighter than the defaults; ``terrain``: the preset
-    whose kp, kd the WBC takes (default: the robot's)."""
-    over = {"kind": kind, "early_contact_phase": early, "qp_backend": backend}
+    whose kp, kd the WBC takes (default: the robot's); ``regularization``: sigma of (32)
+    on the null space only or on the whole reduced Hessian ("full")."""
+    over = {
+        "kind": kind,
+        "early_contact_phase": early,
+        "qp_backend": backend,
+        "regularization": regularization,
+    }
     cfg = resolve(robot_name, terrain, overrides={"wbc": over})
     robot = build_robot_model(cfg["robot"])
     lean, ref = WbcTicker(cfg, robot), WbcTicker(cfg, robot, reference=True)
@@ -102,14 +109,16 @@ def test_compiled_tick_agrees_with_the_reference(robot_name, kind, early):
 @pytest.mark.xfail(
     strict=True,
     raises=AssertionError,
-    reason="open bug: the compiled HQP and piqp end the soft WBC's tracking level on rigid "
-    "ground (kp 1e6) at points up to ~90 N m apart in tau with no freedom left below it; "
-    "closed loop SC+SP's CoT doubles (docs/RESULTS.md, Reproduction status)",
+    reason="the default sigma on the null space only leaves the soft WBC's tracking level "
+    "ill-posed on rigid ground (kp 1e6): an internal force between the two stance feet moves "
+    "the tracking residual by ~1e-12 per N, so each solver picks its own point along it "
+    "(piqp at two tolerances disagrees too); (32) as printed is well posed (next test)",
 )
 def test_compiled_tick_agrees_with_the_reference_soft_wbc_on_rigid_ground():
-    """The regime the test above does not cover: measured max |dtau| 91 N m on 8 of 240
-    ticks, the first at tick 1 (median 4e-7). When the compiled path is mended this
-    passes and the strict xfail says so."""
+    """The regime the test above does not cover: measured max |dtau| 36-91 N m on a few of
+    120 ticks (median 1e-5), and 38 N m between piqp at its default and at 1000x tighter
+    tolerances. When the null-space rule is mended this passes and the strict xfail says
+    so."""
     dtau = [
         np.abs(a["tau"] - b["tau"]).max()
         for _, _, a, b in _trot_run(
@@ -117,6 +126,27 @@ def test_compiled_tick_agrees_with_the_reference_soft_wbc_on_rigid_ground():
         )
     ]
     assert max(dtau) < 1e-2 * 80.0  # 1 % of the torque limit
+
+
+@pytest.mark.parametrize(
+    ("robot_name", "terrain"),
+    [("anymal_c", "rigid"), ("solo12", "rigid"), ("anymal_c", None), ("solo12", None)],
+)
+def test_compiled_full_regularisation_agrees_with_the_reference(robot_name, terrain):
+    """(32) as printed (sigma on the whole reduced Hessian, ``wbc.regularization =
+    "full"``): every level is strictly convex, so the compiled HQP (filtered SVD where the
+    normal equations are ill-conditioned) and the reference (tight piqp) end at one point,
+    on rigid ground too. Measured max |dtau| 3e-11 (SOLO12 rigid) to 3.2e-5 N m (SOLO12
+    soft) over 120 closed-loop soft trot ticks."""
+    worst = 0.0
+    for lean, ref, a, b in _trot_run(
+        robot_name, "soft", 120, 0.5, "compiled", tight=True, terrain=terrain,
+        regularization="full",
+    ):  # fmt: skip
+        assert lean.last.found and ref.last.found
+        worst = max(worst, np.abs(a["tau"] - b["tau"]).max())
+    assert lean.wbc.hqp.fallbacks == 0
+    assert worst < 1e-3  # N m
 
 
 def test_plan_cursor_equals_reference_at():
