@@ -1,5 +1,6 @@
 """Real Zenoh sessions between real processes; real MCAP files read back with mcap."""
 
+import contextlib
 import json
 import signal
 import subprocess
@@ -15,6 +16,22 @@ from sbip.mcap_io import read_messages
 from sbip.messages import encode, make_header
 from sbip.testing import cmd_vel_payload as cmd_vel
 from sbip.testing import sbip_cmd, start_recorder, wait_alive
+
+
+@contextlib.contextmanager
+def recording(tmp_path, base_port, *flags):
+    """A recorder process (namespace sbip, ``flags`` for ``sbip service recorder``) and a
+    tester bus connected to it, once the recorder is up: (process, path, bus). At exit the
+    bus closes and a recorder still running is killed."""
+    proc, path = start_recorder(tmp_path, base_port, "sbip", *flags)
+    bus = Bus(BusSettings("sbip", (), (f"tcp/127.0.0.1:{base_port + 4}",)), "tester")
+    try:
+        wait_alive(bus, "recorder")
+        yield proc, path, bus
+    finally:
+        bus.close()
+        if proc.poll() is None:
+            proc.kill()
 
 
 def test_namespaces_do_not_see_each_other(base_port):
@@ -58,11 +75,7 @@ def test_namespaces_do_not_see_each_other(base_port):
 
 
 def test_recorder_clean_shutdown_writes_summary(tmp_path, base_port):
-    proc, path = start_recorder(tmp_path, base_port)
-
-    bus = Bus(BusSettings("sbip", (), (f"tcp/127.0.0.1:{base_port + 4}",)), "tester")
-    try:
-        wait_alive(bus, "recorder")
+    with recording(tmp_path, base_port) as (proc, path, bus):
         for i in range(500):
             bus.publish("operator/cmd_vel", cmd_vel(i))
         bus.publish("operator/cmd_vel", b"garbage that is not msgpack")
@@ -85,9 +98,6 @@ def test_recorder_clean_shutdown_writes_summary(tmp_path, base_port):
         time.sleep(1.0)
         proc.send_signal(signal.SIGINT)
         proc.wait(timeout=20)
-    finally:
-        bus.close()
-        proc.kill()
     assert proc.returncode == 0, proc.stdout.read()
     with path.open("rb") as f:
         reader = make_reader(f, validate_crcs=True)
@@ -149,10 +159,7 @@ def test_recorder_writes_the_tail_that_arrives_after_its_stop(tmp_path, base_por
     drain (10 ms) and lose the bursts."""
     from sbip.node import TickStats
 
-    proc, path = start_recorder(tmp_path, base_port, "sbip", "--expect", "wbc")
-    bus = Bus(BusSettings("sbip", (), (f"tcp/127.0.0.1:{base_port + 4}",)), "tester")
-    try:
-        wait_alive(bus, "recorder")
+    with recording(tmp_path, base_port, "--expect", "wbc") as (proc, path, bus):
         for i in range(100):
             bus.publish("operator/cmd_vel", cmd_vel(i))
         time.sleep(0.5)
@@ -171,9 +178,6 @@ def test_recorder_writes_the_tail_that_arrives_after_its_stop(tmp_path, base_por
         }  # fmt: skip
         bus.publish("wbc/status", encode("status", final))
         proc.wait(timeout=20)
-    finally:
-        bus.close()
-        proc.kill()
     assert proc.returncode == 0, proc.stdout.read()
     assert [r.stamp for r in read_messages(path, {"operator/cmd_vel"})] == [
         i * 1000 for i in range(250)
@@ -185,17 +189,12 @@ def test_recorder_writes_the_tail_that_arrives_after_its_stop(tmp_path, base_por
 
 
 def test_recorder_sigkill_leaves_readable_file(tmp_path, base_port):
-    proc, path = start_recorder(tmp_path, base_port)
-    bus = Bus(BusSettings("sbip", (), (f"tcp/127.0.0.1:{base_port + 4}",)), "tester")
-    try:
-        wait_alive(bus, "recorder")
+    with recording(tmp_path, base_port) as (proc, path, bus):
         for i in range(300):
             bus.publish("operator/cmd_vel", cmd_vel(i))
         time.sleep(1.5)  # longer than the recorder's flush period
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=10)
-    finally:
-        bus.close()
     # The file has no summary or footer: the streaming reader yields every flushed chunk
     # and then reports the cut-off end.
     stamps = []
@@ -218,17 +217,12 @@ def test_bad_flags_fail_before_start():
 
 
 def test_recover_makes_a_cut_recording_readable_by_the_indexed_reader(tmp_path, base_port):
-    proc, path = start_recorder(tmp_path, base_port)
-    bus = Bus(BusSettings("sbip", (), (f"tcp/127.0.0.1:{base_port + 4}",)), "tester")
-    try:
-        wait_alive(bus, "recorder")
+    with recording(tmp_path, base_port) as (proc, path, bus):
         for i in range(200):
             bus.publish("operator/cmd_vel", cmd_vel(i))
         time.sleep(1.0)
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=10)
-    finally:
-        bus.close()
     with path.open("rb") as f, pytest.raises(McapError):
         list(make_reader(f).iter_messages())  # what a user meets without recover
     out = tmp_path / "fixed.mcap"
@@ -258,3 +252,31 @@ def test_recover_refuses_missing_or_foreign_files(tmp_path, content):
     )
     assert done.returncode == 2 and done.stderr.count("\n") == 1
     assert "sbip recover:" in done.stderr and not (tmp_path / "out.mcap").exists()
+
+
+def test_realtime_recording_names_the_messages_it_missed(tmp_path, base_port):
+    """A publisher's final status counts more messages than reached the recorder: in
+    realtime the recorder still exits 0, and the file's count check (what ``sbip up``
+    prints after a realtime run) names the key, recorded vs counted."""
+    from sbip.launcher import missed_messages
+    from sbip.node import TickStats
+
+    flags = ("--mode", "realtime", "--expect", "wbc")
+    with recording(tmp_path, base_port, *flags) as (proc, path, bus):
+        for i in range(40):
+            bus.publish("operator/cmd_vel", cmd_vel(i))
+        time.sleep(0.5)
+        final = {
+            "header": make_header("status", time.time_ns(), 0),
+            "service": "wbc", "alive": False, "mode": "realtime", "state": "done",
+            "ticks": 0, "deadline_misses": 0, "rejected": {}, "subscribed": {}, "note": "",
+            "published": {"operator/cmd_vel": 45, "wbc/status": 1}, "cpu_s": 0.0,
+            **TickStats().summary(),
+        }  # fmt: skip
+        bus.publish("wbc/status", encode("status", final))
+        time.sleep(0.3)
+        proc.send_signal(signal.SIGINT)
+        proc.wait(timeout=20)
+    assert proc.returncode == 0, proc.stdout.read()
+    assert missed_messages(path) == ["operator/cmd_vel: recorded 40, publishers counted 45"]
+    assert missed_messages(tmp_path / "absent.mcap") == []

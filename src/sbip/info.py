@@ -160,7 +160,7 @@ def format_info(r: dict[str, Any]) -> str:
         lines.append(
             f"Recorder:   segment {r['segment'] or 0}; rejected {rec.get('rejected', '?')}, "
             f"oversize {rec.get('oversize', '?')}, dropped {rec.get('dropped_queue_full', '?')}, "
-            f"lockstep gaps {rec.get('gaps', '?')}"
+            f"missed (recorded vs publishers' counts) {rec.get('gaps', '?')}"
         )
     lines.append("Channels:")
     width = max([len(c["topic"]) for c in r["channels"]] + [5])

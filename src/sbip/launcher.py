@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import json
 import os
 import signal
 import subprocess
@@ -186,6 +187,17 @@ def _last_line(log_dir: Path | None, name: str) -> str:
         return ""
     lines = [ln for ln in (log_dir / f"{name}.log").read_text().splitlines() if ln.strip()]
     return lines[-1].strip()[:300] if lines else ""
+
+
+def missed_messages(path: Path) -> list[str]:
+    """The recorder's count check (metadata ``recording.gaps``): per key, recorded vs what
+    its publishers counted; empty when nothing is missing or the file has no summary."""
+    from sbip.mcap_io import read_metadata
+
+    if not path.is_file():
+        return []
+    raw = read_metadata(path).get("recording", {}).get("gaps")
+    return list(json.loads(raw)) if raw else []
 
 
 def recording_gaps(segments: list[Path]) -> list[str]:
@@ -382,6 +394,11 @@ def run_stack(
             gaps = recording_gaps(segments)
             print("sbip up: recording gaps: " + "; ".join(gaps), file=sys.stderr)
             failed.append(f"recorder (restarted {len(segments) - 1}x: {'; '.join(gaps)})")
+        missed = missed_messages(segments[-1])
+        if missed:
+            # (lockstep fails the recorder on a gap above; in realtime the run stands
+            # but the user is told what the file lacks)
+            print("sbip up: the recording misses messages: " + "; ".join(missed), file=sys.stderr)
         if failed:
             print("sbip up: failed: " + ", ".join(failed), file=sys.stderr)
             if log_dir is not None:

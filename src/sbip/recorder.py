@@ -277,6 +277,9 @@ def run(
             for gap in gaps:
                 log.error("recorder: lockstep gap: %s", gap)
             code = 4
+        else:
+            for gap in gaps:
+                log.warning("recorder: missed messages: %s", gap)
         missing = sorted(set(expect or []) - {k for k, v in statuses.items() if not v.get("alive")})
         sink.add_metadata(
             "recording",
