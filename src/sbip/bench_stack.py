@@ -110,7 +110,7 @@ def stack_figures(record: str | Path, cfg: dict[str, Any], launched_ns: int) -> 
     latency, source = _pct(np.array(latencies)), "recorder receive times"
     sim = services.get("sim")
     if cfg["mode"] == "realtime":
-        latency, source = {"p50": float("nan"), "p99": float("nan"), "max": float("nan")}, "none"
+        latency, source = _pct(np.array([])), "none"
         if sim is not None and sim["latency_us"]["p50"]:
             latency, source = dict(sim["latency_us"]), "backend"
     recording = read_metadata(record).get("recording", {})

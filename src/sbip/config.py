@@ -118,7 +118,7 @@ def _fields(model: type) -> dict[str, Any]:
 def schema_default(section: str, key: str) -> Any:
     """The schema's default of ``[section] key``, for a recording made before the key
     existed (its recorded config lacks it); KeyError if the key has no default."""
-    model = typing.get_type_hints(Config)[section]
+    model = _fields(Config)[section]
     for f in msgspec.structs.fields(model):
         if f.name == key and f.default is not msgspec.NODEFAULT:
             return copy.deepcopy(f.default)

@@ -373,11 +373,14 @@ class Emulator:
             self.base_contact = True
         status = flags[kernels.F_STATUS]
         if status == kernels.STATUS_DIVERGED:
-            raise SimulationDivergedError(
-                f"state diverged (non-finite or >= 1e10) at t = {self.time:.4f} s"
-            )
+            raise self._diverged()
         if status == kernels.STATUS_SINGULAR:
             raise np.linalg.LinAlgError("Singular matrix")
+
+    def _diverged(self) -> SimulationDivergedError:
+        return SimulationDivergedError(
+            f"state diverged (non-finite or >= {kernels.MAX_STATE:.0e}) at t = {self.time:.4f} s"
+        )
 
     def physics_step(self) -> None:
         """One physics step with the loaded drive command: the numpy reference."""
@@ -409,9 +412,7 @@ class Emulator:
             not (np.abs(d.qpos) < kernels.MAX_STATE).all()
             or not (np.abs(d.qvel) < kernels.MAX_STATE).all()
         ):
-            raise SimulationDivergedError(
-                f"state diverged (non-finite or >= 1e10) at t = {self.time:.4f} s"
-            )
+            raise self._diverged()
         # The only MuJoCo contacts are base box / floor (feet and legs do not collide);
         # leg contact is checked geometrically once per control period.
         if d.ncon:
