@@ -330,3 +330,23 @@ def test_regress_reproduces_the_state_estimate_golden(service, tolerances):
     assert result.ok, [f.as_dict() for f in result.failures] + result.notes
     assert result.ticks == result.compared == TICKS.get(service, 401)
     assert max(f.max_abs for f in result.fields) <= 1e-9
+
+
+def test_a_key_retired_since_the_recording_is_ignored_with_a_note(tmp_path, tolerances):
+    """A recorded config was valid when it was recorded: a key today's schema lacks was
+    retired since, so regress drops it (and says so) instead of refusing the file."""
+    from sbip.regress_config import recording_config
+    from sbip.testing import rewrite_without
+
+    src = golden("anymal_soft")
+    cfg = recorded_config(src)
+    cfg["sim"]["a_retired_key"] = 3
+    old = tmp_path / "old.mcap"
+    rewrite_without(src, old, set(), config=cfg)
+    notes: list[str] = []
+    resolved = recording_config(old, {}, notes)
+    assert "a_retired_key" not in resolved["sim"]
+    retired = [n for n in notes if n.startswith("retired since the recording, ignored: ")]
+    assert len(retired) == 1 and "sim.a_retired_key" in retired[0].split(": ")[1].split(", ")
+    result = run_regress(old, "wbc", tolerances)
+    assert result.ok, [f.as_dict() for f in result.failures] + result.notes

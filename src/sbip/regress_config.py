@@ -3,6 +3,7 @@ to, the tolerance file, and a resolved config written back as TOML (``--live``).
 
 from __future__ import annotations
 
+import copy
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -105,6 +106,18 @@ def _absent_keys(base: dict[str, Any], cfg: dict[str, Any], prefix: str = "") ->
     return out
 
 
+def _without(cfg: dict[str, Any], dotted: list[str]) -> dict[str, Any]:
+    """A copy of ``cfg`` without the ``dotted`` keys (``section.key``)."""
+    out = copy.deepcopy(cfg)
+    for name in dotted:
+        *path, last = name.split(".")
+        node = out
+        for part in path:
+            node = node[part]
+        del node[last]
+    return out
+
+
 def recording_config(
     path: str | Path, overrides: dict[str, Any], notes: list[str] | None = None
 ) -> dict[str, Any]:
@@ -124,6 +137,13 @@ def recording_config(
     absent = _absent_keys(base, recorded)
     if absent and notes is not None:
         notes.append(f"not in the recorded config, today's defaults used: {', '.join(absent)}")
+    # A recorded config was validated when it was recorded: a key today's config lacks was
+    # retired since (e.g. sim.realtime_batch_steps), not mistyped.
+    retired = _absent_keys(recorded, base) if base else []
+    if retired:
+        recorded = _without(recorded, retired)
+        if notes is not None:
+            notes.append(f"retired since the recording, ignored: {', '.join(retired)}")
     cfg = apply_overrides(deep_merge(base, recorded), overrides)
     if cfg["mode"] != "lockstep":
         raise ConfigError(f"{path}: a {cfg['mode']} recording: regress needs lockstep")
