@@ -172,6 +172,11 @@ ABLATIONS = {
         "with the feet, without the estimator's filter or any penetration term) instead "
         "of the undeformed initial plane",
     ),
+    "ablation_wbc_full_regularization": (
+        "config/ablations/wbc_full_regularization.toml",
+        "sigma of (32) on the whole reduced Hessian, as printed (`wbc.regularization = "
+        '"full"`), instead of on the task null space only',
+    ),
 }
 
 
