@@ -61,9 +61,6 @@ x-service: &service
     - ./config:/sbip/config:ro
   restart: "no"
   stop_grace_period: 30s
-  # The engine's init (tini) as PID 1: it forwards the stop signal to the service and
-  # reaps what exits under it (health checks and their children), so no zombies pile up.
-  init: true
 
 # Each check is `exec`ed: on its timeout the engine kills the check itself (a shell's
 # child would live on, and checks that outlive their timeout pile up under load). The

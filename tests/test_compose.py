@@ -553,7 +553,6 @@ def test_compose_up_walks_and_down_leaves_a_closed_recording(images, tmp_path, b
         assert list(info["NetworkSettings"]["Networks"]) == [f"{project}_bus"], name
         assert not info["HostConfig"]["PortBindings"], name
         assert not any(info["NetworkSettings"]["Ports"].values()), name
-        assert info["HostConfig"]["Init"] is True, name  # a reaper as PID 1
     assert networks[ROUTER]["listening"] == {("0.0.0.0", 7447)}
     for name in ("recorder", "estimator", "planner", "wbc"):
         assert networks[name]["listening"] == set(), name  # client mode: listens nowhere
