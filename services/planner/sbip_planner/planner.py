@@ -740,9 +740,12 @@ class MotionPlanner:
         yaw = np.empty(n)
         orient = self.kind == "soft" and p.orient_to_terrain
         normal = belief.normal
+        # (a copy: a decoded terrain's array is read-only, and a read-only argument would
+        # compile a second kernel signature at the first tick that passes one)
+        ground = np.array(belief.ground, dtype=float)
         kernels.fill_base(
             ts, stepping, s, u, w2, fp, float(t), float(inp.t_end), float(self._yaw_cmd),
-            float(inp.yaw_rate), belief.ground, float(belief.h_com),
+            float(inp.yaw_rate), ground, float(belief.h_com),
             normal if orient else self._z_axis, not orient, bp, bv, ba, quat, omega, yaw,
         )  # fmt: skip
         if orient:

@@ -168,3 +168,10 @@ def test_node_matches_the_core_in_lockstep() -> None:
     assert ref.failures == 1
     # the soft planner used the estimator's sinking plane
     assert got[(n_total - 2) * dt_ns]["base_position"][0, 2] < got[0]["base_position"][0, 2] - 0.05
+    # Decoded terrains are read-only arrays: none reached the compiled kernels (a second,
+    # read-only signature would compile at the first tick with a terrain, not at install).
+    from numba.core import types
+    from sbip_planner import kernels
+
+    for sig in kernels.fill_base.signatures:
+        assert all(a.mutable for a in sig if isinstance(a, types.Array)), sig

@@ -80,6 +80,8 @@ class StateTick:
         self.all_contact = np.ones(self.n_feet, dtype=bool)
         nj = robot_model.model.nv - 6
         self._gyro, self._accel = np.zeros(3), np.zeros(3)
+        self._normal = np.zeros(3)  # the terrain normal, copied: a decoded one is read-only
+        self._quat = np.zeros(4)
         self._joint_q, self._joint_v, self._tau = np.zeros(nj), np.zeros(nj), np.zeros(nj)
         self.last_stamp: int | None = None
         self.last: dict[str, Any] | None = None
@@ -125,7 +127,8 @@ class StateTick:
         joint_q[:] = state["q"][7:]
         joint_v[:] = state["v"][6:]
         tau[:] = state["tau_measured"]
-        imu_rotation = quat_to_matrix(np.asarray(state["imu_orientation"], dtype=float))
+        self._quat[:] = state["imu_orientation"]  # (writable: one kernel signature)
+        imu_rotation = quat_to_matrix(self._quat)
         scheduled = np.ascontiguousarray(scheduled, dtype=bool)
         ekf = self.filter
         try:
@@ -144,9 +147,11 @@ class StateTick:
                     x.rotation, x.rotation.T @ x.velocity, gyro, joint_q, joint_v, tau,
                     self._acceleration(state, x.rotation, x.rotation.T @ x.velocity, dt),
                 )  # fmt: skip
+                # (one argument type per kernel: a read-only array would compile a second
+                # signature at the first tick with a terrain estimate, seconds long)
+                self._normal[:] = normal
                 est = ekf.step(
-                    dt, gyro, accel, imu_rotation, feet, scheduled,
-                    np.ascontiguousarray(normal, dtype=float), kp, kd,
+                    dt, gyro, accel, imu_rotation, feet, scheduled, self._normal, kp, kd,
                 )  # fmt: skip
         except (ValueError, np.linalg.LinAlgError) as exc:
             self._fail("robot/state", f"state filter step failed: {exc}")

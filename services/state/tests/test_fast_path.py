@@ -74,6 +74,15 @@ def test_lean_tick_matches_the_reference_on_the_golden(monkeypatch) -> None:
     assert max(pair.worst.values()) <= TOL, pair.worst
     # the run exercised the filter: feet swung and sank
     assert pair.lean.filter.delta.max() > 1e-3
+    # Decoded inputs are read-only arrays (the terrain normal here): none may reach the
+    # kernel, whose read-only signature would compile at the first tick that passes one
+    # (measured 30+ s in CI: a lockstep timeout), not at install.
+    from numba.core import types
+    from sbip_state import kernels
+
+    for kernel in (kernels.ekf_step, kernels.quat_to_matrix):
+        for sig in kernel.signatures:
+            assert all(a.mutable for a in sig if isinstance(a, types.Array)), sig
 
 
 CASES = {
