@@ -34,6 +34,21 @@ def recording(tmp_path, base_port, *flags):
             proc.kill()
 
 
+def final_wbc_status(cmd_vel_published: int) -> bytes:
+    """The final status a wbc that published ``cmd_vel_published`` operator/cmd_vel
+    messages sends (the recorder's end marker and count check)."""
+    from sbip.node import TickStats
+
+    final = {
+        "header": make_header("status", time.time_ns(), 0),
+        "service": "wbc", "alive": False, "mode": "realtime", "state": "done",
+        "ticks": 0, "deadline_misses": 0, "rejected": {}, "subscribed": {}, "note": "",
+        "published": {"operator/cmd_vel": cmd_vel_published, "wbc/status": 1}, "cpu_s": 0.0,
+        **TickStats().summary(),
+    }  # fmt: skip
+    return encode("status", final)
+
+
 def test_namespaces_do_not_see_each_other(base_port):
     # Both stacks' publishers are peers of one Zenoh network (the echo tool connects to
     # both); only the namespace keeps them apart.
@@ -157,8 +172,6 @@ def test_recorder_writes_the_tail_that_arrives_after_its_stop(tmp_path, base_por
     publisher's final status. The recorder writes on until that status is in
     (recorder.stop_quiet_s), so nothing sent is lost; it used to close at the first empty
     drain (10 ms) and lose the bursts."""
-    from sbip.node import TickStats
-
     with recording(tmp_path, base_port, "--expect", "wbc") as (proc, path, bus):
         for i in range(100):
             bus.publish("operator/cmd_vel", cmd_vel(i))
@@ -169,14 +182,7 @@ def test_recorder_writes_the_tail_that_arrives_after_its_stop(tmp_path, base_por
             for i in range(100 + 50 * burst, 150 + 50 * burst):
                 bus.publish("operator/cmd_vel", cmd_vel(i))
         time.sleep(0.3)
-        final = {
-            "header": make_header("status", time.time_ns(), 0),
-            "service": "wbc", "alive": False, "mode": "realtime", "state": "done",
-            "ticks": 0, "deadline_misses": 0, "rejected": {}, "subscribed": {}, "note": "",
-            "published": {"operator/cmd_vel": 250, "wbc/status": 1}, "cpu_s": 0.0,
-            **TickStats().summary(),
-        }  # fmt: skip
-        bus.publish("wbc/status", encode("status", final))
+        bus.publish("wbc/status", final_wbc_status(cmd_vel_published=250))
         proc.wait(timeout=20)
     assert proc.returncode == 0, proc.stdout.read()
     assert [r.stamp for r in read_messages(path, {"operator/cmd_vel"})] == [
@@ -259,21 +265,13 @@ def test_realtime_recording_names_the_messages_it_missed(tmp_path, base_port):
     realtime the recorder still exits 0, and the file's count check (what ``sbip up``
     prints after a realtime run) names the key, recorded vs counted."""
     from sbip.launcher import missed_messages
-    from sbip.node import TickStats
 
     flags = ("--mode", "realtime", "--expect", "wbc")
     with recording(tmp_path, base_port, *flags) as (proc, path, bus):
         for i in range(40):
             bus.publish("operator/cmd_vel", cmd_vel(i))
         time.sleep(0.5)
-        final = {
-            "header": make_header("status", time.time_ns(), 0),
-            "service": "wbc", "alive": False, "mode": "realtime", "state": "done",
-            "ticks": 0, "deadline_misses": 0, "rejected": {}, "subscribed": {}, "note": "",
-            "published": {"operator/cmd_vel": 45, "wbc/status": 1}, "cpu_s": 0.0,
-            **TickStats().summary(),
-        }  # fmt: skip
-        bus.publish("wbc/status", encode("status", final))
+        bus.publish("wbc/status", final_wbc_status(cmd_vel_published=45))
         time.sleep(0.3)
         proc.send_signal(signal.SIGINT)
         proc.wait(timeout=20)
