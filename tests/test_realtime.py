@@ -1,6 +1,7 @@
 """Real-time discipline: GC scheduling, --rt fallback, and the realtime tick trigger."""
 
 import gc
+import itertools
 import json
 import subprocess
 import sys
@@ -11,6 +12,7 @@ import pytest
 
 from sbip.bus import Bus, BusSettings
 from sbip.config import resolve
+from sbip.manifest import cfg_value, stack_manifests
 from sbip.node import ServiceNode
 from sbip.realtime import GcScheduler
 from sbip.testing import free_port_block, standing_state_payload
@@ -56,6 +58,30 @@ def test_rt_applies_what_the_os_allows_and_says_what_it_refused():
     assert got["fifo"] == ("SCHED_FIFO 5" in got["note"] and "refused" not in got["note"])
     bad = _rt_probe({"cpus": {"wbc": [4095]}, "priority": {}})
     assert "refused" in bad["note"] and bad["cpus"] == sorted(__import__("os").sched_getaffinity(0))
+
+
+def test_default_priorities_are_rate_monotonic_with_the_command_path_on_top():
+    """Every ticking service of the stack has a SCHED_FIFO priority under --rt, a faster one
+    is never below a slower one (FIFO does not time-slice: a slow tick at a fast service's
+    priority holds it for the whole tick), and sim and wbc, the command path, are above the
+    other services of their rate."""
+    cfg = resolve("anymal_c", None, None, {"mode": "realtime"})
+    priority = cfg["realtime"]["priority"]
+    rates = {
+        name: float(cfg_value(cfg, m.rate))
+        for name, m in stack_manifests().items()
+        if m.rate is not None
+    }
+    assert set(rates) <= set(priority), f"no --rt priority for {set(rates) - set(priority)}"
+    for fast, slow in itertools.permutations(rates, 2):
+        if rates[fast] > rates[slow]:
+            assert priority[fast] > priority[slow], (fast, slow)
+    control = [s for s in rates if rates[s] == cfg["rates"]["control_hz"]]
+    for path in ("sim", "wbc"):
+        others = [s for s in control if s not in ("sim", "wbc")]
+        assert all(priority[path] > priority[s] for s in others), (path, others)
+    assert priority["sim"] > priority["wbc"]
+    assert priority["recorder"] < min(priority[s] for s in rates)
 
 
 def _run_node(tick_sleep: float, stamps: list[int], gap_s: float) -> tuple[list[int], int]:
