@@ -133,3 +133,36 @@ def test_a_slow_tick_takes_the_newest_state_and_counts_what_it_skipped(restore_g
     # Every 10 ms period of the stream was either ticked or counted as missed.
     assert len(ticked) + missed == (ticked[-1] // (10 * ms)) + 1
     assert ticked[-1] // (10 * ms) >= stamps[-1] // (10 * ms) - 1
+
+
+def test_a_node_is_frozen_out_of_the_collector_before_it_is_seen_alive(restore_gc):
+    """The start-up collection (tens of ms in a service process) is over before the
+    node's liveliness token is out: the backend starts the robot when it sees every
+    service alive, so a collection after the token ran inside the first control periods."""
+    port = free_port_block(2)
+    ns = f"gc{port}"
+    cfg = resolve("anymal_c", None, None, {"mode": "realtime"})
+    watcher = Bus(BusSettings(ns, (), (f"tcp/127.0.0.1:{port}",)), "watcher")
+    seen: list[tuple[bool, int]] = []
+    arrived = threading.Event()
+
+    def _on(sample) -> None:
+        seen.append((gc.isenabled(), gc.get_freeze_count()))
+        arrived.set()
+
+    token_sub = watcher.session.liveliness().declare_subscriber(watcher.key("alive/wbc"), _on)
+    node = ServiceNode("wbc", cfg, ns, [f"tcp/127.0.0.1:{port}"], [])
+    try:
+        time.sleep(0.5)  # the watcher's session has joined the node's
+        gc.unfreeze()
+        gc.enable()
+        garbage = [[i] for i in range(200_000)]  # a collection with work to do
+        node.start()
+        assert arrived.wait(10), "the node's liveliness never arrived"
+        enabled, frozen = seen[0]
+        assert not enabled and frozen > len(garbage)
+    finally:
+        node.stop_event.set()
+        node.close()
+        token_sub.undeclare()
+        watcher.close()

@@ -358,10 +358,14 @@ class ServiceNode:
 
     def start(self) -> None:
         """Announce liveliness and start the status heartbeat (call once the node's
-        inputs are declared, so that a peer that sees it alive can rely on being heard)."""
+        inputs are declared, so that a peer that sees it alive can rely on being heard).
+
+        The start-up collection comes first: a full collection of a process holding
+        Pinocchio, MuJoCo and the compiled kernels takes tens of milliseconds, and the
+        backend starts the robot as soon as every service is alive."""
+        self.gc.start()
         self.bus.announce()
         self._status_thread.start()
-        self.gc.start()
         self._cpu_start = time.process_time()
 
     def close(self) -> None:
