@@ -222,6 +222,7 @@ def test_template_blocks_expand_paths_ranges_changes_and_rows(tmp_path):
         "({cases[$c ref].t % cases[$c new].t:+.0f} %, {cases[$c ref].t / cases[$c new].t:.1f}x) |\n"
         "range {list[*].x:.1f}, one {list[1].x:g}, none {bad:.1f}, {{braces}}\n"
         "@require list[*].x <= 3.5\n"
+        "@require cases[a new].t <= 50\n"
         "on {@context}"
     )
     doc = f"head\n<!-- figures from r.json\n{template}\n-->\nstale text\n<!-- figures: end -->\ntail\n"
@@ -235,7 +236,12 @@ def test_template_blocks_expand_paths_ranges_changes_and_rows(tmp_path):
     ]
     assert out.startswith("head\n") and out.endswith("<!-- figures: end -->\ntail\n")
     assert doc_template.expand(out, tmp_path, "doc.md") == out  # stable
-    for bad in ("{cases[c ref].t}", "@require list[*].x < 3.5", "{list[*].x % bad}"):
+    for bad in (
+        "{cases[c ref].t}",
+        "@require list[*].x < 3.5",
+        "@require cases[a new].t < 50",
+        "{list[*].x % bad}",
+    ):
         broken = doc.replace(template, bad)
         with pytest.raises(ValueError, match="doc.md: block from r.json"):
             doc_template.expand(broken, tmp_path, "doc.md")

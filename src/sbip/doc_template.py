@@ -45,7 +45,7 @@ END = "<!-- figures: end -->"
 _FIELD = re.compile(r"\{\{|\}\}|\{([^{}]*)\}")
 _EACH = re.compile(r"@each (\w+) in (\S+?)(?: ~ (.+?))?: (.*)")
 _SEGMENT = re.compile(r"\.?([A-Za-z_][\w-]*)|\[([^\]]*)\]")
-_REQUIRE = re.compile(r"@require (\S+) (<=|<|>=|>|==) (\S+)")
+_REQUIRE = re.compile(r"@require (.+?) (<=|<|>=|>|==) (\S+)")  # a key may hold spaces
 _OPS = {
     "<=": lambda a, b: a <= b,
     "<": lambda a, b: a < b,
