@@ -166,3 +166,31 @@ def test_a_node_is_frozen_out_of_the_collector_before_it_is_seen_alive(restore_g
         node.close()
         token_sub.undeclare()
         watcher.close()
+
+
+_THREADS = (
+    "import os, time, zenoh\n"
+    "s = zenoh.open(zenoh.Config()); time.sleep(0.3)\n"
+    "print(' '.join(sorted(open(f'/proc/self/task/{t}/comm').read().strip()"
+    " for t in os.listdir('/proc/self/task'))))\n"
+)
+
+
+@pytest.mark.parametrize(("mode", "one"), [("lockstep", True), ("realtime", False)])
+def test_zenoh_io_threads_follow_the_run_mode(mode, one):
+    """sbip up's environment gives a lockstep process one Zenoh worker thread and leaves a
+    realtime one Zenoh's pools (config defaults); Zenoh takes the setting (a spelling it
+    did not understand would leave its default threads)."""
+    from sbip.bus import zenoh_io_environment
+
+    cfg = resolve("anymal_c", None, None, {"mode": mode})
+    env = zenoh_io_environment(cfg["realtime"], mode, {"PATH": "/usr/bin:/bin"})
+    assert ("ZENOH_RUNTIME" in env) is one
+    names = subprocess.run(
+        [sys.executable, "-c", _THREADS], env=env, capture_output=True, text=True, check=True
+    ).stdout.split()
+    pools = [n for n in names if n.split("-")[0] in ("net", "acc", "rx", "tx")]
+    assert ("app-0" in names) and (not pools if one else len(pools) >= 2), names
+    # A ZENOH_RUNTIME of the caller's is kept.
+    mine = zenoh_io_environment(cfg["realtime"], mode, {"ZENOH_RUNTIME": "(app: ())"})
+    assert mine["ZENOH_RUNTIME"] == "(app: ())"

@@ -168,6 +168,26 @@ class BusError(RuntimeError):
 EXIT_BUS = 6  # exit code of a service whose session could not be opened
 
 
+# Every Zenoh runtime of a process on one worker thread (Zenoh reads ZENOH_RUNTIME when the
+# process opens its first session).
+ONE_IO_THREAD = (
+    "(app: (worker_threads: 1), rx: (handover: app), tx: (handover: app), "
+    "net: (handover: app), acc: (handover: app))"
+)
+
+
+def zenoh_io_environment(
+    realtime_cfg: dict[str, Any], run_mode: str, env: Mapping[str, str]
+) -> dict[str, str]:
+    """``env`` for a stack's processes with Zenoh's I/O threads as ``[realtime]
+    zenoh_io_<mode>`` says ("one": ZENOH_RUNTIME of one worker; "default": Zenoh's own
+    pools); a ZENOH_RUNTIME already in ``env`` wins."""
+    out = dict(env)
+    if "ZENOH_RUNTIME" not in out and realtime_cfg[f"zenoh_io_{run_mode}"] == "one":
+        out["ZENOH_RUNTIME"] = ONE_IO_THREAD
+    return out
+
+
 def open_session(settings: BusSettings, identity: Identity | None = None) -> zenoh.Session:
     """Open the session; BusError with a one-line reason (and the fix) if it fails."""
     try:

@@ -60,6 +60,9 @@ class Timeouts(Section, kw_only=True):
     ]
 
 
+ZenohIo = Literal["one", "default"]
+
+
 class Realtime(Section, kw_only=True):
     """Process discipline (src/sbip/realtime.py)."""
 
@@ -72,6 +75,12 @@ class Realtime(Section, kw_only=True):
     ]
     priority: Annotated[dict[str, int], doc("SCHED_FIFO priority per service with --rt")]
     cpus: Annotated[dict[str, list[int]], doc("CPU set per service with --rt")]
+    zenoh_io_lockstep: Annotated[
+        ZenohIo, doc("Zenoh's I/O threads in lockstep: one (one worker) | default (its pools)")
+    ]
+    zenoh_io_realtime: Annotated[
+        ZenohIo, doc("Zenoh's I/O threads in realtime: one (one worker) | default (its pools)")
+    ]
 
 
 class Supervision(Section, kw_only=True):

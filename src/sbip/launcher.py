@@ -252,10 +252,12 @@ def run_stack(
     """
     cmds = stack_commands(cfg, flags, record, sim_flags, foxglove_port, wait_viewer)
     run_controllers = controllers(cfg)
+    from sbip.bus import zenoh_io_environment
     from sbip.security import stack_environment
 
     # [security] enabled: this run's credentials (SBIP_CREDENTIALS) for every process.
     env = stack_environment(cfg, dict(os.environ, PYTHONUNBUFFERED="1"), log_dir, quiet)
+    env = zenoh_io_environment(cfg["realtime"], cfg["mode"], env)
     procs: list[Proc] = []
     logs = []
     interrupted = False
