@@ -84,7 +84,9 @@ def test_default_priorities_are_rate_monotonic_with_the_command_path_on_top():
     assert priority["recorder"] < min(priority[s] for s in rates)
 
 
-def _run_node(tick_sleep: float, stamps: list[int], gap_s: float) -> tuple[list[int], int]:
+def _run_node(
+    tick_sleep: float, stamps: list[int], gap_s: float, garbage: bytes | None = None
+) -> tuple[list[int], int]:
     """A realtime node at 100 Hz fed states at ``stamps`` over real Zenoh; returns the
     stamps it ticked on and its missed-period count."""
     port = free_port_block(2)
@@ -107,11 +109,16 @@ def _run_node(tick_sleep: float, stamps: list[int], gap_s: float) -> tuple[list[
         for stamp in stamps:
             pub.publish("robot/state", standing_state_payload(stamp))
             time.sleep(gap_s)
+        if garbage is not None:
+            pub.publish("robot/state", garbage)
         time.sleep(0.5)
     finally:
         node.stop_event.set()
         runner.join(10)
         pub.close()
+    # What the node counted, for the tests that ask.
+    _run_node.skipped = node.skipped_states  # type: ignore[attr-defined]
+    _run_node.rejected = node.rejected.get("robot/state", 0)  # type: ignore[attr-defined]
     return ticked, node.stats.deadline_misses
 
 
@@ -194,3 +201,15 @@ def test_zenoh_io_threads_follow_the_run_mode(mode, one):
     # A ZENOH_RUNTIME of the caller's is kept.
     mine = zenoh_io_environment(cfg["realtime"], mode, {"ZENOH_RUNTIME": "(app: ())"})
     assert mine["ZENOH_RUNTIME"] == "(app: ())"
+
+
+def test_a_slower_service_skips_the_states_between_its_periods_undecoded(restore_gc):
+    """A 100 Hz node on a 200 Hz state stream decodes only the states on its period: the
+    others are dropped by their header stamp (counted), before decoding or waking the
+    loop; a payload whose header cannot be read is still decoded and rejected."""
+    ms = 1_000_000
+    stamps = [k * 5 * ms for k in range(20)]
+    ticked, missed = _run_node(0.0, stamps, gap_s=0.005, garbage=b"\x93\x01\x02\x03")
+    assert ticked == [t for t in stamps if t % (10 * ms) == 0] and missed == 0
+    assert _run_node.skipped == sum(1 for t in stamps if t % (10 * ms))
+    assert _run_node.rejected == 1

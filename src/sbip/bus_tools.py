@@ -192,7 +192,7 @@ def format_rate(key: str, s: dict[str, float]) -> str:
 def cmd_hz(argv: list[str]) -> int:
     """``sbip hz KEY [--window S] [--count N]``."""
     from sbip.mcap_io import is_sim_stamped
-    from sbip.recorder import peek_header
+    from sbip.messages import peek_header
 
     def extra(p: argparse.ArgumentParser) -> None:
         p.add_argument("key")
@@ -241,7 +241,7 @@ class RobotClock:
         self.stamp = 0
 
     def __call__(self, key: str, payload: bytes, t: int) -> None:
-        from sbip.recorder import peek_header
+        from sbip.messages import peek_header
 
         header = peek_header(payload)
         if header is not None and header[0] is not None:

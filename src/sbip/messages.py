@@ -482,3 +482,33 @@ def decode_reference(
 def decode_any(key: str, payload: bytes) -> dict[str, Any]:
     """Decode the payload of ``key`` (relative to the namespace) by its key's type."""
     return decode(type_for_key(key), payload)
+
+
+class _Header(msgspec.Struct):
+    stamp: Any
+    seq: Any
+
+
+class _Headed(msgspec.Struct):
+    header: _Header
+
+
+_PEEK = msgspec.msgpack.Decoder(_Headed)
+
+
+def peek_header(payload: bytes) -> tuple[int | None, int] | None:
+    """(stamp, seq) of a payload's header without decoding the rest, or None when there is
+    no map with a header holding both. The rest of the payload is only skipped over, in
+    compiled code (the recorder never builds or validates a message; a service skips the
+    states it does not tick on). A stamp that is not
+    an integer in [0, 2^63) comes back as None."""
+    try:
+        header = _PEEK.decode(payload).header
+    except (msgspec.DecodeError, msgspec.ValidationError):
+        return None
+    stamp, seq = header.stamp, header.seq
+    if type(seq) is not int or seq < 0:
+        return None
+    if type(stamp) is not int or not 0 <= stamp <= MAX_STAMP:
+        stamp = None
+    return stamp, seq

@@ -42,7 +42,7 @@ import zenoh
 
 from sbip.bus import Bus, bus_settings
 from sbip.due import NS_PER_S, Due, DueInput, due_stamp, seconds_to_ns  # noqa: F401 (re-exported)
-from sbip.messages import MessageError, decode, encode, make_header, type_for_key
+from sbip.messages import MessageError, decode, encode, make_header, peek_header, type_for_key
 from sbip.realtime import GcScheduler, apply_rt
 
 log = logging.getLogger("sbip")
@@ -235,10 +235,20 @@ class ServiceNode:
         if self._state_source == "estimate" and ESTIMATE_KEY not in self._inputs:
             raise RuntimeError(f"{self.name}: its manifest does not declare {ESTIMATE_KEY}")
 
-    def subscribe_state(self) -> None:
-        """Queue every valid ``robot/state`` (lockstep ticks on them in order)."""
+    def subscribe_state(self, period_ns: int | None = None) -> None:
+        """Queue every valid ``robot/state`` (lockstep ticks on them in order); with
+        ``period_ns``, only those stamped on a multiple of it: a service ticking slower
+        than the robot publishes (the planner) neither decodes nor wakes up for the others.
+        A payload whose header cannot be read is decoded, so it is rejected with its
+        reason."""
+        self.skipped_states = 0
 
         def _on(rel: str, payload: bytes, t_recv: int) -> None:
+            if period_ns is not None:
+                header = peek_header(payload)
+                if header is not None and header[0] is not None and header[0] % period_ns:
+                    self.skipped_states += 1
+                    return
             msg = self._decode(rel, "robot_state", payload)
             if msg is None:
                 return
@@ -410,7 +420,7 @@ class ServiceNode:
         whose stamp is a multiple of ``period``. Realtime: wall-clock timer, latest state.
         """
         period_ns = seconds_to_ns(period)
-        self.subscribe_state()
+        self.subscribe_state(period_ns)
         self.watch_backend()
         self.start()
         try:

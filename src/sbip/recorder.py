@@ -23,43 +23,13 @@ from pathlib import Path
 from typing import Any
 
 import msgpack
-import msgspec
 from mcap.writer import CompressionType, Writer
 
 from sbip.bus import Bus, bus_settings
-from sbip.messages import MAX_STAMP, MessageError, load_schema, type_for_key
+from sbip.messages import MessageError, load_schema, peek_header, type_for_key
 from sbip.realtime import apply_rt
 
 log = logging.getLogger("sbip.recorder")
-
-
-class _Header(msgspec.Struct):
-    stamp: Any
-    seq: Any
-
-
-class _Headed(msgspec.Struct):
-    header: _Header
-
-
-_PEEK = msgspec.msgpack.Decoder(_Headed)
-
-
-def peek_header(payload: bytes) -> tuple[int | None, int] | None:
-    """(stamp, seq) of a payload's header without decoding the rest, or None when there is
-    no map with a header holding both. The rest of the payload is only skipped over, in
-    compiled code: the recorder never builds or validates a message. A stamp that is not
-    an integer in [0, 2^63) comes back as None."""
-    try:
-        header = _PEEK.decode(payload).header
-    except (msgspec.DecodeError, msgspec.ValidationError):
-        return None
-    stamp, seq = header.stamp, header.seq
-    if type(seq) is not int or seq < 0:
-        return None
-    if type(stamp) is not int or not 0 <= stamp <= MAX_STAMP:
-        stamp = None
-    return stamp, seq
 
 
 # After a stop the recorder writes on for at most this long, then closes the file: half
