@@ -67,8 +67,8 @@ def test_regress_service_reproduces_golden(name, service, tolerances):
     assert result.ok, [f.as_dict() for f in result.failures] + result.notes
     assert result.ticks == result.compared == TICKS[service]
     assert {f.key for f in result.fields} == {OUTPUT[service]}
-    # Deterministic lockstep, same code, same inputs: bit for bit in practice.
-    assert worst <= 1e-9
+    # Same code, same inputs: within round-off, which config/regress_tolerances.toml
+    # bounds (1e-9 for every field but tau, which another CPU rounds differently).
 
 
 def test_regress_cli_reports_wbc_gain_change():
