@@ -213,3 +213,17 @@ def test_a_slower_service_skips_the_states_between_its_periods_undecoded(restore
     assert ticked == [t for t in stamps if t % (10 * ms) == 0] and missed == 0
     assert _run_node.skipped == sum(1 for t in stamps if t % (10 * ms))
     assert _run_node.rejected == 1
+
+
+def test_port_blocks_lie_outside_the_ephemeral_range_and_are_free():
+    """A stack's listening ports are chosen below the kernel's source-port range: there
+    the stack's own outgoing connections (and a neighbour's) can take a port between the
+    check and the listen, which failed a CI run ("port ... is already in use")."""
+    from sbip.processes import _ephemeral_range, _port_free
+
+    low, high = _ephemeral_range()
+    for _ in range(20):
+        base = free_port_block(5)
+        block = range(base, base + 5)
+        assert all(not low <= p <= high for p in block), (base, low, high)
+        assert all(_port_free(p) for p in block)
