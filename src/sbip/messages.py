@@ -500,8 +500,8 @@ def peek_header(payload: bytes) -> tuple[int | None, int] | None:
     """(stamp, seq) of a payload's header without decoding the rest, or None when there is
     no map with a header holding both. The rest of the payload is only skipped over, in
     compiled code (the recorder never builds or validates a message; a service skips the
-    states it does not tick on). A stamp that is not
-    an integer in [0, 2^63) comes back as None."""
+    states it does not tick on). A stamp that is not an integer in [0, 2^63) comes back
+    as None."""
     try:
         header = _PEEK.decode(payload).header
     except (msgspec.DecodeError, msgspec.ValidationError):

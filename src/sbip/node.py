@@ -150,6 +150,7 @@ class ServiceNode:
         self._watch = None
         # Keys whose first message was validated: later ones are encoded trusted.
         self._checked: set[str] = set()
+        self.skipped_states = 0  # robot states off this service's period (subscribe_state)
         self._status_thread = threading.Thread(target=self._status_loop, daemon=True)
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, self._on_signal)
@@ -241,7 +242,6 @@ class ServiceNode:
         than the robot publishes (the planner) neither decodes nor wakes up for the others.
         A payload whose header cannot be read is decoded, so it is rejected with its
         reason."""
-        self.skipped_states = 0
 
         def _on(rel: str, payload: bytes, t_recv: int) -> None:
             if period_ns is not None:
