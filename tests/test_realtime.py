@@ -86,9 +86,9 @@ def test_default_priorities_are_rate_monotonic_with_the_command_path_on_top():
 
 def _run_node(
     tick_sleep: float, stamps: list[int], gap_s: float, garbage: bytes | None = None
-) -> tuple[list[int], int]:
+) -> tuple[list[int], ServiceNode]:
     """A realtime node at 100 Hz fed states at ``stamps`` over real Zenoh; returns the
-    stamps it ticked on and its missed-period count."""
+    stamps it ticked on and the node (its counters: missed periods, skipped, rejected)."""
     port = free_port_block(2)
     ns = f"rt{port}"
     cfg = resolve("anymal_c", None, None, {"mode": "realtime"})
@@ -116,10 +116,7 @@ def _run_node(
         node.stop_event.set()
         runner.join(10)
         pub.close()
-    # What the node counted, for the tests that ask.
-    _run_node.skipped = node.skipped_states  # type: ignore[attr-defined]
-    _run_node.rejected = node.rejected.get("robot/state", 0)  # type: ignore[attr-defined]
-    return ticked, node.stats.deadline_misses
+    return ticked, node
 
 
 def test_realtime_ticks_once_per_period_on_the_state_stream(restore_gc):
@@ -127,15 +124,16 @@ def test_realtime_ticks_once_per_period_on_the_state_stream(restore_gc):
     # state of each 10 ms period and counts the two periods it never saw.
     ms = 1_000_000
     stamps = [k * 5 * ms for k in range(20) if not 30 * ms <= k * 5 * ms < 50 * ms]
-    ticked, missed = _run_node(0.0, stamps, gap_s=0.005)
+    ticked, node = _run_node(0.0, stamps, gap_s=0.005)
     assert ticked == [t for t in stamps if t % (10 * ms) == 0]
-    assert missed == 2
+    assert node.stats.deadline_misses == 2
 
 
 def test_a_slow_tick_takes_the_newest_state_and_counts_what_it_skipped(restore_gc):
     ms = 1_000_000
     stamps = [k * 5 * ms for k in range(40)]
-    ticked, missed = _run_node(0.025, stamps, gap_s=0.005)
+    ticked, node = _run_node(0.025, stamps, gap_s=0.005)
+    missed = node.stats.deadline_misses
     assert ticked[0] == 0 and len(ticked) < 20
     # Every 10 ms period of the stream was either ticked or counted as missed.
     assert len(ticked) + missed == (ticked[-1] // (10 * ms)) + 1
@@ -209,10 +207,11 @@ def test_a_slower_service_skips_the_states_between_its_periods_undecoded(restore
     loop; a payload whose header cannot be read is still decoded and rejected."""
     ms = 1_000_000
     stamps = [k * 5 * ms for k in range(20)]
-    ticked, missed = _run_node(0.0, stamps, gap_s=0.005, garbage=b"\x93\x01\x02\x03")
-    assert ticked == [t for t in stamps if t % (10 * ms) == 0] and missed == 0
-    assert _run_node.skipped == sum(1 for t in stamps if t % (10 * ms))
-    assert _run_node.rejected == 1
+    ticked, node = _run_node(0.0, stamps, gap_s=0.005, garbage=b"\x93\x01\x02\x03")
+    assert ticked == [t for t in stamps if t % (10 * ms) == 0]
+    assert node.stats.deadline_misses == 0
+    assert node.skipped_states == sum(1 for t in stamps if t % (10 * ms))
+    assert node.rejected.get("robot/state", 0) == 1
 
 
 def test_port_blocks_lie_outside_the_ephemeral_range_and_are_free():

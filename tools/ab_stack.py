@@ -29,8 +29,10 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "src"))
 
 from sbip.bench_context import RunContext  # noqa: E402
+from sbip.bench_stack import SERVICE_RATE  # noqa: E402
+from sbip.processes import sbip_cmd  # noqa: E402
 
-SERVICES = ("sim", "wbc", "estimator", "planner")
+SERVICES = tuple(SERVICE_RATE)  # the services bench stack reports ticks and misses of
 
 
 def _side(spec: str) -> tuple[str, str | None]:
@@ -46,7 +48,7 @@ def run_once(config: str | None, bench_args: list[str]) -> dict:
     """One ``sbip bench stack --json`` run; its report, reduced to the compared figures."""
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "report.json"
-        cmd = [sys.executable, "-m", "sbip", "bench", "stack", *bench_args, "--out", str(out)]
+        cmd = sbip_cmd("bench", "stack", *bench_args, "--out", str(out))
         if config:
             cmd += ["--config", config]
         done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)

@@ -227,11 +227,12 @@ def test_compiled_emulator_reproduces_golden_lockstep_run(name):
         else:
             commands[msg["header"]["input_stamp"]] = msg
     assert len(states) > 300
-    for stamp in sorted(states):
+    order = sorted(states)
+    for stamp in order:
         assert em.time_ns == stamp
         state, truth = em.state(), em.truth()
         same = [np.array_equal(state[key], states[stamp][key]) for key in STATE]
-        if stamp > 0 and stamp == sorted(states)[1] and not all(same):
+        if stamp == order[1] and not all(same):
             worst = max(np.abs(state[k] - states[stamp][k]).max() for k in STATE)
             pytest.skip(
                 f"this CPU rounds differently from the golden's ({worst:.1e} at the first step)"
