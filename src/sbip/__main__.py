@@ -2,6 +2,6 @@
 
 import sys
 
-from sbip.cli import main
+from sbip.cli.main import main
 
 sys.exit(main())

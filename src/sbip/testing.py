@@ -6,8 +6,8 @@ import os
 import subprocess
 from pathlib import Path
 
-# Re-exported: production code takes them from sbip.processes, never from this module.
-from sbip.processes import free_port_block, sbip_cmd  # noqa: F401
+# Re-exported: production code takes them from sbip.runtime.processes, never from this module.
+from sbip.runtime.processes import free_port_block, sbip_cmd  # noqa: F401
 
 
 def run_sbip(
@@ -37,7 +37,7 @@ class ByStamp:
         self._cond = threading.Condition()
 
     def __call__(self, key: str, payload: bytes, t_recv: int) -> None:
-        from sbip.messages import decode
+        from sbip.runtime.messages import decode
 
         msg = decode(self.msg_type, payload)
         with self._cond:
@@ -81,7 +81,7 @@ def standing_state_payload(stamp: int, n_joints: int = 12, robot: str = "anymal_
     """An encoded ``robot_state`` at ``stamp`` [ns]: base at the origin, level, at rest."""
     import numpy as np
 
-    from sbip.messages import encode, make_header
+    from sbip.runtime.messages import encode, make_header
 
     return encode(
         "robot_state",
@@ -100,7 +100,7 @@ def standing_state_payload(stamp: int, n_joints: int = 12, robot: str = "anymal_
 
 def cmd_vel_payload(seq: int, vx: float = 0.1) -> bytes:
     """An encoded ``cmd_vel`` stamped ``seq`` microseconds, sequence ``seq``."""
-    from sbip.messages import encode, make_header
+    from sbip.runtime.messages import encode, make_header
 
     return encode(
         "cmd_vel",
@@ -150,7 +150,7 @@ def wait_recorded_states(path, n: int, timeout: float = 120.0) -> None:
     """Block until the recording being written holds ``n`` robot/state messages."""
     import time
 
-    from sbip.mcap_io import RecordingError, read_messages
+    from sbip.recording.mcap_io import RecordingError, read_messages
 
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
@@ -176,8 +176,8 @@ def kill_matching(pattern: str) -> int:
 
 def decoded_messages(path, key: str) -> list[tuple[int, dict]]:
     """(log time, decoded message) of every valid message of ``key`` in a recording."""
-    from sbip.mcap_io import read_messages
-    from sbip.messages import MessageError
+    from sbip.recording.mcap_io import read_messages
+    from sbip.runtime.messages import MessageError
 
     out = []
     for m in read_messages(path, {key}):

@@ -1,0 +1,1 @@
+"""Analysis of recordings: KPIs, falls, state-estimate scores, comparisons and plots."""

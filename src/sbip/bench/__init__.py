@@ -1,0 +1,1 @@
+"""Benchmarks of the whole stack and the bus, and the machine facts they record."""

@@ -1,0 +1,1 @@
+"""Generated documents and figure templates in Markdown."""

@@ -1,0 +1,1 @@
+"""The paper's experiments and sweeps, run on the distributed stack."""

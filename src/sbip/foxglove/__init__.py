@@ -1,0 +1,1 @@
+"""Foxglove: the live bridge, the export of recordings, the scene and the layout."""

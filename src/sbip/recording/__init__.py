@@ -1,0 +1,1 @@
+"""Recordings: the recorder, reading and repairing MCAP files, replay and ``sbip info``."""

@@ -1,0 +1,1 @@
+"""``sbip regress``: re-run a service on a recording, offline or live."""

@@ -1,0 +1,422 @@
+"""``sbip up``: start the whole stack as separate OS processes and stop it cleanly.
+
+Order: recorder, estimator, planner, wbc, then the robot backend, which in
+lockstep waits for every other service's liveliness before its first state. The run ends
+when the backend reaches ``--duration`` (or on Ctrl-C); then the controllers get SIGINT
+(each publishes a last status), and the recorder stops last, after a drain delay. If any
+service dies first, everything is stopped and the exit code is non-zero, naming it.
+
+The backend is ``sbip service robot``: config ``backend.entry`` names an entry point of
+the ``sbip.backends`` group (``mujoco`` is the emulator, a hardware adapter is another),
+and ``backend.service`` is the name it announces (see docs/hardware.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from importlib.metadata import entry_points
+from pathlib import Path
+from typing import Any
+
+from sbip.config.layers import ConfigError
+from sbip.runtime.manifest import services_with_role
+
+FOXGLOVE = "foxglove"  # the optional live-view bridge: not on the control path
+
+
+def controllers(cfg: dict[str, Any]) -> tuple[str, ...]:
+    """The controller-side services of a run (their manifests' role), in port order:
+    started after the recorder, before the backend. The state estimator (role ``state``)
+    comes first when the controllers take their base state from it
+    (``state.source = "estimate"``) or it is asked for (``state.run``, ``--with-state``)."""
+    wanted = cfg["state"]["source"] == "estimate" or bool(cfg["state"]["run"])
+    state = services_with_role("state") if wanted else ()
+    return (*state, *services_with_role("controller"))
+
+
+def backend_targets() -> dict[str, str]:
+    """Installed robot backends: name -> ``module:function`` (``sbip.backends`` group)."""
+    return {ep.name: ep.value for ep in entry_points(group="sbip.backends")}
+
+
+def backend_target(cfg: dict[str, Any]) -> str:
+    """The ``module:function`` of the backend that ``backend.entry`` selects."""
+    name = cfg["backend"]["entry"]
+    targets = backend_targets()
+    if name not in targets:
+        raise ConfigError(
+            f"backend.entry = {name!r} is not installed; installed backends: "
+            f"{', '.join(sorted(targets)) or 'none'} (a backend package declares an "
+            "entry point in the 'sbip.backends' group)"
+        )
+    return targets[name]
+
+
+def backend_service(cfg: dict[str, Any]) -> str:
+    """The service name the configured backend announces (liveliness, status key)."""
+    return str(cfg["backend"]["service"])
+
+
+def run_backend(argv: list[str]) -> int:
+    """``sbip service robot``: run the configured backend's ``main`` with ``argv``."""
+    from sbip.cli.args import add_common_args, config_from_args
+
+    # Only the flags that select the config are read here; the backend parses them all
+    # (and its own, such as --wait-for and --help).
+    parser = argparse.ArgumentParser(add_help=False)
+    add_common_args(parser)
+    args, _ = parser.parse_known_args(argv)
+    module, _, func = backend_target(config_from_args(args)).partition(":")
+    return int(getattr(importlib.import_module(module), func)(argv) or 0)
+
+
+@dataclass
+class Proc:
+    name: str
+    popen: subprocess.Popen
+
+
+def forwarded_flags(
+    parser: argparse.ArgumentParser, args: argparse.Namespace, skip: set[str]
+) -> list[str]:
+    """Re-create the command-line flags that were set, for the child processes."""
+    out: list[str] = []
+    for action in parser._actions:  # argparse keeps no public list of actions
+        if not action.option_strings or action.dest in skip or action.dest == "help":
+            continue
+        value = getattr(args, action.dest, None)
+        if value is None or value is False:
+            continue
+        flag = (
+            action.option_strings[-1]
+            if action.option_strings[-1].startswith("--")
+            else action.option_strings[0]
+        )
+        if value is True:
+            out.append(flag)
+        else:
+            out += [flag, str(value)]
+    return out
+
+
+def service_command(name: str, flags: list[str]) -> list[str]:
+    """The command that runs one service (what a container runs too)."""
+    return [sys.executable, "-m", "sbip", "service", name, *flags]
+
+
+def recorder_command(
+    flags: list[str], record: str, cfg: dict[str, Any], standby: bool = False
+) -> list[str]:
+    """The recorder's command line; ``standby``: the warm spare that takes over the next
+    segment (told which on its stdin) when the recorder dies."""
+    expect = ",".join((*controllers(cfg), backend_service(cfg)))
+    extra = ["--standby"] if standby else []
+    return service_command("recorder", [*flags, "--record", record, "--expect", expect, *extra])
+
+
+def stack_commands(
+    cfg: dict[str, Any],
+    flags: list[str],
+    record: str,
+    sim_flags: list[str] | None = None,
+    foxglove_port: int | None = None,
+    wait_viewer: float = 0.0,
+) -> dict[str, list[str]]:
+    """Every service of the stack and its command line, in start order; ``sim_flags`` go
+    to the backend only (``--render FILE``, ``--viewer``); with ``foxglove_port`` also the
+    Foxglove bridge (``sbip foxglove``), which the robot waits for like the others so a
+    viewer sees the run from its first state; ``wait_viewer`` [s] holds the robot until a
+    viewer subscribes to it (the bridge announces itself only then)."""
+    cmds = {"recorder": recorder_command(flags, record, cfg)}
+    for name in controllers(cfg):
+        cmds[name] = service_command(name, flags)
+    wait = ["recorder", *controllers(cfg)]
+    if foxglove_port is not None:
+        cmds[FOXGLOVE] = [
+            sys.executable,
+            "-m",
+            "sbip",
+            "foxglove",
+            "--port",
+            str(foxglove_port),
+            *(["--wait-viewer", f"{wait_viewer:g}"] if wait_viewer > 0 else []),
+            *flags,
+        ]
+        wait.append(FOXGLOVE)
+    # The "sim" slot runs whichever backend the config selects; the bridge's wait for a
+    # viewer adds to its wait for the services' liveliness.
+    wait_flags = ["--wait-for", ",".join(wait)]
+    if wait_viewer > 0:
+        wait_flags += ["--wait-timeout", f"{cfg['timeouts']['startup'] + wait_viewer:g}"]
+    cmds["sim"] = service_command("robot", [*flags, *(sim_flags or []), *wait_flags])
+    return cmds
+
+
+def _stop(procs: list[Proc], sig: int, timeout: float) -> None:
+    for p in procs:
+        if p.popen.poll() is None:
+            p.popen.send_signal(sig)
+    deadline = time.monotonic() + timeout
+    for p in procs:
+        left = max(0.0, deadline - time.monotonic())
+        try:
+            p.popen.wait(timeout=left)
+        except subprocess.TimeoutExpired:
+            p.popen.kill()
+            p.popen.wait()
+
+
+def segment_path(record: str | Path, index: int) -> Path:
+    """The file of recording segment ``index``: run.mcap, run.1.mcap, run.2.mcap, ..."""
+    record = Path(record)
+    return record if index == 0 else record.with_name(f"{record.stem}.{index}{record.suffix}")
+
+
+def _last_line(log_dir: Path | None, name: str) -> str:
+    """The last line a service wrote to its log (its one-line reason, if it gave one)."""
+    if log_dir is None or not (log_dir / f"{name}.log").is_file():
+        return ""
+    lines = [ln for ln in (log_dir / f"{name}.log").read_text().splitlines() if ln.strip()]
+    return lines[-1].strip()[:300] if lines else ""
+
+
+def missed_messages(path: Path) -> list[str]:
+    """The recorder's count check (metadata ``recording.gaps``): per key, recorded vs what
+    its publishers counted; empty when nothing is missing or the file has no summary."""
+    from sbip.recording.mcap_io import read_metadata
+
+    if not path.is_file():
+        return []
+    raw = read_metadata(path).get("recording", {}).get("gaps")
+    return list(json.loads(raw)) if raw else []
+
+
+def recording_gaps(segments: list[Path]) -> list[str]:
+    """Mend cut segments in place (``sbip recover``) and describe the gap between each
+    segment and the next (wall time between their last and first recorded messages)."""
+    from sbip.recording.mcap_io import read_messages
+    from sbip.recording.mcap_recover import recover
+
+    spans = []
+    for path in segments:
+        times = [m.log_time for m in read_messages(path)] if path.is_file() else []
+        spans.append((min(times), max(times)) if times else None)
+        if path.is_file() and path != segments[-1]:
+            mended = path.with_name(path.name + ".recovering")
+            recover(path, mended)
+            os.replace(mended, path)
+    gaps = []
+    for i in range(len(segments) - 1):
+        prev, nxt, a, b = spans[i], spans[i + 1], segments[i], segments[i + 1]
+        if prev is not None and nxt is not None:
+            gaps.append(f"{(nxt[0] - prev[1]) / 1e6:.0f} ms between {a.name} and {b.name}")
+        else:
+            gaps.append(f"between {a.name} and {b.name} (a segment is empty)")
+    return gaps
+
+
+def run_stack(
+    cfg: dict[str, Any],
+    flags: list[str],
+    record: str,
+    log_dir: Path | None = None,
+    quiet: bool = False,
+    wrap: Callable[[str, list[str]], list[str]] | None = None,
+    sim_flags: list[str] | None = None,
+    progress: bool | None = False,
+    foxglove_port: int | None = None,
+    wait_viewer: float = 0.0,
+) -> int:
+    """Run the stack until the backend exits; return 0 if every service ended cleanly.
+
+    ``wrap(name, command)`` gives the command line a service actually runs (e.g. under
+    ``ip netns exec NS``, one network namespace per service: tests/test_multihost.py).
+
+    Supervision: a recorder that dies is restarted into the next segment
+    (``segment_path``) and the robot goes on; the gap is reported at the end and makes the
+    exit code non-zero. A controller that dies is named once; in lockstep the run ends
+    (the clock cannot advance without it), in realtime the backend stays up in its safe
+    mode (its command watchdog) until ``--duration`` or Ctrl-C, as a robot must.
+
+    ``progress``: a bar of robot time, real-time factor, distance and a fall
+    (``sbip.runtime.progress``); None shows it on a terminal only.
+    """
+    cmds = stack_commands(cfg, flags, record, sim_flags, foxglove_port, wait_viewer)
+    run_controllers = controllers(cfg)
+    from sbip.runtime.bus import zenoh_io_environment
+    from sbip.runtime.security import stack_environment
+
+    # [security] enabled: this run's credentials (SBIP_CREDENTIALS) for every process.
+    env = stack_environment(cfg, dict(os.environ, PYTHONUNBUFFERED="1"), log_dir, quiet)
+    env = zenoh_io_environment(cfg["realtime"], cfg["mode"], env)
+    procs: list[Proc] = []
+    logs = []
+    interrupted = False
+    realtime = cfg["mode"] == "realtime"
+    max_restarts = int(cfg["supervision"]["recorder_restarts"])
+
+    def _on_sigint(signum: int, frame: Any) -> None:
+        nonlocal interrupted
+        interrupted = True
+
+    def _spawn(name: str, cmd: list[str], log_name: str, stdin: Any = None) -> Proc:
+        out = None
+        if log_dir is not None:
+            log_dir.mkdir(parents=True, exist_ok=True)
+            out = (log_dir / f"{log_name}.log").open("w")
+            logs.append(out)
+        return Proc(
+            name,
+            subprocess.Popen(
+                wrap(name, cmd) if wrap is not None else cmd,
+                env=env,
+                stdin=stdin,
+                stdout=out,
+                stderr=subprocess.STDOUT if out else None,
+                start_new_session=True,
+            ),
+        )
+
+    def _spare(index: int) -> Proc:
+        cmd = recorder_command(flags, record, cfg, standby=True)
+        return _spawn("recorder", cmd, f"recorder.{index}", stdin=subprocess.PIPE)
+
+    old = signal.signal(signal.SIGINT, _on_sigint)
+    spare: Proc | None = None
+    bar = None
+    try:
+        for name, cmd in cmds.items():
+            procs.append(_spawn(name, cmd, name))
+        if progress is not False:
+            from sbip.runtime.progress import open_progress
+
+            bar = open_progress(cfg, env, progress)
+        by_name = {p.name: p for p in procs}
+        failed: list[str] = []
+        reported: set[str] = set()
+        segments = [Path(record)]
+        spare = _spare(1)
+        while not interrupted:
+            time.sleep(0.05)
+            if bar is not None:
+                bar.update()
+            sim_code = by_name["sim"].popen.poll()
+            rec = by_name["recorder"]
+            if rec.popen.poll() is not None and sim_code is None:
+                if len(segments) > max_restarts:
+                    failed.append(
+                        f"recorder (exit {rec.popen.returncode}, {max_restarts} restarts)"
+                    )
+                    break
+                segment = segment_path(record, len(segments))
+                print(
+                    f"sbip up: recorder died (exit {rec.popen.returncode}); recording goes on "
+                    f"in {segment}",
+                    file=sys.stderr,
+                    flush=True,
+                )
+                try:
+                    spare.popen.stdin.write(f"{len(segments)} {segment}\n".encode())
+                    spare.popen.stdin.close()
+                except BrokenPipeError:  # the spare itself is gone: start a cold one
+                    spare = _spare(len(segments))
+                    spare.popen.stdin.write(f"{len(segments)} {segment}\n".encode())
+                    spare.popen.stdin.close()
+                rec = by_name["recorder"] = spare
+                procs.append(rec)
+                segments.append(segment)
+                spare = _spare(len(segments))
+            # Exit 0 is a controller ending with its run (it saw the backend leave);
+            # anything else is a death.
+            dead = [
+                n
+                for n in run_controllers
+                if by_name[n].popen.poll() not in (None, 0) and n not in reported
+            ]
+            for name in dead:
+                reported.add(name)
+                reason = _last_line(log_dir, name)
+                failed.append(f"{name} (exit {by_name[name].popen.returncode})")
+                print(
+                    f"sbip up: {name} died (exit {by_name[name].popen.returncode})"
+                    + (f": {reason}" if reason else "")
+                    + ("; the robot stays in its safe mode until the run ends" if realtime else ""),
+                    file=sys.stderr,
+                    flush=True,
+                )
+            if dead and not realtime:
+                break
+            viewer = by_name.get(FOXGLOVE)
+            if viewer is not None and viewer.popen.poll() not in (None, 0):
+                if FOXGLOVE not in reported:  # a viewer that dies ends nothing
+                    reported.add(FOXGLOVE)
+                    reason = _last_line(log_dir, FOXGLOVE)
+                    print(
+                        f"sbip up: the Foxglove bridge died (exit {viewer.popen.returncode})"
+                        + (f": {reason}" if reason else "")
+                        + "; the run goes on",
+                        file=sys.stderr,
+                        flush=True,
+                    )
+            if sim_code is not None:
+                if sim_code != 0:
+                    reason = _last_line(log_dir, "sim")
+                    failed.append(f"sim (exit {sim_code}{': ' + reason if reason else ''})")
+                break
+        if bar is not None:
+            bar.close()
+            bar = None
+        viewers = [by_name[FOXGLOVE]] if FOXGLOVE in by_name else []
+        stopped = [by_name[n] for n in run_controllers] + [by_name["sim"], *viewers]
+        _stop(stopped, signal.SIGINT, 10.0)
+        for name in run_controllers:
+            code = by_name[name].popen.returncode
+            if code not in (0, -signal.SIGINT) and name not in reported:
+                failed.append(f"{name} (exit {code})")
+        time.sleep(0.5)  # let the last messages reach the recorder
+        _stop([by_name["recorder"]], signal.SIGINT, 20.0)
+        try:
+            spare.popen.stdin.close()  # end of input: the spare exits without recording
+        except BrokenPipeError:
+            pass
+        _stop([spare], signal.SIGINT, 10.0)
+        rec_code = by_name["recorder"].popen.returncode
+        if rec_code != 0:
+            failed.append(f"recorder (exit {rec_code}{': lockstep gap' if rec_code == 4 else ''})")
+        if len(segments) > 1:
+            gaps = recording_gaps(segments)
+            print("sbip up: recording gaps: " + "; ".join(gaps), file=sys.stderr)
+            failed.append(f"recorder (restarted {len(segments) - 1}x: {'; '.join(gaps)})")
+        missed = missed_messages(segments[-1])
+        if missed:
+            # (lockstep fails the recorder on a gap above; in realtime the run stands
+            # but the user is told what the file lacks)
+            print("sbip up: the recording misses messages: " + "; ".join(missed), file=sys.stderr)
+        if failed:
+            print("sbip up: failed: " + ", ".join(failed), file=sys.stderr)
+            if log_dir is not None:
+                print(f"sbip up: service logs in {log_dir}", file=sys.stderr)
+            return 1
+        if interrupted and not quiet:
+            print("sbip up: stopped by Ctrl-C", file=sys.stderr)
+        return 130 if interrupted else 0
+    finally:
+        signal.signal(signal.SIGINT, old)
+        if bar is not None:
+            bar.close()
+        if spare is not None:
+            procs.append(spare)
+        for p in procs:
+            if p.popen.poll() is None:
+                p.popen.kill()
+        for f in logs:
+            f.close()
