@@ -50,7 +50,7 @@ GENERATED_WHOLE = {
     "docs/RESULTS.md": "tools/make_results.py (results_md)",
     "docs/configuration.md": "python -m sbip.docs.configuration",
     "docs/services.md": "python -m sbip.docs.services",
-    "results/*/summary.md": "sbip experiment (sbip.experiments.paper.summary_markdown)",
+    "results/*/summary.md": "sbip experiment (sbip.experiments.tables.summary_markdown)",
 }
 PAGES = sorted(
     p

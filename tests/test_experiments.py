@@ -6,7 +6,9 @@ import math
 
 import pytest
 
-from sbip.experiments.paper import markdown_table, plan_runs, relative_text, strongest, summarise
+from sbip.experiments.definitions import plan_runs
+from sbip.experiments.summary import strongest, summarise
+from sbip.experiments.tables import markdown_table, relative_text
 from sbip.recording.mcap_io import recorded_config
 from sbip.testing import run_sbip
 

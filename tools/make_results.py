@@ -29,15 +29,9 @@ from pathlib import Path
 
 from sbip.docs import template as doc_template
 from sbip.docs.generated import write_or_check
-from sbip.experiments.paper import (
-    BASELINES,
-    baselines,
-    fall_count,
-    relative_change,
-    relative_text,
-    strongest,
-    summary_markdown,
-)
+from sbip.experiments.definitions import BASELINES
+from sbip.experiments.summary import baselines, fall_count, relative_change, strongest
+from sbip.experiments.tables import relative_text, summary_markdown
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -27,7 +27,8 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-from sbip.experiments.paper import RunSpec, resumed_row, run_one
+from sbip.experiments.definitions import RunSpec
+from sbip.experiments.runs import resumed_row, run_one
 
 _PR_SET_PDEATHSIG = 1
 

@@ -2,7 +2,7 @@
 
 The grid (kp x kd x incline x heading x speed, the combinations, seeds and run length) is
 a table of ``config/experiments/envelope.toml``; every cell is a real ``sbip up`` run of
-``sbip.experiments.paper`` (resumable the same way), scored from its recording. Outputs beside
+``sbip.experiments.runs`` (resumable the same way), scored from its recording. Outputs beside
 the experiments' usual ones: ``envelope.json`` (per cell and combination: runs, falls,
 h/l RMSE; the goal and whether it is met) and one heat map PNG per slice of the grid.
 """
@@ -18,7 +18,7 @@ from typing import Any
 
 import msgspec
 
-from sbip.experiments.paper import COMBOS, RunSpec
+from sbip.experiments.definitions import COMBOS, RunSpec
 from sbip.paths import data_dir
 
 DIMS = ("kp", "kd", "incline_deg", "heading_deg", "speed")
@@ -184,7 +184,7 @@ def envelope_tables(
                     line["falls"].append(float(e["falls"]) if e else math.nan)
                     line["h_rmse"].append(e["h_rmse_mean"] if e else math.nan)
                     line["l_rmse"].append(e["l_rmse_mean"] if e else math.nan)
-                    for k in ("h_rmse", "l_rmse"):  # against RC+RP* (sbip.experiments.paper)
+                    for k in ("h_rmse", "l_rmse"):  # against RC+RP* (sbip.experiments.summary)
                         line[f"{k}_rel"].append(e[f"{k}_rel"] if e else math.nan)
                         line[f"{k}_base"].append(e[f"{k}_base"] if e else None)
                 for k in mats:

@@ -81,7 +81,8 @@ def run_condition(
     robot: str, terrain: str, seed: int, duration: float, out_dir: Path, timeout: float
 ) -> dict[str, Any]:
     """One closed-loop run on the estimate, scored, and its rigid-model re-filter."""
-    from sbip.experiments.paper import RunSpec, run_one
+    from sbip.experiments.definitions import RunSpec
+    from sbip.experiments.runs import run_one
 
     spec = RunSpec("state_estimator", robot, terrain, "SC+SP", seed, 0.15, duration)
     row = run_one(spec, out_dir, timeout, extra_args=("--noise", "--state-source", "estimate"))
