@@ -47,7 +47,7 @@ PAGE_GLOBS = (
     "tests/golden/*.md",
 )
 GENERATED_WHOLE = {
-    "docs/RESULTS.md": "tools/make_results.py (results_md)",
+    "docs/RESULTS.md": "tools/make_results.py (sbip.docs.results_sections.results_md)",
     "docs/configuration.md": "python -m sbip.docs.configuration",
     "docs/services.md": "python -m sbip.docs.services",
     "results/*/summary.md": "sbip experiment (sbip.experiments.tables.summary_markdown)",

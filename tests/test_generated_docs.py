@@ -14,6 +14,11 @@ from pathlib import Path
 
 import pytest
 
+from sbip.docs.results_figures import figure
+from sbip.docs.results_files import ROBOTS
+from sbip.docs.results_status import readme_status
+from sbip.docs.results_tables import table3
+
 ROOT = Path(__file__).resolve().parent.parent
 _spec = importlib.util.spec_from_file_location("make_results", ROOT / "tools" / "make_results.py")
 make_results = importlib.util.module_from_spec(_spec)
@@ -90,11 +95,11 @@ def test_check_mode_fails_on_a_stale_doc_and_writes_nothing(tmp_path, monkeypatc
 
 def test_status_states_every_fall_and_walk_of_table3():
     """Each table3 configuration is in the status, under Walks or Falls as its runs did."""
-    status = make_results.readme_status().replace("\n  ", " ")  # list items unwrapped
+    status = readme_status().replace("\n  ", " ")  # list items unwrapped
     walks = next(line for line in status.splitlines() if line.startswith("- **Walks**"))
     falls = next(line for line in status.splitlines() if line.startswith("- **Falls**"))
     for e in json.loads((ROOT / "results" / "table3" / "summary.json").read_text()):
-        who = f"{make_results.ROBOTS[e['robot']]} {e['combo']}"
+        who = f"{ROBOTS[e['robot']]} {e['combo']}"
         if e["fell_mean"] == 0:
             assert who in walks, who
         else:
@@ -108,23 +113,21 @@ def test_figure_references_resolve_to_the_summary_values():
         for e in json.loads((ROOT / "results" / "table3" / "summary.json").read_text())
     }
     sc = t3[("anymal_c", "soft_anymal", "SC+SP")]
-    assert make_results.figure("table3 anymal_c/soft_anymal/SC+SP h_rmse_mean .3f") == (
+    assert figure("table3 anymal_c/soft_anymal/SC+SP h_rmse_mean .3f") == (
         f"{sc['h_rmse_mean']:.3f}"
     )
     # Against RC+RP*, the stronger baseline on that KPI, named.
     for terrain in ("soft_anymal", "rigid"):
         e = t3[("anymal_c", terrain, "SC+SP")]
-        assert make_results.figure(f"table3 anymal_c/{terrain}/SC+SP h_rmse_rel pct") == (
+        assert figure(f"table3 anymal_c/{terrain}/SC+SP h_rmse_rel pct") == (
             f"{e['h_rmse_rel'] * 100:+.0f} % vs {e['h_rmse_base']}"
         )
     # Both baselines fell in every Table IV run: no percentage of a walk KPI.
-    assert make_results.figure("table4 anymal_c/soft_anymal/SC+SP h_rmse_rel pct") == (
+    assert figure("table4 anymal_c/soft_anymal/SC+SP h_rmse_rel pct") == (
         "n/a (RC+RP fell 3/3; RC+RPcp fell 3/3)"
     )
     rigid = sorted(e["h_rmse_mean"] for k, e in t3.items() if k[1] == "rigid")
-    assert make_results.figure("table3 */rigid/* h_rmse_mean .3f") == (
-        f"{rigid[0]:.3f}-{rigid[-1]:.3f}"
-    )
+    assert figure("table3 */rigid/* h_rmse_mean .3f") == f"{rigid[0]:.3f}-{rigid[-1]:.3f}"
     for bad in (
         "table3 anymal_c/soft_anymal/XX+YY h_rmse_mean .3f",  # nothing matches
         "table9 */*/* h_rmse_mean .3f",  # no such experiment
@@ -132,7 +135,7 @@ def test_figure_references_resolve_to_the_summary_values():
         "table3 anymal_c h_rmse_mean",  # malformed
     ):
         with pytest.raises(ValueError):
-            make_results.figure(bad)
+            figure(bad)
 
 
 def test_discussion_writes_no_result_figure_by_hand():
@@ -177,18 +180,18 @@ def test_discussion_claims_about_every_run_are_checked():
 
 
 def test_a_false_claim_fails_the_generator():
-    assert make_results.figure("check table3,fig8 anymal_c/*/SC+SP walks") == ""
+    assert figure("check table3,fig8 anymal_c/*/SC+SP walks") == ""
     summary = json.loads((ROOT / "results" / "table3" / "summary.json").read_text())
     fell = next(e for e in summary if e["fell_mean"] > 0)
     where = f"{fell['robot']}/{fell['terrain']}/{fell['combo']}"
     with pytest.raises(ValueError, match="is false"):
-        make_results.figure(f"check table3 {where} walks")
+        figure(f"check table3 {where} walks")
     walked = next(e for e in summary if e["fell_mean"] == 0)
     where = f"{walked['robot']}/{walked['terrain']}/{walked['combo']}"
     with pytest.raises(ValueError, match="is false"):
-        make_results.figure(f"check table3 {where} falls")
+        figure(f"check table3 {where} falls")
     with pytest.raises(ValueError):
-        make_results.figure("check table3 */*/* walk")  # malformed
+        figure("check table3 */*/* walk")  # malformed
 
 
 @pytest.mark.parametrize("doc", ["docs/perf/*.md", "docs/security.md"])
@@ -268,7 +271,7 @@ def test_table3_text_names_the_baseline_of_each_cell():
         entry("soft_anymal", "RC+RPcp", 0.03, 0.04),
         entry("soft_anymal", "SC+SP", 0.036, 0.03),
     ]
-    lines = make_results.table3(summary).splitlines()
+    lines = table3(summary).splitlines()
     assert "fell (RC+RP / RC+RPcp / SC+SP)" in lines[0]
     rigid = next(line for line in lines if line.startswith("| rigid"))
     assert "| 0/3 / 0/3 / 0/3 | +10 % vs RC+RPcp (paper +3 %) | +25 % vs RC+RP (paper +4 %) |" in (
