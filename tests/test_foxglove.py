@@ -29,7 +29,7 @@ import numpy as np
 import pytest
 
 from sbip.config.layers import resolve
-from sbip.foxglove.scene import incline_normal, rotation_between, stl_bytes
+from sbip.foxglove.scene_values import incline_normal, rotation_between, stl_bytes
 from sbip.recording.mcap_io import read_messages
 from sbip.testing import free_port_block, run_sbip, sbip_cmd
 

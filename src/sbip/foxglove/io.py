@@ -8,14 +8,9 @@ from typing import Any
 
 import numpy as np
 
-from sbip.foxglove.scene import (
-    VELOCITY_TOPIC,
-    LinkVisual,
-    Output,
-    json_bytes,
-    json_schema,
-    velocity_schema,
-)
+from sbip.foxglove.json_mirror import json_bytes, json_schema, velocity_schema
+from sbip.foxglove.scene import VELOCITY_TOPIC, Output
+from sbip.foxglove.scene_robot import LinkVisual
 from sbip.runtime.messages import MessageError, type_for_key
 
 

@@ -13,7 +13,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from sbip.foxglove.scene import FOOT_COLOURS, FRAME_BASE, VELOCITY_TOPIC
+from sbip.foxglove.scene import VELOCITY_TOPIC
+from sbip.foxglove.scene_values import FOOT_COLOURS, FRAME_BASE
 
 SCENE_TOPICS = (
     "/scene/robot",
