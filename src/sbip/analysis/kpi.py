@@ -38,6 +38,7 @@ so a quantity constant over ``[t_a, t_b]`` integrates to exactly ``value * (t_b 
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 
@@ -134,6 +135,129 @@ def _check(name: str, array: np.ndarray, shape: tuple) -> np.ndarray:
     return a
 
 
+class _Samples(NamedTuple):
+    """The per-sample inputs of :func:`compute_kpis`, checked, as float arrays (contacts bool)."""
+
+    v: np.ndarray  # [N, 3] base velocity, world
+    cmd_vx: np.ndarray  # [N]
+    cmd_vy: np.ndarray  # [N]
+    feet_v: np.ndarray  # [N, F, 3]
+    feet_c: np.ndarray  # [N, F]
+    tau: np.ndarray  # [N, J]
+    qd: np.ndarray  # [N, J]
+    yaw: np.ndarray  # [N]
+    fall_known: bool  # any fall flags given
+
+
+def _checked_samples(
+    n: int,
+    base_velocity_world: np.ndarray,
+    cmd_vx: np.ndarray,
+    cmd_vy: np.ndarray,
+    foot_velocities: np.ndarray,
+    foot_contact: np.ndarray,
+    tau: np.ndarray,
+    joint_velocities: np.ndarray,
+    base_yaw: np.ndarray | None,
+    base_quaternion: np.ndarray | None,
+    fall_flags: dict[str, np.ndarray | None],
+) -> _Samples:
+    """The inputs with their shapes checked against ``n`` samples (the fall flags too);
+    the yaw from ``base_quaternion`` when ``base_yaw`` is not given."""
+    v = _check("base_velocity_world", base_velocity_world, (n, 3)).astype(float)
+    cmd_vx = _check("cmd_vx", cmd_vx, (n,)).astype(float)
+    cmd_vy = _check("cmd_vy", cmd_vy, (n,)).astype(float)
+    feet_v = _check("foot_velocities", foot_velocities, (n, None, 3)).astype(float)
+    feet_c = _check("foot_contact", foot_contact, (n, feet_v.shape[1])).astype(bool)
+    tau = _check("tau", tau, (n, None)).astype(float)
+    qd = _check("joint_velocities", joint_velocities, (n, tau.shape[1])).astype(float)
+    if base_yaw is None:
+        if base_quaternion is None:
+            raise ValueError("give base_yaw or base_quaternion")
+        base_yaw = yaw_from_quaternion(_check("base_quaternion", base_quaternion, (n, 4)))
+    yaw = _check("base_yaw", base_yaw, (n,)).astype(float)
+    for name, flags in fall_flags.items():
+        if flags is not None:
+            _check(name, flags, (n,))
+    fall_known = any(flags is not None for flags in fall_flags.values())
+    return _Samples(v, cmd_vx, cmd_vy, feet_v, feet_c, tau, qd, yaw, fall_known)
+
+
+def _window(
+    t: np.ndarray,
+    s: _Samples,
+    t_start: float | None,
+    t_end: float | None,
+    start_delay: float,
+    command_threshold: float,
+) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """The samples scored (mask [N]), their hold times [n] and the window's ends [s]."""
+    dt_all = hold_times(t)
+    if t_start is None:
+        t_start = command_start_time(t, s.cmd_vx, s.cmd_vy, command_threshold) + start_delay
+        if math.isnan(t_start):
+            raise ValueError("the command is zero throughout: give t_start")
+    if t_end is None:
+        t_end = float(t[-1])
+    window = (t >= t_start) & (t <= t_end)
+    if not window.any():
+        raise ValueError(f"no samples in the window [{t_start}, {t_end}] s")
+    dt = dt_all[window]
+    # The last window sample holds until t_end, not beyond.
+    idx = np.flatnonzero(window)
+    dt[-1] = max(0.0, min(dt[-1], t_end - t[idx[-1]]))
+    return window, dt, t_start, t_end
+
+
+def _window_kpis(
+    s: _Samples,
+    window: np.ndarray,
+    dt: np.ndarray,
+    mass: float,
+    gravity: float,
+    command_threshold: float,
+) -> dict[str, float]:
+    """The KPIs of the window: tracking (60)-(61), slip (62), CoT (63), the mechanical
+    costs, distance, progress, mean speed and duration."""
+    v_w, yaw_w = s.v[window], s.yaw[window]
+    vx_w, vy_w = s.cmd_vx[window], s.cmd_vy[window]
+    v_h, v_l = heading_lateral(v_w, yaw_w)
+    speed_cmd = np.hypot(vx_w, vy_w)
+    moving = speed_cmd > command_threshold
+    # v_hor . v_des / |v_des| in the heading frame (rotation keeps dot products).
+    along = (v_h[moving] * vx_w[moving] + v_l[moving] * vy_w[moving]) / speed_cmd[moving]
+
+    distance = float(np.sum(np.hypot(v_w[:, 0], v_w[:, 1]) * dt))
+    duration = float(np.sum(dt))
+    slip_m = slip(s.feet_v[window], s.feet_c[window], dt)
+    weight_distance = mass * gravity * distance
+    tau_w, qd_w = s.tau[window], s.qd[window]
+    return {
+        "h_rmse": rmse(v_h, vx_w),
+        "l_rmse": rmse(v_l, vy_w),
+        "slip": slip_m,
+        "slip_per_m": _ratio(slip_m, distance),
+        "cot_paper": cot_paper(along, tau_w[moving]),
+        "cot_mech": _ratio(mechanical_energy(tau_w, qd_w, dt), weight_distance),
+        "cot_mech_net": _ratio(mechanical_energy(tau_w, qd_w, dt, False), weight_distance),
+        "distance": distance,
+        "progress": float(np.sum(along * dt[moving])),
+        "mean_speed": _ratio(distance, duration),
+        "duration": duration,
+    }
+
+
+def _fall(
+    t: np.ndarray, cmd_vx: np.ndarray, cmd_vy: np.ndarray, *flags: np.ndarray | None
+) -> tuple[float, float]:
+    """Time of the first fall flag [s] and the commanded speed then [m/s] (NaN: no fall)."""
+    fall_time = first_contact_time(t, *flags)
+    if math.isnan(fall_time):
+        return fall_time, math.nan
+    k = int(np.searchsorted(t, fall_time))
+    return fall_time, float(np.hypot(cmd_vx[k], cmd_vy[k]))
+
+
 def compute_kpis(
     t: np.ndarray,
     base_velocity_world: np.ndarray,
@@ -187,78 +311,29 @@ def compute_kpis(
         ValueError: inconsistent shapes, no yaw source, or an empty window.
     """
     t = np.asarray(t, dtype=float)
-    n = len(t)
-    v = _check("base_velocity_world", base_velocity_world, (n, 3)).astype(float)
-    cmd_vx = _check("cmd_vx", cmd_vx, (n,)).astype(float)
-    cmd_vy = _check("cmd_vy", cmd_vy, (n,)).astype(float)
-    feet_v = _check("foot_velocities", foot_velocities, (n, None, 3)).astype(float)
-    feet_c = _check("foot_contact", foot_contact, (n, feet_v.shape[1])).astype(bool)
-    tau = _check("tau", tau, (n, None)).astype(float)
-    qd = _check("joint_velocities", joint_velocities, (n, tau.shape[1])).astype(float)
-    if base_yaw is None:
-        if base_quaternion is None:
-            raise ValueError("give base_yaw or base_quaternion")
-        base_yaw = yaw_from_quaternion(_check("base_quaternion", base_quaternion, (n, 4)))
-    yaw = _check("base_yaw", base_yaw, (n,)).astype(float)
-    fall_flags = (("base_contact", base_contact), ("leg_contact", leg_contact), ("fallen", fallen))
-    for name, flags in fall_flags:
-        if flags is not None:
-            _check(name, flags, (n,))
-    fall_known = any(flags is not None for _, flags in fall_flags)
-
-    dt_all = hold_times(t)
-    if t_start is None:
-        t_start = command_start_time(t, cmd_vx, cmd_vy, command_threshold) + start_delay
-        if math.isnan(t_start):
-            raise ValueError("the command is zero throughout: give t_start")
-    if t_end is None:
-        t_end = float(t[-1])
-    window = (t >= t_start) & (t <= t_end)
-    if not window.any():
-        raise ValueError(f"no samples in the window [{t_start}, {t_end}] s")
-    dt = dt_all[window]
-    # The last window sample holds until t_end, not beyond.
-    idx = np.flatnonzero(window)
-    dt[-1] = max(0.0, min(dt[-1], t_end - t[idx[-1]]))
-
-    v_w, yaw_w = v[window], yaw[window]
-    vx_w, vy_w = cmd_vx[window], cmd_vy[window]
-    v_h, v_l = heading_lateral(v_w, yaw_w)
-    speed_cmd = np.hypot(vx_w, vy_w)
-    moving = speed_cmd > command_threshold
-    # v_hor . v_des / |v_des| in the heading frame (rotation keeps dot products).
-    along = (v_h[moving] * vx_w[moving] + v_l[moving] * vy_w[moving]) / speed_cmd[moving]
-
-    distance = float(np.sum(np.hypot(v_w[:, 0], v_w[:, 1]) * dt))
-    duration = float(np.sum(dt))
-    slip_m = slip(feet_v[window], feet_c[window], dt)
-    weight_distance = mass * gravity * distance
-    tau_w, qd_w = tau[window], qd[window]
-
-    fall_time = first_contact_time(t, base_contact, leg_contact, fallen)
-    if math.isnan(fall_time):
-        cmd_at_fall = math.nan
-    else:
-        k = int(np.searchsorted(t, fall_time))
-        cmd_at_fall = float(np.hypot(cmd_vx[k], cmd_vy[k]))
-
+    flags = {"base_contact": base_contact, "leg_contact": leg_contact, "fallen": fallen}
+    s = _checked_samples(
+        len(t),
+        base_velocity_world,
+        cmd_vx,
+        cmd_vy,
+        foot_velocities,
+        foot_contact,
+        tau,
+        joint_velocities,
+        base_yaw,
+        base_quaternion,
+        flags,
+    )
+    window, dt, t_start, t_end = _window(t, s, t_start, t_end, start_delay, command_threshold)
+    fall_time, cmd_at_fall = _fall(t, s.cmd_vx, s.cmd_vy, *flags.values())
     return {
-        "h_rmse": rmse(v_h, vx_w),
-        "l_rmse": rmse(v_l, vy_w),
-        "slip": slip_m,
-        "slip_per_m": _ratio(slip_m, distance),
-        "cot_paper": cot_paper(along, tau_w[moving]),
-        "cot_mech": _ratio(mechanical_energy(tau_w, qd_w, dt), weight_distance),
-        "cot_mech_net": _ratio(mechanical_energy(tau_w, qd_w, dt, False), weight_distance),
-        "distance": distance,
-        "progress": float(np.sum(along * dt[moving])),
-        "mean_speed": _ratio(distance, duration),
-        "duration": duration,
+        **_window_kpis(s, window, dt, mass, gravity, command_threshold),
         "t_start": float(t_start),
         "t_end": float(t_end),
         "n_samples": float(window.sum()),
-        "fell": (0.0 if math.isnan(fall_time) else 1.0) if fall_known else math.nan,
+        "fell": (0.0 if math.isnan(fall_time) else 1.0) if s.fall_known else math.nan,
         "fall_time": fall_time,
         "cmd_speed_at_fall": cmd_at_fall,
-        "fall_source": fall_source if fall_known else None,
+        "fall_source": fall_source if s.fall_known else None,
     }

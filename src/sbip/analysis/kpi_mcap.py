@@ -24,7 +24,7 @@ import json
 import math
 import sys
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -131,23 +131,41 @@ def state_falls(cfg: dict[str, Any], q: np.ndarray) -> np.ndarray | None:
     return fallen_from_state(q[:, :3], q[:, 3:7], feet, ground, limits, radius)["fallen"]
 
 
-def kpis_from_mcap(path: str | Path, mass: float | None = None, **window: Any) -> dict[str, float]:
-    """All KPIs of a recording (see ``sbip.analysis.kpi.compute_kpis`` for definitions)."""
-    streams = load_streams(path)
+class _Motion(NamedTuple):
+    """The measured motion of the scored states, one row per state."""
+
+    q: np.ndarray  # [N, nq] configurations (base from the estimate when scored on it)
+    v: np.ndarray  # [N, nv] velocities as robot/state has them (base frame)
+    base_velocity: np.ndarray  # [N, 3] world frame
+    base_quaternion: np.ndarray  # [N, 4] x y z w
+    foot_velocities: np.ndarray  # [N, F, 3] (zeros without sim/truth)
+    contact: np.ndarray  # [N, F] (all False without sim/truth)
+    tau: np.ndarray  # [N, J]
+    base_contact: np.ndarray | None  # [N] (sim/truth only)
+    leg_contact: np.ndarray | None
+
+
+def _scored_states(
+    path: str | Path,
+    streams: dict[str, Any],
+    cfg: dict[str, Any] | None,
+    truth_by_stamp: dict[int, dict[str, Any]],
+) -> tuple[list[dict[str, Any]], str]:
+    """The robot/state messages scored and where their base motion comes from:
+    ``sim/truth`` when every one has a truth, ``state/estimate`` on a backend without
+    motion capture, else ``robot/state``."""
     states = streams["states"]
-    cfg = recorded_config(path)
-    truth_by_stamp = {m["header"]["stamp"]: m for m in streams["truths"]}
     if cfg is not None and int(cfg.get("sim", {}).get("truth_every", 1)) > 1:
         # A decimated sim/truth (sim.truth_every): score at the states it covers.
         covered = [s for s in states if s["header"]["stamp"] in truth_by_stamp]
         states = covered if len(covered) >= 2 else states
     t_ns = np.array([s["header"]["stamp"] for s in states])
-    use_truth = bool(truth_by_stamp) and all(s in truth_by_stamp for s in t_ns)
-    use_estimate = False
+    if bool(truth_by_stamp) and all(s in truth_by_stamp for s in t_ns):
+        return states, "sim/truth"
     measured = (cfg or {}).get("backend", {}).get("base_measured")
     if measured is None:  # recorded before the key existed
         measured = schema_default("backend", "base_measured")
-    if not use_truth and cfg is not None and not measured:
+    if cfg is not None and not measured:
         # No motion capture: the base of robot/state is a placeholder; the estimate is
         # the only measured base motion.
         estimates = streams["estimates"]
@@ -157,87 +175,134 @@ def kpis_from_mcap(path: str | Path, mass: float | None = None, **window: Any) -
                 f"{path}: backend.base_measured = false and no sim/truth, and fewer than 2 "
                 "states have a state/estimate: the base motion is unknown"
             )
-        t_ns = np.array([s["header"]["stamp"] for s in states])
-        use_estimate = True
+        return states, "state/estimate"
+    return states, "robot/state"
+
+
+def _motion(
+    states: list[dict[str, Any]],
+    t_ns: np.ndarray,
+    source: str,
+    truth_by_stamp: dict[int, dict[str, Any]],
+    estimates: dict[int, dict[str, Any]],
+) -> _Motion:
+    """The motion of ``states`` (stamped ``t_ns``) measured by ``source``."""
     q = np.array([s["q"] for s in states])
     v = np.array([s["v"] for s in states])
-    if use_truth:
+    if source == "sim/truth":
         truths = [truth_by_stamp[s] for s in t_ns]
-        base_vel = np.array([m["base_velocity"] for m in truths])
-        quat = np.array([m["base_quaternion"] for m in truths])
-        foot_v = np.array([m["foot_velocities"] for m in truths])
-        contact = np.array([m["contact"] for m in truths])
-        tau = np.array([m["tau_applied"] for m in truths])
-        base_contact = np.array([m["base_contact"] for m in truths])
-        leg_contact = np.array([m["leg_contact"] for m in truths])
-    elif use_estimate:
-        est = [streams["estimates"][s] for s in t_ns]
+        return _Motion(
+            q,
+            v,
+            base_velocity=np.array([m["base_velocity"] for m in truths]),
+            base_quaternion=np.array([m["base_quaternion"] for m in truths]),
+            foot_velocities=np.array([m["foot_velocities"] for m in truths]),
+            contact=np.array([m["contact"] for m in truths]),
+            tau=np.array([m["tau_applied"] for m in truths]),
+            base_contact=np.array([m["base_contact"] for m in truths]),
+            leg_contact=np.array([m["leg_contact"] for m in truths]),
+        )
+    if source == "state/estimate":
+        est = [estimates[s] for s in t_ns]
         quat = np.array([m["base_quaternion"] for m in est])
         base_vel = np.array([m["base_velocity"] for m in est])  # world frame, as the truth
         q = q.copy()
         q[:, 0:3] = np.array([m["base_position"] for m in est])
         q[:, 3:7] = quat
-        foot_v = np.zeros((len(states), 4, 3))
-        contact = np.zeros((len(states), 4), bool)
-        tau = np.array([s["tau_measured"] for s in states])
-        base_contact = leg_contact = None
     else:
         quat = q[:, 3:7]
         base_vel = rotate_by_quaternion(quat, v[:, :3])  # v is in the base frame (Pinocchio)
-        foot_v = np.zeros((len(states), 4, 3))
-        contact = np.zeros((len(states), 4), bool)
-        tau = np.array([s["tau_measured"] for s in states])
-        base_contact = leg_contact = None
-    fallen = None if use_truth or cfg is None else state_falls(cfg, q)
-    fall_source = (
-        "truth"
-        if use_truth
-        else (("estimate" if use_estimate else "state") if fallen is not None else None)
+    return _Motion(
+        q,
+        v,
+        base_velocity=base_vel,
+        base_quaternion=quat,
+        foot_velocities=np.zeros((len(states), 4, 3)),
+        contact=np.zeros((len(states), 4), bool),
+        tau=np.array([s["tau_measured"] for s in states]),
+        base_contact=None,
+        leg_contact=None,
     )
-    cmd = np.zeros((len(states), 3))
-    cmds = streams["cmds"]
+
+
+def _state_falls(
+    cfg: dict[str, Any] | None, q: np.ndarray, source: str
+) -> tuple[np.ndarray | None, str | None]:
+    """Fall flags from the measured state and where they came from (``fall_source``);
+    (None, ``"truth"``) when the emulator's contacts tell, (None, None) when unknown."""
+    if source == "sim/truth":
+        return None, "truth"
+    fallen = None if cfg is None else state_falls(cfg, q)
+    if fallen is None:
+        return None, None
+    return fallen, "estimate" if source == "state/estimate" else "state"
+
+
+def _held_commands(cmds: list[tuple[int, Any]], t_ns: np.ndarray) -> np.ndarray:
+    """The planner's ``cmd_vel`` [N, 3] at each stamp, held between plans (0 before the
+    first)."""
+    cmd = np.zeros((len(t_ns), 3))
     if cmds:
         stamps = np.array([c[0] for c in cmds])
         idx = np.searchsorted(stamps, t_ns, side="right") - 1
         values = np.array([c[1] for c in cmds])
         cmd[idx >= 0] = values[idx[idx >= 0]]
-    if not np.any(np.hypot(cmd[:, 0], cmd[:, 1]) > 1e-9) and window.get("t_start") is None:
-        # The run ended (a fall) before the command started: score it from the start.
-        window = {**window, "t_start": float(t_ns[0] / 1e9)}
-    result = compute_kpis(
-        t_ns / 1e9,
-        base_vel,
-        cmd[:, 0],
-        cmd[:, 1],
-        foot_v,
-        contact,
-        tau,
-        v[:, 6:],
-        mass if mass is not None else _robot_mass(cfg),
-        base_quaternion=quat,
-        base_contact=base_contact,
-        leg_contact=leg_contact,
-        fallen=fallen,
-        fall_source=fall_source,
-        **window,
-    )
-    if not use_truth:
+    return cmd
+
+
+def _add_recording_facts(
+    result: dict[str, Any], source: str, rejected: int, cfg: dict[str, Any] | None
+) -> None:
+    """Complete ``result`` with what the recording adds: slip only from sim/truth, the
+    inverse of (63), the source, rejected messages and the recorded configuration."""
+    if source != "sim/truth":
         result["slip"] = result["slip_per_m"] = math.nan
     # (63) inverted: squared torque per unit progress, a cost (lower is better). The paper's
     # Table III reads its CoT as a cost ("CoT is significantly reduced" is an improvement),
     # so relative changes are compared on this one.
     cot = result["cot_paper"]
     result["cot_tau2"] = 1.0 / cot if cot > 0 else math.nan
-    result["source"] = (
-        "sim/truth" if use_truth else ("state/estimate" if use_estimate else "robot/state")
-    )
-    result["rejected_messages"] = float(streams["rejected"])
+    result["source"] = source
+    result["rejected_messages"] = float(rejected)
     if cfg is not None:
         result["robot"] = cfg["robot"]["name"]
         result["planner"] = cfg["planner"]["kind"]
         result["wbc"] = cfg["wbc"]["kind"]
         result["terrain_kp"] = cfg["terrain"]["kp"]
         result["terrain_kd"] = cfg["terrain"]["kd"]
+
+
+def kpis_from_mcap(path: str | Path, mass: float | None = None, **window: Any) -> dict[str, float]:
+    """All KPIs of a recording (see ``sbip.analysis.kpi.compute_kpis`` for definitions)."""
+    streams = load_streams(path)
+    cfg = recorded_config(path)
+    truth_by_stamp = {m["header"]["stamp"]: m for m in streams["truths"]}
+    states, source = _scored_states(path, streams, cfg, truth_by_stamp)
+    t_ns = np.array([s["header"]["stamp"] for s in states])
+    m = _motion(states, t_ns, source, truth_by_stamp, streams["estimates"])
+    fallen, fall_source = _state_falls(cfg, m.q, source)
+    cmd = _held_commands(streams["cmds"], t_ns)
+    if not np.any(np.hypot(cmd[:, 0], cmd[:, 1]) > 1e-9) and window.get("t_start") is None:
+        # The run ended (a fall) before the command started: score it from the start.
+        window = {**window, "t_start": float(t_ns[0] / 1e9)}
+    result = compute_kpis(
+        t_ns / 1e9,
+        m.base_velocity,
+        cmd[:, 0],
+        cmd[:, 1],
+        m.foot_velocities,
+        m.contact,
+        m.tau,
+        m.v[:, 6:],
+        mass if mass is not None else _robot_mass(cfg),
+        base_quaternion=m.base_quaternion,
+        base_contact=m.base_contact,
+        leg_contact=m.leg_contact,
+        fallen=fallen,
+        fall_source=fall_source,
+        **window,
+    )
+    _add_recording_facts(result, source, streams["rejected"], cfg)
     return result
 
 
