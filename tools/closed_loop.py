@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from typing import Any, NamedTuple
 
 import numpy as np
 from sbip_estimator.core import EstimatorParams, TerrainEstimator, contact_at
@@ -40,7 +41,8 @@ def command_at(cfg, t: float) -> np.ndarray:
     return np.array([c["vx"] + steps * c["ramp_step"], c["vy"], c["yaw_rate"]])
 
 
-def main() -> None:
+def _parse() -> tuple[argparse.Namespace, tuple[float, float] | None]:
+    """The command line, and the ``--trace`` window [s] (None: no trace)."""
     p = argparse.ArgumentParser()
     add_common_args(p)
     p.add_argument("--print-every", type=float, default=0.5)
@@ -60,65 +62,100 @@ def main() -> None:
     trace = tuple(float(x) for x in args.trace.split(",")) if args.trace else None
     if trace is not None and len(trace) != 2:
         p.error("--trace takes T0,T1")
-    cfg = config_from_args(args)
-    model = build_robot_model(cfg["robot"])
-    sim = Emulator(cfg)
-    sim.reset()
-    est = TerrainEstimator(EstimatorParams.from_config(cfg, model.mass), model)
-    planner = MotionPlanner(cfg, cfg["planner"]["kind"], model)
-    ticker = WbcTicker(cfg, model)
-    wbc = ticker.wbc
-    dt = 1.0 / cfg["rates"]["control_hz"]
-    p_ctl = seconds_to_ns(dt)
-    p_mpc = seconds_to_ns(1.0 / cfg["rates"]["mpc_hz"])
-    l_plan = seconds_to_ns(cfg["latency"]["plan"])
-    l_ter = seconds_to_ns(cfg["latency"]["terrain"])
-    plans: dict[int, dict] = {}
-    terrains: dict[int, dict] = {}
-    n = int(round(cfg["duration"] / dt))
-    samples: list[tuple[float, ...]] = []  # t, world vx, vy, vz, yaw, x (truth)
-    fell = None
-    pending: list[np.ndarray] = []  # commands not applied yet (--delay-ticks)
-    t_wall = time.perf_counter()
-    for k in range(n + 1):
-        t_ns = k * p_ctl
+    return args, trace
+
+
+class Tick(NamedTuple):
+    """What one control tick saw and did."""
+
+    t: float  # [s]
+    truth: dict  # the emulator's truth before the tick
+    out: Any  # the WBC's output (WbcTicker.last)
+    ref: Any  # the reference it tracked
+    planned_contact: np.ndarray  # [4] the plan's stance set (all feet before a plan)
+    early: np.ndarray  # [4] the WBC's early touchdowns
+
+
+class ClosedLoop:
+    """The emulator, the terrain estimator, the planner and the WBC in one process; each
+    consumer reads the producer's output due by the lockstep rules (``due_stamp``)."""
+
+    def __init__(self, cfg: dict) -> None:
+        self.cfg = cfg
+        model = build_robot_model(cfg["robot"])
+        self.sim = Emulator(cfg)
+        self.sim.reset()
+        self.est = TerrainEstimator(EstimatorParams.from_config(cfg, model.mass), model)
+        self.planner = MotionPlanner(cfg, cfg["planner"]["kind"], model)
+        self.ticker = WbcTicker(cfg, model)
+        self.dt = 1.0 / cfg["rates"]["control_hz"]
+        self.p_ctl = seconds_to_ns(self.dt)
+        self.p_mpc = seconds_to_ns(1.0 / cfg["rates"]["mpc_hz"])
+        self.l_plan = seconds_to_ns(cfg["latency"]["plan"])
+        self.l_ter = seconds_to_ns(cfg["latency"]["terrain"])
+        self.plans: dict[int, dict] = {}
+        self.terrains: dict[int, dict] = {}
+
+    def tick(self, k: int) -> Tick:
+        """Control tick ``k``: the estimator, the planner when due, the WBC."""
+        t_ns = k * self.p_ctl
         t = t_ns / 1e9
-        st = sim.state()
-        truth = sim.truth()
-        ps = due_stamp(t_ns, p_mpc, l_plan)
-        plan = plans.get(ps) if ps is not None else None
+        st = self.sim.state()
+        truth = self.sim.truth()
+        ps = due_stamp(t_ns, self.p_mpc, self.l_plan)
+        plan = self.plans.get(ps) if ps is not None else None
         contact = np.ones(4, bool) if plan is None else contact_at(plan["t"], plan["contact"], t)
-        terrains[t_ns] = est.step(st["q"], st["v"], st["imu_linear_acceleration"], contact)
-        ts = due_stamp(t_ns, p_ctl, l_ter)
-        terrain = terrains.get(ts) if ts is not None else None
-        if t_ns % p_mpc == 0:
-            plans[t_ns] = planner.step(
-                t, st["q"], st["v"], st["imu_linear_acceleration"], terrain, command_at(cfg, t)
+        self.terrains[t_ns] = self.est.step(
+            st["q"], st["v"], st["imu_linear_acceleration"], contact
+        )
+        ts = due_stamp(t_ns, self.p_ctl, self.l_ter)
+        terrain = self.terrains.get(ts) if ts is not None else None
+        if t_ns % self.p_mpc == 0:
+            self.plans[t_ns] = self.planner.step(
+                t, st["q"], st["v"], st["imu_linear_acceleration"], terrain, command_at(self.cfg, t)
             )
         if plan is None:
-            ref, wbc_contact = wbc.standing_reference(st["q"]), np.ones(4, bool)
+            ref, wbc_contact = self.ticker.wbc.standing_reference(st["q"]), np.ones(4, bool)
         else:
             ref, wbc_contact = reference_at(plan, t), contact_flags_at(plan, t)
-        ticker.tick(t_ns, st, plan, terrain)
-        out = ticker.last
+        self.ticker.tick(t_ns, st, plan, terrain)
+        return Tick(t, truth, self.ticker.last, ref, wbc_contact, self.ticker.early)
+
+
+def _status_line(tick: Tick) -> str:
+    """The periodic line: the base, the contacts, the WBC's output and the feet."""
+    t, truth, out, ref, wbc_contact = tick.t, tick.truth, tick.out, tick.ref, tick.planned_contact
+    bp, bv = truth["base_position"], truth["base_velocity"]
+    return (
+        f"t={t:5.2f} base=({bp[0]:+.3f},{bp[1]:+.3f},{bp[2]:.3f}) "
+        f"v=({bv[0]:+.3f},{bv[1]:+.3f},{bv[2]:+.3f}) contact={truth['contact'].astype(int)} "
+        f"plan_c={wbc_contact.astype(int)} found={out.found} "
+        f"|tau|max={np.abs(out.tau).max():.1f} fz={out.f_c[:, 2].round(0)} "
+        f"pen={truth['penetration'].round(3)} footz={truth['foot_positions'][:, 2].round(3)} refz={ref.foot_positions[:, 2].round(3)} rpy={_rpy(truth['base_quaternion'])}"
+    )
+
+
+def run(
+    loop: ClosedLoop, args: argparse.Namespace, trace: tuple[float, float] | None
+) -> tuple[np.ndarray, float | None]:
+    """Walk until the run's end or a fall, printing as asked; the truth samples (t, world
+    vx, vy, vz, yaw, x) and the fall time (None: none)."""
+    dt = loop.dt
+    n = int(round(loop.cfg["duration"] / dt))
+    samples: list[tuple[float, ...]] = []
+    fell = None
+    pending: list[np.ndarray] = []  # commands not applied yet (--delay-ticks)
+    for k in range(n + 1):
+        tick = loop.tick(k)
+        t, truth, out = tick.t, tick.truth, tick.out
         if trace is not None and trace[0] <= t <= trace[1]:
-            print(_trace_line(t, out, truth, ref, wbc_contact | ticker.early))
+            print(_trace_line(t, out, truth, tick.ref, tick.planned_contact | tick.early))
         yaw = float(yaw_from_quaternion(truth["base_quaternion"]))
         samples.append((t, *truth["base_velocity"], yaw, truth["base_position"][0]))
-        if (
-            k % int(round(args.print_every / dt)) == 0
-            or truth["base_contact"]
-            or truth["leg_contact"]
-        ):
-            bp, bv = truth["base_position"], truth["base_velocity"]
-            print(
-                f"t={t:5.2f} base=({bp[0]:+.3f},{bp[1]:+.3f},{bp[2]:.3f}) "
-                f"v=({bv[0]:+.3f},{bv[1]:+.3f},{bv[2]:+.3f}) contact={truth['contact'].astype(int)} "
-                f"plan_c={wbc_contact.astype(int)} found={out.found} "
-                f"|tau|max={np.abs(out.tau).max():.1f} fz={out.f_c[:, 2].round(0)} "
-                f"pen={truth['penetration'].round(3)} footz={truth['foot_positions'][:, 2].round(3)} refz={ref.foot_positions[:, 2].round(3)} rpy={_rpy(truth['base_quaternion'])}"
-            )
-        if truth["base_contact"] or truth["leg_contact"]:
+        fallen = truth["base_contact"] or truth["leg_contact"]
+        if k % int(round(args.print_every / dt)) == 0 or fallen:
+            print(_status_line(tick))
+        if fallen:
             print(
                 "FELL at",
                 t,
@@ -132,9 +169,18 @@ def main() -> None:
         pending.append(out.tau.copy())
         # Until the first delayed command is due, the drives hold the first one.
         tau = pending.pop(0) if len(pending) > args.delay_ticks else pending[0]
-        sim.step_control({"tau": tau}, dt)
+        loop.sim.step_control({"tau": tau}, dt)
+    return np.array(samples), fell
+
+
+def main() -> None:
+    args, trace = _parse()
+    cfg = config_from_args(args)
+    loop = ClosedLoop(cfg)
+    t_wall = time.perf_counter()
+    samples, fell = run(loop, args, trace)
     print(f"wall {time.perf_counter() - t_wall:.1f} s for {cfg['duration']} s sim")
-    print(_summary(cfg, np.array(samples), fell))
+    print(_summary(cfg, samples, fell))
 
 
 def _trace_line(t, out, truth, ref, stance) -> str:
