@@ -114,7 +114,8 @@ def test_node_that_fell_behind_says_so(node):
 
 
 def test_emulator_waits_for_the_command_the_rule_makes_due():
-    from sbip_sim.node import CommandBox, SimNode
+    from sbip_sim.command_box import CommandBox
+    from sbip_sim.node import SimNode
 
     over = {"timeouts": {"lockstep_wait": 0.2}, "sim": {"physics_kernel": "reference"}}
     cfg = resolve("solo12", "rigid", overrides=over)  # reference kernel: no numba compile

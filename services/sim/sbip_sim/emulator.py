@@ -13,79 +13,36 @@ conventions; ``truth()`` is the ground truth for KPIs (never read by controllers
 from __future__ import annotations
 
 import logging
-import math
 import time
 from typing import Any
 
 import mujoco
 import numpy as np
 
-from sbip_sim import kernels
+from sbip_sim.command_check import validate_command
 from sbip_sim.contact import TerrainContact
+from sbip_sim.kernels.native import load_error
+from sbip_sim.kernels.period_checks import body_contacts
+from sbip_sim.kernels.step import (
+    F_CLAMPED,
+    F_NCON,
+    F_STATUS,
+    F_STEPS,
+    MAX_STATE,
+    STATUS_DIVERGED,
+    STATUS_SINGULAR,
+)
 from sbip_sim.model import SimModel, build_sim_model, incline_quat_wxyz
+from sbip_sim.sensor_noise import SensorNoise
 from sbip_sim.terrain import Terrain, TerrainParams
 
-JOINT_FIELDS = ("q_des", "v_des", "kp", "kd")
 KERNELS = ("compiled", "reference")
 
 log = logging.getLogger("sbip")
 
 
 class SimulationDivergedError(RuntimeError):
-    """The physics produced a non-finite state (or one beyond ``kernels.MAX_STATE``)."""
-
-
-def validate_command(command: Any, n_joints: int) -> str | None:
-    """Return why ``command`` cannot be applied, or None if it can.
-
-    A command needs a finite ``tau`` of ``n_joints`` values; the optional PD fields
-    (q_des, v_des, kp, kd) must have the same shape and be finite, and gains >= 0.
-    """
-    if command is None:
-        return "no command"
-    if not isinstance(command, dict) or "tau" not in command:
-        return "command has no tau"
-    if _valid_float_arrays(command, n_joints):
-        return None
-    # The reference checks, which also word the reason.
-    for key in ("tau", *JOINT_FIELDS):
-        value = command.get(key)
-        if value is None:
-            continue
-        array = np.asarray(value, dtype=float)
-        if array.shape != (n_joints,):
-            return f"command {key} has shape {array.shape}, expected ({n_joints},)"
-        if not np.all(np.isfinite(array)):
-            return f"command {key} is not finite"
-        if key in ("kp", "kd") and np.any(array < 0.0):
-            return f"command {key} has negative gains"
-    return None
-
-
-_ABSENT: dict[int, np.ndarray] = {}
-
-
-def _valid_float_arrays(command: dict[str, Any], n_joints: int) -> bool:
-    """True if every field is a float64 array of n_joints finite values (gains >= 0): one
-    compiled check. False also for anything else (lists, other dtypes), which
-    the reference checks then accept or reject."""
-    if kernels.load_error() is not None:
-        return False
-    # One buffer, one compiled signature (decoded arrays are read-only views).
-    buffer = _ABSENT.get(n_joints)
-    if buffer is None:
-        buffer = _ABSENT[n_joints] = np.zeros((5, n_joints))
-    for row, key in enumerate(("tau", *JOINT_FIELDS)):
-        value = command.get(key)
-        if value is None:
-            buffer[row] = 0.0
-        elif type(value) is np.ndarray and value.dtype == np.float64 and value.ndim == 1:
-            if value.shape[0] != n_joints:
-                return False
-            buffer[row] = value
-        else:
-            return False
-    return bool(kernels.command_finite(buffer))
+    """The physics produced a non-finite state (or one beyond ``kernels.step.MAX_STATE``)."""
 
 
 class Emulator:
@@ -119,21 +76,8 @@ class Emulator:
         self.contact = TerrainContact(self.model, sm.foot_sites, self.terrain)
         self.normal = self.terrain.normal
         self.gravity = np.array(self.model.opt.gravity, dtype=float)
-        self._noise = bool(sim["noise"])
         self._base_measured = bool(cfg["backend"]["base_measured"])
-        self._noise_std = {
-            key: float(sim[key])
-            for key in (
-                "joint_position_noise",
-                "joint_velocity_noise",
-                "base_position_noise",
-                "base_velocity_noise",
-                "base_orientation_noise",
-                "imu_angular_velocity_noise",
-                "imu_linear_acceleration_noise",
-            )
-        }
-        self.rng = np.random.default_rng(int(sim["seed"]))
+        self.noise = SensorNoise(sim, self.n_joints)
         self._collision_points()
         # Per-step workspaces.
         self._qfrc = np.zeros(self.model.nv)
@@ -163,7 +107,7 @@ class Emulator:
         self._fast = None
         if kernel == "reference":
             return
-        reason = kernels.load_error()
+        reason = load_error()
         if reason is not None:
             self.kernel_note = f"compiled physics step unavailable ({reason}): numpy reference"
             log.warning("sim: %s", self.kernel_note)
@@ -366,20 +310,20 @@ class Emulator:
                 self.physics_step()
             return
         flags = fast.steps(count)
-        self.step_count += int(flags[kernels.F_STEPS])
-        if flags[kernels.F_CLAMPED]:
+        self.step_count += int(flags[F_STEPS])
+        if flags[F_CLAMPED]:
             self.tau_clamped = True
-        if flags[kernels.F_NCON]:
+        if flags[F_NCON]:
             self.base_contact = True
-        status = flags[kernels.F_STATUS]
-        if status == kernels.STATUS_DIVERGED:
+        status = flags[F_STATUS]
+        if status == STATUS_DIVERGED:
             raise self._diverged()
-        if status == kernels.STATUS_SINGULAR:
+        if status == STATUS_SINGULAR:
             raise np.linalg.LinAlgError("Singular matrix")
 
     def _diverged(self) -> SimulationDivergedError:
         return SimulationDivergedError(
-            f"state diverged (non-finite or >= {kernels.MAX_STATE:.0e}) at t = {self.time:.4f} s"
+            f"state diverged (non-finite or >= {MAX_STATE:.0e}) at t = {self.time:.4f} s"
         )
 
     def physics_step(self) -> None:
@@ -408,10 +352,7 @@ class Emulator:
         mujoco.mj_step2(m, d)
         mujoco.mj_step1(m, d)
         self.step_count += 1
-        if (
-            not (np.abs(d.qpos) < kernels.MAX_STATE).all()
-            or not (np.abs(d.qvel) < kernels.MAX_STATE).all()
-        ):
+        if not (np.abs(d.qpos) < MAX_STATE).all() or not (np.abs(d.qvel) < MAX_STATE).all():
             raise self._diverged()
         # The only MuJoCo contacts are base box / floor (feet and legs do not collide);
         # leg contact is checked geometrically once per control period.
@@ -422,7 +363,7 @@ class Emulator:
         """Whether the base box or a leg capsule touches the undeformed terrain plane."""
         d = self.data
         if self._fast is not None:
-            base, leg = kernels.body_contacts(
+            base, leg = body_contacts(
                 d.geom_xpos, d.geom_xmat, self._coll_geoms, self._coll_points_flat,
                 self._coll_radii, self._coll_is_base, self.normal, self._coll_world,
                 self._coll_dist,
@@ -453,16 +394,8 @@ class Emulator:
         # Free-joint qacc[0:3] is the world acceleration of the base origin (the IMU).
         specific_force = rotation.T @ (d.qacc[0:3] - self.gravity)
         gyro = d.qvel[3:6].copy()
-        if self._noise:
-            std, rng = self._noise_std, self.rng
-            q[7:] += rng.normal(0.0, std["joint_position_noise"], self.n_joints)
-            v[6:] += rng.normal(0.0, std["joint_velocity_noise"], self.n_joints)
-            q[0:3] += rng.normal(0.0, std["base_position_noise"], 3)
-            v[0:3] += rng.normal(0.0, std["base_velocity_noise"], 3)
-            q[3:7] = _perturb_quat_xyzw(q[3:7], rng.normal(0.0, std["base_orientation_noise"], 3))
-            gyro += rng.normal(0.0, std["imu_angular_velocity_noise"], 3)
-            specific_force += rng.normal(0.0, std["imu_linear_acceleration_noise"], 3)
-            v[3:6] = gyro
+        if self.noise.enabled:
+            self.noise.apply(q, v, gyro, specific_force)
         imu_orientation = q[3:7].copy()
         if not self._base_measured:  # a robot without motion capture (docs/hardware.md)
             q[0:3] = 0.0
@@ -518,24 +451,3 @@ class Emulator:
             "terrain_mu": self.params.mu,
             "terrain_incline_deg": self.params.incline_deg,
         }
-
-
-def _perturb_quat_xyzw(quat: np.ndarray, rotvec: np.ndarray) -> np.ndarray:
-    """Rotate the quaternion (x y z w) by the small rotation vector ``rotvec`` (body)."""
-    angle = float(np.linalg.norm(rotvec))
-    if angle < 1e-15:
-        return quat
-    axis = rotvec / angle
-    s = math.sin(0.5 * angle)
-    dq = np.array([axis[0] * s, axis[1] * s, axis[2] * s, math.cos(0.5 * angle)])
-    x1, y1, z1, w1 = quat
-    x2, y2, z2, w2 = dq
-    out = np.array(
-        [
-            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
-            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
-            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
-        ]
-    )
-    return out / np.linalg.norm(out)

@@ -3,17 +3,19 @@
 ``FastContact`` owns the preallocated workspaces of ``kernels`` for one MuJoCo model and
 one ``TerrainContact``; it shares the terrain's and the contact's arrays (anchors,
 forces, Jacobian, foot positions) so that the reference path and the compiled path read
-and write the same state, and either can take over between steps.
+and write the same state, and either can take over between steps. ``ncon_view`` gives
+the kernels ``mjData.ncon``, of which the bindings expose no view.
 """
 
 from __future__ import annotations
 
+import ctypes
+
 import mujoco
 import numpy as np
 
-from sbip_sim import kernels
 from sbip_sim.contact import TerrainContact
-from sbip_sim.kernels import (
+from sbip_sim.kernels.bundles import (
     ContactArrays,
     Drive,
     Indices,
@@ -22,6 +24,11 @@ from sbip_sim.kernels import (
     TerrainState,
     Work,
 )
+from sbip_sim.kernels.contact import contact_apply
+from sbip_sim.kernels.contact import kinematics as kinematics_kernel
+from sbip_sim.kernels.native import load_error
+from sbip_sim.kernels.table import HEAD, TABLE_SIZE, run_table
+from sbip_sim.kernels.terrain_force import terrain_step
 
 
 def _work(n: int, nv: int) -> Work:
@@ -101,7 +108,7 @@ class FastContact:
         torque_limit: float,
         max_speed: float,
     ) -> None:
-        reason = kernels.load_error()
+        reason = load_error()
         if reason is not None:
             raise RuntimeError(f"compiled physics step unavailable: {reason}")
         self.model, self.data, self.contact = model, data, contact
@@ -131,7 +138,7 @@ class FastContact:
             data.qpos, data.qvel, data.qfrc_applied, data.qfrc_passive, data.qfrc_bias,
             data.site_xpos,
         )  # fmt: skip
-        self.ncon = kernels.ncon_view(data)
+        self.ncon = ncon_view(data)
         self.idx = Indices(
             np.asarray(qpos_index, dtype=np.int64),
             np.asarray(dof_index, dtype=np.int64),
@@ -146,7 +153,7 @@ class FastContact:
         self.table, self.scalars = self._table(n, nv, model.nq, nj, model.nsite)
 
     def _table(self, n: int, nv: int, nq: int, nj: int, nsite: int) -> tuple[np.ndarray, ...]:
-        """Sizes and array addresses in ``kernels.run_table``'s order."""
+        """Sizes and array addresses in ``kernels.table``'s layout."""
         tp = self.tp
         arrays = [
             *self.mjd, self.ncon, *self.idx, *self.drive,
@@ -154,7 +161,7 @@ class FastContact:
             *self.st, *self.ct, *self.ws,
         ]  # fmt: skip
         head = [n, nv, nq, nj, nsite, self._mp, self._dp]
-        if len(head) + len(arrays) != kernels.TABLE_SIZE:
+        if len(head) != HEAD or len(head) + len(arrays) != TABLE_SIZE:
             raise RuntimeError("kernel table layout mismatch")
         for array in arrays:
             if not array.flags.c_contiguous or array.dtype not in (
@@ -175,17 +182,17 @@ class FastContact:
     def steps(self, count: int) -> np.ndarray:
         """``count`` emulator physics steps with ``drive``; returns the flags array.
 
-        flags: [steps done, status, tau clamped, ncon > 0 seen] (see ``kernels``).
+        flags: [steps done, status, tau clamped, ncon > 0 seen] (see ``kernels.step``).
         """
         flags = self.flags
         flags[:] = 0
-        kernels.run_table(self.table, self.scalars, count, flags)
+        run_table(self.table, self.scalars, count, flags)
         return flags
 
     def apply(self, qfrc_other: np.ndarray) -> np.ndarray:
         """Compiled ``TerrainContact.apply(data, qfrc_other)``; returns the forces (n, 3)."""
         self.qfrc_other[:] = qfrc_other
-        ok = kernels.contact_apply(
+        ok = contact_apply(
             self._mp, self._dp, self.mjd, self.idx.sites, self.qfrc_other,
             self.tp, self.st, self.ct, self.ws,
         )  # fmt: skip
@@ -195,8 +202,44 @@ class FastContact:
 
     def kinematics(self) -> None:
         """Compiled ``TerrainContact.update_kinematics`` at the current state."""
-        kernels.kinematics(self._mp, self._dp, self.idx.sites, self.data.qvel,
-                           self.data.site_xpos, self.ct)  # fmt: skip
+        kinematics_kernel(
+            self._mp, self._dp, self.idx.sites, self.data.qvel, self.data.site_xpos, self.ct
+        )
+
+
+def ncon_view(data: mujoco.MjData) -> np.ndarray:
+    """A one-element int32 array aliasing ``data.ncon`` (the bindings expose no view).
+
+    The field's offset in mjData is found by writing two sentinels through the bindings
+    on a scratch copy of the struct layout and searching for them between ``solver_niter``
+    and ``energy`` (ncon lies between the statistics arrays and the global properties).
+    The search stays inside the struct: reading past it (a fixed 16 kB window before)
+    could touch unmapped memory (a segfault in memcpy) or a freed scratch struct that
+    still holds a sentinel (two hits: "cannot locate").
+    """
+    scratch = mujoco.MjData(data.model) if hasattr(data, "model") else None
+    probe = scratch if scratch is not None else data
+    start = probe.solver_niter.ctypes.data
+    window = probe.energy.ctypes.data - start
+    if not 0 < window <= 4096:
+        raise RuntimeError("cannot locate mjData.ncon (unexpected mjData layout)")
+    found = None
+    for sentinel in (0x5B1D_0C0A, 0x1234_5678):
+        saved = probe.ncon
+        probe.ncon = sentinel
+        raw = np.frombuffer(ctypes.string_at(start, window), dtype=np.int32)
+        probe.ncon = saved
+        hits = np.flatnonzero(raw == sentinel)
+        if len(hits) != 1:
+            raise RuntimeError("cannot locate mjData.ncon")
+        offset = start - probe._address + 4 * int(hits[0])
+        if found is not None and found != offset:
+            raise RuntimeError("cannot locate mjData.ncon")
+        found = offset
+    view = np.ctypeslib.as_array((ctypes.c_int32 * 1).from_address(data._address + found))
+    if int(view[0]) != data.ncon:
+        raise RuntimeError("mjData.ncon view does not match")
+    return view
 
 
 def warm_up_block() -> None:
@@ -223,7 +266,7 @@ def warm_up_block() -> None:
     fast.steps(2)
     fast.apply(np.zeros(model.nv))
     fast.kinematics()
-    kernels.terrain_step(
+    terrain_step(
         fast.ct.positions, fast.ct.velocities, fast.ws.free, fast.ws.delassus, True,
         fast.tp, fast.st, fast.ws,
     )  # fmt: skip

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from sbip_sim.emulator import Emulator, validate_command
+from sbip_sim.command_check import validate_command
+from sbip_sim.emulator import Emulator
 
 from sbip.config import resolve
 

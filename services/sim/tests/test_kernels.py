@@ -14,17 +14,18 @@ from pathlib import Path
 import mujoco
 import numpy as np
 import pytest
-from sbip_sim import kernels
+from sbip_sim.command_box import command_fields
 from sbip_sim.emulator import Emulator
-from sbip_sim.fastpath import FastContact
-from sbip_sim.node import command_fields
+from sbip_sim.fastpath import FastContact, ncon_view
+from sbip_sim.kernels.native import load_error
+from sbip_sim.kernels.terrain_force import terrain_step
 from sbip_sim.terrain import Terrain, TerrainParams
 
 from sbip.config import resolve
 from sbip.mcap_io import read_messages
 from sbip.regress_config import recording_config
 
-pytestmark = pytest.mark.skipif(kernels.load_error() is not None, reason=str(kernels.load_error()))
+pytestmark = pytest.mark.skipif(load_error() is not None, reason=str(load_error()))
 
 GOLDEN = Path(__file__).resolve().parents[3] / "tests" / "golden"
 STATE = ("q", "v", "imu_angular_velocity", "imu_linear_acceleration", "imu_orientation")
@@ -143,7 +144,7 @@ def test_terrain_kernel_equals_terrain_on_random_contacts(n_feet, scheme):
             ref.reset()
             fast_terrain.reset()
         a = ref.step(centers, velocities, dt, free, delassus).copy()
-        ok = kernels.terrain_step(
+        ok = terrain_step(
             centers.ravel(), velocities.ravel(), free.ravel(), delassus.ravel(),
             scheme == "implicit", fast.tp, fast.st, fast.ws,
         )  # fmt: skip
@@ -271,7 +272,7 @@ def test_body_contact_points_equal_numpy(robot):
 
 
 def test_command_validation_fast_check_agrees_with_reference():
-    from sbip_sim.emulator import validate_command
+    from sbip_sim.command_check import validate_command
 
     n = 12
     good = {"tau": np.zeros(n), "q_des": np.ones(n), "kp": np.ones(n), "kd": np.ones(n)}
@@ -297,7 +298,7 @@ def test_ncon_view_aliases_mjdata_ncon_on_a_fresh_struct_every_time():
     model = Emulator(resolve("anymal_c", "rigid")).model
     for _ in range(50):
         data = mujoco.MjData(model)
-        view = kernels.ncon_view(data)
+        view = ncon_view(data)
         data.qpos[2] = 0.05  # base box through the floor: contacts
         mujoco.mj_forward(model, data)
         assert data.ncon > 0 and int(view[0]) == data.ncon

@@ -1,0 +1,68 @@
+"""Compiled physics step: drives, foot kinematics, the terrain solve and MuJoCo, in one call.
+
+The reference is the numpy code (``Emulator.physics_step`` -> ``TerrainContact.apply`` ->
+``Terrain.step``); this package runs the same arithmetic without the interpreter in
+between. It must give the reference's results bit for bit (lockstep runs are
+byte-identical), so it does not re-derive anything: every small matrix product calls the
+BLAS routine, with the arguments, that numpy's ``matmul`` dispatches to for those shapes
+and strides (``blas.mm``), the linear solves call the LAPACK ``dgesv`` that
+``numpy.linalg.solve`` calls, on the same column-major copy, and MuJoCo's ``mj_step1``,
+``mj_step2``, ``mj_jacSite`` and ``mj_solveM`` are called directly from the library the
+Python bindings wrap (``native``). Element-wise arithmetic keeps numpy's operation order
+(numba does not contract to FMA without ``fastmath``). ``tests/test_kernels.py`` checks
+equality.
+
+Modules, callee first: ``native`` (the libraries, ``load_error``), ``bundles`` (the
+array bundles), ``blas``, ``friction_cone``, ``implicit_solve``, ``terrain_force``
+(``Terrain.step``), ``contact`` (``TerrainContact.apply``), ``drive``, ``step``
+(``physics_steps``), ``table`` (``run_table``, the one call per batch of steps) and
+``period_checks`` (once per control period).
+
+The functions are cached on disk (``cache=True``). numba checks a cached function
+against the stamp (mtime, size) of its own file only, not of the files its callees live
+in; so that an edit of any module here recompiles every kernel, importing the package
+gives all its modules the newest one's mtime (``_align_source_stamps``).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+
+
+def _align_source_stamps() -> None:
+    """Set every module of this package to the newest one's mtime (see the docstring).
+
+    A no-op when they already agree; files that cannot be touched (a read-only
+    install, never edited) are left as they are.
+    """
+    files = sorted(Path(__file__).parent.glob("*.py"))
+    stats = [path.stat() for path in files]
+    newest = max(st.st_mtime_ns for st in stats)
+    for path, st in zip(files, stats, strict=True):
+        if st.st_mtime_ns != newest:
+            try:
+                os.utime(path, ns=(st.st_atime_ns, newest))
+            except OSError:
+                pass
+
+
+_align_source_stamps()
+
+
+def warm_up() -> float:
+    """Load (or compile) every kernel on a one-foot block; return the time taken [s].
+
+    Called by ``sbip warmup`` after installing, so the first compile never lands in a
+    service's start-up (``Emulator()`` then loads the cached machine code).
+    """
+    from sbip_sim.kernels.native import load_error
+
+    if load_error() is not None:
+        return 0.0
+    t0 = time.perf_counter()
+    from sbip_sim.fastpath import warm_up_block
+
+    warm_up_block()
+    return time.perf_counter() - t0
