@@ -305,3 +305,22 @@ def test_ncon_view_aliases_mjdata_ncon_on_a_fresh_struct_every_time():
         data.qpos[2] = 2.0  # in the air: none
         mujoco.mj_forward(model, data)
         assert int(view[0]) == data.ncon == 0
+
+
+def test_an_edit_of_one_kernel_module_restamps_them_all(tmp_path):
+    """numba checks a cached kernel against its own file only; the package gives all its
+    modules the newest mtime, so an edit of a callee's module recompiles its callers."""
+    import os
+
+    import sbip_sim.kernels as package
+    from sbip_sim.kernels import align_source_stamps
+
+    modules = Path(package.__file__).parent.glob("*.py")
+    assert len({path.stat().st_mtime_ns for path in modules}) == 1  # done at import
+    for i, name in enumerate(("callee.py", "caller.py", "table.py")):
+        (tmp_path / name).write_text("")
+        os.utime(tmp_path / name, ns=(0, 1_000_000_000 * (i + 1)))
+    os.utime(tmp_path / "callee.py", ns=(0, 9_000_000_000))  # the edit
+    align_source_stamps(tmp_path)
+    stamps = {path.name: path.stat().st_mtime_ns for path in tmp_path.glob("*.py")}
+    assert stamps == dict.fromkeys(("callee.py", "caller.py", "table.py"), 9_000_000_000)

@@ -21,7 +21,7 @@ array bundles), ``blas``, ``friction_cone``, ``implicit_solve``, ``terrain_force
 The functions are cached on disk (``cache=True``). numba checks a cached function
 against the stamp (mtime, size) of its own file only, not of the files its callees live
 in; so that an edit of any module here recompiles every kernel, importing the package
-gives all its modules the newest one's mtime (``_align_source_stamps``).
+gives all its modules the newest one's mtime (``align_source_stamps``).
 """
 
 from __future__ import annotations
@@ -31,13 +31,13 @@ import time
 from pathlib import Path
 
 
-def _align_source_stamps() -> None:
-    """Set every module of this package to the newest one's mtime (see the docstring).
+def align_source_stamps(folder: Path) -> None:
+    """Set every module in ``folder`` to the newest one's mtime (see the docstring).
 
     A no-op when they already agree; files that cannot be touched (a read-only
     install, never edited) are left as they are.
     """
-    files = sorted(Path(__file__).parent.glob("*.py"))
+    files = sorted(folder.glob("*.py"))
     stats = [path.stat() for path in files]
     newest = max(st.st_mtime_ns for st in stats)
     for path, st in zip(files, stats, strict=True):
@@ -48,7 +48,7 @@ def _align_source_stamps() -> None:
                 pass
 
 
-_align_source_stamps()
+align_source_stamps(Path(__file__).parent)
 
 
 def warm_up() -> float:
