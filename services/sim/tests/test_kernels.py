@@ -307,20 +307,28 @@ def test_ncon_view_aliases_mjdata_ncon_on_a_fresh_struct_every_time():
         assert int(view[0]) == data.ncon == 0
 
 
-def test_an_edit_of_one_kernel_module_restamps_them_all(tmp_path):
-    """numba checks a cached kernel against its own file only; the package gives all its
-    modules the newest mtime, so an edit of a callee's module recompiles its callers."""
-    import os
-
+def test_an_edit_of_any_kernel_module_drops_every_cached_kernel(tmp_path):
+    """numba checks a cached kernel against its own file only, and a caller's machine code
+    holds its callees': the package drops its whole cache when any of its modules changed
+    since (here on a copy: a module edited, then loaded again unchanged)."""
     import sbip_sim.kernels as package
-    from sbip_sim.kernels import align_source_stamps
+    from sbip_sim.kernels import STAMP_NAME, drop_stale_cache, sources_digest
 
-    modules = Path(package.__file__).parent.glob("*.py")
-    assert len({path.stat().st_mtime_ns for path in modules}) == 1  # done at import
-    for i, name in enumerate(("callee.py", "caller.py", "table.py")):
-        (tmp_path / name).write_text("")
-        os.utime(tmp_path / name, ns=(0, 1_000_000_000 * (i + 1)))
-    os.utime(tmp_path / "callee.py", ns=(0, 9_000_000_000))  # the edit
-    align_source_stamps(tmp_path)
-    stamps = {path.name: path.stat().st_mtime_ns for path in tmp_path.glob("*.py")}
-    assert stamps == dict.fromkeys(("callee.py", "caller.py", "table.py"), 9_000_000_000)
+    if package._CACHE_DIR is not None:  # done at import, for the package's own cache
+        here = Path(package.__file__).parent
+        assert (package._CACHE_DIR / STAMP_NAME).read_text() == sources_digest(here)
+    sources, cache = tmp_path / "kernels", tmp_path / "cache"
+    sources.mkdir()
+    cache.mkdir()
+    (sources / "callee.py").write_text("x = 1\n")
+    (sources / "caller.py").write_text("y = 2\n")
+    for name in ("caller.f-3.py311.nbi", "caller.f-3.py311.1.nbc", "callee.cpython-311.pyc"):
+        (cache / name).write_bytes(b"")
+    assert drop_stale_cache(sources, cache)  # no digest yet: dropped
+    assert sorted(p.name for p in cache.iterdir()) == ["callee.cpython-311.pyc", STAMP_NAME]
+    (cache / "caller.f-3.py311.nbi").write_bytes(b"")  # compiled again
+    assert not drop_stale_cache(sources, cache)  # unchanged sources: kept
+    assert (cache / "caller.f-3.py311.nbi").exists()
+    (sources / "callee.py").write_text("x = 3\n")  # the edit
+    assert drop_stale_cache(sources, cache)
+    assert not (cache / "caller.f-3.py311.nbi").exists()

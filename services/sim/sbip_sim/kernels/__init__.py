@@ -19,36 +19,65 @@ array bundles), ``blas``, ``friction_cone``, ``implicit_solve``, ``terrain_force
 ``period_checks`` (once per control period).
 
 The functions are cached on disk (``cache=True``). numba checks a cached function
-against the stamp (mtime, size) of its own file only, not of the files its callees live
-in; so that an edit of any module here recompiles every kernel, importing the package
-gives all its modules the newest one's mtime (``align_source_stamps``).
+against a hash of its own file only, not of the files its callees live in (machine code
+of a caller holds its callees'); so importing the package drops the package's cached
+kernels whenever any of its modules changed since they were cached
+(``drop_stale_cache``), and an edit of any module recompiles them all.
 """
 
 from __future__ import annotations
 
-import os
+import hashlib
 import time
 from pathlib import Path
 
+STAMP_NAME = "sbip_sim_kernels.sources"  # in the cache directory: the sources' digest
 
-def align_source_stamps(folder: Path) -> None:
-    """Set every module in ``folder`` to the newest one's mtime (see the docstring).
 
-    A no-op when they already agree; files that cannot be touched (a read-only
-    install, never edited) are left as they are.
+def sources_digest(folder: Path) -> str:
+    """SHA-256 over the names and contents of the modules in ``folder``."""
+    digest = hashlib.sha256()
+    for path in sorted(folder.glob("*.py")):
+        digest.update(path.name.encode() + b"\0" + path.read_bytes() + b"\0")
+    return digest.hexdigest()
+
+
+def drop_stale_cache(folder: Path, cache_dir: Path) -> bool:
+    """Delete numba's cache files in ``cache_dir`` unless they were made from the
+    modules of ``folder`` as they are now; True if the cache was stale.
+
+    The digest of the sources is kept in ``cache_dir``; a cache that cannot be written
+    (a read-only install, never edited) is left as it is.
     """
-    files = sorted(folder.glob("*.py"))
-    stats = [path.stat() for path in files]
-    newest = max(st.st_mtime_ns for st in stats)
-    for path, st in zip(files, stats, strict=True):
-        if st.st_mtime_ns != newest:
-            try:
-                os.utime(path, ns=(st.st_atime_ns, newest))
-            except OSError:
-                pass
+    digest = sources_digest(folder)
+    stamp = cache_dir / STAMP_NAME
+    try:
+        if stamp.read_text() == digest:
+            return False
+    except OSError:
+        pass
+    try:
+        for path in [*cache_dir.glob("*.nbi"), *cache_dir.glob("*.nbc")]:
+            path.unlink()
+        stamp.write_text(digest)
+    except OSError:
+        pass
+    return True
 
 
-align_source_stamps(Path(__file__).parent)
+def _numba_cache_dir() -> Path | None:
+    """Where numba caches this package's functions (numba's own choice), or None."""
+    try:
+        from numba.core.caching import FunctionCache
+
+        return Path(FunctionCache(sources_digest).cache_path)
+    except Exception:  # no numba (the reference runs) or another caching layout
+        return None
+
+
+_CACHE_DIR = _numba_cache_dir()
+if _CACHE_DIR is not None:
+    drop_stale_cache(Path(__file__).parent, _CACHE_DIR)
 
 
 def warm_up() -> float:
