@@ -16,8 +16,8 @@ from typing import Any
 
 import msgpack
 
-from sbip.messages import MessageError, decode
-from sbip.node import LockstepTimeoutError, ServiceNode
+from sbip.runtime.messages import MessageError, decode
+from sbip.runtime.node import LockstepTimeoutError, ServiceNode
 from sbip_sim.command_check import DRIVE_FIELDS
 from sbip_sim.command_guard import CommandLimits, refusal
 

@@ -7,7 +7,7 @@ import pytest
 from sbip_sim.command_check import validate_command
 from sbip_sim.emulator import Emulator
 
-from sbip.config import resolve
+from sbip.config.layers import resolve
 
 G = 9.81
 SOFT = {"anymal_c": "soft_anymal", "solo12": "soft_solo"}
@@ -297,7 +297,7 @@ def test_settle_time_starts_the_run_settled_at_t0():
 def test_initial_joint_perturbation_is_seeded_and_keeps_feet_on_the_terrain():
     from sbip_sim.emulator import Emulator
 
-    from sbip.config import resolve
+    from sbip.config.layers import resolve
 
     def start(seed):
         cfg = resolve(

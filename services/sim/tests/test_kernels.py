@@ -21,9 +21,9 @@ from sbip_sim.kernels.native import load_error
 from sbip_sim.kernels.terrain_force import terrain_step
 from sbip_sim.terrain import Terrain, TerrainParams
 
-from sbip.config import resolve
-from sbip.mcap_io import read_messages
-from sbip.regress_config import recording_config
+from sbip.config.layers import resolve
+from sbip.recording.mcap_io import read_messages
+from sbip.regress.config import recording_config
 
 pytestmark = pytest.mark.skipif(load_error() is not None, reason=str(load_error()))
 
