@@ -37,7 +37,7 @@ def recording(tmp_path, base_port, *flags):
 def final_wbc_status(cmd_vel_published: int) -> bytes:
     """The final status a wbc that published ``cmd_vel_published`` operator/cmd_vel
     messages sends (the recorder's end marker and count check)."""
-    from sbip.runtime.node import TickStats
+    from sbip.runtime.tick_stats import TickStats
 
     final = {
         "header": make_header("status", time.time_ns(), 0),

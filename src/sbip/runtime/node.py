@@ -13,6 +13,10 @@ is taken at stamp ``floor((t - L) / P) * P`` exactly: the node waits until that 
 has arrived, so the result does not depend on machine speed. Realtime: the service ticks
 on its own wall-clock timer with the latest inputs.
 
+The tick statistics a status reports are ``sbip.runtime.tick_stats``; the finiteness
+checks a service makes on its outputs (``all_finite``) are ``sbip.runtime.finite``,
+importable from here too.
+
 Example (an estimator-like service)::
 
     node = ServiceNode("estimator", cfg)
@@ -27,7 +31,6 @@ from __future__ import annotations
 
 import collections
 import logging
-import math
 import queue
 import signal
 import sys
@@ -37,11 +40,11 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
 import zenoh
 
 from sbip.runtime.bus import Bus, bus_settings
 from sbip.runtime.due import NS_PER_S, Due, DueInput, due_stamp, seconds_to_ns  # noqa: F401 (re-exported)
+from sbip.runtime.finite import all_finite, finite_or_none  # noqa: F401 (re-exported)
 from sbip.runtime.messages import (
     MessageError,
     decode,
@@ -51,6 +54,7 @@ from sbip.runtime.messages import (
     type_for_key,
 )
 from sbip.runtime.realtime import GcScheduler, apply_rt
+from sbip.runtime.tick_stats import TickStats
 
 log = logging.getLogger("sbip")
 
@@ -66,46 +70,6 @@ class _Input:
     rule: DueInput
     history: collections.OrderedDict
     latest: dict | None = None
-
-
-class TickStats:
-    """Tick-time and latency statistics over a sliding window."""
-
-    def __init__(self, window: int = 4000) -> None:
-        self.ticks = 0
-        self.deadline_misses = 0
-        self._tick_us: collections.deque = collections.deque(maxlen=window)
-        self._lat_us: collections.deque = collections.deque(maxlen=window)
-
-    def add(
-        self,
-        tick_s: float,
-        period_s: float,
-        latency_s: float | None = None,
-        count_overrun: bool = True,
-    ) -> None:
-        """Add one tick of ``tick_s`` [s]; a tick longer than ``period_s`` is a deadline miss
-        unless ``count_overrun`` is False (the caller counts missed periods itself)."""
-        self.ticks += 1
-        self._tick_us.append(tick_s * 1e6)
-        if latency_s is not None:
-            self._lat_us.append(latency_s * 1e6)
-        if count_overrun and tick_s > period_s:
-            self.deadline_misses += 1
-
-    @staticmethod
-    def _pct(values: collections.deque, q: float) -> float:
-        return float(np.percentile(np.fromiter(values, float), q)) if values else 0.0
-
-    def summary(self) -> dict[str, float]:
-        return {
-            "tick_p50_us": self._pct(self._tick_us, 50),
-            "tick_p99_us": self._pct(self._tick_us, 99),
-            "tick_max_us": max(self._tick_us, default=0.0),
-            "latency_p50_us": self._pct(self._lat_us, 50),
-            "latency_p99_us": self._pct(self._lat_us, 99),
-            "latency_max_us": max(self._lat_us, default=0.0),
-        }
 
 
 class ServiceNode:
@@ -514,28 +478,3 @@ def setup_logging(verbose: bool = False) -> None:
         format="%(asctime)s %(levelname)s %(message)s",
         stream=sys.stderr,
     )
-
-
-_FLOATS = (float, np.floating)
-
-
-def all_finite(fields: dict[str, Any], skip: tuple[str, ...] = ()) -> bool:
-    """Every number in ``fields`` (but the ``skip`` keys) is finite: the check of
-    ``np.all(np.isfinite(v))`` per field, with math.isfinite for scalars and one
-    ``isfinite`` over all the arrays' elements together (a node's check of its own
-    outputs before it publishes them)."""
-    arrays = []
-    for key, value in fields.items():
-        if key in skip:
-            continue
-        if isinstance(value, _FLOATS):
-            if not math.isfinite(value):
-                return False
-        else:
-            arrays.append(value.ravel() if isinstance(value, np.ndarray) else np.ravel(value))
-    return not arrays or bool(np.isfinite(np.concatenate(arrays)).all())
-
-
-def finite_or_none(x: float) -> float | None:
-    """``x`` if finite, else None (for optional numeric fields)."""
-    return x if math.isfinite(x) else None
