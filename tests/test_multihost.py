@@ -25,8 +25,8 @@ import pytest
 
 from sbip.config.layers import resolve
 from sbip.recording.mcap_io import read_messages
+from sbip.runtime.credentials import create_credentials
 from sbip.runtime.launcher import run_stack
-from sbip.runtime.security import create_credentials
 from sbip.testing import free_port_block
 
 IN_CI = bool(os.environ.get("CI"))

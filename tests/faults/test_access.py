@@ -27,16 +27,12 @@ import zenoh
 
 from sbip.bench.bus import _sample_messages
 from sbip.recording.mcap_io import read_messages
+from sbip.runtime.access_rules import access_control
 from sbip.runtime.bus import BusError, BusSettings, zenoh_config
+from sbip.runtime.credentials import create_credentials
 from sbip.runtime.manifest import service_manifest, stack_manifests
 from sbip.runtime.messages import decode, encode, make_header
-from sbip.runtime.security import (
-    CREDENTIALS_ENV,
-    access_control,
-    create_credentials,
-    load_identity,
-    session_identity,
-)
+from sbip.runtime.security import CREDENTIALS_ENV, load_identity, session_identity
 from sbip.testing import free_port_block, sbip_cmd
 
 NS = "acltest"

@@ -122,8 +122,8 @@ def ping_hops(bus: Bus, peer: str, n: int, ping_key: str, pong_key: str) -> np.n
 
 def _bench_credentials(directory: Path) -> Path:
     """Credentials of the two bench identities (``bench`` pings, ``echo`` pongs)."""
+    from sbip.runtime.credentials import create_credentials
     from sbip.runtime.manifest import Manifest, Port
-    from sbip.runtime.security import create_credentials
 
     manifests = {
         "bench": Manifest("bench", (Port("bench/pong"),), (Port("bench/ping"),)),

@@ -245,7 +245,7 @@ COMMANDS = {
     "recover": (_delegate("sbip.recording.mcap_recover:main"), "make a cut recording readable"),
     "warmup": (_delegate("sbip.runtime.warmup:main"), "compile the services' numba kernels once"),
     "certs": (
-        _delegate("sbip.runtime.security:main"),
+        _delegate("sbip.runtime.certs_command:main"),
         "make a stack's credentials (docs/security.md)",
     ),
     "router": (

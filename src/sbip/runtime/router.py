@@ -19,14 +19,10 @@ import sys
 from pathlib import Path
 
 from sbip.cli.args import endpoint_list
+from sbip.runtime.access_rules import ROUTER
 from sbip.runtime.bus import BusError, BusSettings, open_session
-from sbip.runtime.security import (
-    CREDENTIALS_ENV,
-    ROUTER,
-    STACK_FILE,
-    SecurityError,
-    session_identity,
-)
+from sbip.runtime.credentials import STACK_FILE
+from sbip.runtime.security import CREDENTIALS_ENV, SecurityError, session_identity
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"  # Zenoh's usual router port
 DEFAULT_NAMESPACE = "sbip"
