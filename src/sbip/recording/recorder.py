@@ -165,6 +165,61 @@ def run(
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
+    bus, sink = _open(cfg, path, namespace, listen, connect, segment)
+    # The callback never blocks Zenoh (a slow recorder must not stall the robot's
+    # publishers): it stamps the receive time and appends to a deque (atomic, no lock, no
+    # wake-up); past ``queue_limit`` waiting messages it drops and counts instead, so
+    # memory stays bounded. The main loop drains the deque in batches every
+    # ``drain_period``: one wake-up per batch instead of a queue hand-over per message.
+    rec_cfg = cfg["recorder"]
+    flush_period = float(rec_cfg["flush_period"]) if flush_period is None else flush_period
+    queue_limit = int(rec_cfg["queue_limit"]) if queue_limit is None else queue_limit
+    inbox: collections.deque = collections.deque()
+    dropped = [0]
+
+    def _on(key: str, payload: bytes, t: int) -> None:
+        if len(inbox) < queue_limit:
+            inbox.append((key, payload, t))
+        else:
+            dropped[0] += 1
+
+    bus.subscribe("**", _on)
+    bus.announce()
+    log.info("recording %s/** to %s", bus.settings.namespace, path)
+    cpu_start = time.process_time()
+    code = 0
+    try:
+        statuses = _drain_until_stopped(
+            stop,
+            inbox,
+            sink,
+            set(expect or []),
+            flush_period,
+            float(rec_cfg["drain_period"]),
+            float(rec_cfg["stop_quiet_s"]),
+        )
+        code = _finish(cfg, sink, statuses, expect, segment, cpu_start, dropped[0])
+    finally:
+        sink.close()
+        bus.close()
+    log.info(
+        "recorder: wrote %d messages on %d keys to %s",
+        sum(sink.counts.values()),
+        len(sink.counts),
+        path,
+    )
+    return code
+
+
+def _open(
+    cfg: dict[str, Any],
+    path: str,
+    namespace: str | None,
+    listen: list[str] | None,
+    connect: list[str] | None,
+    segment: int,
+) -> tuple[Bus, McapSink]:
+    """The recorder's bus session and its file, with the run's config as metadata."""
     rt_cfg = cfg["realtime"]
     if rt_cfg["rt"]:  # before the session: Zenoh's threads inherit it
         log.info("recorder: %s", apply_rt("recorder", rt_cfg))
@@ -178,100 +233,90 @@ def run(
         },
         namespace=bus.settings.namespace,
     )
-    # The callback never blocks Zenoh (a slow recorder must not stall the robot's
-    # publishers): it stamps the receive time and appends to a deque (atomic, no lock, no
-    # wake-up); past ``queue_limit`` waiting messages it drops and counts instead, so
-    # memory stays bounded. The main loop drains the deque in batches every
-    # ``drain_period``: one wake-up per batch instead of a queue hand-over per message.
-    rec_cfg = cfg["recorder"]
-    flush_period = float(rec_cfg["flush_period"]) if flush_period is None else flush_period
-    queue_limit = int(rec_cfg["queue_limit"]) if queue_limit is None else queue_limit
-    drain_period = float(rec_cfg["drain_period"])
-    quiet_s = float(rec_cfg["stop_quiet_s"])
-    inbox: collections.deque = collections.deque()
+    return bus, sink
+
+
+def _drain_until_stopped(
+    stop: threading.Event,
+    inbox: collections.deque,
+    sink: McapSink,
+    waiting_for: set[str],
+    flush_period: float,
+    drain_period: float,
+    quiet_s: float,
+) -> dict[str, dict]:
+    """Write what arrives until a stop and the end of the traffic it asks for; return
+    each service's last status. ``waiting_for``: the services whose final status is not
+    in yet."""
     statuses: dict[str, dict] = {}
-    dropped = [0]
-
-    def _on(key: str, payload: bytes, t: int) -> None:
-        if len(inbox) < queue_limit:
-            inbox.append((key, payload, t))
-        else:
-            dropped[0] += 1
-
-    bus.subscribe("**", _on)
-    bus.announce()
-    log.info("recording %s/** to %s", bus.settings.namespace, path)
     last_flush = time.monotonic()
-    cpu_start = time.process_time()
-    code = 0
     write, pop = sink.write, inbox.popleft
-    waiting_for = set(expect or [])  # services whose final status is not in yet
     last_arrival = time.monotonic()
     stopped_at = 0.0
-    try:
-        while True:
-            stopping = stop.is_set()  # read before draining: what came before it is written
-            drained = len(inbox)
-            if drained:
-                last_arrival = time.monotonic()
-            while inbox:
-                key, payload, t = pop()
-                if key.startswith("alive/"):
-                    continue
-                if write(key, payload, t) and key.endswith("/status"):
-                    try:
-                        st = msgpack.unpackb(payload, raw=False)
-                        statuses[st["service"]] = st
-                        if not st.get("alive"):
-                            waiting_for.discard(st["service"])
-                    except (KeyError, TypeError, ValueError, msgpack.UnpackException):
-                        pass
-            # Stopped: done once a drain finds nothing and every final status is in, or
-            # nothing came for quiet_s (a publisher died without one). The tail of a
-            # lagging link arrives after the stop; a single quiet drain period lost it.
-            if stopping and not drained:
-                now = time.monotonic()
-                stopped_at = stopped_at or now
-                if (
-                    not waiting_for
-                    or now - last_arrival > quiet_s
-                    or now - stopped_at > STOP_BUDGET_S
-                ):
-                    break
-            if time.monotonic() - last_flush > flush_period:
-                sink.flush()
-                last_flush = time.monotonic()
-            time.sleep(drain_period)
-        gaps = check_counts(sink.counts, {k: v for k, v in statuses.items() if not v.get("alive")})
-        if cfg["mode"] == "lockstep" and gaps and not segment:
-            for gap in gaps:
-                log.error("recorder: lockstep gap: %s", gap)
-            code = 4
-        else:
-            for gap in gaps:
-                log.warning("recorder: missed messages: %s", gap)
-        missing = sorted(set(expect or []) - {k for k, v in statuses.items() if not v.get("alive")})
-        sink.add_metadata(
-            "recording",
-            {
-                "counts": json.dumps(sink.counts, sort_keys=True),
-                "rejected": str(sink.rejected),
-                "oversize": str(sink.oversize),
-                "bad_stamps": str(sink.bad_stamps),
-                "cpu_s": f"{time.process_time() - cpu_start:.3f}",
-                "dropped_queue_full": str(dropped[0]),
-                "gaps": json.dumps(gaps),
-                "final_status_missing": json.dumps(missing),
-            },
-        )
-    finally:
-        sink.close()
-        bus.close()
-    log.info(
-        "recorder: wrote %d messages on %d keys to %s",
-        sum(sink.counts.values()),
-        len(sink.counts),
-        path,
+    while True:
+        stopping = stop.is_set()  # read before draining: what came before it is written
+        drained = len(inbox)
+        if drained:
+            last_arrival = time.monotonic()
+        while inbox:
+            key, payload, t = pop()
+            if key.startswith("alive/"):
+                continue
+            if write(key, payload, t) and key.endswith("/status"):
+                try:
+                    st = msgpack.unpackb(payload, raw=False)
+                    statuses[st["service"]] = st
+                    if not st.get("alive"):
+                        waiting_for.discard(st["service"])
+                except (KeyError, TypeError, ValueError, msgpack.UnpackException):
+                    pass
+        # Stopped: done once a drain finds nothing and every final status is in, or
+        # nothing came for quiet_s (a publisher died without one). The tail of a
+        # lagging link arrives after the stop; a single quiet drain period lost it.
+        if stopping and not drained:
+            now = time.monotonic()
+            stopped_at = stopped_at or now
+            if not waiting_for or now - last_arrival > quiet_s or now - stopped_at > STOP_BUDGET_S:
+                return statuses
+        if time.monotonic() - last_flush > flush_period:
+            sink.flush()
+            last_flush = time.monotonic()
+        time.sleep(drain_period)
+
+
+def _finish(
+    cfg: dict[str, Any],
+    sink: McapSink,
+    statuses: dict[str, dict],
+    expect: list[str] | None,
+    segment: int,
+    cpu_start: float,
+    dropped: int,
+) -> int:
+    """Check the counts against the publishers' final statuses and write the
+    ``recording`` metadata; 4 for a lockstep gap (first segment only), else 0."""
+    code = 0
+    gaps = check_counts(sink.counts, {k: v for k, v in statuses.items() if not v.get("alive")})
+    if cfg["mode"] == "lockstep" and gaps and not segment:
+        for gap in gaps:
+            log.error("recorder: lockstep gap: %s", gap)
+        code = 4
+    else:
+        for gap in gaps:
+            log.warning("recorder: missed messages: %s", gap)
+    missing = sorted(set(expect or []) - {k for k, v in statuses.items() if not v.get("alive")})
+    sink.add_metadata(
+        "recording",
+        {
+            "counts": json.dumps(sink.counts, sort_keys=True),
+            "rejected": str(sink.rejected),
+            "oversize": str(sink.oversize),
+            "bad_stamps": str(sink.bad_stamps),
+            "cpu_s": f"{time.process_time() - cpu_start:.3f}",
+            "dropped_queue_full": str(dropped),
+            "gaps": json.dumps(gaps),
+            "final_status_missing": json.dumps(missing),
+        },
     )
     return code
 

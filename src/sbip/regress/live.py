@@ -7,23 +7,35 @@ import os
 import subprocess
 import tempfile
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 import tomli_w
 
 from sbip.config.layers import deep_merge
-from sbip.regress.config import recording_config
-from sbip.regress.offline import (
-    STATE_KEY,
-    RegressResult,
-    Tolerances,
-    _Comparer,
-    load_target,
-    read_recording,
-)
+from sbip.regress.config import Tolerances, recording_config
+from sbip.regress.offline import STATE_KEY, RegressTarget, _Stream, load_target, read_recording
+from sbip.regress.result import Comparer, RegressResult
 from sbip.runtime.due import seconds_to_ns
 from sbip.runtime.messages import MessageError, decode, type_for_key
+
+
+@dataclass
+class _LiveRun:
+    """What the steps of one ``run_live`` share: the service's target, the recording's
+    ticks and outputs, the private bus and what the service published there."""
+
+    path: str | Path
+    service: str
+    cfg: dict[str, Any]
+    target: RegressTarget
+    tick_stamps: list[int]
+    streams: dict[str, _Stream]
+    base_port: int
+    namespace: str
+    env: dict[str, str]
+    received: dict[str, dict[int, bytes]] = field(default_factory=dict)
 
 
 def run_live(
@@ -36,12 +48,35 @@ def run_live(
 ) -> RegressResult:
     """Run ``sbip service NAME`` against ``sbip replay`` of its recorded inputs and
     compare what it publishes with the recorded outputs."""
-    from sbip.runtime.bus import Bus, bus_settings
-    from sbip.runtime.processes import free_port_block, sbip_cmd
-
     overrides = overrides or {}
     result = RegressResult(str(path), service, "live", overrides=overrides)
-    cfg = recording_config(path, overrides, result.notes)
+    live = _prepare(path, service, overrides, result.notes)
+    returncode, service_log = _run_against_replay(live, rate, timeout)
+    if returncode not in (0, -2):
+        result.notes.append(f"{service} exited {returncode}: {service_log[-2000:]}")
+    _compare(live, result, tolerances)
+    if rate <= 0 or rate > 4:
+        result.notes.append(
+            f"replayed at rate {rate:g}: a service that falls behind by more than its input "
+            "history (256 messages) uses wrong inputs; a mismatch may come from that"
+        )
+    if result.missing_replayed:
+        result.notes.append(
+            f"{service} published {sum(map(len, live.received.values()))} of "
+            f"{len(live.tick_stamps) * len(live.target.outputs)} outputs; log tail: "
+            f"{service_log[-800:]}"
+        )
+    return result
+
+
+def _prepare(
+    path: str | Path, service: str, overrides: dict[str, Any], notes: list[str]
+) -> _LiveRun:
+    """The recorded config on a private namespace and port block, the service's target
+    (for its keys and period only) and the recording's ticks and outputs."""
+    from sbip.runtime.processes import free_port_block
+
+    cfg = recording_config(path, overrides, notes)
     target = load_target(service, cfg)  # for its keys and period only
     states, streams = read_recording(path, set(target.outputs))
     period_ns = seconds_to_ns(target.period)
@@ -49,65 +84,43 @@ def run_live(
     base_port = free_port_block()
     namespace = f"regress{os.getpid()}"
     cfg = deep_merge(cfg, {"bus": {"base_port": base_port, "namespace": namespace}})
-    received: dict[str, dict[int, bytes]] = {k: {} for k in target.outputs}
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    return _LiveRun(
+        path,
+        service,
+        cfg,
+        target,
+        tick_stamps,
+        streams,
+        base_port,
+        namespace,
+        dict(os.environ, PYTHONUNBUFFERED="1"),
+        {k: {} for k in target.outputs},
+    )
+
+
+def _run_against_replay(live: _LiveRun, rate: float, timeout: float) -> tuple[int, str]:
+    """Start the service, replay its inputs to it, collect what it publishes until it
+    has every tick's outputs (or ``timeout``), stop it; its exit code and log."""
+    from sbip.runtime.bus import Bus, bus_settings
+
     with tempfile.TemporaryDirectory(prefix="sbip-regress-") as tmp:
-        cfg_file = Path(tmp) / "config.toml"
-        cfg_file.write_text(tomli_w.dumps(cfg))
-        log_file = (Path(tmp) / f"{service}.log").open("w+")
-        flags = [
-            "--robot",
-            cfg["robot"]["name"],
-            "--config",
-            str(cfg_file),
-            "--namespace",
-            namespace,
-            "--base-port",
-            str(base_port),
-        ]
-        proc = subprocess.Popen(
-            sbip_cmd("service", service, *flags),
-            env=env,
-            stdout=log_file,
-            stderr=subprocess.STDOUT,
-            start_new_session=True,
-        )
+        log_file = (Path(tmp) / f"{live.service}.log").open("w+")
+        proc = _start_service(live, Path(tmp), log_file)
         # The regress session takes the recorder's slot (its endpoint), so that the replay,
         # which connects to every slot, sees its liveliness directly.
-        bus = Bus(bus_settings(cfg["bus"], "recorder", namespace), "regress")
+        bus = Bus(bus_settings(live.cfg["bus"], "recorder", live.namespace), "regress")
         try:
-            for key in target.outputs:
+            received = live.received
+            for key in live.target.outputs:
                 bus.subscribe(
                     key, lambda k, payload, t: received[k].setdefault(_stamp(payload), payload)
                 )
             bus.announce()
-            topics = [STATE_KEY, "clock", *target.inputs, *target.async_inputs]
-            replay = subprocess.run(
-                sbip_cmd(
-                    "replay",
-                    str(path),
-                    "--topics",
-                    *topics,
-                    "--remap",
-                    namespace,
-                    "--base-port",
-                    str(base_port),
-                    "--rate",
-                    str(rate),
-                    "--wait-for",
-                    f"{service},regress",
-                ),
-                env=env,
-                capture_output=True,
-                text=True,
-                timeout=timeout + 60,
-            )
-            if replay.returncode != 0:
-                raise RuntimeError(f"sbip replay failed ({replay.returncode}): {replay.stderr}")
+            _replay(live, rate, timeout)
             deadline = time.monotonic() + timeout
-            want = len(tick_stamps)
+            want = len(live.tick_stamps)
             while time.monotonic() < deadline and proc.poll() is None:
-                if all(len(received[k]) >= want for k in target.outputs):
+                if all(len(received[k]) >= want for k in live.target.outputs):
                     break
                 time.sleep(0.05)
         finally:
@@ -122,18 +135,78 @@ def run_live(
             log_file.seek(0)
             service_log = log_file.read()
             log_file.close()
-    if proc.returncode not in (0, -2):
-        result.notes.append(f"{service} exited {proc.returncode}: {service_log[-2000:]}")
-    comparer = _Comparer(result, tolerances)
-    result.ticks = len(tick_stamps)
-    for key in target.outputs:
+    return proc.returncode, service_log
+
+
+def _start_service(live: _LiveRun, tmp: Path, log_file: IO[str]) -> subprocess.Popen:
+    """``sbip service NAME`` on the recorded config (written to ``tmp``), logging to
+    ``log_file``."""
+    from sbip.runtime.processes import sbip_cmd
+
+    cfg_file = tmp / "config.toml"
+    cfg_file.write_text(tomli_w.dumps(live.cfg))
+    flags = [
+        "--robot",
+        live.cfg["robot"]["name"],
+        "--config",
+        str(cfg_file),
+        "--namespace",
+        live.namespace,
+        "--base-port",
+        str(live.base_port),
+    ]
+    return subprocess.Popen(
+        sbip_cmd("service", live.service, *flags),
+        env=live.env,
+        stdout=log_file,
+        stderr=subprocess.STDOUT,
+        start_new_session=True,
+    )
+
+
+def _replay(live: _LiveRun, rate: float, timeout: float) -> None:
+    """``sbip replay`` of the state, clock and the service's inputs, once the service
+    and the regress session are up."""
+    from sbip.runtime.processes import sbip_cmd
+
+    target = live.target
+    topics = [STATE_KEY, "clock", *target.inputs, *target.async_inputs]
+    replay = subprocess.run(
+        sbip_cmd(
+            "replay",
+            str(live.path),
+            "--topics",
+            *topics,
+            "--remap",
+            live.namespace,
+            "--base-port",
+            str(live.base_port),
+            "--rate",
+            str(rate),
+            "--wait-for",
+            f"{live.service},regress",
+        ),
+        env=live.env,
+        capture_output=True,
+        text=True,
+        timeout=timeout + 60,
+    )
+    if replay.returncode != 0:
+        raise RuntimeError(f"sbip replay failed ({replay.returncode}): {replay.stderr}")
+
+
+def _compare(live: _LiveRun, result: RegressResult, tolerances: Tolerances) -> None:
+    """Each tick's published output against the recorded one."""
+    comparer = Comparer(result, tolerances)
+    result.ticks = len(live.tick_stamps)
+    for key in live.target.outputs:
         msg_type = type_for_key(key)
-        got = received[key]
-        for t_ns in tick_stamps:
+        got = live.received[key]
+        for t_ns in live.tick_stamps:
             if t_ns not in got:
                 result.missing_replayed.append(t_ns)
                 continue
-            if t_ns not in streams[key].records:
+            if t_ns not in live.streams[key].records:
                 result.missing_recorded.append(t_ns)
                 continue
             try:
@@ -144,19 +217,8 @@ def run_live(
                 continue
             if replayed["header"].get("input_stamp") != t_ns:
                 result.input_stamp_mismatches += 1
-            comparer.add(key, t_ns, streams[key].get(t_ns), replayed)
+            comparer.add(key, t_ns, live.streams[key].get(t_ns), replayed)
             result.compared += 1
-    if rate <= 0 or rate > 4:
-        result.notes.append(
-            f"replayed at rate {rate:g}: a service that falls behind by more than its input "
-            "history (256 messages) uses wrong inputs; a mismatch may come from that"
-        )
-    if result.missing_replayed:
-        result.notes.append(
-            f"{service} published {sum(map(len, received.values()))} of "
-            f"{len(tick_stamps) * len(target.outputs)} outputs; log tail: {service_log[-800:]}"
-        )
-    return result
 
 
 def _stamp(payload: bytes) -> int:

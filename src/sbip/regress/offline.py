@@ -41,7 +41,6 @@ from importlib.metadata import entry_points
 from pathlib import Path
 from typing import Any
 
-from sbip.analysis.compare import FieldDelta, fields_of
 from sbip.config.layers import ConfigError
 from sbip.recording.mcap_io import (
     Recorded,
@@ -58,6 +57,7 @@ from sbip.regress.config import (
     parse_set,
     recording_config,
 )
+from sbip.regress.result import Comparer, RegressResult, format_result
 from sbip.runtime.due import Due, DueInput, seconds_to_ns
 from sbip.runtime.manifest import service_manifest
 from sbip.runtime.messages import MessageError, decode, encode, make_header, type_for_key
@@ -180,87 +180,6 @@ class _Stream:
         return None, choice.due is Due.WAIT
 
 
-@dataclass
-class RegressResult:
-    """What one regress run found."""
-
-    file: str
-    service: str
-    mode: str
-    ticks: int = 0
-    compared: int = 0
-    missing_recorded: list[int] = field(default_factory=list)
-    missing_replayed: list[int] = field(default_factory=list)
-    input_stamp_mismatches: int = 0
-    stopped_at: int | None = None
-    stop_reason: str = ""
-    notes: list[str] = field(default_factory=list)
-    fields: list[FieldDelta] = field(default_factory=list)
-    overrides: dict[str, Any] = field(default_factory=dict)
-    tolerance_file: str = ""
-
-    @property
-    def failures(self) -> list[FieldDelta]:
-        return sorted(
-            (f for f in self.fields if not f.ok),
-            key=lambda f: (f.first_fail_stamp, f.key, f.field),
-        )
-
-    @property
-    def ok(self) -> bool:
-        return (
-            not self.failures
-            and not self.missing_recorded
-            and not self.missing_replayed
-            and self.input_stamp_mismatches == 0
-            and self.compared > 0
-            and self.stopped_at is None
-        )
-
-    def as_dict(self) -> dict[str, Any]:
-        first = self.failures[0] if self.failures else None
-        return {
-            "file": self.file,
-            "service": self.service,
-            "mode": self.mode,
-            "ok": self.ok,
-            "ticks": self.ticks,
-            "compared": self.compared,
-            "missing_recorded": self.missing_recorded[:20],
-            "n_missing_recorded": len(self.missing_recorded),
-            "missing_replayed": self.missing_replayed[:20],
-            "n_missing_replayed": len(self.missing_replayed),
-            "input_stamp_mismatches": self.input_stamp_mismatches,
-            "stopped_at": self.stopped_at,
-            "stop_reason": self.stop_reason,
-            "notes": self.notes,
-            "overrides": self.overrides,
-            "tolerance_file": self.tolerance_file,
-            "first_failure": first.as_dict() if first else None,
-            "failures": [f.as_dict() for f in self.failures],
-            "fields": [f.as_dict() for f in self.fields],
-        }
-
-
-class _Comparer:
-    """FieldDelta per (key, field) with the tolerances applied."""
-
-    def __init__(self, result: RegressResult, tol: Tolerances) -> None:
-        self.result = result
-        self.tol = tol
-        self.stats: dict[tuple[str, str], FieldDelta] = {}
-
-    def add(self, key: str, stamp: int, recorded: dict, replayed: dict) -> None:
-        for name in dict.fromkeys([*fields_of(recorded), *fields_of(replayed)]):
-            entry = self.stats.get((key, name))
-            if entry is None:
-                atol, rtol = self.tol.of(key, name)
-                entry = FieldDelta(key, name, atol, rtol)
-                self.stats[(key, name)] = entry
-                self.result.fields.append(entry)
-            entry.add(stamp, recorded.get(name), replayed.get(name))
-
-
 def _published(key: str, fields: dict[str, Any], t_ns: int, seq: int) -> dict:
     """The message as the node would publish it: validated, encoded, decoded."""
     msg_type = type_for_key(key)
@@ -280,6 +199,24 @@ def read_recording(path: str | Path, keys: set[str]) -> tuple[list[Recorded], di
     return states, streams
 
 
+@dataclass
+class _Replay:
+    """What the steps of one ``run_regress`` share: the recording, the inputs' rules and
+    the ticks done so far."""
+
+    target: RegressTarget
+    states: list[Recorded]
+    streams: dict[str, _Stream]
+    rules: dict[str, DueInput]
+    period_ns: int
+    pending: list[Recorded]  # asynchronous inputs by recorder receive time
+    on_estimate: bool
+    comparer: Comparer
+    ticked: set[int] = field(default_factory=set)
+    seq: int = 0
+    rejected_states: int = 0
+
+
 def run_regress(
     path: str | Path,
     service: str,
@@ -288,13 +225,55 @@ def run_regress(
     max_ticks: int | None = None,
 ) -> RegressResult:
     """Feed the service core the recorded inputs and compare its outputs (in process)."""
+    from sbip.runtime.state_source import ESTIMATE_KEY, with_estimate
+
     overrides = overrides or {}
     result = RegressResult(str(path), service, "in-process", overrides=overrides)
+    run = _prepare(path, service, overrides, tolerances, result)
+    for rec in run.states:
+        t_ns = rec.stamp
+        if t_ns % run.period_ns or t_ns in run.ticked:
+            continue
+        if max_ticks is not None and result.ticks >= max_ticks:
+            break
+        inputs = _due_inputs(run, t_ns, result)
+        if inputs is None:
+            break
+        _feed_async(run, rec.log_time)
+        try:
+            state = decode("robot_state", rec.payload)
+        except MessageError:
+            run.rejected_states += 1  # the node rejects it at the boundary: no tick
+            continue
+        state["_recv_ns"] = rec.log_time
+        if run.on_estimate:
+            estimate = inputs.pop(ESTIMATE_KEY)
+            if estimate is None:
+                continue  # the node ticks only on an estimate
+            state = with_estimate(state, estimate)
+        outputs = run.target.tick(t_ns, state, inputs)
+        run.ticked.add(t_ns)
+        result.ticks += 1
+        _compare_outputs(run, result, t_ns, outputs)
+        run.seq += 1
+    _final_notes(run, result, max_ticks)
+    return result
+
+
+def _prepare(
+    path: str | Path,
+    service: str,
+    overrides: dict[str, Any],
+    tolerances: Tolerances,
+    result: RegressResult,
+) -> _Replay:
+    """The recorded config with ``overrides``, the service's target, the recorded streams
+    it reads and writes, and the lockstep rule of each input."""
     cfg = recording_config(path, overrides, result.notes)
     target = load_target(service, cfg)
     # state.source = "estimate": the node writes state/estimate over the state's base pose
     # and twist before the tick (sbip.runtime.node.ServiceNode.use_state_source); so does this.
-    from sbip.runtime.state_source import ESTIMATE_KEY, with_estimate
+    from sbip.runtime.state_source import ESTIMATE_KEY
 
     on_estimate = cfg["state"]["source"] == "estimate" and ESTIMATE_KEY not in target.outputs
     inputs_timing = dict(target.inputs)
@@ -308,7 +287,6 @@ def run_regress(
         if not streams[key].records:
             raise ConfigError(f"{path}: no {key} messages: was {service} running?")
     rules = {k: DueInput.from_seconds(p, lat) for k, (p, lat) in inputs_timing.items()}
-    period_ns = seconds_to_ns(target.period)
     pending = sorted(
         (r for k in target.async_inputs for r in streams[k].records.values()),
         key=lambda r: r.log_time,
@@ -318,124 +296,79 @@ def run_regress(
             f"{len(pending)} asynchronous messages ({', '.join(target.async_inputs)}) "
             "delivered by recorder receive time: their tick is approximate"
         )
-    comparer = _Comparer(result, tolerances)
-    ticked: set[int] = set()
-    seq = 0
-    rejected_states = 0
-    for rec in states:
-        t_ns = rec.stamp
-        if t_ns % period_ns or t_ns in ticked:
+    return _Replay(
+        target,
+        states,
+        streams,
+        rules,
+        seconds_to_ns(target.period),
+        pending,
+        on_estimate,
+        Comparer(result, tolerances),
+    )
+
+
+def _due_inputs(run: _Replay, t_ns: int, result: RegressResult) -> dict[str, dict | None] | None:
+    """Each input's due message at ``t_ns`` (None where nothing is due yet); None, with
+    the stop recorded in ``result``, if one is due but not recorded."""
+    inputs: dict[str, dict | None] = {}
+    for key, rule in run.rules.items():
+        stamp, missing = run.streams[key].due(t_ns, rule)
+        if missing:
+            result.stopped_at = t_ns
+            result.stop_reason = (
+                f"{key} due at stamp {rule.stamp(t_ns)} ns is not recorded "
+                "(the recording ends before it): the node would have waited"
+            )
+            return None
+        inputs[key] = None if stamp is None else run.streams[key].get(stamp)
+    return inputs
+
+
+def _feed_async(run: _Replay, log_time: int) -> None:
+    """Deliver the asynchronous inputs the recorder received by ``log_time``."""
+    pending, feed = run.pending, run.target.feed
+    while pending and pending[0].log_time <= log_time:
+        msg = pending.pop(0)
+        if feed is not None:
+            feed(msg.key, msg.payload)
+
+
+def _compare_outputs(
+    run: _Replay, result: RegressResult, t_ns: int, outputs: dict[str, dict[str, Any]]
+) -> None:
+    """One tick's outputs, as the node would publish them, against the recorded ones."""
+    for key in run.target.outputs:
+        if key not in outputs:
+            result.missing_replayed.append(t_ns)
             continue
-        if max_ticks is not None and result.ticks >= max_ticks:
-            break
-        inputs: dict[str, dict | None] = {}
-        for key, rule in rules.items():
-            stamp, missing = streams[key].due(t_ns, rule)
-            if missing:
-                result.stopped_at = t_ns
-                result.stop_reason = (
-                    f"{key} due at stamp {rule.stamp(t_ns)} ns is not recorded "
-                    "(the recording ends before it): the node would have waited"
-                )
-                break
-            inputs[key] = None if stamp is None else streams[key].get(stamp)
-        if result.stopped_at is not None:
-            break
-        while pending and pending[0].log_time <= rec.log_time:
-            msg = pending.pop(0)
-            if target.feed is not None:
-                target.feed(msg.key, msg.payload)
-        try:
-            state = decode("robot_state", rec.payload)
-        except MessageError:
-            rejected_states += 1  # the node rejects it at the boundary: no tick
+        replayed = _published(key, outputs[key], t_ns, run.seq)
+        stream = run.streams[key]
+        if t_ns not in stream.records:
+            result.missing_recorded.append(t_ns)
             continue
-        state["_recv_ns"] = rec.log_time
-        if on_estimate:
-            estimate = inputs.pop(ESTIMATE_KEY)
-            if estimate is None:
-                continue  # the node ticks only on an estimate
-            state = with_estimate(state, estimate)
-        outputs = target.tick(t_ns, state, inputs)
-        ticked.add(t_ns)
-        result.ticks += 1
-        for key in target.outputs:
-            if key not in outputs:
-                result.missing_replayed.append(t_ns)
-                continue
-            replayed = _published(key, outputs[key], t_ns, seq)
-            if t_ns not in streams[key].records:
-                result.missing_recorded.append(t_ns)
-                continue
-            recorded = streams[key].get(t_ns)
-            if recorded["header"].get("input_stamp") != t_ns:
-                result.input_stamp_mismatches += 1
-            comparer.add(key, t_ns, recorded, replayed)
-            result.compared += 1
-        seq += 1
-    bad = {k: st.rejected for k, st in streams.items() if st.rejected}
-    if rejected_states:
-        bad[STATE_KEY] = rejected_states
+        recorded = stream.get(t_ns)
+        if recorded["header"].get("input_stamp") != t_ns:
+            result.input_stamp_mismatches += 1
+        run.comparer.add(key, t_ns, recorded, replayed)
+        result.compared += 1
+
+
+def _final_notes(run: _Replay, result: RegressResult, max_ticks: int | None) -> None:
+    """Notes on what the replay left out: invalid recorded messages, outputs recorded at
+    stamps with no state to tick on."""
+    bad = {k: st.rejected for k, st in run.streams.items() if st.rejected}
+    if run.rejected_states:
+        bad[STATE_KEY] = run.rejected_states
     if bad:
         result.notes.append(f"invalid recorded messages left out (as the node would): {bad}")
-    for key in target.outputs:
-        extra = sorted(set(streams[key].records) - ticked)
+    for key in run.target.outputs:
+        extra = sorted(set(run.streams[key].records) - run.ticked)
         if extra and result.stopped_at is None and max_ticks is None:
             result.notes.append(
                 f"{len(extra)} recorded {key} messages at stamps with no state to tick on "
                 f"(first {extra[0]} ns)"
             )
-    return result
-
-
-# ---- report ---------------------------------------------------------------------------
-def _t(stamp: int | None) -> str:
-    return "-" if stamp is None else f"{stamp / 1e9:.3f} s ({stamp} ns)"
-
-
-def format_result(r: RegressResult) -> str:
-    """Human-readable report: one line per field, then the failures."""
-    head = (
-        f"regress {r.service} ({r.mode}) on {r.file}: {r.ticks} ticks, {r.compared} outputs "
-        f"compared"
-    )
-    if r.overrides:
-        head += f", overrides {json.dumps(r.overrides, sort_keys=True)}"
-    lines = [head]
-    for f in r.fields:
-        where = f" at {f.max_stamp / 1e9:.3f} s" if f.max_stamp is not None and f.max_abs else ""
-        lines.append(
-            f"  {'ok  ' if f.ok else 'FAIL'} {f.key + '.' + f.field:<40} max |err| {f.max_abs:.3g}"
-            f"{where}  (atol {f.atol:g}, rtol {f.rtol:g})"
-        )
-    for note in r.notes:
-        lines.append(f"  note: {note}")
-    if r.missing_recorded:
-        lines.append(
-            f"  FAIL {len(r.missing_recorded)} ticks have no recorded output "
-            f"(first at {_t(r.missing_recorded[0])})"
-        )
-    if r.missing_replayed:
-        lines.append(
-            f"  FAIL {len(r.missing_replayed)} ticks produced no output "
-            f"(first at {_t(r.missing_replayed[0])})"
-        )
-    if r.input_stamp_mismatches:
-        lines.append(
-            f"  FAIL {r.input_stamp_mismatches} outputs whose header.input_stamp is not the tick's"
-        )
-    if r.stopped_at is not None:
-        lines.append(f"  FAIL stopped at {_t(r.stopped_at)}: {r.stop_reason}")
-    if r.compared == 0:
-        lines.append("  FAIL nothing was compared")
-    for f in r.failures:
-        lines.append(
-            f"MISMATCH {f.key} field {f.field}: first diverging stamp {_t(f.first_fail_stamp)}, "
-            f"largest error {f.max_abs:.6g} at {_t(f.max_stamp)}, {f.failed} of "
-            f"{f.messages} messages outside atol {f.atol:g} + rtol {f.rtol:g}"
-        )
-    lines.append("OK" if r.ok else "FAILED")
-    return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -22,7 +22,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from importlib.metadata import entry_points
 from pathlib import Path
 from typing import Any
@@ -224,6 +224,218 @@ def recording_gaps(segments: list[Path]) -> list[str]:
     return gaps
 
 
+@dataclass
+class _StackRun:
+    """One supervised run of the stack: its processes and what ``run_stack``'s steps
+    found (deaths, recording segments, Ctrl-C)."""
+
+    cfg: dict[str, Any]
+    flags: list[str]
+    record: str
+    log_dir: Path | None
+    wrap: Callable[[str, list[str]], list[str]] | None
+    env: dict[str, str]
+    procs: list[Proc] = field(default_factory=list)
+    logs: list[Any] = field(default_factory=list)
+    by_name: dict[str, Proc] = field(default_factory=dict)
+    failed: list[str] = field(default_factory=list)
+    reported: set[str] = field(default_factory=set)
+    segments: list[Path] = field(default_factory=list)
+    spare: Proc | None = None  # the warm recorder that takes the next segment
+    bar: Any = None
+    interrupted: bool = False
+    run_controllers: tuple[str, ...] = field(init=False)
+    realtime: bool = field(init=False)
+    max_restarts: int = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.run_controllers = controllers(self.cfg)
+        self.realtime = self.cfg["mode"] == "realtime"
+        self.max_restarts = int(self.cfg["supervision"]["recorder_restarts"])
+
+    def on_sigint(self, signum: int, frame: Any) -> None:
+        self.interrupted = True
+
+    def spawn(self, name: str, cmd: list[str], log_name: str, stdin: Any = None) -> Proc:
+        out = None
+        if self.log_dir is not None:
+            self.log_dir.mkdir(parents=True, exist_ok=True)
+            out = (self.log_dir / f"{log_name}.log").open("w")
+            self.logs.append(out)
+        return Proc(
+            name,
+            subprocess.Popen(
+                self.wrap(name, cmd) if self.wrap is not None else cmd,
+                env=self.env,
+                stdin=stdin,
+                stdout=out,
+                stderr=subprocess.STDOUT if out else None,
+                start_new_session=True,
+            ),
+        )
+
+    def start_spare(self, index: int) -> Proc:
+        cmd = recorder_command(self.flags, self.record, self.cfg, standby=True)
+        return self.spawn("recorder", cmd, f"recorder.{index}", stdin=subprocess.PIPE)
+
+    def start(self, cmds: dict[str, list[str]], progress: bool | None) -> None:
+        """Every service in start order, the progress bar, the recorder's warm spare."""
+        for name, cmd in cmds.items():
+            self.procs.append(self.spawn(name, cmd, name))
+        if progress is not False:
+            from sbip.runtime.progress import open_progress
+
+            self.bar = open_progress(self.cfg, self.env, progress)
+        self.by_name = {p.name: p for p in self.procs}
+        self.segments = [Path(self.record)]
+        self.spare = self.start_spare(1)
+
+    def supervise(self) -> None:
+        """Watch the services until the backend exits, a death ends the run or Ctrl-C."""
+        while not self.interrupted:
+            time.sleep(0.05)
+            if self.bar is not None:
+                self.bar.update()
+            sim_code = self.by_name["sim"].popen.poll()
+            rec = self.by_name["recorder"]
+            if rec.popen.poll() is not None and sim_code is None:
+                if not self._next_segment(rec):
+                    break
+            if self._controllers_died() and not self.realtime:
+                break
+            self._check_viewer()
+            if sim_code is not None:
+                if sim_code != 0:
+                    reason = _last_line(self.log_dir, "sim")
+                    self.failed.append(f"sim (exit {sim_code}{': ' + reason if reason else ''})")
+                break
+
+    def _next_segment(self, rec: Proc) -> bool:
+        """The recorder died: its spare records the next segment (False: no restarts left)."""
+        segments = self.segments
+        if len(segments) > self.max_restarts:
+            self.failed.append(
+                f"recorder (exit {rec.popen.returncode}, {self.max_restarts} restarts)"
+            )
+            return False
+        segment = segment_path(self.record, len(segments))
+        print(
+            f"sbip up: recorder died (exit {rec.popen.returncode}); recording goes on in {segment}",
+            file=sys.stderr,
+            flush=True,
+        )
+        spare = self.spare
+        try:
+            spare.popen.stdin.write(f"{len(segments)} {segment}\n".encode())
+            spare.popen.stdin.close()
+        except BrokenPipeError:  # the spare itself is gone: start a cold one
+            spare = self.spare = self.start_spare(len(segments))
+            spare.popen.stdin.write(f"{len(segments)} {segment}\n".encode())
+            spare.popen.stdin.close()
+        self.by_name["recorder"] = spare
+        self.procs.append(spare)
+        segments.append(segment)
+        self.spare = self.start_spare(len(segments))
+        return True
+
+    def _controllers_died(self) -> bool:
+        """Name each controller that died since the last look; whether any did."""
+        by_name = self.by_name
+        # Exit 0 is a controller ending with its run (it saw the backend leave);
+        # anything else is a death.
+        dead = [
+            n
+            for n in self.run_controllers
+            if by_name[n].popen.poll() not in (None, 0) and n not in self.reported
+        ]
+        for name in dead:
+            self.reported.add(name)
+            reason = _last_line(self.log_dir, name)
+            self.failed.append(f"{name} (exit {by_name[name].popen.returncode})")
+            print(
+                f"sbip up: {name} died (exit {by_name[name].popen.returncode})"
+                + (f": {reason}" if reason else "")
+                + (
+                    "; the robot stays in its safe mode until the run ends" if self.realtime else ""
+                ),
+                file=sys.stderr,
+                flush=True,
+            )
+        return bool(dead)
+
+    def _check_viewer(self) -> None:
+        viewer = self.by_name.get(FOXGLOVE)
+        if viewer is not None and viewer.popen.poll() not in (None, 0):
+            if FOXGLOVE not in self.reported:  # a viewer that dies ends nothing
+                self.reported.add(FOXGLOVE)
+                reason = _last_line(self.log_dir, FOXGLOVE)
+                print(
+                    f"sbip up: the Foxglove bridge died (exit {viewer.popen.returncode})"
+                    + (f": {reason}" if reason else "")
+                    + "; the run goes on",
+                    file=sys.stderr,
+                    flush=True,
+                )
+
+    def stop(self) -> None:
+        """Controllers, backend and viewer first (SIGINT: each publishes a last status),
+        the recorder after a drain delay, then the spare."""
+        by_name = self.by_name
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
+        viewers = [by_name[FOXGLOVE]] if FOXGLOVE in by_name else []
+        stopped = [by_name[n] for n in self.run_controllers] + [by_name["sim"], *viewers]
+        _stop(stopped, signal.SIGINT, 10.0)
+        for name in self.run_controllers:
+            code = by_name[name].popen.returncode
+            if code not in (0, -signal.SIGINT) and name not in self.reported:
+                self.failed.append(f"{name} (exit {code})")
+        time.sleep(0.5)  # let the last messages reach the recorder
+        _stop([by_name["recorder"]], signal.SIGINT, 20.0)
+        try:
+            self.spare.popen.stdin.close()  # end of input: the spare exits without recording
+        except BrokenPipeError:
+            pass
+        _stop([self.spare], signal.SIGINT, 10.0)
+
+    def verdict(self, quiet: bool) -> int:
+        """Report the recording's gaps and every failure; the exit code of ``sbip up``."""
+        failed, segments = self.failed, self.segments
+        rec_code = self.by_name["recorder"].popen.returncode
+        if rec_code != 0:
+            failed.append(f"recorder (exit {rec_code}{': lockstep gap' if rec_code == 4 else ''})")
+        if len(segments) > 1:
+            gaps = recording_gaps(segments)
+            print("sbip up: recording gaps: " + "; ".join(gaps), file=sys.stderr)
+            failed.append(f"recorder (restarted {len(segments) - 1}x: {'; '.join(gaps)})")
+        missed = missed_messages(segments[-1])
+        if missed:
+            # (lockstep fails the recorder on a gap above; in realtime the run stands
+            # but the user is told what the file lacks)
+            print("sbip up: the recording misses messages: " + "; ".join(missed), file=sys.stderr)
+        if failed:
+            print("sbip up: failed: " + ", ".join(failed), file=sys.stderr)
+            if self.log_dir is not None:
+                print(f"sbip up: service logs in {self.log_dir}", file=sys.stderr)
+            return 1
+        if self.interrupted and not quiet:
+            print("sbip up: stopped by Ctrl-C", file=sys.stderr)
+        return 130 if self.interrupted else 0
+
+    def cleanup(self) -> None:
+        """Whatever happened: no process left running, every log closed."""
+        if self.bar is not None:
+            self.bar.close()
+        if self.spare is not None:
+            self.procs.append(self.spare)
+        for p in self.procs:
+            if p.popen.poll() is None:
+                p.popen.kill()
+        for f in self.logs:
+            f.close()
+
+
 def run_stack(
     cfg: dict[str, Any],
     flags: list[str],
@@ -251,172 +463,19 @@ def run_stack(
     (``sbip.runtime.progress``); None shows it on a terminal only.
     """
     cmds = stack_commands(cfg, flags, record, sim_flags, foxglove_port, wait_viewer)
-    run_controllers = controllers(cfg)
     from sbip.runtime.bus import zenoh_io_environment
     from sbip.runtime.security import stack_environment
 
     # [security] enabled: this run's credentials (SBIP_CREDENTIALS) for every process.
     env = stack_environment(cfg, dict(os.environ, PYTHONUNBUFFERED="1"), log_dir, quiet)
     env = zenoh_io_environment(cfg["realtime"], cfg["mode"], env)
-    procs: list[Proc] = []
-    logs = []
-    interrupted = False
-    realtime = cfg["mode"] == "realtime"
-    max_restarts = int(cfg["supervision"]["recorder_restarts"])
-
-    def _on_sigint(signum: int, frame: Any) -> None:
-        nonlocal interrupted
-        interrupted = True
-
-    def _spawn(name: str, cmd: list[str], log_name: str, stdin: Any = None) -> Proc:
-        out = None
-        if log_dir is not None:
-            log_dir.mkdir(parents=True, exist_ok=True)
-            out = (log_dir / f"{log_name}.log").open("w")
-            logs.append(out)
-        return Proc(
-            name,
-            subprocess.Popen(
-                wrap(name, cmd) if wrap is not None else cmd,
-                env=env,
-                stdin=stdin,
-                stdout=out,
-                stderr=subprocess.STDOUT if out else None,
-                start_new_session=True,
-            ),
-        )
-
-    def _spare(index: int) -> Proc:
-        cmd = recorder_command(flags, record, cfg, standby=True)
-        return _spawn("recorder", cmd, f"recorder.{index}", stdin=subprocess.PIPE)
-
-    old = signal.signal(signal.SIGINT, _on_sigint)
-    spare: Proc | None = None
-    bar = None
+    run = _StackRun(cfg, flags, record, log_dir, wrap, env)
+    old = signal.signal(signal.SIGINT, run.on_sigint)
     try:
-        for name, cmd in cmds.items():
-            procs.append(_spawn(name, cmd, name))
-        if progress is not False:
-            from sbip.runtime.progress import open_progress
-
-            bar = open_progress(cfg, env, progress)
-        by_name = {p.name: p for p in procs}
-        failed: list[str] = []
-        reported: set[str] = set()
-        segments = [Path(record)]
-        spare = _spare(1)
-        while not interrupted:
-            time.sleep(0.05)
-            if bar is not None:
-                bar.update()
-            sim_code = by_name["sim"].popen.poll()
-            rec = by_name["recorder"]
-            if rec.popen.poll() is not None and sim_code is None:
-                if len(segments) > max_restarts:
-                    failed.append(
-                        f"recorder (exit {rec.popen.returncode}, {max_restarts} restarts)"
-                    )
-                    break
-                segment = segment_path(record, len(segments))
-                print(
-                    f"sbip up: recorder died (exit {rec.popen.returncode}); recording goes on "
-                    f"in {segment}",
-                    file=sys.stderr,
-                    flush=True,
-                )
-                try:
-                    spare.popen.stdin.write(f"{len(segments)} {segment}\n".encode())
-                    spare.popen.stdin.close()
-                except BrokenPipeError:  # the spare itself is gone: start a cold one
-                    spare = _spare(len(segments))
-                    spare.popen.stdin.write(f"{len(segments)} {segment}\n".encode())
-                    spare.popen.stdin.close()
-                rec = by_name["recorder"] = spare
-                procs.append(rec)
-                segments.append(segment)
-                spare = _spare(len(segments))
-            # Exit 0 is a controller ending with its run (it saw the backend leave);
-            # anything else is a death.
-            dead = [
-                n
-                for n in run_controllers
-                if by_name[n].popen.poll() not in (None, 0) and n not in reported
-            ]
-            for name in dead:
-                reported.add(name)
-                reason = _last_line(log_dir, name)
-                failed.append(f"{name} (exit {by_name[name].popen.returncode})")
-                print(
-                    f"sbip up: {name} died (exit {by_name[name].popen.returncode})"
-                    + (f": {reason}" if reason else "")
-                    + ("; the robot stays in its safe mode until the run ends" if realtime else ""),
-                    file=sys.stderr,
-                    flush=True,
-                )
-            if dead and not realtime:
-                break
-            viewer = by_name.get(FOXGLOVE)
-            if viewer is not None and viewer.popen.poll() not in (None, 0):
-                if FOXGLOVE not in reported:  # a viewer that dies ends nothing
-                    reported.add(FOXGLOVE)
-                    reason = _last_line(log_dir, FOXGLOVE)
-                    print(
-                        f"sbip up: the Foxglove bridge died (exit {viewer.popen.returncode})"
-                        + (f": {reason}" if reason else "")
-                        + "; the run goes on",
-                        file=sys.stderr,
-                        flush=True,
-                    )
-            if sim_code is not None:
-                if sim_code != 0:
-                    reason = _last_line(log_dir, "sim")
-                    failed.append(f"sim (exit {sim_code}{': ' + reason if reason else ''})")
-                break
-        if bar is not None:
-            bar.close()
-            bar = None
-        viewers = [by_name[FOXGLOVE]] if FOXGLOVE in by_name else []
-        stopped = [by_name[n] for n in run_controllers] + [by_name["sim"], *viewers]
-        _stop(stopped, signal.SIGINT, 10.0)
-        for name in run_controllers:
-            code = by_name[name].popen.returncode
-            if code not in (0, -signal.SIGINT) and name not in reported:
-                failed.append(f"{name} (exit {code})")
-        time.sleep(0.5)  # let the last messages reach the recorder
-        _stop([by_name["recorder"]], signal.SIGINT, 20.0)
-        try:
-            spare.popen.stdin.close()  # end of input: the spare exits without recording
-        except BrokenPipeError:
-            pass
-        _stop([spare], signal.SIGINT, 10.0)
-        rec_code = by_name["recorder"].popen.returncode
-        if rec_code != 0:
-            failed.append(f"recorder (exit {rec_code}{': lockstep gap' if rec_code == 4 else ''})")
-        if len(segments) > 1:
-            gaps = recording_gaps(segments)
-            print("sbip up: recording gaps: " + "; ".join(gaps), file=sys.stderr)
-            failed.append(f"recorder (restarted {len(segments) - 1}x: {'; '.join(gaps)})")
-        missed = missed_messages(segments[-1])
-        if missed:
-            # (lockstep fails the recorder on a gap above; in realtime the run stands
-            # but the user is told what the file lacks)
-            print("sbip up: the recording misses messages: " + "; ".join(missed), file=sys.stderr)
-        if failed:
-            print("sbip up: failed: " + ", ".join(failed), file=sys.stderr)
-            if log_dir is not None:
-                print(f"sbip up: service logs in {log_dir}", file=sys.stderr)
-            return 1
-        if interrupted and not quiet:
-            print("sbip up: stopped by Ctrl-C", file=sys.stderr)
-        return 130 if interrupted else 0
+        run.start(cmds, progress)
+        run.supervise()
+        run.stop()
+        return run.verdict(quiet)
     finally:
         signal.signal(signal.SIGINT, old)
-        if bar is not None:
-            bar.close()
-        if spare is not None:
-            procs.append(spare)
-        for p in procs:
-            if p.popen.poll() is None:
-                p.popen.kill()
-        for f in logs:
-            f.close()
+        run.cleanup()
