@@ -10,7 +10,40 @@ from sbip.config.layers import resolve
 
 def add_common_args(parser: argparse.ArgumentParser) -> None:
     """Flags that select and override the configuration of a run."""
+    # The order is the --help order and the order ``sbip up`` forwards them in.
     g = parser.add_argument_group("scenario")
+    _add_terrain_args(g)
+    _add_controller_args(g)
+    _add_command_args(g)
+    _add_run_args(g)
+    b = parser.add_argument_group("bus")
+    b.add_argument(
+        "--namespace", default=None, help="key prefix of this stack (env SBIP_NAMESPACE)"
+    )
+    b.add_argument(
+        "--bus-mode",
+        choices=("peer", "client"),
+        default=None,
+        help="peer: a mesh of the services; client: through [bus] router (env SBIP_BUS_MODE)",
+    )
+    b.add_argument("--listen", default=None, help="comma-separated endpoints (env SBIP_LISTEN)")
+    b.add_argument("--connect", default=None, help="comma-separated endpoints (env SBIP_CONNECT)")
+    b.add_argument(
+        "--base-port", type=int, default=None, help="first port of the stack's endpoints"
+    )
+    r = parser.add_argument_group("real time")
+    r.add_argument(
+        "--rt",
+        action="store_true",
+        default=None,
+        help="pin each service to its CPUs and run it SCHED_FIFO (config [realtime]); "
+        "without the privilege it runs on normally and says so on its status",
+    )
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+
+
+def _add_terrain_args(g: argparse._ArgumentGroup) -> None:
+    """The robot and its ground."""
     g.add_argument("--robot", default="anymal_c", help="robot config name (anymal_c, solo12)")
     g.add_argument(
         "--terrain",
@@ -22,6 +55,10 @@ def add_common_args(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--kd", type=float, default=None, help="terrain damping [N s/m]")
     g.add_argument("--mu", type=float, default=None, help="terrain friction coefficient")
     g.add_argument("--incline-deg", type=float, default=None, help="terrain pitch [deg]")
+
+
+def _add_controller_args(g: argparse._ArgumentGroup) -> None:
+    """Which planner, WBC and state estimate run."""
     g.add_argument(
         "--planner",
         choices=("soft", "rigid"),
@@ -59,6 +96,10 @@ def add_common_args(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="run the state estimator even with --state-source mocap (to score it)",
     )
+
+
+def _add_command_args(g: argparse._ArgumentGroup) -> None:
+    """The velocity command the robot follows."""
     g.add_argument("--vx", type=float, default=None, help="heading velocity command [m/s]")
     g.add_argument("--vy", type=float, default=None, help="lateral velocity command [m/s]")
     g.add_argument("--yaw-rate", type=float, default=None, help="yaw rate command [rad/s]")
@@ -72,6 +113,10 @@ def add_common_args(parser: argparse.ArgumentParser) -> None:
     g.add_argument(
         "--start-time", type=float, default=None, help="[s] stand still before the command starts"
     )
+
+
+def _add_run_args(g: argparse._ArgumentGroup) -> None:
+    """Mode, length, rates, noise and the config file of a run."""
     g.add_argument("--mode", choices=("lockstep", "realtime"), default=None)
     g.add_argument("--duration", type=float, default=None, help="run length [s] (sim time)")
     g.add_argument("--control-hz", type=float, default=None, help="f_WBC [Hz]")
@@ -92,30 +137,6 @@ def add_common_args(parser: argparse.ArgumentParser) -> None:
         help="end the run when the base touches the terrain (Table IV)",
     )
     g.add_argument("--config", default=None, help="TOML file merged over the defaults")
-    b = parser.add_argument_group("bus")
-    b.add_argument(
-        "--namespace", default=None, help="key prefix of this stack (env SBIP_NAMESPACE)"
-    )
-    b.add_argument(
-        "--bus-mode",
-        choices=("peer", "client"),
-        default=None,
-        help="peer: a mesh of the services; client: through [bus] router (env SBIP_BUS_MODE)",
-    )
-    b.add_argument("--listen", default=None, help="comma-separated endpoints (env SBIP_LISTEN)")
-    b.add_argument("--connect", default=None, help="comma-separated endpoints (env SBIP_CONNECT)")
-    b.add_argument(
-        "--base-port", type=int, default=None, help="first port of the stack's endpoints"
-    )
-    r = parser.add_argument_group("real time")
-    r.add_argument(
-        "--rt",
-        action="store_true",
-        default=None,
-        help="pin each service to its CPUs and run it SCHED_FIFO (config [realtime]); "
-        "without the privilege it runs on normally and says so on its status",
-    )
-    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
 
 
 def overrides_from_args(args: argparse.Namespace) -> dict[str, Any]:

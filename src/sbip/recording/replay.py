@@ -21,6 +21,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from sbip.cli.args import endpoint_list
 from sbip.config.layers import resolve
@@ -137,6 +138,47 @@ def play(bus: Bus, messages: list[Recorded], rate: float, progress: bool = True)
 
 
 def main(argv: list[str] | None = None) -> int:
+    """``sbip replay FILE [flags]``; the exit code."""
+    args = _parser().parse_args(argv)
+    if args.rate < 0:
+        print("sbip replay: --rate must be >= 0", file=sys.stderr)
+        return 2
+    if args.wait_viewer and args.foxglove is None:
+        print("sbip replay: --wait-viewer needs --foxglove", file=sys.stderr)
+        return 2
+    path = Path(args.file)
+    try:
+        open_recording(path, args.allow_truncated, prog="sbip replay")
+        messages = select(
+            list(read_messages(path)), args.topics, args.exclude, args.start, args.end
+        )
+    except RecordingError as exc:
+        return recording_exit("sbip replay", exc)
+    if not messages:
+        print(f"sbip replay: no messages of {path} selected", file=sys.stderr)
+        return 1
+    cfg = resolve(
+        "anymal_c", overrides={"bus": {"base_port": args.base_port}} if args.base_port else None
+    )
+    listen = endpoint_list(args.listen) or []
+    viewer_link = None
+    if args.foxglove is not None:  # the bridge connects to a loopback port of ours
+        from sbip.runtime.processes import free_port_block
+
+        viewer_link = f"tcp/127.0.0.1:{free_port_block(1)}"
+        listen = [*listen, viewer_link]
+    try:
+        settings = bus_settings(cfg["bus"], None, args.remap, listen, endpoint_list(args.connect))
+    except ValueError as exc:
+        print(f"sbip replay: {exc}", file=sys.stderr)
+        return 2
+    bus = Bus(settings, "replay")
+    bus.announce()
+    return _play_session(bus, messages, args, cfg, path, viewer_link, settings.namespace)
+
+
+def _parser() -> argparse.ArgumentParser:
+    """The flags of ``sbip replay``."""
     p = argparse.ArgumentParser(
         prog="sbip replay",
         description=__doc__.split("\n\n")[0],
@@ -174,41 +216,20 @@ def main(argv: list[str] | None = None) -> int:
         help="with --foxglove: play once a viewer has subscribed (at most SECONDS)",
     )
     add_allow_truncated(p)
-    args = p.parse_args(argv)
-    if args.rate < 0:
-        print("sbip replay: --rate must be >= 0", file=sys.stderr)
-        return 2
-    if args.wait_viewer and args.foxglove is None:
-        print("sbip replay: --wait-viewer needs --foxglove", file=sys.stderr)
-        return 2
-    path = Path(args.file)
-    try:
-        open_recording(path, args.allow_truncated, prog="sbip replay")
-        messages = select(
-            list(read_messages(path)), args.topics, args.exclude, args.start, args.end
-        )
-    except RecordingError as exc:
-        return recording_exit("sbip replay", exc)
-    if not messages:
-        print(f"sbip replay: no messages of {path} selected", file=sys.stderr)
-        return 1
-    cfg = resolve(
-        "anymal_c", overrides={"bus": {"base_port": args.base_port}} if args.base_port else None
-    )
-    listen = endpoint_list(args.listen) or []
-    viewer_link = None
-    if args.foxglove is not None:  # the bridge connects to a loopback port of ours
-        from sbip.runtime.processes import free_port_block
+    return p
 
-        viewer_link = f"tcp/127.0.0.1:{free_port_block(1)}"
-        listen = [*listen, viewer_link]
-    try:
-        settings = bus_settings(cfg["bus"], None, args.remap, listen, endpoint_list(args.connect))
-    except ValueError as exc:
-        print(f"sbip replay: {exc}", file=sys.stderr)
-        return 2
-    bus = Bus(settings, "replay")
-    bus.announce()
+
+def _play_session(
+    bus: Bus,
+    messages: list[Recorded],
+    args: argparse.Namespace,
+    cfg: dict[str, Any],
+    path: Path,
+    viewer_link: str | None,
+    namespace: str,
+) -> int:
+    """Wait for the viewer (``--foxglove``) and the ``--wait-for`` services, play (again
+    with ``--loop``), then close the session and stop the viewer; the exit code."""
     viewer = None
     try:
         if viewer_link is not None:
@@ -216,7 +237,7 @@ def main(argv: list[str] | None = None) -> int:
             from sbip.recording.mcap_io import recorded_config
 
             robot = (recorded_config(path) or {}).get("robot", {}).get("name", "anymal_c")
-            viewer = _start_viewer(port, settings.namespace, viewer_link, robot, args.wait_viewer)
+            viewer = _start_viewer(port, namespace, viewer_link, robot, args.wait_viewer)
             if not bus.wait_for_peers(["foxglove"], cfg["timeouts"]["startup"] + args.wait_viewer):
                 print("sbip replay: the Foxglove bridge did not come up", file=sys.stderr)
                 return 1
