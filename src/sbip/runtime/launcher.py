@@ -254,6 +254,7 @@ class _StackRun:
         self.max_restarts = int(self.cfg["supervision"]["recorder_restarts"])
 
     def on_sigint(self, signum: int, frame: Any) -> None:
+        """Ctrl-C: end the supervision at its next look; the stop steps still run."""
         self.interrupted = True
 
     def spawn(self, name: str, cmd: list[str], log_name: str, stdin: Any = None) -> Proc:
@@ -364,6 +365,7 @@ class _StackRun:
         return bool(dead)
 
     def _check_viewer(self) -> None:
+        """Name the Foxglove bridge once if it died; the run goes on without it."""
         viewer = self.by_name.get(FOXGLOVE)
         if viewer is not None and viewer.popen.poll() not in (None, 0):
             if FOXGLOVE not in self.reported:  # a viewer that dies ends nothing
