@@ -379,7 +379,7 @@ def test_time_varying_planner_equals_linearised_at_equilibrium_and_differs_in_a_
     # force-consistent state: the IMU reads 1 g and the feet are still, so delta is the
     # equilibrium whatever the estimator's penetration says
     pl, a = plan(cfg_force, np.zeros(4))
-    assert pl._touchdown_vertical == pytest.approx((delta_eq_2, 0.0), abs=1e-12)
+    assert pl.step_models.touchdown == pytest.approx((delta_eq_2, 0.0), abs=1e-12)
     for key in ("zmp", "base_position", "base_velocity", "footholds"):
         np.testing.assert_allclose(a[key], b[key], atol=1e-9, err_msg=key)
     # stance pair just landed (no penetration): the pendulum is unloaded early in the step
