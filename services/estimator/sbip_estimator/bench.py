@@ -1,7 +1,7 @@
 """Estimator benchmark: ``sbip bench estimator [--robot R] [--ticks N] [--json] [--compare]``.
 
-Times the estimator's per-tick function (:class:`sbip_estimator.node.EstimatorTick`: the
-plan's contact schedule at the tick, the core step, the finite check) on a scripted trot:
+Times the estimator's per-tick function (:meth:`sbip_estimator.node.EstimatorTick.tick`:
+the plan's contact schedule at the tick, the core step, the finite check) on a scripted trot:
 the base sinks into the terrain and bobs, the legs move, the diagonal pairs alternate
 every footstep, so the plane tilts and the online kp, kd estimate is excited. Prints
 p50, p99 and max in microseconds, wall and thread CPU time.
@@ -35,7 +35,7 @@ def _reference_tick(cfg: dict[str, Any]) -> EstimatorTick:
     sys.path.insert(0, str(tests))
     from estimator_reference.core import EstimatorParams, TerrainEstimator
 
-    tick = EstimatorTick(None, cfg)
+    tick = EstimatorTick(cfg)
     tick.core = TerrainEstimator(
         EstimatorParams.from_config(cfg, tick.robot_model.mass), tick.robot_model
     )
@@ -74,12 +74,14 @@ WARMUP_TICKS = 100  # ticks before the timed ones (caches, allocations, the RLS 
 
 def run_case(cfg: dict[str, Any], ticks: int, compare: bool) -> dict[str, Any]:
     """Time ``ticks`` estimator ticks; per label ("" or " before" / " after")."""
-    ticks_by_label = {"": EstimatorTick(None, cfg)}
+    ticks_by_label = {"": EstimatorTick(cfg)}
     if compare:
-        ticks_by_label = {" before": _reference_tick(cfg), " after": EstimatorTick(None, cfg)}
+        ticks_by_label = {" before": _reference_tick(cfg), " after": EstimatorTick(cfg)}
     rm = ticks_by_label[list(ticks_by_label)[-1]].robot_model
     timed = time_ticks(
-        ticks_by_label, scripted_inputs(cfg, rm.q_standing, rm.model.nv, ticks), WARMUP_TICKS
+        {label: tick.tick for label, tick in ticks_by_label.items()},
+        scripted_inputs(cfg, rm.q_standing, rm.model.nv, ticks),
+        WARMUP_TICKS,
     )
     return {
         label: {

@@ -11,6 +11,7 @@ Run: ``sbip service estimator --robot anymal_c`` (``--help`` for the flags).
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -23,16 +24,57 @@ from sbip_estimator.core import EstimatorParams, TerrainEstimator, contact_at
 log = logging.getLogger("sbip")
 
 
+@dataclass(frozen=True, slots=True)
+class Rejection:
+    """An input or a state the estimator could not use, to be counted on the node under
+    ``key`` (``ServiceNode.reject``)."""
+
+    key: str
+    reason: str
+
+
+@dataclass(frozen=True, slots=True)
+class TickResult:
+    """What one tick asks of the node: publish ``outputs``, count ``rejections`` in order,
+    then set the status note to ``note`` (None: leave it)."""
+
+    outputs: dict[str, dict]
+    rejections: tuple[Rejection, ...] = ()
+    note: str | None = None
+
+
+def apply_to_node(node: ServiceNode, result: TickResult) -> dict[str, dict]:
+    """Count ``result``'s rejections on ``node``, set its note; return the outputs."""
+    for r in result.rejections:
+        node.reject(r.key, r.reason)
+    if result.note is not None:
+        node.note = result.note
+    return result.outputs
+
+
+def log_rejections(result: TickResult) -> dict[str, dict]:
+    """For a driver without a node (``sbip regress``, benchmarks): log ``result``'s
+    rejections; return the outputs."""
+    for r in result.rejections:
+        log.warning("estimator: %s: %s", r.key, r.reason)
+    return result.outputs
+
+
 class EstimatorTick:
-    """The node's per-tick function: schedule lookup, core step, fallbacks.
+    """The node's per-tick logic, pure (no node, no I/O): schedule lookup, core step,
+    fallbacks; rejections and the status note are returned as data (:class:`TickResult`).
 
     A state that the core cannot use (wrong robot, wrong sizes, a numerical failure) is
-    counted on the node and the last good estimate is published again, so that consumers
-    waiting in lockstep for this tick's stamp are never left without a message.
+    rejected and the last good estimate is published again, so that consumers waiting in
+    lockstep for this tick's stamp are never left without a message. An unusable plan is
+    rejected too, and all feet are taken as in contact.
+
+    Attributes:
+        failures: plans and states rejected so far.
+        last: the last estimate published (None before the first tick).
     """
 
-    def __init__(self, node: ServiceNode | None, cfg: dict[str, Any]) -> None:
-        self.node = node
+    def __init__(self, cfg: dict[str, Any]) -> None:
         self.robot = cfg["robot"]["name"]
         self.robot_model = build_robot_model(cfg["robot"])
         self.params = EstimatorParams.from_config(cfg, self.robot_model.mass)
@@ -42,41 +84,43 @@ class EstimatorTick:
         self.last: dict[str, Any] | None = None
         self.failures = 0
 
-    def schedule(self, plan: dict | None, t_s: float) -> np.ndarray:
-        """Contact flags at ``t_s`` from ``plan``; all feet before a plan exists."""
+    def schedule(self, plan: dict | None, t_s: float) -> tuple[np.ndarray, Rejection | None]:
+        """Contact flags at ``t_s`` from ``plan``; all feet before a plan exists or when
+        its contact array is unusable (then with the plan's rejection)."""
         if plan is None:
-            return self.all_contact
+            return self.all_contact, None
         contact = plan["contact"]
         if contact.ndim != 2 or contact.shape[1] != self.n_feet or len(plan["t"]) == 0:
-            self._fail("planner/plan", f"plan contact shape {contact.shape} unusable")
-            return self.all_contact
-        return contact_at(plan["t"], contact, t_s)
+            reason = f"plan contact shape {contact.shape} unusable"
+            return self.all_contact, Rejection("planner/plan", reason)
+        return contact_at(plan["t"], contact, t_s), None
 
-    def _fail(self, key: str, reason: str) -> None:
-        self.failures += 1
-        if self.node is not None:
-            self.node.reject(key, reason)
-            self.node.note = f"{self.failures} ticks fell back to the last estimate"
-        else:
-            log.warning("estimator: %s: %s", key, reason)
-
-    def __call__(self, t_ns: int, state: dict, inputs: dict[str, dict | None]) -> dict:
-        contact = self.schedule(inputs.get("planner/plan"), t_ns / NS_PER_S)
+    def tick(self, t_ns: int, state: dict, inputs: dict[str, dict | None]) -> TickResult:
+        """The estimate for the state at ``t_ns`` [ns] with the due plan (``sbip.node``)."""
+        contact, bad_plan = self.schedule(inputs.get("planner/plan"), t_ns / NS_PER_S)
+        rejections = () if bad_plan is None else (bad_plan,)
+        self.failures += len(rejections)
         if state["robot"] != self.robot:
-            self._fail("robot/state", f"state of robot {state['robot']!r}, expected {self.robot!r}")
-            return self._fallback(contact)
+            reason = f"state of robot {state['robot']!r}, expected {self.robot!r}"
+            return self._fallback(rejections, reason, contact)
         try:
             out = self.core.step(state["q"], state["v"], state["imu_linear_acceleration"], contact)
         except (ValueError, np.linalg.LinAlgError) as exc:
-            self._fail("robot/state", f"estimator step failed: {exc}")
-            return self._fallback(contact)
+            return self._fallback(rejections, f"estimator step failed: {exc}", contact)
         if not all_finite(out, skip=("contact",)):
-            self._fail("robot/state", "estimate not finite")
-            return self._fallback(contact)
+            return self._fallback(rejections, "estimate not finite", contact)
         self.last = out
-        return {"estimator/terrain": out}
+        return TickResult({"estimator/terrain": out}, rejections, self._note(rejections))
 
-    def _fallback(self, contact: np.ndarray) -> dict:
+    def _note(self, rejections: tuple[Rejection, ...]) -> str | None:
+        return f"{self.failures} ticks fell back to the last estimate" if rejections else None
+
+    def _fallback(
+        self, rejections: tuple[Rejection, ...], reason: str, contact: np.ndarray
+    ) -> TickResult:
+        """The state is rejected; the last good estimate (or the prior) goes out."""
+        rejections = (*rejections, Rejection("robot/state", reason))
+        self.failures += 1
         if self.last is None:  # nothing good yet: a flat plane at z = 0, the prior terrain
             p = self.params
             self.last = {
@@ -92,7 +136,7 @@ class EstimatorTick:
                 "kd_std": p.kd_prior_std,
             }
         # The previous estimate as it was (its contact field names the schedule it used).
-        return {"estimator/terrain": self.last}
+        return TickResult({"estimator/terrain": self.last}, rejections, self._note(rejections))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -101,7 +145,7 @@ def main(argv: list[str] | None = None) -> int:
     setup_logging(args.verbose)
     cfg = config_from_args(args)
     node = ServiceNode.from_args("estimator", cfg, args)
-    tick = EstimatorTick(node, cfg)
+    tick = EstimatorTick(cfg)
     log.info(
         "estimator: %s, filter beta %.4f at %.0f Hz, prior kp %.0f N/m kd %.1f N s/m",
         cfg["robot"]["name"],
@@ -112,4 +156,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     node.add_manifest_inputs()
     node.use_state_source()  # state.source: mocap (robot/state) or state/estimate
-    return node.run_ticks(period=1.0 / cfg["rates"]["control_hz"], tick=tick)
+    return node.run_ticks(
+        period=1.0 / cfg["rates"]["control_hz"],
+        tick=lambda t_ns, state, inputs: apply_to_node(node, tick.tick(t_ns, state, inputs)),
+    )

@@ -1,8 +1,9 @@
 """``sbip regress --service estimator``: the estimator's per-tick core as the regression
 tool drives it.
 
-The same :class:`sbip_estimator.node.EstimatorTick` (without a node) and the same input
-as the node, from its manifest: the plan due by ``latency.plan`` (its contact schedule).
+The same :class:`sbip_estimator.node.EstimatorTick` as the node (its rejections logged, no
+node to count them) and the same input as the node, from its manifest: the plan due by
+``latency.plan`` (its contact schedule).
 """
 
 from __future__ import annotations
@@ -10,9 +11,14 @@ from __future__ import annotations
 from typing import Any
 
 from sbip.regress import RegressTarget
-from sbip_estimator.node import EstimatorTick
+from sbip_estimator.node import EstimatorTick, log_rejections
 
 
 def regress_target(cfg: dict[str, Any]) -> RegressTarget:
     """A fresh estimator (state as at the start of a run) for ``cfg``."""
-    return RegressTarget.from_manifest("estimator", cfg, EstimatorTick(None, cfg))
+    tick = EstimatorTick(cfg)
+    return RegressTarget.from_manifest(
+        "estimator",
+        cfg,
+        lambda t_ns, state, inputs: log_rejections(tick.tick(t_ns, state, inputs)),
+    )

@@ -97,7 +97,7 @@ def test_node_matches_the_core_in_lockstep():
             bus.publish("planner/plan", encode("plan", plans[stamp]))
         time.sleep(0.2)
         states = []
-        rm_q = EstimatorTick(None, cfg).robot_model.q_standing
+        rm_q = EstimatorTick(cfg).robot_model.q_standing
         for i in range(n_ticks):
             q = rm_q.copy()
             q[2] -= 0.0005 * i  # sinking
@@ -112,15 +112,15 @@ def test_node_matches_the_core_in_lockstep():
         out = stop_process(proc, timeout=20)
     assert proc.returncode == 0, out
 
-    ref = EstimatorTick(None, cfg)
+    ref = EstimatorTick(cfg)
     latency = cfg["latency"]["plan"]
     for st in states:
         stamp = st["header"]["stamp"]
         due = due_stamp(stamp, mpc_ns, seconds_to_ns(latency))
         plan = None if due is None else decode("plan", encode("plan", plans[due]))
-        expected = ref(
+        expected = ref.tick(
             stamp, decode("robot_state", encode("robot_state", st)), {"planner/plan": plan}
-        )["estimator/terrain"]
+        ).outputs["estimator/terrain"]
         msg = got[stamp]
         assert msg["header"]["input_stamp"] == stamp
         for key, value in expected.items():

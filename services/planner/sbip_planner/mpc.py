@@ -241,15 +241,32 @@ class AxisMpc:
         zmp1_fixed: float | None = None,
     ) -> AxisSolution:
         """:meth:`solve` with the step matrices already gathered (shared by both axes)."""
-        n, s = self.n, self.s
-        if len(steps.mats) != n:
-            raise ValueError(f"expected {n} future step models, got {len(steps.mats)}")
+        if len(steps.mats) != self.n:
+            raise ValueError(f"expected {self.n} future step models, got {len(steps.mats)}")
         a0, b0 = steps.current
         s0 = a0 @ np.asarray(state_now, dtype=float) + b0 * zmp_now
         # The QP's matrices depend only on the future steps' A, B: rebuild P (and A_eq)
         # only when those values change.
         # (The keys always have the same shape: array_equal's element test, NaN unequal.)
         matrices_changed = self._last_key is None or not (steps.key == self._last_key).all()
+        self._update_costs(s0, zmp_now, steps, v_des, matrices_changed)
+        self._update_step_limits(zmp_now, zmp1_fixed)
+        self._load_solver(matrices_changed)
+        self._last_key = steps.key
+        return self._run_solver(s0, zmp_now)
+
+    def _update_costs(
+        self,
+        s0: np.ndarray,
+        zmp_now: float,
+        steps: StepBatch,
+        v_des: np.ndarray,
+        matrices_changed: bool,
+    ) -> None:
+        """The tasks' right-hand sides of this tick (u_0, the velocities, ``A_1 s_0``);
+        the dynamics rows, P and the linear cost's factor when the steps' matrices
+        changed; then the linear cost c."""
+        n, s = self.n, self.s
         mats = steps.mats
         # Known right-hand sides.
         # Only these entries change: b[1:n] (step-length targets) and the dynamics
@@ -274,15 +291,21 @@ class AxisMpc:
             self._p[:] = self._r.T @ rw
             self._neg_rw_t = -rw.T
         np.matmul(self._neg_rw_t, self._b, out=self._c)
-        # The step limits around u_0 (the others were set at construction).
-        d = s.max_step_length
+
+    def _update_step_limits(self, zmp_now: float, zmp1_fixed: float | None) -> None:
+        """The step limits of u_1 around u_0 (the others were set at construction), or
+        u_1 pinned to ``zmp1_fixed`` within them."""
+        d = self.s.max_step_length
         self._hl[0] = -d + zmp_now
         self._hu[0] = d + zmp_now
         if zmp1_fixed is not None:
             pinned = min(max(zmp1_fixed, self._hl[0]), self._hu[0])
             self._hl[0] = self._hu[0] = pinned
 
-        hard = s.dynamics == "hard"
+    def _load_solver(self, matrices_changed: bool) -> None:
+        """Set piqp up on the first solve; afterwards update what changed (all matrices,
+        or the vectors only)."""
+        hard = self.s.dynamics == "hard"
         if not self._is_setup:
             self._solver.setup(
                 self._p,
@@ -307,7 +330,10 @@ class AxisMpc:
             self._solver.update(
                 c=self._c, b=self._beq if hard else None, h_l=self._hl, h_u=self._hu
             )
-        self._last_key = steps.key
+
+    def _run_solver(self, s0: np.ndarray, zmp_now: float) -> AxisSolution:
+        """Solve the loaded QP; the ZMPs and states with the known u_0 and s_0 prepended."""
+        n = self.n
         t0 = time.perf_counter()
         status = self._solver.solve()
         elapsed = time.perf_counter() - t0

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import logging
 import threading
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -30,17 +31,58 @@ from sbip_planner.planner import MotionPlanner
 log = logging.getLogger("sbip")
 
 
-class PlannerTick:
-    """The node's per-tick function: command selection, core step, fallbacks.
+@dataclass(frozen=True, slots=True)
+class Rejection:
+    """An input or a tick the planner could not use, to be counted on the node under
+    ``key`` (``ServiceNode.reject``)."""
 
-    A state the core cannot use (wrong robot, wrong sizes, a numerical failure) is counted
-    on the node and a plan is still published for this stamp (the last good one, or a
+    key: str
+    reason: str
+
+
+@dataclass(frozen=True, slots=True)
+class TickResult:
+    """What one tick (or one ``operator/cmd_vel`` message) asks of the node: publish
+    ``outputs``, count ``rejections`` in order, then set the status note to ``note``
+    (None: leave it)."""
+
+    outputs: dict[str, dict]
+    rejections: tuple[Rejection, ...] = ()
+    note: str | None = None
+
+
+def apply_to_node(node: ServiceNode, result: TickResult) -> dict[str, dict]:
+    """Count ``result``'s rejections on ``node``, set its note; return the outputs."""
+    for r in result.rejections:
+        node.reject(r.key, r.reason)
+    if result.note is not None:
+        node.note = result.note
+    return result.outputs
+
+
+def log_rejections(result: TickResult) -> dict[str, dict]:
+    """For a driver without a node (``sbip regress``, tests): log ``result``'s rejections;
+    return the outputs."""
+    for r in result.rejections:
+        log.warning("planner: %s: %s", r.key, r.reason)
+    return result.outputs
+
+
+class PlannerTick:
+    """The node's per-tick logic, pure (no node, no I/O): command selection, core step,
+    fallbacks; rejections and the status note are returned as data (:class:`TickResult`).
+
+    A state the core cannot use (wrong robot, wrong sizes, a numerical failure) is
+    rejected and a plan is still published for this stamp (the last good one, or a
     standing plan at the measured pose before any), so that consumers waiting in lockstep
     are never left without a message.
+
+    Attributes:
+        failures: inputs and ticks rejected so far (``operator/cmd_vel`` included).
+        last: the last plan published (None before the first tick).
     """
 
-    def __init__(self, node: ServiceNode | None, cfg: dict[str, Any]) -> None:
-        self.node = node
+    def __init__(self, cfg: dict[str, Any]) -> None:
         self.cfg = cfg
         self.robot = cfg["robot"]["name"]
         self.robot_model = build_robot_model(cfg["robot"])
@@ -51,18 +93,18 @@ class PlannerTick:
         self.last: dict[str, Any] | None = None
         self.failures = 0
 
-    def on_cmd_vel(self, rel: str, payload: bytes, t_recv: int) -> None:
-        """Bus callback for ``operator/cmd_vel``: validate and keep the latest."""
+    def cmd_vel(self, rel: str, payload: bytes) -> TickResult:
+        """An ``operator/cmd_vel`` payload: validate and keep the latest (no outputs)."""
         try:
             msg = decode("cmd_vel", payload)
         except MessageError as exc:
-            self._fail(rel, str(exc))
-            return
+            return self._rejected(rel, str(exc), {})
         cmd = np.array([msg["vx"], msg["vy"], msg["yaw_rate"]], dtype=float)
         with self._cmd_lock:
             if self._operator_cmd is None:
                 log.info("planner: operator/cmd_vel overrides the command profile from now on")
             self._operator_cmd = cmd
+        return TickResult({})
 
     def command(self, t_s: float) -> np.ndarray:
         """The velocity reference at ``t_s``: the operator's if any, else the profile."""
@@ -71,40 +113,39 @@ class PlannerTick:
                 return self._operator_cmd.copy()
         return command_profile(self.cfg["command"], t_s)
 
-    def _fail(self, key: str, reason: str) -> None:
+    def _rejected(self, key: str, reason: str, outputs: dict) -> TickResult:
         self.failures += 1
-        if self.node is not None:
-            self.node.reject(key, reason)
-            self.node.note = f"{self.failures} inputs or ticks rejected"
-        else:
-            log.warning("planner: %s: %s", key, reason)
+        note = f"{self.failures} inputs or ticks rejected"
+        return TickResult(outputs, (Rejection(key, reason),), note)
 
-    def __call__(self, t_ns: int, state: dict, inputs: dict[str, dict | None]) -> dict:
+    def tick(self, t_ns: int, state: dict, inputs: dict[str, dict | None]) -> TickResult:
+        """The plan for the state at ``t_ns`` [ns] with the due inputs (``sbip.node``)."""
         t_s = t_ns / NS_PER_S
         cmd = self.command(t_s)
         if state["robot"] != self.robot:
-            self._fail("robot/state", f"state of robot {state['robot']!r}, expected {self.robot!r}")
-            return self._fallback(t_s, state, cmd)
+            reason = f"state of robot {state['robot']!r}, expected {self.robot!r}"
+            return self._fallback(reason, t_s, state, cmd)
         terrain = inputs.get("estimator/terrain") if self.kind == "soft" else None
         try:
             out = self.core.step(
                 t_s, state["q"], state["v"], state["imu_linear_acceleration"], terrain, cmd
             )
         except (ValueError, np.linalg.LinAlgError) as exc:
-            self._fail("robot/state", f"planner step failed: {exc}")
-            return self._fallback(t_s, state, cmd)
+            return self._fallback(f"planner step failed: {exc}", t_s, state, cmd)
         if not all_finite(out, skip=("kind", "contact")):
-            self._fail("robot/state", "plan not finite")
-            return self._fallback(t_s, state, cmd)
-        if self.node is not None and self.core.info.mpc_failures:
-            self.node.note = f"MPC failures: {self.core.info.mpc_failures}"
+            return self._fallback("plan not finite", t_s, state, cmd)
+        mpc_failures = self.core.info.mpc_failures
         self.last = out
-        return {"planner/plan": out}
+        return TickResult(
+            {"planner/plan": out}, note=f"MPC failures: {mpc_failures}" if mpc_failures else None
+        )
 
-    def _fallback(self, t_s: float, state: dict, cmd: np.ndarray) -> dict:
+    def _fallback(self, reason: str, t_s: float, state: dict, cmd: np.ndarray) -> TickResult:
+        """The state is rejected; the last good plan (or a standing one) goes out."""
+        result = self._rejected("robot/state", reason, {})
         if self.last is None:
             self.last = standing_plan(self.core, t_s, state["q"], cmd)
-        return {"planner/plan": self.last}
+        return TickResult({"planner/plan": self.last}, result.rejections, result.note)
 
 
 def standing_plan(planner: MotionPlanner, t_s: float, q: np.ndarray, cmd: np.ndarray) -> dict:
@@ -147,7 +188,7 @@ def main(argv: list[str] | None = None) -> int:
     setup_logging(args.verbose)
     cfg = config_from_args(args)
     node = ServiceNode.from_args("planner", cfg, args)
-    tick = PlannerTick(node, cfg)
+    tick = PlannerTick(cfg)
     p = tick.core.p
     log.info(
         "planner: %s, %s (%s), T_s %.3f s, N %d, %.0f Hz, %d samples at %.0f Hz, %s dynamics",
@@ -162,6 +203,11 @@ def main(argv: list[str] | None = None) -> int:
         cfg["planner"]["mpc_dynamics"],
     )
     node.add_manifest_inputs()  # the terrain estimate for the soft planner only
-    node.bus.subscribe("operator/cmd_vel", tick.on_cmd_vel)
+    node.bus.subscribe(
+        "operator/cmd_vel", lambda rel, payload, _t: apply_to_node(node, tick.cmd_vel(rel, payload))
+    )
     node.use_state_source()  # state.source: mocap (robot/state) or state/estimate
-    return node.run_ticks(period=1.0 / cfg["rates"]["mpc_hz"], tick=tick)
+    return node.run_ticks(
+        period=1.0 / cfg["rates"]["mpc_hz"],
+        tick=lambda t_ns, state, inputs: apply_to_node(node, tick.tick(t_ns, state, inputs)),
+    )

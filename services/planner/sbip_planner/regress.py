@@ -1,8 +1,8 @@
 """``sbip regress --service planner``: the planner's per-tick core as the regression tool
 drives it.
 
-The same :class:`sbip_planner.node.PlannerTick` (without a node) and the same inputs as
-the node, from its manifest: the terrain estimate due by ``latency.terrain`` for the soft
+The same :class:`sbip_planner.node.PlannerTick` as the node (its rejections logged, no
+node to count them) and the same inputs as the node, from its manifest: the terrain estimate due by ``latency.terrain`` for the soft
 planner, none for the rigid one; the ``[command]`` profile of the recorded config, or recorded
 ``operator/cmd_vel`` messages fed as they arrived.
 """
@@ -12,16 +12,16 @@ from __future__ import annotations
 from typing import Any
 
 from sbip.regress import RegressTarget
-from sbip_planner.node import PlannerTick
+from sbip_planner.node import PlannerTick, log_rejections
 
 
 def regress_target(cfg: dict[str, Any]) -> RegressTarget:
     """A fresh planner (state as at the start of a run) for ``cfg``."""
-    planner = PlannerTick(None, cfg)
+    planner = PlannerTick(cfg)
     return RegressTarget.from_manifest(
         "planner",
         cfg,
-        planner,
-        feed=lambda key, payload: planner.on_cmd_vel(key, payload, 0),
+        lambda t_ns, state, inputs: log_rejections(planner.tick(t_ns, state, inputs)),
+        feed=lambda key, payload: log_rejections(planner.cmd_vel(key, payload)),
         async_inputs=("operator/cmd_vel",),
     )

@@ -100,7 +100,7 @@ def test_node_matches_the_core_in_lockstep() -> None:
     dt_ns = seconds_to_ns(1 / cfg["rates"]["control_hz"])
     mpc_ns = seconds_to_ns(1 / cfg["rates"]["mpc_hz"])
     lat_ns = seconds_to_ns(cfg["latency"]["terrain"])
-    ref = PlannerTick(None, cfg)
+    ref = PlannerTick(cfg)
     q0 = ref.robot_model.q_standing
     n_first, n_total = 40, 80  # control ticks: profile for the first 0.2 s, then cmd_vel
     terrains, states = {}, []
@@ -149,12 +149,12 @@ def test_node_matches_the_core_in_lockstep() -> None:
             if due is None
             else decode("terrain_estimate", encode("terrain_estimate", terrains[due]))
         )
-        expected = ref(
+        expected = ref.tick(
             stamp, decode("robot_state", encode("robot_state", st)), {"estimator/terrain": terrain}
         )
         msg = got[stamp]
         assert msg["header"]["input_stamp"] == stamp
-        for key, value in expected["planner/plan"].items():
+        for key, value in expected.outputs["planner/plan"].items():
             if key == "kind":
                 assert msg[key] == value
             else:

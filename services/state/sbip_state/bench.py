@@ -1,6 +1,6 @@
 """State estimator benchmark: ``sbip bench state [--robot R] [--ticks N] [--json] [--compare]``.
 
-Times the service's per-tick function (:class:`sbip_state.node.StateTick`: schedule
+Times the service's per-tick function (:meth:`sbip_state.node.StateTick.tick`: schedule
 lookup, Pinocchio kinematics and inverse dynamics, the EKF prediction and the stacked
 update) on a scripted trot: the joints oscillate, the IMU reads a bobbing base, and the
 diagonal pairs alternate every footstep (two stance feet; the first footstep all four, the
@@ -27,7 +27,7 @@ import numpy as np
 from sbip.bench_context import BenchContext, add_output_args, emit, time_ticks
 from sbip.config import resolve
 from sbip.robot_model import build_robot_model
-from sbip_state.node import StateTick
+from sbip_state.node import StateTick, TickResult
 
 
 def scripted(cfg: dict[str, Any], ticks: int):
@@ -107,15 +107,17 @@ def bare_mj_step_us(cfg: dict[str, Any], steps: int = 2000) -> float | None:
 
 def run_case(cfg: dict[str, Any], ticks: int, compare: bool = False) -> dict[str, Any]:
     """Time ``ticks`` state ticks; per label ("" or " before" / " after")."""
-    ticks_by_label = {"": StateTick(None, cfg)}
-    if compare:
-        ticks_by_label = {" before": _reference_tick(cfg), " after": StateTick(None, cfg)}
+    ticks_by_label = {"": StateTick(cfg).tick}
+    if compare:  # the frozen tick returns its outputs, the current one a TickResult
+        ticks_by_label = {" before": _reference_tick(cfg), " after": StateTick(cfg).tick}
     stance: dict[str, list[int]] = {label: [] for label in ticks_by_label}
+
+    def count_stance(label: str, out: Any) -> None:
+        outputs = out.outputs if isinstance(out, TickResult) else out
+        stance[label].append(int(outputs["state/estimate"]["contact"].sum()))
+
     timed = time_ticks(
-        ticks_by_label,
-        list(scripted(cfg, ticks)),
-        min(WARMUP_TICKS, ticks // 10),
-        lambda label, out: stance[label].append(int(out["state/estimate"]["contact"].sum())),
+        ticks_by_label, list(scripted(cfg, ticks)), min(WARMUP_TICKS, ticks // 10), count_stance
     )
     return {
         label: {**r, "mean_stance_feet": float(np.mean(stance[label]))}

@@ -15,6 +15,7 @@ Run: ``sbip service state --robot anymal_c`` (``--help`` for the flags).
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -51,16 +52,57 @@ def estimate_fields(est: Estimate) -> dict[str, Any]:
     }
 
 
-class StateTick:
-    """The node's per-tick function: schedule and terrain lookup, kinematics, filter.
+@dataclass(frozen=True, slots=True)
+class Rejection:
+    """An input or a state the filter could not use, to be counted on the node under
+    ``key`` (``ServiceNode.reject``)."""
 
-    A state the filter cannot use (wrong robot, a numerical failure) is counted and the
+    key: str
+    reason: str
+
+
+@dataclass(frozen=True, slots=True)
+class TickResult:
+    """What one tick asks of the node: publish ``outputs``, count ``rejections`` in order,
+    then set the status note to ``note`` (None: leave it)."""
+
+    outputs: dict[str, dict]
+    rejections: tuple[Rejection, ...] = ()
+    note: str | None = None
+
+
+def apply_to_node(node: ServiceNode, result: TickResult) -> dict[str, dict]:
+    """Count ``result``'s rejections on ``node``, set its note; return the outputs."""
+    for r in result.rejections:
+        node.reject(r.key, r.reason)
+    if result.note is not None:
+        node.note = result.note
+    return result.outputs
+
+
+def log_rejections(result: TickResult) -> dict[str, dict]:
+    """For a driver without a node (``sbip regress``, benchmarks): log ``result``'s
+    rejections; return the outputs."""
+    for r in result.rejections:
+        log.warning("state: %s: %s", r.key, r.reason)
+    return result.outputs
+
+
+class StateTick:
+    """The node's per-tick logic, pure (no node, no I/O): schedule and terrain lookup,
+    kinematics, filter; rejections and the status note are returned as data
+    (:class:`TickResult`).
+
+    A state the filter cannot use (wrong robot, a numerical failure) is rejected and the
     last good estimate is published again, so that lockstep consumers always get this
-    tick's stamp.
+    tick's stamp. An unusable plan is rejected too, and all feet are scheduled in contact.
+
+    Attributes:
+        failures: plans and states rejected so far.
+        last: the last estimate published (None before the first tick).
     """
 
-    def __init__(self, node: ServiceNode | None, cfg: dict[str, Any]) -> None:
-        self.node = node
+    def __init__(self, cfg: dict[str, Any]) -> None:
         self.cfg = cfg
         self.robot = cfg["robot"]["name"]
         robot_model = build_robot_model(cfg["robot"])
@@ -87,14 +129,16 @@ class StateTick:
         self.last: dict[str, Any] | None = None
         self.failures = 0
 
-    def schedule(self, plan: dict | None, t_s: float) -> np.ndarray:
+    def schedule(self, plan: dict | None, t_s: float) -> tuple[np.ndarray, Rejection | None]:
+        """Contact flags at ``t_s`` from ``plan``; all feet before a plan exists or when
+        its contact array is unusable (then with the plan's rejection)."""
         if plan is None:
-            return self.all_contact
+            return self.all_contact, None
         contact = plan["contact"]
         if contact.ndim != 2 or contact.shape[1] != self.n_feet or len(plan["t"]) == 0:
-            self._fail("planner/plan", f"plan contact shape {contact.shape} unusable")
-            return self.all_contact
-        return contact_at(plan["t"], contact, t_s)
+            reason = f"plan contact shape {contact.shape} unusable"
+            return self.all_contact, Rejection("planner/plan", reason)
+        return contact_at(plan["t"], contact, t_s), None
 
     def terrain(self, terrain: dict | None) -> tuple[np.ndarray, float, float]:
         """Normal, kp, kd to use this tick."""
@@ -104,19 +148,15 @@ class StateTick:
             return terrain["normal"], max(terrain["kp_est"], 1.0), max(terrain["kd_est"], 0.0)
         return terrain["normal"], self.kp, self.kd
 
-    def _fail(self, key: str, reason: str) -> None:
-        self.failures += 1
-        if self.node is not None:
-            self.node.reject(key, reason)
-            self.node.note = f"{self.failures} ticks fell back to the last estimate"
-        else:
-            log.warning("state: %s: %s", key, reason)
-
-    def __call__(self, t_ns: int, state: dict, inputs: dict[str, dict | None]) -> dict:
+    def tick(self, t_ns: int, state: dict, inputs: dict[str, dict | None]) -> TickResult:
+        """The estimate for the state at ``t_ns`` [ns] with the due plan and terrain
+        (``sbip.node``)."""
         if state["robot"] != self.robot:
-            self._fail("robot/state", f"state of robot {state['robot']!r}, expected {self.robot!r}")
-            return self._fallback()
-        scheduled = self.schedule(inputs.get("planner/plan"), t_ns / NS_PER_S)
+            reason = f"state of robot {state['robot']!r}, expected {self.robot!r}"
+            return self._fallback((), reason)
+        scheduled, bad_plan = self.schedule(inputs.get("planner/plan"), t_ns / NS_PER_S)
+        rejections = () if bad_plan is None else (bad_plan,)
+        self.failures += len(rejections)
         normal, kp, kd = self.terrain(inputs.get("estimator/terrain"))
         # The decoded state is checked at the boundary (sbip.messages): copy it into the
         # tick's own float64 buffers (the kernels' argument types), no second check.
@@ -154,17 +194,18 @@ class StateTick:
                     dt, gyro, accel, imu_rotation, feet, scheduled, self._normal, kp, kd,
                 )  # fmt: skip
         except (ValueError, np.linalg.LinAlgError) as exc:
-            self._fail("robot/state", f"state filter step failed: {exc}")
-            return self._fallback()
+            return self._fallback(rejections, f"state filter step failed: {exc}")
         self.last_stamp = t_ns
         self._last_gyro = gyro.copy()
         self._last_joint_v = joint_v.copy()
         out = estimate_fields(est)
         if not all_finite(out, skip=("contact",)):
-            self._fail("robot/state", "estimate not finite")
-            return self._fallback()
+            return self._fallback(rejections, "estimate not finite")
         self.last = out
-        return {"state/estimate": out}
+        return TickResult({"state/estimate": out}, rejections, self._note(rejections))
+
+    def _note(self, rejections: tuple[Rejection, ...]) -> str | None:
+        return f"{self.failures} ticks fell back to the last estimate" if rejections else None
 
     def _acceleration(
         self, state: dict, rotation: np.ndarray, velocity_in_base: np.ndarray, dt: float
@@ -183,7 +224,10 @@ class StateTick:
         acc[6:] = (state["v"][6:] - self._last_joint_v) / dt
         return acc
 
-    def _fallback(self) -> dict:
+    def _fallback(self, rejections: tuple[Rejection, ...], reason: str) -> TickResult:
+        """The state is rejected; the last good estimate (or the standing pose) goes out."""
+        rejections = (*rejections, Rejection("robot/state", reason))
+        self.failures += 1
         if self.last is None:  # nothing yet: the standing pose at the configured start
             n = self.n_feet
             self.last = {
@@ -196,7 +240,7 @@ class StateTick:
                 "normal_force": np.zeros(n),
                 "penetration": np.zeros(n),
             }
-        return {"state/estimate": self.last}
+        return TickResult({"state/estimate": self.last}, rejections, self._note(rejections))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -205,7 +249,7 @@ def main(argv: list[str] | None = None) -> int:
     setup_logging(args.verbose)
     cfg = config_from_args(args)
     node = ServiceNode.from_args("state", cfg, args)
-    tick = StateTick(node, cfg)
+    tick = StateTick(cfg)
     log.info(
         "state: %s, %s contact model, terrain kp, kd from %s, at %.0f Hz",
         cfg["robot"]["name"],
@@ -214,4 +258,7 @@ def main(argv: list[str] | None = None) -> int:
         cfg["rates"]["control_hz"],
     )
     node.add_manifest_inputs()
-    return node.run_ticks(period=1.0 / cfg["rates"]["control_hz"], tick=tick)
+    return node.run_ticks(
+        period=1.0 / cfg["rates"]["control_hz"],
+        tick=lambda t_ns, state, inputs: apply_to_node(node, tick.tick(t_ns, state, inputs)),
+    )

@@ -1,15 +1,18 @@
 """``sbip regress --service state``: the state estimator's per-tick function as the
-regression tool drives it (the same :class:`sbip_state.node.StateTick`, without a node,
-with the inputs the node takes: its manifest)."""
+regression tool drives it (the same :class:`sbip_state.node.StateTick` as the node, its
+rejections logged, no node to count them; with the inputs the node takes: its manifest)."""
 
 from __future__ import annotations
 
 from typing import Any
 
 from sbip.regress import RegressTarget
-from sbip_state.node import StateTick
+from sbip_state.node import StateTick, log_rejections
 
 
 def regress_target(cfg: dict[str, Any]) -> RegressTarget:
     """A fresh state estimator (as at the start of a run) for ``cfg``."""
-    return RegressTarget.from_manifest("state", cfg, StateTick(None, cfg))
+    tick = StateTick(cfg)
+    return RegressTarget.from_manifest(
+        "state", cfg, lambda t_ns, state, inputs: log_rejections(tick.tick(t_ns, state, inputs))
+    )

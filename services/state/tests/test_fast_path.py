@@ -33,13 +33,13 @@ class Paired:
     """Runs the lean tick and the reference on the same inputs; keeps the worst gap."""
 
     def __init__(self, cfg: dict) -> None:
-        self.lean = StateTick(None, cfg)
+        self.lean = StateTick(cfg)
         self.ref = ReferenceTick(None, cfg)
         self.worst: dict[str, float] = {}
         self.ticks = 0
 
     def __call__(self, t_ns: int, state: dict, inputs: dict) -> dict:
-        out = self.lean(t_ns, state, inputs)
+        out = self.lean.tick(t_ns, state, inputs).outputs
         ref = self.ref(t_ns, state, inputs)
         a, b = out["state/estimate"], ref["state/estimate"]
         assert a.keys() == b.keys()

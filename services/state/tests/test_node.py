@@ -8,7 +8,7 @@ import copy
 import numpy as np
 import pytest
 from sbip_state.bench import scripted
-from sbip_state.node import StateTick
+from sbip_state.node import Rejection, StateTick
 
 from sbip.config import resolve
 from sbip.launcher import controllers
@@ -21,8 +21,8 @@ def cfg():
 
 
 def run(cfg, inputs):
-    tick = StateTick(None, cfg)
-    return [tick(t, s, i)["state/estimate"] for t, s, i in inputs]
+    tick = StateTick(cfg)
+    return [tick.tick(t, s, i).outputs["state/estimate"] for t, s, i in inputs]
 
 
 def test_motion_capture_fields_are_never_read(cfg) -> None:
@@ -42,11 +42,28 @@ def test_motion_capture_fields_are_never_read(cfg) -> None:
 
 def test_wrong_robot_republishes_the_last_estimate(cfg) -> None:
     inputs = list(scripted(cfg, 5))
-    tick = StateTick(None, cfg)
-    good = [tick(t, s, i)["state/estimate"] for t, s, i in inputs[:4]]
+    tick = StateTick(cfg)
+    good = [tick.tick(t, s, i).outputs["state/estimate"] for t, s, i in inputs[:4]]
     t, state, inp = inputs[4]
-    bad = tick(t, {**state, "robot": "anymal_c"}, inp)["state/estimate"]
-    assert bad is good[-1] and tick.failures == 1
+    bad = tick.tick(t, {**state, "robot": "anymal_c"}, inp)
+    assert bad.outputs["state/estimate"] is good[-1] and tick.failures == 1
+    # the rejection is data: the node shell counts it under the state's key
+    assert bad.rejections == (
+        Rejection("robot/state", "state of robot 'anymal_c', expected 'solo12'"),
+    )
+    assert bad.note == "1 ticks fell back to the last estimate"
+
+
+def test_an_unusable_plan_is_rejected_as_data_and_the_tick_goes_on(cfg) -> None:
+    inputs = list(scripted(cfg, 3))
+    tick = StateTick(cfg)
+    t, state, inp = inputs[0]
+    plan = {"t": np.zeros(1), "contact": np.ones((1, 3), dtype=bool)}  # three feet
+    result = tick.tick(t, state, {**inp, "planner/plan": plan})
+    assert [r.key for r in result.rejections] == ["planner/plan"]
+    assert result.note == "1 ticks fell back to the last estimate"
+    assert result.outputs["state/estimate"] is tick.last  # estimated, all feet scheduled
+    assert tick.tick(*inputs[1]).rejections == ()
 
 
 def test_with_estimate_writes_base_pose_and_body_twist() -> None:
