@@ -23,8 +23,8 @@ import numpy as np
 
 from sbip.bench_context import BenchContext, add_output_args, emit, time_ticks
 from sbip.config import resolve
-from sbip_estimator.core import GRAVITY
 from sbip_estimator.node import EstimatorTick
+from sbip_estimator.params import GRAVITY
 
 
 def _reference_tick(cfg: dict[str, Any]) -> EstimatorTick:

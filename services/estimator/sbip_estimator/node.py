@@ -19,7 +19,8 @@ import numpy as np
 from sbip.args import config_from_args, service_args
 from sbip.node import NS_PER_S, ServiceNode, all_finite, setup_logging
 from sbip.robot_model import build_robot_model
-from sbip_estimator.core import EstimatorParams, TerrainEstimator, contact_at
+from sbip_estimator.core import TerrainEstimator, contact_at
+from sbip_estimator.params import EstimatorParams
 
 log = logging.getLogger("sbip")
 

@@ -8,17 +8,15 @@ import math
 
 import numpy as np
 import pytest
-from sbip_estimator.core import (
-    GRAVITY,
-    EstimatorParams,
+from sbip_estimator.core import TerrainEstimator, contact_at
+from sbip_estimator.fading_memory import (
     FadingMemoryFilter,
-    TerrainEstimator,
-    TerrainRLS,
-    contact_at,
     filter_beta_for_gain,
     first_order_filter_gain,
     terrain_oscillation_frequency,
 )
+from sbip_estimator.params import GRAVITY, EstimatorParams
+from sbip_estimator.terrain_rls import TerrainRLS
 
 from sbip.config import resolve
 from sbip.plane import fit_plane, plane_normal

@@ -11,7 +11,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from sbip_estimator.core import GRAVITY, EstimatorParams, TerrainEstimator
+from sbip_estimator.core import TerrainEstimator
+from sbip_estimator.params import GRAVITY, EstimatorParams
 
 from sbip.config import resolve
 from sbip.robot_model import build_robot_model

@@ -8,8 +8,8 @@ import time
 
 import numpy as np
 import pytest
-from sbip_estimator.core import GRAVITY
 from sbip_estimator.node import EstimatorTick
+from sbip_estimator.params import GRAVITY
 
 from sbip.bus import Bus, BusSettings, service_endpoint
 from sbip.config import resolve

@@ -10,11 +10,8 @@ import re
 from pathlib import Path
 
 import pytest
-from sbip_estimator.core import (
-    EstimatorParams,
-    first_order_filter_gain,
-    terrain_oscillation_frequency,
-)
+from sbip_estimator.fading_memory import first_order_filter_gain, terrain_oscillation_frequency
+from sbip_estimator.params import EstimatorParams
 
 from sbip.config import resolve
 from sbip.robot_model import build_robot_model
