@@ -27,12 +27,13 @@ a terrain term), so SP fed a rigid terrain estimate plans exactly as RP.
 Frames: world z up; the estimator's plane is the contact (ground) plane; foot targets are
 foot-sphere centres, ``foot_radius`` above it along the normal.
 
-The steps of one tick live by what they hold: the settings in :mod:`sbip_planner.params`,
-the terrain belief in :mod:`sbip_planner.terrain_belief`, the current ZMP and the
-desired velocities in :mod:`sbip_planner.zmp`, the footsteps' pendulum models in
-:mod:`sbip_planner.step_models`, the footholds in :mod:`sbip_planner.footholds`, the
-stance and swing feet in :mod:`sbip_planner.foot_motion`, the samples in
-:mod:`sbip_planner.sampling`; this module holds the gait, the yaw command and the order.
+Each step of a tick lives in the module of what it holds: the settings in
+:mod:`sbip_planner.params`, the terrain belief in :mod:`sbip_planner.terrain_belief`, the
+current ZMP and the desired velocities in :mod:`sbip_planner.zmp`, the footsteps'
+pendulum models in :mod:`sbip_planner.step_models`, the footholds in
+:mod:`sbip_planner.footholds`, the stance and swing feet in :mod:`sbip_planner.foot_motion`,
+the samples in :mod:`sbip_planner.sampling`; this module holds the gait, the yaw command
+and the order of the steps.
 """
 
 from __future__ import annotations
