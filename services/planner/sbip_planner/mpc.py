@@ -240,34 +240,21 @@ class AxisMpc:
         v_des: np.ndarray,
         zmp1_fixed: float | None = None,
     ) -> AxisSolution:
-        """:meth:`solve` with the step matrices already gathered (shared by both axes)."""
-        if len(steps.mats) != self.n:
-            raise ValueError(f"expected {self.n} future step models, got {len(steps.mats)}")
+        """:meth:`solve` with the step matrices already gathered (shared by both axes).
+
+        The common tick updates the vectors in place and solves; the matrices are rebuilt
+        and loaded (:meth:`_rebuild_matrices`, :meth:`_load_matrices`) only when the
+        future steps' A, B change.
+        """
+        n, s = self.n, self.s
+        if len(steps.mats) != n:
+            raise ValueError(f"expected {n} future step models, got {len(steps.mats)}")
         a0, b0 = steps.current
         s0 = a0 @ np.asarray(state_now, dtype=float) + b0 * zmp_now
-        # The QP's matrices depend only on the future steps' A, B: rebuild P (and A_eq)
-        # only when those values change.
         # (The keys always have the same shape: array_equal's element test, NaN unequal.)
         matrices_changed = self._last_key is None or not (steps.key == self._last_key).all()
-        self._update_costs(s0, zmp_now, steps, v_des, matrices_changed)
-        self._update_step_limits(zmp_now, zmp1_fixed)
-        self._load_solver(matrices_changed)
-        self._last_key = steps.key
-        return self._run_solver(s0, zmp_now)
-
-    def _update_costs(
-        self,
-        s0: np.ndarray,
-        zmp_now: float,
-        steps: StepBatch,
-        v_des: np.ndarray,
-        matrices_changed: bool,
-    ) -> None:
-        """The tasks' right-hand sides of this tick (u_0, the velocities, ``A_1 s_0``);
-        the dynamics rows, P and the linear cost's factor when the steps' matrices
-        changed; then the linear cost c."""
-        n, s = self.n, self.s
-        mats = steps.mats
+        if matrices_changed or self._neg_rw_t is None:
+            self._rebuild_matrices(steps.mats)
         # Known right-hand sides.
         # Only these entries change: b[1:n] (step-length targets) and the dynamics
         # right-hand side past its first state stay zero from construction.
@@ -275,65 +262,27 @@ class AxisMpc:
         self._b[n : 2 * n] = v_des
         if s.velocity_tracking == "orbit_mean":
             self._b[n : 2 * n] *= steps.ratios
-        a1 = mats[0][0]
-        if matrices_changed:
-            dyn = self._dynamics_rows(mats)
-            if s.dynamics == "soft":
-                self._r[2 * n :] = dyn
-            else:
-                self._aeq[:] = dyn
+        a1 = steps.mats[0][0]
         if s.dynamics == "soft":
             self._b[2 * n : 2 * n + 2] = a1 @ s0
         else:
             self._beq[0:2] = a1 @ s0
-        if matrices_changed or self._neg_rw_t is None:
-            rw = self._r * self._w[:, None]
-            self._p[:] = self._r.T @ rw
-            self._neg_rw_t = -rw.T
         np.matmul(self._neg_rw_t, self._b, out=self._c)
-
-    def _update_step_limits(self, zmp_now: float, zmp1_fixed: float | None) -> None:
-        """The step limits of u_1 around u_0 (the others were set at construction), or
-        u_1 pinned to ``zmp1_fixed`` within them."""
-        d = self.s.max_step_length
+        # The step limits around u_0 (the others were set at construction).
+        d = s.max_step_length
         self._hl[0] = -d + zmp_now
         self._hu[0] = d + zmp_now
         if zmp1_fixed is not None:
             pinned = min(max(zmp1_fixed, self._hl[0]), self._hu[0])
             self._hl[0] = self._hu[0] = pinned
-
-    def _load_solver(self, matrices_changed: bool) -> None:
-        """Set piqp up on the first solve; afterwards update what changed (all matrices,
-        or the vectors only)."""
-        hard = self.s.dynamics == "hard"
-        if not self._is_setup:
-            self._solver.setup(
-                self._p,
-                self._c,
-                np.asfortranarray(self._aeq) if hard else None,
-                self._beq if hard else None,
-                self._g,
-                self._hl,
-                self._hu,
-            )
-            self._is_setup = True
-        elif matrices_changed:
-            self._solver.update(
-                P=self._p,
-                c=self._c,
-                A=np.asfortranarray(self._aeq) if hard else None,
-                b=self._beq if hard else None,
-                h_l=self._hl,
-                h_u=self._hu,
-            )
+        hard = s.dynamics == "hard"
+        if not self._is_setup or matrices_changed:
+            self._load_matrices(hard)
         else:
             self._solver.update(
                 c=self._c, b=self._beq if hard else None, h_l=self._hl, h_u=self._hu
             )
-
-    def _run_solver(self, s0: np.ndarray, zmp_now: float) -> AxisSolution:
-        """Solve the loaded QP; the ZMPs and states with the known u_0 and s_0 prepended."""
-        n = self.n
+        self._last_key = steps.key
         t0 = time.perf_counter()
         status = self._solver.solve()
         elapsed = time.perf_counter() - t0
@@ -359,6 +308,42 @@ class AxisMpc:
             solve_time=elapsed,
             status=name,
         )
+
+    def _rebuild_matrices(self, mats: list[tuple[np.ndarray, np.ndarray]]) -> None:
+        """The QP's matrices depend only on the future steps' A, B (``mats``): their
+        dynamics rows, then P and the factor of the linear cost."""
+        dyn = self._dynamics_rows(mats)
+        if self.s.dynamics == "soft":
+            self._r[2 * self.n :] = dyn
+        else:
+            self._aeq[:] = dyn
+        rw = self._r * self._w[:, None]
+        self._p[:] = self._r.T @ rw
+        self._neg_rw_t = -rw.T
+
+    def _load_matrices(self, hard: bool) -> None:
+        """Give piqp the matrices and vectors: set it up on the first solve, else update
+        them all."""
+        if not self._is_setup:
+            self._solver.setup(
+                self._p,
+                self._c,
+                np.asfortranarray(self._aeq) if hard else None,
+                self._beq if hard else None,
+                self._g,
+                self._hl,
+                self._hu,
+            )
+            self._is_setup = True
+        else:
+            self._solver.update(
+                P=self._p,
+                c=self._c,
+                A=np.asfortranarray(self._aeq) if hard else None,
+                b=self._beq if hard else None,
+                h_l=self._hl,
+                h_u=self._hu,
+            )
 
 
 class StepBatch:
