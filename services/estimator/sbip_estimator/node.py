@@ -34,7 +34,8 @@ class Rejection:
     reason: str
 
 
-@dataclass(frozen=True, slots=True)
+# (Not frozen: a frozen dataclass's __init__ costs about a microsecond more, every tick.)
+@dataclass(slots=True)
 class TickResult:
     """What one tick asks of the node: publish ``outputs``, count ``rejections`` in order,
     then set the status note to ``note`` (None: leave it)."""
@@ -99,29 +100,30 @@ class EstimatorTick:
     def tick(self, t_ns: int, state: dict, inputs: dict[str, dict | None]) -> TickResult:
         """The estimate for the state at ``t_ns`` [ns] with the due plan (``sbip.node``)."""
         contact, bad_plan = self.schedule(inputs.get("planner/plan"), t_ns / NS_PER_S)
-        rejections = () if bad_plan is None else (bad_plan,)
-        self.failures += len(rejections)
         if state["robot"] != self.robot:
             reason = f"state of robot {state['robot']!r}, expected {self.robot!r}"
-            return self._fallback(rejections, reason, contact)
+            return self._fallback(bad_plan, reason, contact)
         try:
             out = self.core.step(state["q"], state["v"], state["imu_linear_acceleration"], contact)
         except (ValueError, np.linalg.LinAlgError) as exc:
-            return self._fallback(rejections, f"estimator step failed: {exc}", contact)
+            return self._fallback(bad_plan, f"estimator step failed: {exc}", contact)
         if not all_finite(out, skip=("contact",)):
-            return self._fallback(rejections, "estimate not finite", contact)
+            return self._fallback(bad_plan, "estimate not finite", contact)
         self.last = out
-        return TickResult({"estimator/terrain": out}, rejections, self._note(rejections))
-
-    def _note(self, rejections: tuple[Rejection, ...]) -> str | None:
-        return f"{self.failures} ticks fell back to the last estimate" if rejections else None
-
-    def _fallback(
-        self, rejections: tuple[Rejection, ...], reason: str, contact: np.ndarray
-    ) -> TickResult:
-        """The state is rejected; the last good estimate (or the prior) goes out."""
-        rejections = (*rejections, Rejection("robot/state", reason))
+        if bad_plan is None:  # the common tick
+            return TickResult({"estimator/terrain": out})
         self.failures += 1
+        return TickResult({"estimator/terrain": out}, (bad_plan,), self._note())
+
+    def _note(self) -> str:
+        return f"{self.failures} ticks fell back to the last estimate"
+
+    def _fallback(self, bad_plan: Rejection | None, reason: str, contact: np.ndarray) -> TickResult:
+        """The state is rejected (after ``bad_plan``, if the plan was too); the last good
+        estimate (or the prior) goes out."""
+        rejected = Rejection("robot/state", reason)
+        rejections = (rejected,) if bad_plan is None else (bad_plan, rejected)
+        self.failures += len(rejections)
         if self.last is None:  # nothing good yet: a flat plane at z = 0, the prior terrain
             p = self.params
             self.last = {
@@ -137,7 +139,7 @@ class EstimatorTick:
                 "kd_std": p.kd_prior_std,
             }
         # The previous estimate as it was (its contact field names the schedule it used).
-        return TickResult({"estimator/terrain": self.last}, rejections, self._note(rejections))
+        return TickResult({"estimator/terrain": self.last}, rejections, self._note())
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -40,7 +40,8 @@ class Rejection:
     reason: str
 
 
-@dataclass(frozen=True, slots=True)
+# (Not frozen: a frozen dataclass's __init__ costs about a microsecond more, every tick.)
+@dataclass(slots=True)
 class TickResult:
     """What one tick (or one ``operator/cmd_vel`` message) asks of the node: publish
     ``outputs``, count ``rejections`` in order, then set the status note to ``note``

@@ -61,7 +61,8 @@ class Rejection:
     reason: str
 
 
-@dataclass(frozen=True, slots=True)
+# (Not frozen: a frozen dataclass's __init__ costs about a microsecond more, every tick.)
+@dataclass(slots=True)
 class TickResult:
     """What one tick asks of the node: publish ``outputs``, count ``rejections`` in order,
     then set the status note to ``note`` (None: leave it)."""
@@ -153,10 +154,8 @@ class StateTick:
         (``sbip.node``)."""
         if state["robot"] != self.robot:
             reason = f"state of robot {state['robot']!r}, expected {self.robot!r}"
-            return self._fallback((), reason)
+            return self._fallback(None, reason)
         scheduled, bad_plan = self.schedule(inputs.get("planner/plan"), t_ns / NS_PER_S)
-        rejections = () if bad_plan is None else (bad_plan,)
-        self.failures += len(rejections)
         normal, kp, kd = self.terrain(inputs.get("estimator/terrain"))
         # The decoded state is checked at the boundary (sbip.messages): copy it into the
         # tick's own float64 buffers (the kernels' argument types), no second check.
@@ -194,18 +193,21 @@ class StateTick:
                     dt, gyro, accel, imu_rotation, feet, scheduled, self._normal, kp, kd,
                 )  # fmt: skip
         except (ValueError, np.linalg.LinAlgError) as exc:
-            return self._fallback(rejections, f"state filter step failed: {exc}")
+            return self._fallback(bad_plan, f"state filter step failed: {exc}")
         self.last_stamp = t_ns
         self._last_gyro = gyro.copy()
         self._last_joint_v = joint_v.copy()
         out = estimate_fields(est)
         if not all_finite(out, skip=("contact",)):
-            return self._fallback(rejections, "estimate not finite")
+            return self._fallback(bad_plan, "estimate not finite")
         self.last = out
-        return TickResult({"state/estimate": out}, rejections, self._note(rejections))
+        if bad_plan is None:  # the common tick
+            return TickResult({"state/estimate": out})
+        self.failures += 1
+        return TickResult({"state/estimate": out}, (bad_plan,), self._note())
 
-    def _note(self, rejections: tuple[Rejection, ...]) -> str | None:
-        return f"{self.failures} ticks fell back to the last estimate" if rejections else None
+    def _note(self) -> str:
+        return f"{self.failures} ticks fell back to the last estimate"
 
     def _acceleration(
         self, state: dict, rotation: np.ndarray, velocity_in_base: np.ndarray, dt: float
@@ -224,10 +226,12 @@ class StateTick:
         acc[6:] = (state["v"][6:] - self._last_joint_v) / dt
         return acc
 
-    def _fallback(self, rejections: tuple[Rejection, ...], reason: str) -> TickResult:
-        """The state is rejected; the last good estimate (or the standing pose) goes out."""
-        rejections = (*rejections, Rejection("robot/state", reason))
-        self.failures += 1
+    def _fallback(self, bad_plan: Rejection | None, reason: str) -> TickResult:
+        """The state is rejected (after ``bad_plan``, if the plan was too); the last good
+        estimate (or the standing pose) goes out."""
+        rejected = Rejection("robot/state", reason)
+        rejections = (rejected,) if bad_plan is None else (bad_plan, rejected)
+        self.failures += len(rejections)
         if self.last is None:  # nothing yet: the standing pose at the configured start
             n = self.n_feet
             self.last = {
@@ -240,7 +244,7 @@ class StateTick:
                 "normal_force": np.zeros(n),
                 "penetration": np.zeros(n),
             }
-        return TickResult({"state/estimate": self.last}, rejections, self._note(rejections))
+        return TickResult({"state/estimate": self.last}, rejections, self._note())
 
 
 def main(argv: list[str] | None = None) -> int:
