@@ -16,9 +16,9 @@ from typing import Any
 
 import numpy as np
 
-from sbip.args import config_from_args, service_args
-from sbip.node import NS_PER_S, ServiceNode, all_finite, setup_logging
-from sbip.robot_model import build_robot_model
+from sbip.cli.args import config_from_args, service_args
+from sbip.model.robot_model import build_robot_model
+from sbip.runtime.node import NS_PER_S, ServiceNode, all_finite, setup_logging
 from sbip_estimator.core import TerrainEstimator, contact_at
 from sbip_estimator.params import EstimatorParams
 
@@ -98,7 +98,7 @@ class EstimatorTick:
         return contact_at(plan["t"], contact, t_s), None
 
     def tick(self, t_ns: int, state: dict, inputs: dict[str, dict | None]) -> TickResult:
-        """The estimate for the state at ``t_ns`` [ns] with the due plan (``sbip.node``)."""
+        """The estimate for the state at ``t_ns`` [ns] with the due plan (``sbip.runtime.node``)."""
         contact, bad_plan = self.schedule(inputs.get("planner/plan"), t_ns / NS_PER_S)
         if state["robot"] != self.robot:
             reason = f"state of robot {state['robot']!r}, expected {self.robot!r}"

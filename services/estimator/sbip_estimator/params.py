@@ -56,7 +56,7 @@ class EstimatorParams:
         """Build from the resolved config (sections estimator, terrain, robot, rates)."""
         est = cfg["estimator"]
 
-        # Ranges are checked once, when the config is resolved (sbip.config_schema).
+        # Ranges are checked once, when the config is resolved (sbip.config.schema).
         def number(key: str) -> float:
             return float(est[key])
 

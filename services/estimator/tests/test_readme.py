@@ -13,8 +13,8 @@ import pytest
 from sbip_estimator.fading_memory import first_order_filter_gain, terrain_oscillation_frequency
 from sbip_estimator.params import EstimatorParams
 
-from sbip.config import resolve
-from sbip.robot_model import build_robot_model
+from sbip.config.layers import resolve
+from sbip.model.robot_model import build_robot_model
 
 README = (Path(__file__).resolve().parents[1] / "README.md").read_text()
 TEXT = " ".join(README.split())  # line breaks folded

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 from sbip_estimator.node import EstimatorTick, Rejection
 
-from sbip.config import resolve
+from sbip.config.layers import resolve
 
 
 def state(tick: EstimatorTick, robot: str = "anymal_c") -> dict:

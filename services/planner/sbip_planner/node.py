@@ -21,10 +21,10 @@ from typing import Any
 
 import numpy as np
 
-from sbip.args import config_from_args, service_args
-from sbip.messages import MessageError, decode
-from sbip.node import NS_PER_S, ServiceNode, all_finite, setup_logging
-from sbip.robot_model import build_robot_model
+from sbip.cli.args import config_from_args, service_args
+from sbip.model.robot_model import build_robot_model
+from sbip.runtime.messages import MessageError, decode
+from sbip.runtime.node import NS_PER_S, ServiceNode, all_finite, setup_logging
 from sbip_planner.command import command_profile
 from sbip_planner.planner import MotionPlanner
 
@@ -120,7 +120,7 @@ class PlannerTick:
         return TickResult(outputs, (Rejection(key, reason),), note)
 
     def tick(self, t_ns: int, state: dict, inputs: dict[str, dict | None]) -> TickResult:
-        """The plan for the state at ``t_ns`` [ns] with the due inputs (``sbip.node``)."""
+        """The plan for the state at ``t_ns`` [ns] with the due inputs (``sbip.runtime.node``)."""
         t_s = t_ns / NS_PER_S
         cmd = self.command(t_s)
         if state["robot"] != self.robot:

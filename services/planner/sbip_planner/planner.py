@@ -44,7 +44,7 @@ from typing import Any
 import numpy as np
 import pinocchio as pin
 
-from sbip.robot_model import build_robot_model
+from sbip.model.robot_model import build_robot_model
 from sbip_planner import kernels
 from sbip_planner.foot_motion import FootMotion
 from sbip_planner.footholds import Footholds
@@ -78,7 +78,7 @@ class MotionPlanner:
     """SBIP (soft) or LIP (rigid) motion planner (paper Section IV).
 
     Args:
-        cfg: resolved configuration (``sbip.config.resolve``).
+        cfg: resolved configuration (``sbip.config.layers.resolve``).
         kind: ``"soft"`` or ``"rigid"``; defaults to ``cfg["planner"]["kind"]``.
         robot_model: a prebuilt ``RobotModel`` (built from ``cfg["robot"]`` if None).
     """

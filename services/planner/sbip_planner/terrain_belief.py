@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from sbip.plane import ground_under_spheres, plane_height
+from sbip.model.plane import ground_under_spheres, plane_height
 from sbip_planner.params import PlannerParams
 from sbip_planner.trajectory import base_height, step_height
 
@@ -98,7 +98,7 @@ def centre_plane(ground: np.ndarray, foot_radius: float) -> np.ndarray:
 
 
 def plane_normal(plane: np.ndarray) -> np.ndarray:
-    """``sbip.plane.plane_normal`` without ``np.linalg.norm``'s checks (the same dot and
+    """``sbip.model.plane.plane_normal`` without ``np.linalg.norm``'s checks (the same dot and
     square root, so the same value)."""
     n = np.array([-plane[0], -plane[1], 1.0])
     return n / math.sqrt(n.dot(n))

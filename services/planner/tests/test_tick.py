@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 from sbip_planner.node import PlannerTick, Rejection, TickResult, apply_to_node
 
-from sbip.config import resolve
-from sbip.messages import make_header
+from sbip.config.layers import resolve
+from sbip.runtime.messages import make_header
 
 
 @pytest.fixture(scope="module")

@@ -44,7 +44,7 @@ from typing import Any
 import numpy as np
 import pinocchio as pin
 
-from sbip.robot_model import RobotModel, build_robot_model
+from sbip.model.robot_model import RobotModel, build_robot_model
 from sbip_wbc import hqp_kernel as _k
 from sbip_wbc import tick_kernel as _tk
 from sbip_wbc.hqp import HierarchicalQP, LevelSolution, PackedLevels
