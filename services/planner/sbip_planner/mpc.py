@@ -240,17 +240,21 @@ class AxisMpc:
         v_des: np.ndarray,
         zmp1_fixed: float | None = None,
     ) -> AxisSolution:
-        """:meth:`solve` with the step matrices already gathered (shared by both axes)."""
+        """:meth:`solve` with the step matrices already gathered (shared by both axes).
+
+        The common tick updates the vectors in place and solves; the matrices are rebuilt
+        and loaded (:meth:`_rebuild_matrices`, :meth:`_load_matrices`) only when the
+        future steps' A, B change.
+        """
         n, s = self.n, self.s
         if len(steps.mats) != n:
             raise ValueError(f"expected {n} future step models, got {len(steps.mats)}")
         a0, b0 = steps.current
         s0 = a0 @ np.asarray(state_now, dtype=float) + b0 * zmp_now
-        # The QP's matrices depend only on the future steps' A, B: rebuild P (and A_eq)
-        # only when those values change.
         # (The keys always have the same shape: array_equal's element test, NaN unequal.)
         matrices_changed = self._last_key is None or not (steps.key == self._last_key).all()
-        mats = steps.mats
+        if matrices_changed or self._neg_rw_t is None:
+            self._rebuild_matrices(steps.mats)
         # Known right-hand sides.
         # Only these entries change: b[1:n] (step-length targets) and the dynamics
         # right-hand side past its first state stay zero from construction.
@@ -258,21 +262,11 @@ class AxisMpc:
         self._b[n : 2 * n] = v_des
         if s.velocity_tracking == "orbit_mean":
             self._b[n : 2 * n] *= steps.ratios
-        a1 = mats[0][0]
-        if matrices_changed:
-            dyn = self._dynamics_rows(mats)
-            if s.dynamics == "soft":
-                self._r[2 * n :] = dyn
-            else:
-                self._aeq[:] = dyn
+        a1 = steps.mats[0][0]
         if s.dynamics == "soft":
             self._b[2 * n : 2 * n + 2] = a1 @ s0
         else:
             self._beq[0:2] = a1 @ s0
-        if matrices_changed or self._neg_rw_t is None:
-            rw = self._r * self._w[:, None]
-            self._p[:] = self._r.T @ rw
-            self._neg_rw_t = -rw.T
         np.matmul(self._neg_rw_t, self._b, out=self._c)
         # The step limits around u_0 (the others were set at construction).
         d = s.max_step_length
@@ -281,28 +275,9 @@ class AxisMpc:
         if zmp1_fixed is not None:
             pinned = min(max(zmp1_fixed, self._hl[0]), self._hu[0])
             self._hl[0] = self._hu[0] = pinned
-
         hard = s.dynamics == "hard"
-        if not self._is_setup:
-            self._solver.setup(
-                self._p,
-                self._c,
-                np.asfortranarray(self._aeq) if hard else None,
-                self._beq if hard else None,
-                self._g,
-                self._hl,
-                self._hu,
-            )
-            self._is_setup = True
-        elif matrices_changed:
-            self._solver.update(
-                P=self._p,
-                c=self._c,
-                A=np.asfortranarray(self._aeq) if hard else None,
-                b=self._beq if hard else None,
-                h_l=self._hl,
-                h_u=self._hu,
-            )
+        if not self._is_setup or matrices_changed:
+            self._load_matrices(hard)
         else:
             self._solver.update(
                 c=self._c, b=self._beq if hard else None, h_l=self._hl, h_u=self._hu
@@ -333,6 +308,42 @@ class AxisMpc:
             solve_time=elapsed,
             status=name,
         )
+
+    def _rebuild_matrices(self, mats: list[tuple[np.ndarray, np.ndarray]]) -> None:
+        """The QP's matrices depend only on the future steps' A, B (``mats``): their
+        dynamics rows, then P and the factor of the linear cost."""
+        dyn = self._dynamics_rows(mats)
+        if self.s.dynamics == "soft":
+            self._r[2 * self.n :] = dyn
+        else:
+            self._aeq[:] = dyn
+        rw = self._r * self._w[:, None]
+        self._p[:] = self._r.T @ rw
+        self._neg_rw_t = -rw.T
+
+    def _load_matrices(self, hard: bool) -> None:
+        """Give piqp the matrices and vectors: set it up on the first solve, else update
+        them all."""
+        if not self._is_setup:
+            self._solver.setup(
+                self._p,
+                self._c,
+                np.asfortranarray(self._aeq) if hard else None,
+                self._beq if hard else None,
+                self._g,
+                self._hl,
+                self._hu,
+            )
+            self._is_setup = True
+        else:
+            self._solver.update(
+                P=self._p,
+                c=self._c,
+                A=np.asfortranarray(self._aeq) if hard else None,
+                b=self._beq if hard else None,
+                h_l=self._hl,
+                h_u=self._hu,
+            )
 
 
 class StepBatch:
