@@ -4,9 +4,10 @@ order the node counts them."""
 from __future__ import annotations
 
 import numpy as np
-from sbip_estimator.node import EstimatorTick, Rejection
+from sbip_estimator.node import EstimatorTick
 
 from sbip.config.layers import resolve
+from sbip.runtime.tick_result import Rejection
 
 
 def state(tick: EstimatorTick, robot: str = "anymal_c") -> dict:

@@ -5,10 +5,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from sbip_planner.node import PlannerTick, Rejection, TickResult, apply_to_node
+from sbip_planner.node import PlannerTick
 
 from sbip.config.layers import resolve
 from sbip.runtime.messages import make_header
+from sbip.runtime.tick_result import Rejection, TickResult, apply_to_node
 
 
 @pytest.fixture(scope="module")

@@ -27,7 +27,8 @@ import numpy as np
 from sbip.bench.context import BenchContext, add_output_args, emit, time_ticks
 from sbip.config.layers import resolve
 from sbip.model.robot_model import build_robot_model
-from sbip_state.node import StateTick, TickResult
+from sbip.runtime.tick_result import TickResult
+from sbip_state.node import StateTick
 
 
 def scripted(cfg: dict[str, Any], ticks: int):

@@ -15,7 +15,6 @@ Run: ``sbip service state --robot anymal_c`` (``--help`` for the flags).
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -23,6 +22,8 @@ import numpy as np
 from sbip.cli.args import config_from_args, service_args
 from sbip.model.robot_model import build_robot_model
 from sbip.runtime.node import NS_PER_S, ServiceNode, all_finite, setup_logging
+from sbip.runtime.tick_result import Rejection, TickResult, apply_to_node
+from sbip.runtime.tick_result import log_rejections as _log_rejections
 from sbip_state.core import GRAVITY, ContactEKF, Estimate, StateParams
 from sbip_state.kernels import quat_to_matrix
 from sbip_state.kinematics import LegKinematics
@@ -52,41 +53,9 @@ def estimate_fields(est: Estimate) -> dict[str, Any]:
     }
 
 
-@dataclass(frozen=True, slots=True)
-class Rejection:
-    """An input or a state the filter could not use, to be counted on the node under
-    ``key`` (``ServiceNode.reject``)."""
-
-    key: str
-    reason: str
-
-
-# (Not frozen: a frozen dataclass's __init__ costs about a microsecond more, every tick.)
-@dataclass(slots=True)
-class TickResult:
-    """What one tick asks of the node: publish ``outputs``, count ``rejections`` in order,
-    then set the status note to ``note`` (None: leave it)."""
-
-    outputs: dict[str, dict]
-    rejections: tuple[Rejection, ...] = ()
-    note: str | None = None
-
-
-def apply_to_node(node: ServiceNode, result: TickResult) -> dict[str, dict]:
-    """Count ``result``'s rejections on ``node``, set its note; return the outputs."""
-    for r in result.rejections:
-        node.reject(r.key, r.reason)
-    if result.note is not None:
-        node.note = result.note
-    return result.outputs
-
-
 def log_rejections(result: TickResult) -> dict[str, dict]:
-    """For a driver without a node (``sbip regress``, benchmarks): log ``result``'s
-    rejections; return the outputs."""
-    for r in result.rejections:
-        log.warning("state: %s: %s", r.key, r.reason)
-    return result.outputs
+    """``sbip.runtime.tick_result.log_rejections`` as the state's (``sbip regress``)."""
+    return _log_rejections("state", result)
 
 
 class StateTick:

@@ -8,11 +8,12 @@ import copy
 import numpy as np
 import pytest
 from sbip_state.bench import scripted
-from sbip_state.node import Rejection, StateTick
+from sbip_state.node import StateTick
 
 from sbip.config.layers import resolve
 from sbip.runtime.launcher import controllers
 from sbip.runtime.state_source import with_estimate
+from sbip.runtime.tick_result import Rejection
 
 
 @pytest.fixture(scope="module")
