@@ -152,11 +152,8 @@ def run_case(
     terrain = messages.decode(
         "terrain_estimate", messages.encode("terrain_estimate", _terrain(cfg, 0))
     )
-    nj = model.nv - 6
-    tick_t, cpu_t, qp_t, codec_t, plan_t = [], [], [], [], []
-    modes: dict[str, int] = {}
-    failures = 0
-    tau = np.zeros(nj)
+    samples = _Samples()
+    tau = np.zeros(model.nv - 6)
     warmup = 20
     q, v, plan, script, t_start = None, None, None, None, 0.0
     for k in range(ticks + warmup):
@@ -168,71 +165,120 @@ def run_case(
             script = ScriptedTrot(cfg, q, feet, vx, standing=gait == "stand")
             t_start = t
         if k % mpc_every == 0:  # the planner's message, decoded by the subscriber thread
-            fields = script.sample((t - t_start) + dt * np.arange(script.n))
-            fields["t"] = fields["t"] + t_start
-            payload = messages.encode(
-                "plan", {"header": messages.make_header("plan", k * dt_ns, k), **fields}
-            )
-            t0 = time.perf_counter()
-            plan = messages.decode("plan", payload)
-            plan_t.append(time.perf_counter() - t0)
-        state = {
-            "header": messages.make_header("robot_state", k * dt_ns, k),
-            "robot": cfg["robot"]["name"],
-            "q": q,
-            "v": v,
-            "imu_angular_velocity": v[3:6].copy(),
-            "imu_linear_acceleration": np.array([0.0, 0.0, GRAVITY]),
-            "imu_orientation": q[3:7].copy(),
-            "tau_measured": tau,
-        }
+            plan = _plan_message(script, k, t, t_start, dt, dt_ns, samples.plan)
         terrain["header"]["stamp"] = k * dt_ns  # a fresh estimate every tick (not stale)
-        payload = messages.encode("robot_state", state)  # the robot's side, not timed
-        c0 = time.thread_time()
-        t0 = time.perf_counter()
-        msg = messages.decode("robot_state", payload)
-        t1 = time.perf_counter()
-        fields = ticker.tick(k * dt_ns, msg, plan, terrain)
-        t2 = time.perf_counter()
-        cmd = {
-            "header": messages.make_header(
-                "robot_command", msg["header"]["stamp"], k, msg["header"]["stamp"]
-            ),
-            **fields,
-        }
-        messages.encode("robot_command", cmd)
-        t3 = time.perf_counter()
-        c3 = time.thread_time()
+        payload = messages.encode("robot_state", _state(cfg, k, dt_ns, q, v, tau))
+        fields = _timed_tick(ticker, k, dt_ns, payload, plan, terrain, samples, k >= warmup)
         out = ticker.last
-        if k >= warmup:
-            tick_t.append(t3 - t0)
-            cpu_t.append(c3 - c0)
-            qp_t.append(out.solve_time)
-            codec_t.append((t1 - t0) + (t3 - t2))
-            for lv in out.levels:
-                modes[lv.mode] = modes.get(lv.mode, 0) + 1
         if not out.found:
-            failures += 1
+            samples.failures += 1
             continue
         tau = fields["tau"]
         # Plant: the controller's own model with the solved accelerations.
         v = v + out.v_dot * dt
         q = pin.integrate(model, q, v * dt)
-    rest = [a - b - c for a, b, c in zip(tick_t, qp_t, codec_t, strict=True)]
-    extra: dict[str, Any] = {}
-    if raw:
-        extra["_raw"] = {"tick": tick_t, "cpu": cpu_t, "hqp": qp_t, "codec": codec_t}
-    return extra | {
-        "tick": quantiles_us(tick_t),
-        "tick_cpu": quantiles_us(cpu_t),
-        "hqp": quantiles_us(qp_t),
-        "codec": quantiles_us(codec_t),
-        "model_and_levels": quantiles_us(rest),
-        "plan_decode_per_mpc_tick": quantiles_us(plan_t),
-        "ticks": ticks,
-        "failures": failures,
-        "level_modes": modes,
+    return samples.report(ticks, raw)
+
+
+class _Samples:
+    """The timings [s] of one case's ticks (after the warm-up), with its counters."""
+
+    def __init__(self) -> None:
+        self.tick: list[float] = []
+        self.cpu: list[float] = []
+        self.hqp: list[float] = []
+        self.codec: list[float] = []
+        self.plan: list[float] = []  # plan decodes
+        self.modes: dict[str, int] = {}
+        self.failures = 0
+
+    def report(self, ticks: int, raw: bool) -> dict[str, Any]:
+        """Quantiles and counters (with ``raw`` the samples under "_raw")."""
+        rest = [a - b - c for a, b, c in zip(self.tick, self.hqp, self.codec, strict=True)]
+        extra: dict[str, Any] = {}
+        if raw:
+            extra["_raw"] = {
+                "tick": self.tick,
+                "cpu": self.cpu,
+                "hqp": self.hqp,
+                "codec": self.codec,
+            }
+        return extra | {
+            "tick": quantiles_us(self.tick),
+            "tick_cpu": quantiles_us(self.cpu),
+            "hqp": quantiles_us(self.hqp),
+            "codec": quantiles_us(self.codec),
+            "model_and_levels": quantiles_us(rest),
+            "plan_decode_per_mpc_tick": quantiles_us(self.plan),
+            "ticks": ticks,
+            "failures": self.failures,
+            "level_modes": self.modes,
+        }
+
+
+def _plan_message(
+    script: ScriptedTrot, k: int, t: float, t_start: float, dt: float, dt_ns: int,
+    decode_times: list[float],
+) -> dict[str, Any]:  # fmt: skip
+    """The scripted plan from ``t`` as the planner's message would arrive, decoded (the
+    decode timed into ``decode_times``)."""
+    fields = script.sample((t - t_start) + dt * np.arange(script.n))
+    fields["t"] = fields["t"] + t_start
+    payload = messages.encode(
+        "plan", {"header": messages.make_header("plan", k * dt_ns, k), **fields}
+    )
+    t0 = time.perf_counter()
+    plan = messages.decode("plan", payload)
+    decode_times.append(time.perf_counter() - t0)
+    return plan
+
+
+def _state(
+    cfg: dict[str, Any], k: int, dt_ns: int, q: np.ndarray, v: np.ndarray, tau: np.ndarray
+) -> dict[str, Any]:
+    """The robot's state message of tick k."""
+    return {
+        "header": messages.make_header("robot_state", k * dt_ns, k),
+        "robot": cfg["robot"]["name"],
+        "q": q,
+        "v": v,
+        "imu_angular_velocity": v[3:6].copy(),
+        "imu_linear_acceleration": np.array([0.0, 0.0, GRAVITY]),
+        "imu_orientation": q[3:7].copy(),
+        "tau_measured": tau,
     }
+
+
+def _timed_tick(
+    ticker: WbcTicker, k: int, dt_ns: int, payload: bytes, plan: dict[str, Any],
+    terrain: dict[str, Any], samples: _Samples, record: bool,
+) -> dict[str, Any]:  # fmt: skip
+    """One tick from the wire to the wire: decode the state, tick, encode the command;
+    the times go into ``samples`` when ``record``. Returns the command fields."""
+    c0 = time.thread_time()
+    t0 = time.perf_counter()
+    msg = messages.decode("robot_state", payload)
+    t1 = time.perf_counter()
+    fields = ticker.tick(k * dt_ns, msg, plan, terrain)
+    t2 = time.perf_counter()
+    cmd = {
+        "header": messages.make_header(
+            "robot_command", msg["header"]["stamp"], k, msg["header"]["stamp"]
+        ),
+        **fields,
+    }
+    messages.encode("robot_command", cmd)
+    t3 = time.perf_counter()
+    c3 = time.thread_time()
+    if record:
+        out = ticker.last
+        samples.tick.append(t3 - t0)
+        samples.cpu.append(c3 - c0)
+        samples.hqp.append(out.solve_time)
+        samples.codec.append((t1 - t0) + (t3 - t2))
+        for lv in out.levels:
+            samples.modes[lv.mode] = samples.modes.get(lv.mode, 0) + 1
+    return fields
 
 
 def _compare(

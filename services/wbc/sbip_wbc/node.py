@@ -15,7 +15,11 @@ the WBC hold the stance (a standing reference at the feet where they are when it
 stale; the terrain keeps its last value); an input older than ``wbc.damp_after`` makes it
 send joint damping (tau = 0, kd = ``sim.damping_gain``). The status says so (state
 "stale_plan", "stale_terrain" or "damping", the ages in the note); fresh inputs resume
-the plan. The rule (:func:`input_mode`) is the same in lockstep and realtime.
+the plan. The rule (:func:`sbip_wbc.stale.input_mode`) is the same in lockstep and
+realtime.
+
+:class:`WbcTicker` is the node's pure per-tick logic (no I/O: what the tests, the bench and
+``sbip regress`` drive); :func:`main` is the Zenoh node around it.
 
 Run: ``sbip service wbc --robot anymal_c --wbc soft`` (``--help`` for flags).
 """
@@ -24,9 +28,7 @@ from __future__ import annotations
 
 import collections
 import logging
-import math
 import time
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -38,8 +40,10 @@ from sbip.node import ServiceNode, setup_logging
 from sbip.plane import ground_under_spheres, sphere_depth
 from sbip.robot_model import RobotModel, build_robot_model
 from sbip_wbc import plan_kernel
-from sbip_wbc.controller import Reference, WbcOutput, WholeBodyController
+from sbip_wbc.controller import WholeBodyController
 from sbip_wbc.controller_reference import step_reference
+from sbip_wbc.controller_types import Reference, WbcOutput
+from sbip_wbc.latency import LatencyEstimator
 from sbip_wbc.reference import (
     PlanCursor,
     contact_flags_at,
@@ -48,130 +52,17 @@ from sbip_wbc.reference import (
     reference_at,
     with_early_touchdowns,
 )
+from sbip_wbc.stale import (
+    DAMPING,
+    RUNNING,
+    STALE_PLAN,
+    STALE_TERRAIN,
+    StaleLimits,
+    input_age,
+    input_mode,
+)
 
 log = logging.getLogger("sbip")
-
-# Input modes of the WBC (the node's status state; "running" is the normal one).
-RUNNING, STALE_PLAN, STALE_TERRAIN, DAMPING = "running", "stale_plan", "stale_terrain", "damping"
-
-
-@dataclass(frozen=True)
-class StaleLimits:
-    """Ages [s] past which an input is stale (``wbc.plan_max_age``, ``terrain_max_age``)
-    and past which the WBC damps the joints (``wbc.damp_after``)."""
-
-    plan_max_age: float
-    terrain_max_age: float
-    damp_after: float
-
-    def __post_init__(self) -> None:
-        if not (0.0 < self.plan_max_age <= self.damp_after):
-            raise ValueError("need 0 < wbc.plan_max_age <= wbc.damp_after")
-        if not (0.0 < self.terrain_max_age <= self.damp_after):
-            raise ValueError("need 0 < wbc.terrain_max_age <= wbc.damp_after")
-
-    @classmethod
-    def from_config(cls, wcfg: dict[str, Any]) -> StaleLimits:
-        """The limits of the ``wbc`` config section (config/stack.toml)."""
-        return cls(
-            float(wcfg["plan_max_age"]), float(wcfg["terrain_max_age"]), float(wcfg["damp_after"])
-        )
-
-
-def input_mode(plan_age: float | None, terrain_age: float | None, limits: StaleLimits) -> str:
-    """The WBC's mode for the ages [s] of its plan and terrain estimate (None: none
-    received yet, the start-up stand; not stale). A negative age (the state older than
-    the input: a late state on a loaded host) is fresh, unless the input is stamped more
-    than ``damp_after`` ahead: a wrong clock, which never gets old, so damping. Damping
-    wins over the holds, a stale plan over a stale terrain."""
-
-    ahead = -limits.damp_after
-    if _over(plan_age, ahead, limits.damp_after) or _over(terrain_age, ahead, limits.damp_after):
-        return DAMPING
-    if _over(plan_age, ahead, limits.plan_max_age):
-        return STALE_PLAN
-    if _over(terrain_age, ahead, limits.terrain_max_age):
-        return STALE_TERRAIN
-    return RUNNING
-
-
-def _over(age: float | None, ahead: float, limit: float) -> bool:
-    return age is not None and not (ahead <= age <= limit)  # NaN: stale
-
-
-def _age(t_ns: int, msg: dict | None) -> float | None:
-    """Robot-time age [s] of a decoded input at the state stamp ``t_ns`` (None: no input or
-    no header, e.g. a plan built in process)."""
-    header = None if msg is None else msg.get("header")
-    return None if header is None else (t_ns - header["stamp"]) / 1e9
-
-
-class LatencyEstimator:
-    """State-to-actuation delay for the realtime state prediction.
-
-    Filtered (exponentially, weight ``weight`` per sample, the first sample taken as is)
-    and clamped to [0, ``max_s``]; ``fallback`` until a sample arrives. Samples are the
-    emulator's measured state->command latency (``sim/status`` latency_p50_us, which
-    includes both transports) or, for ``source="own"``, the WBC's own state-receive to
-    command-publish time plus ``transport`` [s]. Non-positive and non-finite samples are
-    ignored (an emulator that does not measure reports 0).
-    """
-
-    def __init__(
-        self,
-        fallback: float,
-        max_s: float,
-        weight: float,
-        source: str,
-        transport: float = 0.0,
-    ) -> None:
-        if source not in ("emulator", "own", "fixed"):
-            raise ValueError(f"wbc.latency_source must be emulator, own or fixed, got {source!r}")
-        if not (max_s >= 0.0 and 0.0 < weight <= 1.0 and transport >= 0.0):
-            raise ValueError("need wbc.latency_max >= 0, 0 < latency_filter <= 1, transport >= 0")
-        self.fallback = min(max(float(fallback), 0.0), max_s)
-        self.max_s = float(max_s)
-        self.weight = float(weight)
-        self.source = source
-        self.transport = float(transport)
-        self.filtered: float | None = None
-        self.samples = 0
-
-    @classmethod
-    def from_config(cls, wcfg: dict[str, Any]) -> LatencyEstimator:
-        """The estimator of the ``wbc`` config section (realtime; the defaults are in
-        config/stack.toml)."""
-        return cls(
-            float(wcfg["state_prediction_realtime"]),
-            float(wcfg["latency_max"]),
-            float(wcfg["latency_filter"]),
-            str(wcfg["latency_source"]),
-            float(wcfg["latency_transport"]),
-        )
-
-    def _add(self, sample: float) -> None:
-        if not (math.isfinite(sample) and sample > 0.0):
-            return
-        self.samples += 1
-        f = self.filtered
-        self.filtered = sample if f is None else f + self.weight * (sample - f)
-
-    def add_emulator(self, latency_s: float) -> None:
-        """A measured state->command latency of the emulator [s]."""
-        if self.source == "emulator":
-            self._add(latency_s)
-
-    def add_own(self, receive_to_publish_s: float) -> None:
-        """The WBC's own time from state receive to command publish [s]."""
-        if self.source == "own":
-            self._add(receive_to_publish_s + self.transport)
-
-    @property
-    def value(self) -> float:
-        """The prediction horizon [s]."""
-        if self.filtered is None:
-            return self.fallback
-        return min(max(self.filtered, 0.0), self.max_s)
 
 
 class WbcTicker:
@@ -245,7 +136,7 @@ class WbcTicker:
 
     def _update_mode(self, t_ns: int, plan: dict | None, terrain: dict | None) -> str:
         """The mode for this tick's inputs (:func:`input_mode`); logs each change."""
-        pa, ta = _age(t_ns, plan), _age(t_ns, terrain)
+        pa, ta = input_age(t_ns, plan), input_age(t_ns, terrain)
         self.ages = (pa, ta)
         pm, tm = self.age_max
         if pa is not None and (pm is None or pa > pm):
@@ -280,6 +171,11 @@ class WbcTicker:
             self._hold_ref = self.wbc.standing_reference(q)
         return self._hold_ref
 
+    def _standing(self, q: np.ndarray) -> Reference:
+        if self._stand_ref is None:  # hold the pose of the first tick
+            self._stand_ref = self.wbc.standing_reference(q)
+        return self._stand_ref
+
     def tick(self, t_ns: int, state: dict, plan: dict | None, terrain: dict | None) -> dict:
         """Command fields for the state at ``t_ns`` [ns] with the due plan and terrain."""
         q, v = np.asarray(state["q"]), np.asarray(state["v"])
@@ -294,50 +190,63 @@ class WbcTicker:
         hold = mode != RUNNING
         if self.reference_path:
             return self.tick_reference(t_ns, state, plan, terrain, hold)
-        t = t_ns / 1e9
-        if self.latency is not None:
-            self.predict = self.latency.value
-        if self.predict > 0.0 and self.last is not None:
-            # Latency compensation: the command acts `predict` seconds after the state was
-            # measured, so plan it for the state predicted that far with the last solved
-            # accelerations.
-            h, a = self.predict, self.last.v_dot
-            q = pin.integrate(self.robot.model, q, v * h + 0.5 * a * h * h)
-            v = v + a * h
-            t = t + h
-        terms = False
+        q, v, t = self._predicted(q, v, t_ns / 1e9)
         if self.ground is None:
             self.ground = ground_under_spheres(self.wbc.foot_positions(q), self.foot_radius)
-        if hold:
-            ref, contact, scale = self._held(q), np.ones(4, bool), None
-        elif plan is None or len(plan["t"]) == 0:
-            if self._stand_ref is None:  # hold the pose of the first tick
-                self._stand_ref = self.wbc.standing_reference(q)
-            ref, contact, scale = self._stand_ref, np.ones(4, bool), None
-        else:
-            cur = self._cursor
-            cur.at(plan, t)
-            ref = cur.reference()
-            contact = cur.contact()
-            if self.early_phase < 1.0:
-                # The step's own model terms give the foot positions (no second FK).
-                feet = self.wbc.model_terms(q, v)
-                terms = True
-                planned, contact = contact, np.empty(4, dtype=bool)
-                plan_kernel.early_contact(
-                    planned, cur.phase(), self.ground, feet, self.foot_radius, self.early,
-                    self.early_phase, self.early_depth, contact,
-                )  # fmt: skip
-            scale = cur.force_scale(contact, self.fade, self.swing)
-        if terrain is not None and self.source == "estimate":
-            kp, kd, normal = terrain["kp_est"], terrain["kd_est"], terrain["normal"]
-        else:
-            kp, kd = self.cfg["terrain"]["kp"], self.cfg["terrain"]["kd"]
-            normal = terrain["normal"] if terrain is not None else np.array([0.0, 0.0, 1.0])
+        ref, contact, scale, terms = self._motion(q, v, plan, t, hold)
+        kp, kd, normal = self._terrain_inputs(terrain)
         out = self.wbc.step(
             q, v, ref, contact, normal, kp, kd, self.dt, normal_force_scale=scale, terms_ready=terms
         )
         return self._finish(out, t)
+
+    def _predicted(self, q: np.ndarray, v: np.ndarray, t: float) -> tuple:
+        """Latency compensation: the command acts ``predict`` seconds after the state was
+        measured, so plan it for the state predicted that far with the last solved
+        accelerations. Returns (q, v, t) then."""
+        if self.latency is not None:
+            self.predict = self.latency.value
+        if self.predict > 0.0 and self.last is not None:
+            h, a = self.predict, self.last.v_dot
+            q = pin.integrate(self.robot.model, q, v * h + 0.5 * a * h * h)
+            v = v + a * h
+            t = t + h
+        return q, v, t
+
+    def _motion(
+        self, q: np.ndarray, v: np.ndarray, plan: dict | None, t: float, hold: bool
+    ) -> tuple[Reference, np.ndarray, np.ndarray | None, bool]:
+        """The reference, stance feet and force scales at ``t``: the held stance, the
+        start-up stand before a plan, or the plan with early touchdowns. Returns them and
+        whether the model terms of (q, v) are computed already."""
+        if hold:
+            return self._held(q), np.ones(4, bool), None, False
+        if plan is None or len(plan["t"]) == 0:
+            return self._standing(q), np.ones(4, bool), None, False
+        cur = self._cursor
+        cur.at(plan, t)
+        ref = cur.reference()
+        contact = cur.contact()
+        terms = False
+        if self.early_phase < 1.0:
+            # The step's own model terms give the foot positions (no second FK).
+            feet = self.wbc.model_terms(q, v)
+            terms = True
+            planned, contact = contact, np.empty(4, dtype=bool)
+            plan_kernel.early_contact(
+                planned, cur.phase(), self.ground, feet, self.foot_radius, self.early,
+                self.early_phase, self.early_depth, contact,
+            )  # fmt: skip
+        return ref, contact, cur.force_scale(contact, self.fade, self.swing), terms
+
+    def _terrain_inputs(self, terrain: dict | None) -> tuple:
+        """(kp, kd, normal): the estimate's with ``wbc.terrain_source = "estimate"``, else
+        the configured terrain's and the estimated (or a flat) normal."""
+        if terrain is not None and self.source == "estimate":
+            return terrain["kp_est"], terrain["kd_est"], terrain["normal"]
+        kp, kd = self.cfg["terrain"]["kp"], self.cfg["terrain"]["kd"]
+        normal = terrain["normal"] if terrain is not None else np.array([0.0, 0.0, 1.0])
+        return kp, kd, normal
 
     def _finish(self, out: WbcOutput, t: float) -> dict:
         self.last = out
@@ -361,16 +270,7 @@ class WbcTicker:
         :meth:`tick` after the state check and the stale-input rule (``hold``: stand)."""
         t = t_ns / 1e9
         q, v = np.asarray(state["q"]), np.asarray(state["v"])
-        if self.latency is not None:
-            self.predict = self.latency.value
-        if self.predict > 0.0 and self.last is not None:
-            # Latency compensation: the command acts `predict` seconds after the state was
-            # measured, so plan it for the state predicted that far with the last solved
-            # accelerations.
-            h, a = self.predict, self.last.v_dot
-            q = pin.integrate(self.robot.model, q, v * h + 0.5 * a * h * h)
-            v = v + a * h
-            t = t + h
+        q, v, t = self._predicted(q, v, t)
         feet = None
         if self.ground is None:
             feet = self.wbc.foot_positions(q)
@@ -378,9 +278,7 @@ class WbcTicker:
         if hold:
             ref, contact, scale = self._held(q), np.ones(4, bool), None
         elif plan is None or len(plan["t"]) == 0:
-            if self._stand_ref is None:  # hold the pose of the first tick
-                self._stand_ref = self.wbc.standing_reference(q)
-            ref, contact, scale = self._stand_ref, np.ones(4, bool), None
+            ref, contact, scale = self._standing(q), np.ones(4, bool), None
         else:
             ref = reference_at(plan, t)
             contact = contact_flags_at(plan, t)
@@ -396,27 +294,11 @@ class WbcTicker:
                     self.early_depth,
                 )
             scale = force_scale(plan, t, contact, self.fade, self.swing)
-        if terrain is not None and self.source == "estimate":
-            kp, kd, normal = terrain["kp_est"], terrain["kd_est"], terrain["normal"]
-        else:
-            kp, kd = self.cfg["terrain"]["kp"], self.cfg["terrain"]["kd"]
-            normal = terrain["normal"] if terrain is not None else np.array([0.0, 0.0, 1.0])
+        kp, kd, normal = self._terrain_inputs(terrain)
         out = step_reference(
             self.wbc, q, v, ref, contact, normal, kp, kd, self.dt, normal_force_scale=scale
         )
-        self.last = out
-        self.ticks += 1
-        self._solve_us.append(out.solve_time * 1e6)
-        if out.found:
-            self.tau = out.tau
-        else:
-            self.failures += 1
-            if self.failures <= 3 or self.failures % 100 == 0:
-                log.warning(
-                    "wbc: QP failed at t = %.3f s (#%d): last safe command kept", t, self.failures
-                )
-        self._fields = {"tau": self.tau}
-        return {"tau": np.ascontiguousarray(self.tau, dtype=np.float64)}
+        return self._finish(out, t)
 
     def warm_up(self) -> float:
         """Compile (or load from numba's cache) every kernel of a tick: the controller's

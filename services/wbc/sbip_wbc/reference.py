@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from sbip_wbc.controller import Reference
+from sbip_wbc.controller_types import Reference
 from sbip_wbc.plan_kernel import all_stance, plan_sample
 
 

@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from sbip_wbc.hqp import HierarchicalQP, Level, level_residuals
+from sbip_wbc.hqp import HierarchicalQP
 from sbip_wbc.hqp_reference import solve_reference
+from sbip_wbc.hqp_types import Level, level_residuals
 from scipy.optimize import minimize
 
 # derandomize: the same examples on every run (no flaky seeds in CI).
@@ -342,7 +343,7 @@ def test_compiled_solve_is_lexicographically_optimal_against_piqp(seed, defer):
 
 def test_dual_active_set_matches_the_kkt_conditions():
     """The compiled QP: primal feasible, multipliers of the right sign, stationary."""
-    from sbip_wbc.hqp_kernel import QP_SOLVED, dual_active_set
+    from sbip_wbc.active_set_kernel import QP_SOLVED, dual_active_set
 
     rng = np.random.default_rng(5)
     for _ in range(30):

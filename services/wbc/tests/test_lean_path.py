@@ -7,7 +7,8 @@ import numpy as np
 import pinocchio as pin
 import pytest
 from sbip_wbc.bench import ScriptedTrot
-from sbip_wbc.node import LatencyEstimator, WbcTicker
+from sbip_wbc.latency import LatencyEstimator
+from sbip_wbc.node import WbcTicker
 from sbip_wbc.reference import (
     PlanCursor,
     contact_flags_at,

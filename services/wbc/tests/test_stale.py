@@ -5,13 +5,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from sbip_wbc.node import (
+from sbip_wbc.node import WbcTicker
+from sbip_wbc.stale import (
     DAMPING,
     RUNNING,
     STALE_PLAN,
     STALE_TERRAIN,
     StaleLimits,
-    WbcTicker,
     input_mode,
 )
 
