@@ -18,9 +18,9 @@ _INFEASIBLE = piqp.PIQP_PRIMAL_INFEASIBLE
 
 class PiqpQPs:
     """The QPs of :class:`sbip_wbc.hqp.HierarchicalQP` on piqp (a base class: it reads the
-    solver's settings ``eps_abs``, ``eps_rel``, ``eps_gap_abs``, ``eps_gap_rel``,
-    ``max_iter``, ``accept_tol`` when a solver is set up, and keeps its caches in
-    ``_solvers`` and ``_eye``)."""
+    solver's settings ``eps_abs``, ``eps_rel``, ``eps_gap_abs``, ``eps_gap_rel`` and
+    ``max_iter`` when a piqp solver is set up, ``accept_tol`` at each solve, and keeps its
+    caches in ``_solvers`` and ``_eye``)."""
 
     _solvers: dict[tuple[int, int], piqp.DenseSolver]
     _eye: dict[int, np.ndarray]
