@@ -10,6 +10,11 @@ Gram-Schmidt when a side is added and recomputed when one is dropped.
 Every QP of a level is strictly convex (identity, ``AB'AB + sigma Vn Vn'`` or its slack
 extension), so its solution is unique and this method finds it to rounding.
 
+The work arrays are allocated in :func:`dual_active_set` itself and the steps of its
+inner loop are compiled into it (``dense_kernel.inlined``): with the arrays coming in as
+arguments or from another function, LLVM cannot tell them apart and the loop ran 4-10 %
+slower (measured).
+
 numba's disk cache sees changes to the file of the function it compiles only: after
 changing this file, delete ``sbip_wbc/__pycache__/*.nb[ci]`` (the kernels that call it
 keep their cached code otherwise).
@@ -17,31 +22,13 @@ keep their cached code otherwise).
 
 from __future__ import annotations
 
-from typing import NamedTuple
-
 import numpy as np
 from numba import njit
 
-from sbip_wbc.dense_kernel import cholesky, norm, orthonormalise
+from sbip_wbc.dense_kernel import cholesky, inlined, norm, orthonormalise
 
 # dual active-set QP status
 QP_SOLVED, QP_INFEASIBLE, QP_UNFINISHED = 0, 1, 2
-
-
-class _ActiveSet(NamedTuple):
-    """The active sides and the work buffers of one solve (n variables, m rows)."""
-
-    act: np.ndarray  # active sides: row r lower -> r, upper -> m + r
-    u: np.ndarray  # their multipliers
-    Nrm: np.ndarray  # their normals (columns, in y)
-    Qa: np.ndarray  # QR of the normals
-    Ra: np.ndarray
-    is_act: np.ndarray  # (2 m,) side active
-    gy: np.ndarray  # (m,) G x at the current point
-    npv: np.ndarray  # normal of the side being added
-    z: np.ndarray  # primal direction
-    d: np.ndarray  # Q' npv
-    rr: np.ndarray  # dual direction
 
 
 @njit(cache=True)
@@ -53,59 +40,81 @@ def dual_active_set(P, c, G, lo, hi, identity, max_iter):
     no step can satisfy) or QP_UNFINISHED (iteration cap, or P not positive definite)."""
     n = P.shape[0]
     m = G.shape[0]
-    ok, L, Gh, y = _whitened(P, c, G, identity)
-    if not ok:
-        return QP_UNFINISHED, np.zeros(n), 0
-    ws = _ActiveSet(
-        np.empty(n + 1, np.int64),
-        np.zeros(n + 1),
-        np.empty((n, n + 1)),
-        np.zeros((n, n + 1)),
-        np.zeros((n + 1, n + 1)),
-        np.zeros(2 * m, np.bool_),
-        np.empty(m),
-        np.empty(n),
-        np.empty(n),
-        np.empty(n + 1),
-        np.empty(n + 1),
-    )
+    if identity:
+        L = np.zeros((0, 0))
+        Gh = G.copy()
+        y = -c
+    else:
+        L = cholesky(P)
+        if L.shape[0] != n:
+            return QP_UNFINISHED, np.zeros(n), 0
+        Gh = np.empty((m, n))
+        y = np.empty(n)
+        _whiten(L, G, c, Gh, y)
+    gy = np.empty(m)
+    act = np.empty(n + 1, np.int64)  # active sides: row r lower -> r, upper -> m + r
+    u = np.zeros(n + 1)  # their multipliers
+    Nrm = np.empty((n, n + 1))  # active normals (columns)
+    Qa = np.zeros((n, n + 1))  # their QR
+    Ra = np.zeros((n + 1, n + 1))
+    is_act = np.zeros(2 * m, np.bool_)
+    npv = np.empty(n)  # normal of the side being added
+    z = np.empty(n)  # primal direction
+    d = np.empty(n + 1)
+    rr = np.empty(n + 1)  # dual direction
     q = 0
     it = 0
     while True:
-        p = _most_violated(Gh, y, lo, hi, ws.is_act, ws.gy)
+        p = _most_violated(Gh, y, lo, hi, is_act, gy)
         if p < 0:
             break
-        status, q, it = _add_side(p, Gh, y, lo, hi, ws, q, it, max_iter)
-        if status != QP_SOLVED:
-            return status, np.zeros(n), it
+        row = p if p < m else p - m
+        sign = 1.0 if p < m else -1.0
+        rhs = lo[row] if p < m else -hi[row]
+        for i in range(n):
+            npv[i] = sign * Gh[row, i]
+        up = 0.0
+        while True:  # step towards side p until it holds
+            it += 1
+            if it > max_iter:
+                return QP_UNFINISHED, np.zeros(n), it
+            _directions(npv, Qa, Ra, q, z, d, rr)
+            t1, kdrop = _dual_step_limit(u, rr, q)
+            zn = norm(z)
+            t2 = _primal_step_length(npv, z, zn, y, rhs)
+            t = min(t1, t2)
+            if t == np.inf:
+                return QP_INFEASIBLE, np.zeros(n), it
+            if t2 < np.inf:
+                for i in range(n):
+                    y[i] += t * z[i]
+            for j in range(q):
+                u[j] -= t * rr[j]
+            up += t
+            if t2 <= t1:  # full step: p joins the active set
+                _append_side(p, up, zn, npv, z, d, act, u, Nrm, Qa, Ra, is_act, q)
+                q += 1
+                break
+            # partial step: drop the side whose multiplier reached zero, then retry p
+            q = _drop_side(kdrop, act, u, Nrm, Qa, Ra, is_act, q)
     return QP_SOLVED, _unwhitened(L, y, identity), it
 
 
 @njit(cache=True)
-def _whitened(P, c, G, identity):
-    """The problem in y = L'x: (factorised, L, rows Gh = (L^-1 G')', start y0 = -L^-1 c);
-    factorised False when P is not numerically positive definite."""
-    n = P.shape[0]
-    m = G.shape[0]
-    if identity:
-        return True, np.zeros((0, 0)), G.copy(), -c
-    L = cholesky(P)
-    if L.shape[0] != n:
-        return False, L, G, c
-    Gh = np.empty((m, n))
+def _whiten(L, G, c, Gh, y):
+    """The problem in y = L'x: rows Gh = (L^-1 G')', start y = -L^-1 c."""
+    m, n = Gh.shape
     for r in range(m):
         for i in range(n):
             s = G[r, i]
             for k in range(i):
                 s -= L[i, k] * Gh[r, k]
             Gh[r, i] = s / L[i, i]
-    y = np.empty(n)
     for i in range(n):
         s = -c[i]
         for k in range(i):
             s -= L[i, k] * y[k]
         y[i] = s / L[i, i]
-    return True, L, Gh, y
 
 
 @njit(cache=True)
@@ -126,7 +135,7 @@ def _unwhitened(L, y, identity):
 @njit(cache=True)
 def _most_violated(Gh, y, lo, hi, is_act, gy):
     """The inactive side violated most at y (row r's lower side r, its upper side m + r),
-    or -1 when every side holds."""
+    or -1 when every side holds; ``gy``: Gh y, written here."""
     m, n = Gh.shape
     for r in range(m):
         s = 0.0
@@ -146,48 +155,10 @@ def _most_violated(Gh, y, lo, hi, is_act, gy):
     return p
 
 
-@njit(cache=True)
-def _add_side(p, Gh, y, lo, hi, ws, q, it, max_iter):
-    """Step towards side p until it holds, dropping the active sides whose multipliers
-    reach zero on the way; then p joins the active set. Returns (status, active count,
-    iterations); status QP_SOLVED when p was added."""
-    m, n = Gh.shape
-    row = p if p < m else p - m
-    sign = 1.0 if p < m else -1.0
-    rhs = lo[row] if p < m else -hi[row]
-    npv, z = ws.npv, ws.z
-    for i in range(n):
-        npv[i] = sign * Gh[row, i]
-    up = 0.0
-    while True:
-        it += 1
-        if it > max_iter:
-            return QP_UNFINISHED, q, it
-        _directions(npv, ws, q)
-        t1, kdrop = _dual_step_limit(ws.u, ws.rr, q)
-        zn = norm(z)
-        t2 = _primal_step_length(npv, z, zn, y, rhs)
-        t = min(t1, t2)
-        if t == np.inf:
-            return QP_INFEASIBLE, q, it
-        if t2 < np.inf:
-            for i in range(n):
-                y[i] += t * z[i]
-        for j in range(q):
-            ws.u[j] -= t * ws.rr[j]
-        up += t
-        if t2 <= t1:  # full step: p joins the active set
-            _append_side(p, up, zn, ws, q)
-            return QP_SOLVED, q + 1, it
-        # partial step: drop the side whose multiplier reached zero, then retry p
-        q = _drop_side(kdrop, ws, q)
-
-
-@njit(cache=True)
-def _directions(npv, ws, q):
+@inlined
+def _directions(npv, Qa, Ra, q, z, d, rr):
     """Primal direction z = (I - Q Q') n_p and d = Q' n_p (twice, for orthogonality),
     and the dual direction rr = R^-1 d."""
-    Qa, Ra, z, d, rr = ws.Qa, ws.Ra, ws.z, ws.d, ws.rr
     n = npv.size
     for i in range(n):
         z[i] = npv[i]
@@ -208,7 +179,7 @@ def _directions(npv, ws, q):
         rr[j] = s / Ra[j, j]
 
 
-@njit(cache=True)
+@inlined
 def _dual_step_limit(u, rr, q):
     """The longest step before an active multiplier reaches zero, and that side (inf, -1:
     none)."""
@@ -221,7 +192,7 @@ def _dual_step_limit(u, rr, q):
     return t1, kdrop
 
 
-@njit(cache=True)
+@inlined
 def _primal_step_length(npv, z, zn, y, rhs):
     """The step along z that makes the side hold with equality (inf: z is zero, the side's
     normal lies in the active normals' span)."""
@@ -238,32 +209,31 @@ def _primal_step_length(npv, z, zn, y, rhs):
     return t2
 
 
-@njit(cache=True)
-def _append_side(p, up, zn, ws, q):
+@inlined
+def _append_side(p, up, zn, npv, z, d, act, u, Nrm, Qa, Ra, is_act, q):
     """Side p becomes active number q, multiplier ``up``; its normal extends the QR."""
-    n = ws.npv.size
-    ws.act[q] = p
-    ws.u[q] = up
-    ws.is_act[p] = True
+    n = npv.size
+    act[q] = p
+    u[q] = up
+    is_act[p] = True
     for i in range(n):
-        ws.Nrm[i, q] = ws.npv[i]
-        ws.Qa[i, q] = ws.z[i] / zn
+        Nrm[i, q] = npv[i]
+        Qa[i, q] = z[i] / zn
     for j in range(q):
-        ws.Ra[j, q] = ws.d[j]
-    ws.Ra[q, q] = zn
+        Ra[j, q] = d[j]
+    Ra[q, q] = zn
 
 
 @njit(cache=True)
-def _drop_side(kdrop, ws, q):
+def _drop_side(kdrop, act, u, Nrm, Qa, Ra, is_act, q):
     """Remove active side kdrop and recompute the QR of the others; returns their count."""
-    n = ws.npv.size
-    act, u, Nrm = ws.act, ws.u, ws.Nrm
-    ws.is_act[act[kdrop]] = False
+    n = Nrm.shape[0]
+    is_act[act[kdrop]] = False
     for j in range(kdrop, q - 1):
         act[j] = act[j + 1]
         u[j] = u[j + 1]
         for i in range(n):
             Nrm[i, j] = Nrm[i, j + 1]
     q -= 1
-    orthonormalise(Nrm, q, ws.Qa, ws.Ra)
+    orthonormalise(Nrm, q, Qa, Ra)
     return q

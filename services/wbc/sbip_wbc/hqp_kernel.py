@@ -35,7 +35,7 @@ import numpy as np
 from numba import njit
 
 from sbip_wbc.active_set_kernel import QP_SOLVED, QP_UNFINISHED
-from sbip_wbc.dense_kernel import matmul, matvec, norm, qr_pivot, qr_rank
+from sbip_wbc.dense_kernel import inlined, matmul, matvec, norm, qr_pivot, qr_rank
 from sbip_wbc.hqp_strategy_kernel import (  # noqa: F401 (M_*: the modes' one source)
     M_DEFER,
     M_FAILED,
@@ -171,7 +171,7 @@ def hqp_solve(
     return OK
 
 
-@njit(cache=True)
+@inlined
 def _accept(pk, i, red, z, mode, it, x, B, r, car, ncar, deferred, out, tol, active_tol, rank_tol):
     """Level i's step z accepted: move x, carry its rows down (35), record it (and the
     deferred level, whose rows hold now), shrink the free space (29)-(30). Returns (x, B,
@@ -194,7 +194,7 @@ def _accept(pk, i, red, z, mode, it, x, B, r, car, ncar, deferred, out, tol, act
     return x, B, r, ncar
 
 
-@njit(cache=True)
+@inlined
 def _valid(pk):
     """Everything finite but the bounds, which may be infinite (not NaN)."""
     for v in pk.A.ravel():
@@ -212,13 +212,13 @@ def _valid(pk):
     return True
 
 
-@njit(cache=True)
+@inlined
 def _clear(out, nlev):
     for i in range(nlev):
         _record(out, i, M_NONE, 0.0, 0.0, 0, 0)
 
 
-@njit(cache=True)
+@inlined
 def _record(out, i, mode, eq, viol, ndim, it):
     out.modes[i] = mode
     out.eqres[i] = eq
@@ -227,14 +227,14 @@ def _record(out, i, mode, eq, viol, ndim, it):
     out.iters[i] = it
 
 
-@njit(cache=True)
+@inlined
 def _level(pk, i):
     """Level i's rows: (A, b, C, lo, hi)."""
     e0, e1, c0, c1 = pk.ea[i], pk.ea[i + 1], pk.ca[i], pk.ca[i + 1]
     return pk.A[e0:e1], pk.b[e0:e1], pk.C[c0:c1], pk.lo[c0:c1], pk.hi[c0:c1]
 
 
-@njit(cache=True)
+@inlined
 def _finite(z):
     for v in z:
         if not np.isfinite(v):
@@ -242,7 +242,7 @@ def _finite(z):
     return True
 
 
-@njit(cache=True)
+@inlined
 def _may_defer(pk, i, defer, no_defer, deferred):
     """Inequality-only level i may be deferred: allowed, not redone, no other deferred and
     a next level with equalities to solve subject to its rows (hqp._defer_rule)."""
@@ -257,7 +257,7 @@ def _may_defer(pk, i, defer, no_defer, deferred):
     )
 
 
-@njit(cache=True)
+@inlined
 def _carry_hard(C, own_lo, own_hi, car, ncar, tol):
     """A deferred level's rows carried hard (zero slack, widened by tol); returns ncar."""
     for j in range(C.shape[0]):
@@ -268,7 +268,7 @@ def _carry_hard(C, own_lo, own_hi, car, ncar, tol):
     return ncar + C.shape[0]
 
 
-@njit(cache=True)
+@inlined
 def _follow_carried(CcB, z, car, ncar, tol):
     """Carried bounds relative to the new x, widened so z = 0 stays feasible."""
     g = matvec(CcB, z)
@@ -277,7 +277,7 @@ def _follow_carried(CcB, z, car, ncar, tol):
         car.hi[j] = max(car.hi[j] - g[j], tol)
 
 
-@njit(cache=True)
+@inlined
 def _carry_rows(C, lo, hi, cx, CB, z, car, ncar, tol, active_tol):
     """Carry the level's rows down with their optimal slacks (35); rows violated at the
     optimum are returned to be fixed instead (hqp._carry_rule). Returns (violation norm,
@@ -306,7 +306,7 @@ def _carry_rows(C, lo, hi, cx, CB, z, car, ncar, tol, active_tol):
     return np.sqrt(s2), ncar, fixed, nfix
 
 
-@njit(cache=True)
+@inlined
 def _shrink(A, fixed, nfix, B, r, rank, Qn, have_null, rank_tol):
     """The free space restricted to the null space of the level's equalities (29)-(30)
     and of its fixed rows. Returns (B, r)."""
@@ -329,7 +329,7 @@ def _shrink(A, fixed, nfix, B, r, rank, Qn, have_null, rank_tol):
     return B, B.shape[1]
 
 
-@njit(cache=True)
+@inlined
 def _record_deferred(pk, d, x, out, ndim):
     """The deferred level d, solved by the levels below: its residuals at x."""
     A, b, C, lo, hi = _level(pk, d)

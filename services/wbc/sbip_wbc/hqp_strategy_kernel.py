@@ -31,6 +31,7 @@ from sbip_wbc.dense_kernel import (
     chol_solve,
     cholesky,
     gram,
+    inlined,
     matmul,
     matvec,
     min_norm_ls,
@@ -75,7 +76,7 @@ class ReducedLevel(NamedTuple):
     feasible: bool  # z_unc satisfies the own and the carried rows
 
 
-@njit(cache=True)
+@inlined
 def reduce_level(A, b, C, lo, hi, x, B, r, Cc_car, lo_car, hi_car, sigma, full_reg, rank_tol):
     """The level (``A x ~ b``, ``lo <= C x <= hi``) in the free space ``x + B z`` (B n x r),
     with the carried rows ``lo_car <= Cc_car (x' - x) <= hi_car``."""
@@ -98,7 +99,7 @@ def reduce_level(A, b, C, lo, hi, x, B, r, Cc_car, lo_car, hi_car, sigma, full_r
     return ReducedLevel(eqs, Rows(CB, own_lo, own_hi), cx, Rows(CcB, lo_car, hi_car), feasible)
 
 
-@njit(cache=True)
+@inlined
 def _holds(G, lo, hi, z):
     g = matvec(G, z)
     for j in range(G.shape[0]):
@@ -107,7 +108,7 @@ def _holds(G, lo, hi, z):
     return True
 
 
-@njit(cache=True)
+@inlined
 def unconstrained_minimiser(A, b, x, B, r, sigma, full_reg, rank_tol):
     """min ||AB z - res||^2 + sigma ||z||^2 (full) or + sigma ||z_null||^2 (null): the
     normal equations when AB is tall and well conditioned, else the minimum-norm
@@ -143,7 +144,7 @@ def unconstrained_minimiser(A, b, x, B, r, sigma, full_reg, rank_tol):
     return Equalities(AB, res, z_unc, rank, False, np.zeros((0, 0)), Qn, True)
 
 
-@njit(cache=True)
+@inlined
 def _well_conditioned(L):
     """The Cholesky pivots span less than 1e3 (the normal equations square the condition
     number: the solve stays accurate to ~1e-10)."""
@@ -154,7 +155,7 @@ def _well_conditioned(L):
     return dmin > 1e-3 * dmax
 
 
-@njit(cache=True)
+@inlined
 def _filtered_svd(AB, res, sigma, rank_tol):
     """The reference's filtered SVD: z = V s / (s^2 + sigma) U' res, so a direction the
     task barely sees (s^2 << sigma) is not moved along. Returns (z, rank, null basis)."""
@@ -173,7 +174,7 @@ def _filtered_svd(AB, res, sigma, rank_tol):
     return z_unc, rank, Vt[rank:].T.copy()
 
 
-@njit(cache=True)
+@inlined
 def constrained_level(red, car_norm, r, hard_first, sigma, full_reg, tol, max_iter):
     """A level whose unconstrained minimiser breaks a row: the hard QP if it is feasible,
     else the slack QP. Returns (status, z, mode, iterations); status QP_UNFINISHED asks
@@ -198,7 +199,7 @@ def constrained_level(red, car_norm, r, hard_first, sigma, full_reg, tol, max_it
     return st, z, mode, it + it2
 
 
-@njit(cache=True)
+@inlined
 def hard_qp_level(eqs, Go, lo_o, hi_o, Gc, lo_c, hi_c, max_iter):
     """Keep the level's unconstrained optimum and move only along the null space of its
     equalities: min ||w||^2 s.t. the (conditioned) own and carried rows at z_unc + N w. If
@@ -221,7 +222,7 @@ def hard_qp_level(eqs, Go, lo_o, hi_o, Gc, lo_c, hi_c, max_iter):
     return st, eqs.z_unc + (matvec(eqs.Qn, w) if me else w), it
 
 
-@njit(cache=True)
+@inlined
 def slack_qp_level(eqs, own, Gc, lo_c, hi_c, r, sigma, full_reg, max_iter):
     """The level trades its equalities against the rows: the slack QP (31)-(35), or a
     plain QP when only carried rows bind (z = 0 is then feasible by construction, unless
@@ -240,7 +241,7 @@ def slack_qp_level(eqs, own, Gc, lo_c, hi_c, r, sigma, full_reg, max_iter):
     return st, sol[:r].copy(), mode, it
 
 
-@njit(cache=True)
+@inlined
 def slack_hessian(eqs, r, sigma, full_reg):
     """The level's Hessian in z: ``AB'AB`` plus sigma on the whole space (full) or on the
     null space of AB (null); sigma I without equalities."""

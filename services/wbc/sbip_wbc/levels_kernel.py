@@ -12,12 +12,15 @@ of Table II:
 5. :func:`minimisation_level`: energy (58); the force block (59) is constant.
 
 Every entry a level does not write keeps its allocation value (the workspace's constant
-blocks). Columns: ``x = [v_dot (nv), f_c (3 nc), delta_d (nc)]``.
+blocks). Columns: ``x = [v_dot (nv), f_c (3 nc), delta_d (nc)]``. The level functions are
+compiled into :func:`assemble_levels` (``dense_kernel.inlined``: no calls per tick).
 """
 
 from __future__ import annotations
 
 from numba import njit
+
+from sbip_wbc.dense_kernel import inlined
 
 
 @njit(cache=True)
@@ -54,7 +57,7 @@ def assemble_levels(
     minimisation_level(M, h, Jc, we, A5, b5)
 
 
-@njit(cache=True)
+@inlined
 def consistency_level(M, h, Jc, A1, b1):
     """Level 1 (41): ``M_u v_dot - J_cu' f = -h_u``."""
     nv = M.shape[0]
@@ -67,7 +70,7 @@ def consistency_level(M, h, Jc, A1, b1):
         b1[i] = -h[i]
 
 
-@njit(cache=True)
+@inlined
 def limits_level(
     M, h, Jc, stance, N, Hd, Ld, single, tau_max, mu, cos_t, sin_t, f_min, f_max, fade_max,
     scale, C2, lo2, hi2,
@@ -103,7 +106,7 @@ def limits_level(
         hi2[row] = max(scale[k] * f_max, scale[k] * f_min) if fade_max else f_max
 
 
-@njit(cache=True)
+@inlined
 def soft_contact_level(J, Jdv, stance, N, Hd, Ld, d1, d2, kp_s, kd_s, dt, A3, b3):
     """Level 3, soft contact (55) with the penetration history (56)-(57): per stance foot
     k a force row ``n'f - (kp + kd/dt) delta = -kd/dt delta_{k-1}``, a normal kinematic row
@@ -142,7 +145,7 @@ def soft_contact_level(J, Jdv, stance, N, Hd, Ld, d1, d2, kp_s, kd_s, dt, A3, b3
         b3[2 * nc + 2 * k + 1] = -lJdv
 
 
-@njit(cache=True)
+@inlined
 def rigid_contact_level(Jdv, stance, Jc, A3, b3):
     """Level 3, rigid contact (3): ``J_c v_dot + J_c_dot v = 0``."""
     nv = Jc.shape[1]
@@ -152,7 +155,7 @@ def rigid_contact_level(Jdv, stance, Jc, A3, b3):
         b3[r] = -Jdv[stance[r // 3], r % 3]
 
 
-@njit(cache=True)
+@inlined
 def tracking_level(
     J, Jdv, p, v, q3, R, swing, base_acc, base_vel, base_pos, ang_acc, ang_vel, log_err,
     foot_acc, foot_vel, foot_pos, kp_lin, kd_lin, kp_ang, kd_ang, kp_sw, kd_sw, A4, b4,
@@ -192,7 +195,7 @@ def tracking_level(
             )
 
 
-@njit(cache=True)
+@inlined
 def minimisation_level(M, h, Jc, we, A5, b5):
     """Level 5: energy (58), ``we (M_j v_dot + h_j - J_cj' f)``; the force block (59) is
     constant (written by the caller)."""
