@@ -69,6 +69,11 @@ class _Task:
     (``cx = C x``), carried rows ``CcB`` (None: none), the unconstrained minimiser
     ``z_unc`` with the rank of AB and the SVD's Vt or the normal matrix H."""
 
+    __slots__ = (
+        "lv", "me", "mi", "CcB", "AB", "res", "H", "Vt", "rank", "z_unc", "CB", "cx", "own_lo",
+        "own_hi", "feasible",
+    )  # fmt: skip
+
     def __init__(self, lv: Level) -> None:
         self.lv = lv
         self.me, self.mi = lv.A.shape[0], lv.C.shape[0]
@@ -83,6 +88,11 @@ class _ReferenceSweep:
     space (Z, n x r; the projector N, n x n, with the projector method) and the higher
     levels' inequalities carried down with their optimal slacks (35), as bounds relative
     to the current x, ``rel_lo <= Cc (x' - x) <= rel_hi``, in preallocated buffers."""
+
+    __slots__ = (
+        "hqp", "levels", "n", "x", "projector", "full_reg", "B", "r", "Cc_buf", "norm_buf",
+        "lo_buf", "hi_buf", "ncar", "deferred", "no_defer", "out", "state", "failed",
+    )  # fmt: skip
 
     def __init__(self, hqp: HierarchicalQP, levels: Sequence[Level], n: int, x: np.ndarray):
         self.hqp, self.levels, self.n, self.x = hqp, levels, n, x
