@@ -264,7 +264,7 @@ class PiqpPath(PiqpQPs):
         self, task: _Task, z: np.ndarray, sw: _Sweep
     ) -> tuple[float, np.ndarray | None]:
         """Carry the level's inequalities down with their optimal slacks (35); rows violated
-        at the optimum are returned to be fixed instead (see ``_carry_rule``). Returns the
+        at the optimum are returned to be fixed instead (``HierarchicalQP._carry_rule``). Returns the
         level's violation norm and the fixed rows (None: none)."""
         tol, lv, C = self.feas_tol, task.level, task.level.C
         cx = task.cx + task.CB @ z
@@ -291,7 +291,7 @@ class PiqpPath(PiqpQPs):
 
     def _shrink(self, task: _Task, fixed: np.ndarray | None, sw: _Sweep) -> None:
         """Restrict the free space to the null space of the level's equalities (29)-(30)
-        and of its violated rows (their value is fixed, see ``_carry_rule``)."""
+        and of its violated rows (their value is fixed, ``HierarchicalQP._carry_rule``)."""
         rank, Vt = task.rank, task.Vt
         if fixed is not None:
             E = np.vstack([task.level.A, fixed])

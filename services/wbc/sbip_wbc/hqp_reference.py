@@ -28,7 +28,7 @@ from sbip_wbc.hqp_types import Level, LevelSolution, Solution, finite_level, lev
 def solve_reference(
     hqp: HierarchicalQP, levels: Sequence[Level], n: int | None = None, check: bool = True
 ) -> Solution:
-    """The original implementation of :meth:`solve`, kept as its test oracle (and
+    """The original implementation of ``HierarchicalQP.solve``, kept as its test oracle (and
     ``sbip bench wbc --reference``); same arguments and results, bit for bit.
 
     Args:
