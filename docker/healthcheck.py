@@ -23,10 +23,10 @@ import os
 import sys
 import time
 
-from sbip.args import add_common_args, config_from_args, endpoint_list
-from sbip.bus import Bus, BusError, bus_settings, service_endpoint
-from sbip.launcher import backend_service
-from sbip.manifest import stack_services
+from sbip.cli.args import add_common_args, config_from_args, endpoint_list
+from sbip.runtime.bus import Bus, BusError, bus_settings, service_endpoint
+from sbip.runtime.launcher import backend_service
+from sbip.runtime.manifest import stack_services
 
 ROUTER = "router"
 

@@ -213,7 +213,7 @@ def parse_one(argv: list[str]) -> str | None:
     old_argv = sys.argv
     try:
         if program == "sbip":
-            from sbip.cli import main
+            from sbip.cli.main import main
 
             code = main(argv[1:])
         elif program.startswith("python"):

@@ -2,7 +2,7 @@
 
 import argparse
 
-from sbip.args import add_common_args, config_from_args, overrides_from_args
+from sbip.cli.args import add_common_args, config_from_args, overrides_from_args
 
 
 def parse(*argv):

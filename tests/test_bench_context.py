@@ -1,4 +1,4 @@
-"""Benchmarks write their figures with the machine facts (sbip.bench_context).
+"""Benchmarks write their figures with the machine facts (sbip.bench.context).
 
 Cost: a few seconds plus one 150-tick estimator benchmark (~5-10 s on 2 idle cores)."""
 
@@ -11,7 +11,7 @@ from importlib.metadata import version
 
 import numpy as np
 
-from sbip.bench_context import BenchContext, context_line
+from sbip.bench.context import BenchContext, context_line
 from sbip.testing import sbip_cmd
 
 
@@ -59,7 +59,7 @@ def test_a_real_benchmark_writes_its_figures_with_the_context(tmp_path):
 def test_time_ticks_alternates_the_order_and_skips_the_warm_up():
     """Each input goes to every labelled function, A B then B A, and the figures count
     the ticks after ``skip`` only (with one tick left, its p50 is its max)."""
-    from sbip.bench_context import time_ticks
+    from sbip.bench.context import time_ticks
 
     calls, seen = [], []
 

@@ -11,9 +11,9 @@ import pytest
 from mcap.exceptions import EndOfFile, McapError
 from mcap.reader import NonSeekingReader, make_reader
 
-from sbip.bus import Bus, BusSettings
-from sbip.mcap_io import read_messages
-from sbip.messages import encode, make_header
+from sbip.recording.mcap_io import read_messages
+from sbip.runtime.bus import Bus, BusSettings
+from sbip.runtime.messages import encode, make_header
 from sbip.testing import cmd_vel_payload as cmd_vel
 from sbip.testing import sbip_cmd, start_recorder, wait_alive
 
@@ -37,7 +37,7 @@ def recording(tmp_path, base_port, *flags):
 def final_wbc_status(cmd_vel_published: int) -> bytes:
     """The final status a wbc that published ``cmd_vel_published`` operator/cmd_vel
     messages sends (the recorder's end marker and count check)."""
-    from sbip.node import TickStats
+    from sbip.runtime.node import TickStats
 
     final = {
         "header": make_header("status", time.time_ns(), 0),
@@ -264,7 +264,7 @@ def test_realtime_recording_names_the_messages_it_missed(tmp_path, base_port):
     """A publisher's final status counts more messages than reached the recorder: in
     realtime the recorder still exits 0, and the file's count check (what ``sbip up``
     prints after a realtime run) names the key, recorded vs counted."""
-    from sbip.launcher import missed_messages
+    from sbip.runtime.launcher import missed_messages
 
     flags = ("--mode", "realtime", "--expect", "wbc")
     with recording(tmp_path, base_port, *flags) as (proc, path, bus):

@@ -11,11 +11,11 @@ import time
 
 import pytest
 
-from sbip.bus import Bus, BusSettings
-from sbip.bus_tools import rate_stats
-from sbip.cli import main
-from sbip.messages import decode, encode, make_header
-from sbip.teleop import Command, TeleopLimits, apply_key, split_keys
+from sbip.cli.bus_tools import rate_stats
+from sbip.cli.main import main
+from sbip.cli.teleop import Command, TeleopLimits, apply_key, split_keys
+from sbip.runtime.bus import Bus, BusSettings
+from sbip.runtime.messages import decode, encode, make_header
 from sbip.testing import ByStamp, free_port_block, sbip_cmd
 
 

@@ -2,7 +2,7 @@
 
 The drift tests need no Docker: they read docker-compose.yml (and docker/Dockerfile) and
 check that every service runs the command ``sbip up`` would start for it
-(``sbip.launcher.stack_commands``), with the same flags and config files, in client mode
+(``sbip.runtime.launcher.stack_commands``), with the same flags and config files, in client mode
 through the router container on an internal network (no host networking, no published
 port), each with only its own credentials; that the health checks look at the same stack;
 and that Compose starts the router, then the recorder, first and stops them last.
@@ -34,12 +34,12 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
-from sbip.args import add_common_args, config_from_args
-from sbip.cli import _up_parser
-from sbip.config import resolve
-from sbip.launcher import controllers, forwarded_flags, stack_commands
-from sbip.mcap_io import read_messages, read_metadata, recorded_config
+from sbip.cli.args import add_common_args, config_from_args
+from sbip.cli.main import _up_parser
+from sbip.config.layers import resolve
 from sbip.paths import data_dir
+from sbip.recording.mcap_io import read_messages, read_metadata, recorded_config
+from sbip.runtime.launcher import controllers, forwarded_flags, stack_commands
 
 yaml = pytest.importorskip("yaml", reason="PyYAML is in the dev extra: pip install -e '.[dev]'")
 
@@ -574,7 +574,7 @@ def test_compose_up_walks_and_down_leaves_a_closed_recording(images, tmp_path, b
     native_cfg = config_from_args(_up_parser().parse_args(scenario))
     assert recorded_config(path) == json.loads(json.dumps(native_cfg))
 
-    from sbip.kpi_mcap import kpis_from_mcap
+    from sbip.analysis.kpi_mcap import kpis_from_mcap
 
     kpi = kpis_from_mcap(path)
     assert kpi["fell"] == 0.0, kpi

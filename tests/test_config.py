@@ -9,9 +9,9 @@ from pathlib import Path
 import msgspec
 import pytest
 
-from sbip.config import ConfigError, complete, resolve, robot_names
-from sbip.config_doc import main as config_doc_main
-from sbip.config_schema import Config, Section
+from sbip.config.layers import ConfigError, complete, resolve, robot_names
+from sbip.config.schema import Config, Section
+from sbip.docs.configuration import main as config_doc_main
 from sbip.paths import data_dir
 from sbip.testing import sbip_cmd
 
@@ -117,7 +117,7 @@ def test_sbip_up_refuses_an_unknown_key_in_one_line(tmp_path: Path):
 
 
 def test_configuration_reference_is_fresh():
-    assert config_doc_main(["--check"]) == 0, "run: python -m sbip.config_doc"
+    assert config_doc_main(["--check"]) == 0, "run: python -m sbip.docs.configuration"
 
 
 def test_reference_lists_every_key():
@@ -131,7 +131,7 @@ def test_reference_lists_every_key():
 def test_schema_default_is_what_complete_fills_in_for_a_missing_key():
     """An old recording's config lacks a newer key: its readers take the schema's default,
     the same value ``complete`` gives a config without it."""
-    from sbip.config import schema_default
+    from sbip.config.layers import schema_default
 
     for section, key in (("backend", "base_measured"), ("recorder", "stop_quiet_s")):
         cfg = resolve("anymal_c")

@@ -48,9 +48,9 @@ PAGE_GLOBS = (
 )
 GENERATED_WHOLE = {
     "docs/RESULTS.md": "tools/make_results.py (results_md)",
-    "docs/configuration.md": "python -m sbip.config_doc",
-    "docs/services.md": "python -m sbip.manifest_doc",
-    "results/*/summary.md": "sbip experiment (sbip.experiments.summary_markdown)",
+    "docs/configuration.md": "python -m sbip.docs.configuration",
+    "docs/services.md": "python -m sbip.docs.services",
+    "results/*/summary.md": "sbip experiment (sbip.experiments.paper.summary_markdown)",
 }
 PAGES = sorted(
     p
@@ -59,7 +59,7 @@ PAGES = sorted(
     if not any(fnmatch.fnmatch(str(p.relative_to(ROOT)), g) for g in GENERATED_WHOLE)
 )
 
-# Generated regions: template blocks (sbip.doc_template) and the blocks tools/make_results.py
+# Generated regions: template blocks (sbip.docs.template) and the blocks tools/make_results.py
 # writes between its own markers (the README's status, the planner README's tables).
 BLOCK = re.compile(
     r"<!-- figures from .*?<!-- figures: end -->"
@@ -253,7 +253,8 @@ def test_every_document_is_checked_or_generated_whole():
 
 def test_the_documents_left_out_are_what_their_generators_make():
     """Left out only because a generator writes every line of them."""
-    from sbip import config_doc, manifest_doc
+    from sbip.docs import configuration as config_doc
+    from sbip.docs import services as manifest_doc
 
     assert (ROOT / "docs" / "configuration.md").read_text() == config_doc.render()
     assert (ROOT / "docs" / "services.md").read_text() == manifest_doc.render()

@@ -1,4 +1,4 @@
-"""The lockstep due-input rule (sbip.due): one suite for its one class and its users.
+"""The lockstep due-input rule (sbip.runtime.due): one suite for its one class and its users.
 
 The rule against a brute force over random periods, latencies and lost stamps; the node
 (``ServiceNode.input_at``), regress (``_Stream.due``) and the emulator's command wait
@@ -13,11 +13,11 @@ import threading
 import numpy as np
 import pytest
 
-from sbip.config import resolve
-from sbip.due import Due, DueInput, due_stamp
-from sbip.mcap_io import Recorded
-from sbip.node import LockstepTimeoutError, ServiceNode
-from sbip.regress import _Stream
+from sbip.config.layers import resolve
+from sbip.recording.mcap_io import Recorded
+from sbip.regress.offline import _Stream
+from sbip.runtime.due import Due, DueInput, due_stamp
+from sbip.runtime.node import LockstepTimeoutError, ServiceNode
 
 
 def brute_force(t: int, period: int, latency: int, received: list[int]) -> tuple[int | None, Due]:

@@ -8,8 +8,8 @@ import math
 import matplotlib.image
 import pytest
 
-from sbip.envelope import goal_check, load_grid, plan
-from sbip.mcap_io import recorded_config
+from sbip.experiments.envelope import goal_check, load_grid, plan
+from sbip.recording.mcap_io import recorded_config
 from sbip.testing import run_sbip
 
 GRID = """

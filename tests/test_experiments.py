@@ -6,8 +6,8 @@ import math
 
 import pytest
 
-from sbip.experiments import markdown_table, plan_runs, relative_text, strongest, summarise
-from sbip.mcap_io import recorded_config
+from sbip.experiments.paper import markdown_table, plan_runs, relative_text, strongest, summarise
+from sbip.recording.mcap_io import recorded_config
 from sbip.testing import run_sbip
 
 

@@ -28,9 +28,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sbip.config import resolve
-from sbip.foxglove_scene import incline_normal, rotation_between, stl_bytes
-from sbip.mcap_io import read_messages
+from sbip.config.layers import resolve
+from sbip.foxglove.scene import incline_normal, rotation_between, stl_bytes
+from sbip.recording.mcap_io import read_messages
 from sbip.testing import free_port_block, run_sbip, sbip_cmd
 
 pin = pytest.importorskip("pinocchio")
@@ -111,7 +111,7 @@ def test_scene_geometry_helpers():
 
 
 def test_bridge_refuses_an_open_websocket_beyond_loopback(monkeypatch):
-    from sbip.foxglove_bridge import check_host
+    from sbip.foxglove.bridge import check_host
 
     monkeypatch.delenv("SBIP_SECURITY", raising=False)
     assert check_host("127.0.0.1") is None and check_host("localhost") is None
@@ -366,11 +366,11 @@ def test_live_stack_in_foxglove_client(tmp_path):
 
 
 def test_shipped_layout_is_built_from_the_scene_topics(exported):
-    from sbip.foxglove_layout import layout_json
+    from sbip.foxglove.layout import layout_json
 
     shipped = (ROOT / "docs" / "foxglove-layout.json").read_text()
     assert shipped == layout_json(), (
-        "regenerate: python -m sbip.foxglove_layout docs/foxglove-layout.json"
+        "regenerate: python -m sbip.foxglove.layout docs/foxglove-layout.json"
     )
     topics = _read_foxglove(exported)
     layout = json.loads(shipped)

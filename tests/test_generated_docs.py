@@ -1,7 +1,7 @@
 """The generated docs are what the generator makes from results/ now, and its figures are
 the files' (tools/make_results.py: docs/RESULTS.md, the README status, the discussion's
 references and claims, the template blocks of docs/ and the services' READMEs, see
-sbip.doc_template). Cost: about a second (reads JSON, no runs)."""
+sbip.docs.template). Cost: about a second (reads JSON, no runs)."""
 
 from __future__ import annotations
 
@@ -207,7 +207,7 @@ def test_figure_tables_are_generated(doc):
 
 
 def test_template_blocks_expand_paths_ranges_changes_and_rows(tmp_path):
-    from sbip import doc_template
+    from sbip.docs import template as doc_template
 
     data = {
         "context": {"cpu_model": "cpu", "cores": 2, "load_start": [1.0], "load_end": [2.0]},

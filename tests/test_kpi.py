@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from sbip.kpi import (
+from sbip.analysis.kpi import (
     command_start_time,
     compute_kpis,
     heading_lateral,

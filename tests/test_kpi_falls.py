@@ -1,4 +1,4 @@
-"""Falls from robot/state alone (sbip.falls): synthetic poses with known answers, the
+"""Falls from robot/state alone (sbip.analysis.falls): synthetic poses with known answers, the
 config's tip-over angles against the robot model, and real recordings scored with and
 without their sim/truth channel (what a robot without the emulator records)."""
 
@@ -10,15 +10,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sbip.falls import (
+from sbip.analysis.falls import (
     FallLimits,
     fall_limits,
     fallen_from_state,
     ground_from_feet,
     roll_pitch,
 )
-from sbip.kpi_mcap import kpis_from_mcap
-from sbip.mcap_io import recorded_config
+from sbip.analysis.kpi_mcap import kpis_from_mcap
+from sbip.recording.mcap_io import recorded_config
 from sbip.testing import rewrite_without, run_sbip
 
 GOLDEN = Path(__file__).parent / "golden"
@@ -113,8 +113,8 @@ def test_config_tilt_limits_are_the_tip_over_angles_of_the_model(robot):
     """Rolled on rigid legs, the CoM passes over the line of the feet at atan(w / h)."""
     import pinocchio as pin
 
-    from sbip.config import resolve
-    from sbip.robot_model import build_robot_model
+    from sbip.config.layers import resolve
+    from sbip.model.robot_model import build_robot_model
 
     cfg = resolve(robot)
     model = build_robot_model(cfg["robot"])

@@ -10,13 +10,13 @@ from pathlib import Path
 
 import pytest
 
-from sbip.bus import bus_settings, service_endpoint
-from sbip.config import resolve
-from sbip.launcher import controllers, stack_commands
-from sbip.manifest import ManifestError, load_manifest, service_manifest, stack_services
-from sbip.manifest_doc import main as manifest_doc_main
-from sbip.messages import KEY_TYPES, load_schema
-from sbip.regress import load_target
+from sbip.config.layers import resolve
+from sbip.docs.services import main as manifest_doc_main
+from sbip.regress.offline import load_target
+from sbip.runtime.bus import bus_settings, service_endpoint
+from sbip.runtime.launcher import controllers, stack_commands
+from sbip.runtime.manifest import ManifestError, load_manifest, service_manifest, stack_services
+from sbip.runtime.messages import KEY_TYPES, load_schema
 
 
 def test_stack_services_ports_and_start_order():
@@ -85,4 +85,4 @@ def test_bad_manifest_is_refused(tmp_path: Path, text: str, message: str):
 
 
 def test_services_reference_is_fresh():
-    assert manifest_doc_main(["--check"]) == 0, "run: python -m sbip.manifest_doc"
+    assert manifest_doc_main(["--check"]) == 0, "run: python -m sbip.docs.services"

@@ -8,8 +8,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from sbip.mcap_io import read_messages
-from sbip.messages import (
+from sbip.recording.mcap_io import read_messages
+from sbip.runtime.messages import (
     MessageError,
     _from_struct,
     _typed_decoder,

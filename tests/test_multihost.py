@@ -23,10 +23,10 @@ from pathlib import Path
 
 import pytest
 
-from sbip.config import resolve
-from sbip.launcher import run_stack
-from sbip.mcap_io import read_messages
-from sbip.security import create_credentials
+from sbip.config.layers import resolve
+from sbip.recording.mcap_io import read_messages
+from sbip.runtime.launcher import run_stack
+from sbip.runtime.security import create_credentials
 from sbip.testing import free_port_block
 
 IN_CI = bool(os.environ.get("CI"))
@@ -95,8 +95,8 @@ def net(tmp_path_factory):
         pytest.fail(f"cannot make network namespaces: {exc}")
     tmp = tmp_path_factory.mktemp("multihost")
     cfg = resolve("solo12", None, None, {"bus": {"namespace": NS}})
-    from sbip.launcher import backend_service
-    from sbip.manifest import stack_manifests
+    from sbip.runtime.launcher import backend_service
+    from sbip.runtime.manifest import stack_manifests
 
     creds = create_credentials(tmp / "credentials", NS, stack_manifests(backend_service(cfg)))
     port = free_port_block()
@@ -213,7 +213,7 @@ def test_lockstep_walk_across_namespaces_equals_the_single_host_run(net, tmp_pat
         assert a[key] == b[key], f"{key} differs between single host and across namespaces"
     assert len(a["robot/state"]) == int(WALK["duration"] * 200) + 1
     # It walked (a standing robot would pass the equality too).
-    from sbip.kpi_mcap import kpis_from_mcap
+    from sbip.analysis.kpi_mcap import kpis_from_mcap
 
     k = kpis_from_mcap(across)
     assert k["distance"] > 0.5 * WALK["vx"] * (WALK["duration"] - WALK["start_time"])

@@ -1,11 +1,11 @@
-"""sbip.plane: the ground under resting spheres and the depth of spheres below a plane."""
+"""sbip.model.plane: the ground under resting spheres and the depth of spheres below a plane."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from sbip.plane import ground_under_spheres, plane_height, plane_normal, sphere_depth
+from sbip.model.plane import ground_under_spheres, plane_height, plane_normal, sphere_depth
 
 
 @pytest.mark.parametrize("slope", [(0.0, 0.0), (0.09, 0.0), (0.1, -0.2)])

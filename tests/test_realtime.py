@@ -10,11 +10,11 @@ import time
 
 import pytest
 
-from sbip.bus import Bus, BusSettings
-from sbip.config import resolve
-from sbip.manifest import cfg_value, stack_manifests
-from sbip.node import ServiceNode
-from sbip.realtime import GcScheduler
+from sbip.config.layers import resolve
+from sbip.runtime.bus import Bus, BusSettings
+from sbip.runtime.manifest import cfg_value, stack_manifests
+from sbip.runtime.node import ServiceNode
+from sbip.runtime.realtime import GcScheduler
 from sbip.testing import free_port_block, standing_state_payload
 
 
@@ -40,7 +40,7 @@ def test_gc_is_frozen_disabled_and_collected_only_when_idle(restore_gc):
 
 def _rt_probe(cfg: dict) -> dict:
     code = (
-        "import json, os, sys; from sbip.realtime import apply_rt; "
+        "import json, os, sys; from sbip.runtime.realtime import apply_rt; "
         f"note = apply_rt('wbc', json.loads({json.dumps(json.dumps(cfg))})); "
         "print(json.dumps({'note': note, 'cpus': sorted(os.sched_getaffinity(0)), "
         "'fifo': os.sched_getscheduler(0) == os.SCHED_FIFO}))"
@@ -186,7 +186,7 @@ def test_zenoh_io_threads_follow_the_run_mode(mode, one):
     """sbip up's environment gives a lockstep process one Zenoh worker thread and leaves a
     realtime one Zenoh's pools (config defaults); Zenoh takes the setting (a spelling it
     did not understand would leave its default threads)."""
-    from sbip.bus import zenoh_io_environment
+    from sbip.runtime.bus import zenoh_io_environment
 
     cfg = resolve("anymal_c", None, None, {"mode": mode})
     env = zenoh_io_environment(cfg["realtime"], mode, {"PATH": "/usr/bin:/bin"})
@@ -218,7 +218,7 @@ def test_port_blocks_lie_outside_the_ephemeral_range_and_are_free():
     """A stack's listening ports are chosen below the kernel's source-port range: there
     the stack's own outgoing connections (and a neighbour's) can take a port between the
     check and the listen, which failed a CI run ("port ... is already in use")."""
-    from sbip.processes import _ephemeral_range, _port_free
+    from sbip.runtime.processes import _ephemeral_range, _port_free
 
     low, high = _ephemeral_range()
     for _ in range(20):

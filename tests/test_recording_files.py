@@ -13,8 +13,8 @@ from pathlib import Path
 
 import pytest
 
-from sbip.cli import main
-from sbip.mcap_io import (
+from sbip.cli.main import main
+from sbip.recording.mcap_io import (
     RecordingError,
     TruncatedRecordingError,
     check_recording,

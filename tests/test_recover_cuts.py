@@ -8,7 +8,7 @@ from pathlib import Path
 
 from mcap.reader import make_reader
 
-from sbip.mcap_recover import recover
+from sbip.recording.mcap_recover import recover
 
 GOLDEN = Path(__file__).resolve().parent / "golden" / "anymal_soft.mcap"
 

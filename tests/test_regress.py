@@ -15,13 +15,13 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from sbip.compare import compare_recordings
-from sbip.config import ConfigError
-from sbip.due import seconds_to_ns
-from sbip.mcap_io import read_messages, read_metadata, recorded_config
-from sbip.regress import regress_targets, run_regress
-from sbip.regress_config import Tolerances, load_tolerances, parse_set
-from sbip.regress_live import run_live
+from sbip.analysis.compare import compare_recordings
+from sbip.config.layers import ConfigError
+from sbip.recording.mcap_io import read_messages, read_metadata, recorded_config
+from sbip.regress.config import Tolerances, load_tolerances, parse_set
+from sbip.regress.live import run_live
+from sbip.regress.offline import regress_targets, run_regress
+from sbip.runtime.due import seconds_to_ns
 from sbip.testing import run_sbip
 
 GOLDEN_DIR = Path(__file__).parent / "golden"
@@ -262,8 +262,8 @@ def test_regress_mirrors_node_on_bad_and_missing_messages(tmp_path, tolerances):
     # the newest older plan is used, as for a skipped stamp).
     import msgpack
 
-    from sbip.messages import _pack_default
-    from sbip.recorder import McapSink
+    from sbip.recording.recorder import McapSink
+    from sbip.runtime.messages import _pack_default
 
     src = golden("solo12_rigid")
     dst = tmp_path / "edited.mcap"
@@ -289,7 +289,7 @@ def test_regress_mirrors_node_on_bad_and_missing_messages(tmp_path, tolerances):
 
 
 def test_compare_field_delta_rules():
-    from sbip.compare import field_delta
+    from sbip.analysis.compare import field_delta
 
     d, scale = field_delta(np.array([1.0, -2.0]), np.array([1.5, -2.0]))
     assert d.tolist() == [0.5, 0.0] and scale.tolist() == [1.0, 2.0]
@@ -304,7 +304,7 @@ def test_compare_field_delta_rules():
 def test_regress_fills_config_keys_added_after_recording(tmp_path, tolerances):
     # A recording made before wbc.sigma existed: today's default fills it (noted), the
     # recorded values win everywhere else, and the run still reproduces.
-    from sbip.recorder import McapSink
+    from sbip.recording.recorder import McapSink
 
     src = golden("solo12_rigid")
     cfg = recorded_config(src)
@@ -335,7 +335,7 @@ def test_regress_reproduces_the_state_estimate_golden(service, tolerances):
 def test_a_key_retired_since_the_recording_is_ignored_with_a_note(tmp_path, tolerances):
     """A recorded config was valid when it was recorded: a key today's schema lacks was
     retired since, so regress drops it (and says so) instead of refusing the file."""
-    from sbip.regress_config import recording_config
+    from sbip.regress.config import recording_config
     from sbip.testing import rewrite_without
 
     src = golden("anymal_soft")

@@ -9,8 +9,8 @@ from pathlib import Path
 
 import pytest
 
-from sbip.mcap_io import Recorded, read_messages
-from sbip.replay import select, timeline
+from sbip.recording.mcap_io import Recorded, read_messages
+from sbip.recording.replay import select, timeline
 from sbip.testing import run_sbip, sbip_cmd
 
 GOLDEN = Path(__file__).parent / "golden" / "solo12_rigid.mcap"

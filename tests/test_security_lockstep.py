@@ -6,8 +6,8 @@ about 30 s."""
 
 from __future__ import annotations
 
-from sbip.mcap_io import read_messages, recorded_config
-from sbip.security import CREDENTIALS_ENV, SECURITY_ENV
+from sbip.recording.mcap_io import read_messages, recorded_config
+from sbip.runtime.security import CREDENTIALS_ENV, SECURITY_ENV
 from sbip.testing import free_port_block, run_sbip
 
 

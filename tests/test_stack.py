@@ -5,8 +5,8 @@ from collections import Counter
 
 from mcap.reader import make_reader
 
-from sbip.manifest import service_manifest
-from sbip.mcap_io import read_messages, read_metadata, recorded_config
+from sbip.recording.mcap_io import read_messages, read_metadata, recorded_config
+from sbip.runtime.manifest import service_manifest
 from sbip.testing import run_sbip
 
 STACK_KEYS = {

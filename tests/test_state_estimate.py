@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from sbip.state_kpi import chi2_mean_bounds, score_state
+from sbip.analysis.state_kpi import chi2_mean_bounds, score_state
 
 GOLDEN = Path(__file__).parent / "golden" / "anymal_soft_state.mcap"
 STEP = 0.2  # [s] ANYmal C swing duration: the estimate's errors decorrelate over a step

@@ -15,9 +15,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sbip.bus import Bus, BusSettings
-from sbip.mcap_io import read_messages
-from sbip.progress import RunProgress, open_progress
+from sbip.recording.mcap_io import read_messages
+from sbip.runtime.bus import Bus, BusSettings
+from sbip.runtime.progress import RunProgress, open_progress
 from sbip.testing import sbip_cmd
 
 GOLDEN = Path(__file__).parent / "golden" / "anymal_soft.mcap"

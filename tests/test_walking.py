@@ -6,9 +6,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sbip.kpi import compute_kpis
-from sbip.kpi_mcap import kpis_from_mcap
-from sbip.mcap_io import read_messages
+from sbip.analysis.kpi import compute_kpis
+from sbip.analysis.kpi_mcap import kpis_from_mcap
+from sbip.recording.mcap_io import read_messages
 from sbip.testing import run_sbip
 
 GOLDEN = Path(__file__).parent / "golden"
@@ -108,9 +108,9 @@ def test_trot_without_falling(tmp_path, base_port, robot, terrain, wbc, planner,
 @pytest.mark.parametrize("robot, kp", [("anymal_c", 2000.0), ("solo12", 400.0)])
 def test_estimated_sink_of_a_standing_robot_matches_the_emulator(tmp_path, base_port, robot, kp):
     """delta_avg of the estimator equals the known sink m g / (4 kp) within 1 %."""
-    from sbip.config import resolve
-    from sbip.mcap_io import read_messages
-    from sbip.robot_model import build_robot_model
+    from sbip.config.layers import resolve
+    from sbip.model.robot_model import build_robot_model
+    from sbip.recording.mcap_io import read_messages
 
     path = tmp_path / "stand.mcap"
     out = run_sbip(

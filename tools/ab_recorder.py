@@ -1,6 +1,6 @@
 """The recorder's CPU per message, a commit's code against this tree's, alternately.
 
-Each round runs ``sbip.bench_bus.recorder_figures`` (a real recorder process, N
+Each round runs ``sbip.bench.bus.recorder_figures`` (a real recorder process, N
 robot_state messages published as fast as the bus takes them, the recorder's own CPU
 time divided by the messages it recorded) once with REV's ``src`` on ``PYTHONPATH`` and
 once with this tree's, in alternating order, so both sides see the same load.
@@ -23,7 +23,7 @@ from io import BytesIO
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-FIGURES = "from sbip.bench_bus import recorder_figures; import json; print(json.dumps(recorder_figures({n})))"
+FIGURES = "from sbip.bench.bus import recorder_figures; import json; print(json.dumps(recorder_figures({n})))"
 
 
 def _extract(rev: str, into: Path) -> Path:
@@ -56,7 +56,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", default=None, help="write the JSON report here")
     args = parser.parse_args(argv)
     sys.path.insert(0, str(ROOT / "src"))
-    from sbip.bench_context import BenchContext
+    from sbip.bench.context import BenchContext
 
     ctx = BenchContext("recorder_ab", sys.argv[1:] if argv is None else argv)
     runs: dict[str, list[dict]] = {"before": [], "after": []}

@@ -28,9 +28,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "src"))
 
-from sbip.bench_context import RunContext  # noqa: E402
-from sbip.bench_stack import SERVICE_RATE  # noqa: E402
-from sbip.processes import sbip_cmd  # noqa: E402
+from sbip.bench.context import RunContext  # noqa: E402
+from sbip.bench.stack import SERVICE_RATE  # noqa: E402
+from sbip.runtime.processes import sbip_cmd  # noqa: E402
 
 SERVICES = tuple(SERVICE_RATE)  # the services bench stack reports ticks and misses of
 

@@ -26,10 +26,10 @@ from sbip_sim.emulator import Emulator
 from sbip_wbc.node import WbcTicker
 from sbip_wbc.reference import contact_flags_at, reference_at
 
-from sbip.args import add_common_args, config_from_args
-from sbip.kpi import heading_lateral, rmse, yaw_from_quaternion
-from sbip.node import due_stamp, seconds_to_ns
-from sbip.robot_model import build_robot_model
+from sbip.analysis.kpi import heading_lateral, rmse, yaw_from_quaternion
+from sbip.cli.args import add_common_args, config_from_args
+from sbip.model.robot_model import build_robot_model
+from sbip.runtime.node import due_stamp, seconds_to_ns
 
 
 def command_at(cfg, t: float) -> np.ndarray:
@@ -153,7 +153,7 @@ def _summary(cfg, samples: np.ndarray, fell: float | None) -> str:
     window = samples[samples[:, 0] >= c["start_time"]]
     if len(window) == 0:
         return f"summary: fell={fell} (no sample after the command starts)"
-    # Heading/lateral velocities as (60)-(61) score them (sbip.kpi), not world x/y.
+    # Heading/lateral velocities as (60)-(61) score them (sbip.analysis.kpi), not world x/y.
     v_h, v_l = heading_lateral(window[:, 1:4], window[:, 4])
     return (
         f"summary: fell={fell} distance={samples[-1, 5] - samples[0, 5]:.3f} m "

@@ -18,7 +18,7 @@ import shutil
 import sys
 from pathlib import Path
 
-from sbip.experiments import read_runs, write_tables
+from sbip.experiments.paper import read_runs, write_tables
 
 ROOT = Path(__file__).resolve().parent.parent
 ABLATION = "config/ablations/rp_stance_feet.toml"

@@ -11,7 +11,7 @@ KEY FORMAT}}``, and its claims about every run as ``{{check EXPERIMENTS SELECTOR
 walks|falls}}``, expanded here (see :func:`figure`, :func:`claim`). Any other document
 (README.md, docs/*.md, docs/perf/*.md, services/*/README.md) quotes figures of one JSON
 file through a template block, ``<!-- figures from results/bench/x.json ... -->``
-(:mod:`sbip.doc_template`), expanded here too: a new benchmark table needs its file and a
+(:mod:`sbip.docs.template`), expanded here too: a new benchmark table needs its file and a
 block, no code.
 """
 
@@ -27,8 +27,9 @@ import textwrap
 import tomllib
 from pathlib import Path
 
-from sbip import doc_template
-from sbip.experiments import (
+from sbip.docs import template as doc_template
+from sbip.docs.generated import write_or_check
+from sbip.experiments.paper import (
     BASELINES,
     baselines,
     fall_count,
@@ -37,7 +38,6 @@ from sbip.experiments import (
     strongest,
     summary_markdown,
 )
-from sbip.generated_doc import write_or_check
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -621,7 +621,7 @@ def bench_reports() -> dict[str, dict]:
 
 
 def _machine(ctx: dict) -> str:
-    from sbip.bench_context import context_line
+    from sbip.bench.context import context_line
 
     return context_line(ctx)
 
@@ -819,7 +819,7 @@ def compare_vertical_block() -> str:
     return "\n".join([begin, *(_wrap(r) if not r.startswith("|") else r for r in rows), end])
 
 
-# Documents with template blocks (sbip.doc_template): figures from a named JSON file.
+# Documents with template blocks (sbip.docs.template): figures from a named JSON file.
 TEMPLATE_DOCS = ("README.md", "docs/*.md", "docs/perf/*.md", "services/*/README.md")
 
 

@@ -41,11 +41,11 @@ import msgpack
 import numpy as np
 import pytest
 
-from sbip.args import add_common_args, config_from_args
-from sbip.bus import Bus, BusSettings
-from sbip.messages import MessageError, decode, encode, make_header
-from sbip.node import seconds_to_ns
-from sbip.robot_model import build_robot_model
+from sbip.cli.args import add_common_args, config_from_args
+from sbip.model.robot_model import build_robot_model
+from sbip.runtime.bus import Bus, BusSettings
+from sbip.runtime.messages import MessageError, decode, encode, make_header
+from sbip.runtime.node import seconds_to_ns
 from sbip.testing import free_port_block, sbip_cmd
 
 EMULATOR_NAMES = ("mujoco", "sim")

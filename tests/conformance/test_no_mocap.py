@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 from conformance_harness import EMULATOR_NAMES, Setup
 
-from sbip.kpi_mcap import kpis_from_mcap
-from sbip.mcap_io import read_messages
+from sbip.analysis.kpi_mcap import kpis_from_mcap
+from sbip.recording.mcap_io import read_messages
 from sbip.testing import rewrite_without, run_sbip
 
 NO_MOCAP = "[backend]\nbase_measured = false\n"

@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 from conformance_harness import Peer, Received, Setup, drive_law, hold_policy, nan_policy, stop
 
-from sbip.messages import encode, make_header
-from sbip.node import seconds_to_ns
+from sbip.runtime.messages import encode, make_header
+from sbip.runtime.node import seconds_to_ns
 
 pytestmark = pytest.mark.timeout(120)
 

@@ -1,6 +1,6 @@
 """Access control of a secured stack (real processes, real Zenoh, real MCAP).
 
-One lockstep stack runs with its own credentials (``sbip.security``) while rogue Zenoh
+One lockstep stack runs with its own credentials (``sbip.runtime.security``) while rogue Zenoh
 sessions, connected to its loopback endpoints from this process, try to drive the robot:
 zero torques on ``robot/command`` (answering every state they hear, and once stamped
 2^62 ahead) and fake ``robot/state``. The rogues: no credentials over TCP; TLS without a
@@ -25,12 +25,12 @@ import numpy as np
 import pytest
 import zenoh
 
-from sbip.bench_bus import _sample_messages
-from sbip.bus import BusError, BusSettings, zenoh_config
-from sbip.manifest import service_manifest, stack_manifests
-from sbip.mcap_io import read_messages
-from sbip.messages import decode, encode, make_header
-from sbip.security import (
+from sbip.bench.bus import _sample_messages
+from sbip.recording.mcap_io import read_messages
+from sbip.runtime.bus import BusError, BusSettings, zenoh_config
+from sbip.runtime.manifest import service_manifest, stack_manifests
+from sbip.runtime.messages import decode, encode, make_header
+from sbip.runtime.security import (
     CREDENTIALS_ENV,
     access_control,
     create_credentials,
@@ -49,7 +49,7 @@ FAR_FUTURE = 2**62
 # writes the keys each bus name used at exit: what the running code really does.
 _TRACER = """
 import atexit, json, os
-from sbip import bus as _bus
+from sbip.runtime import bus as _bus
 _seen = {}
 _pub, _sub = _bus.Bus.publish, _bus.Bus.subscribe
 def _entry(name):
@@ -314,7 +314,7 @@ def test_open_session_refuses_any_endpoint_beyond_loopback(monkeypatch):
     monkeypatch.delenv(CREDENTIALS_ENV, raising=False)
     monkeypatch.delenv("SBIP_SECURITY", raising=False)
     assert session_identity(NS, "wbc", ["tcp/127.0.0.1:7450"]) is None
-    from sbip.bus import Bus
+    from sbip.runtime.bus import Bus
 
     with pytest.raises(BusError, match="not loopback and there are no credentials"):
         Bus(BusSettings(NS, ("tcp/0.0.0.0:7999",), ()), "wbc")
@@ -338,7 +338,7 @@ def test_router_without_credentials_refuses_a_network_endpoint(monkeypatch):
 
 
 def test_client_mode_connects_to_the_router_only():
-    from sbip.bus import bus_settings
+    from sbip.runtime.bus import bus_settings
 
     cfg = {"namespace": "sbip", "host": "127.0.0.1", "base_port": 7450, "mode": "client"}
     with pytest.raises(ValueError, match="needs a router"):
@@ -352,7 +352,7 @@ def test_client_mode_connects_to_the_router_only():
 def test_credentials_of_another_stack_are_refused(tmp_path, monkeypatch):
     creds = create_credentials(tmp_path / "c", "other", stack_manifests("sim"))
     monkeypatch.setenv(CREDENTIALS_ENV, str(creds))
-    from sbip.bus import Bus
+    from sbip.runtime.bus import Bus
 
     with pytest.raises(BusError, match="namespace 'other'"):
         Bus(BusSettings(NS, (), ()), "wbc")

@@ -5,8 +5,8 @@ import time
 
 import msgpack
 
-from sbip.bus import Bus, BusSettings
-from sbip.mcap_io import read_messages, read_metadata
+from sbip.recording.mcap_io import read_messages, read_metadata
+from sbip.runtime.bus import Bus, BusSettings
 from sbip.testing import cmd_vel_payload as cmd_vel
 from sbip.testing import start_recorder, wait_alive
 

@@ -6,8 +6,8 @@ import re
 
 import numpy as np
 
-from sbip.config import resolve
-from sbip.mcap_io import read_messages
+from sbip.config.layers import resolve
+from sbip.recording.mcap_io import read_messages
 from sbip.testing import (
     decoded_messages,
     kill_matching,

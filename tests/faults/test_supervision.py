@@ -14,8 +14,8 @@ import time
 
 from mcap.reader import make_reader
 
-from sbip.launcher import segment_path
-from sbip.mcap_io import read_messages
+from sbip.recording.mcap_io import read_messages
+from sbip.runtime.launcher import segment_path
 from sbip.testing import (
     decoded_messages,
     kill_matching,
@@ -131,7 +131,7 @@ def test_busy_port_is_one_line_naming_it_and_the_flag(tmp_path, base_port, fault
 def test_hand_started_service_exits_when_the_backend_leaves(tmp_path, base_port, fault_report):
     # A planner started by hand (lockstep) waits for the estimator, which never comes; the
     # backend publishes a few states and leaves: the planner ends with the run, exit 0.
-    from sbip.bus import Bus, BusSettings
+    from sbip.runtime.bus import Bus, BusSettings
     from sbip.testing import standing_state_payload, stop_process
 
     planner = subprocess.Popen(

@@ -21,8 +21,8 @@ from typing import Any
 
 import numpy as np
 
-from sbip.bench_context import BenchContext, add_output_args, emit, time_ticks
-from sbip.config import resolve
+from sbip.bench.context import BenchContext, add_output_args, emit, time_ticks
+from sbip.config.layers import resolve
 from sbip_estimator.core import GRAVITY
 from sbip_estimator.node import EstimatorTick
 

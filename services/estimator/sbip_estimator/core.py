@@ -42,7 +42,7 @@ from typing import Any
 
 import numpy as np
 
-from sbip.plane import fit_plane  # the contact plane (22)
+from sbip.model.plane import fit_plane  # the contact plane (22)
 
 GRAVITY = 9.81  # [m/s^2] world z is up, gravity is -GRAVITY along z
 
@@ -54,7 +54,7 @@ def _norm(x: np.ndarray) -> float:
 
 
 def _fit_plane(points: np.ndarray) -> np.ndarray:
-    """``sbip.plane.fit_plane`` of n >= 1 points [n, 3], the same arithmetic without the
+    """``sbip.model.plane.fit_plane`` of n >= 1 points [n, 3], the same arithmetic without the
     ``mean`` wrapper (its sum and division, then the same dot products and Cramer's rule);
     a degenerate set goes to ``fit_plane`` itself. Tested bit-identical against it."""
     mean = np.add.reduce(points, axis=0) / points.shape[0]
@@ -70,7 +70,7 @@ def _fit_plane(points: np.ndarray) -> np.ndarray:
 
 
 def _plane_normal(plane: np.ndarray) -> np.ndarray:
-    """``sbip.plane.plane_normal`` (the same arithmetic) without ``np.linalg.norm``'s
+    """``sbip.model.plane.plane_normal`` (the same arithmetic) without ``np.linalg.norm``'s
     checks."""
     n = np.array([-plane[0], -plane[1], 1.0])
     return n / _norm(n)
@@ -304,7 +304,7 @@ class EstimatorParams:
         """Build from the resolved config (sections estimator, terrain, robot, rates)."""
         est = cfg["estimator"]
 
-        # Ranges are checked once, when the config is resolved (sbip.config_schema).
+        # Ranges are checked once, when the config is resolved (sbip.config.schema).
         def number(key: str) -> float:
             return float(est[key])
 
@@ -370,7 +370,7 @@ class FootKinematics:
     """Foot sphere centres and velocities in the world frame, by Pinocchio.
 
     Args:
-        robot_model: ``sbip.robot_model.RobotModel``.
+        robot_model: ``sbip.model.robot_model.RobotModel``.
         center_offset: sphere centre in the foot frame [m]; a frame is added at it.
     """
 
@@ -446,7 +446,7 @@ class TerrainEstimator:
 
     Args:
         params: :class:`EstimatorParams`.
-        robot_model: ``sbip.robot_model.RobotModel`` (feet in config order).
+        robot_model: ``sbip.model.robot_model.RobotModel`` (feet in config order).
     """
 
     def __init__(self, params: EstimatorParams, robot_model: Any) -> None:
@@ -564,7 +564,7 @@ class TerrainEstimator:
         """:meth:`total_force` from the normalised base quaternion."""
         p = self.params
         # The rotation of the quaternion, inlined on Python floats (faster than a library
-        # call per tick; sbip.rotations.quaternion_to_matrix is the reference).
+        # call per tick; sbip.analysis.rotations.quaternion_to_matrix is the reference).
         x, y, z, w = unit_quat.tolist()
         rot = np.array(
             [

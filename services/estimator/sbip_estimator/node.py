@@ -15,9 +15,9 @@ from typing import Any
 
 import numpy as np
 
-from sbip.args import config_from_args, service_args
-from sbip.node import NS_PER_S, ServiceNode, all_finite, setup_logging
-from sbip.robot_model import build_robot_model
+from sbip.cli.args import config_from_args, service_args
+from sbip.model.robot_model import build_robot_model
+from sbip.runtime.node import NS_PER_S, ServiceNode, all_finite, setup_logging
 from sbip_estimator.core import EstimatorParams, TerrainEstimator, contact_at
 
 log = logging.getLogger("sbip")

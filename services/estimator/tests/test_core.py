@@ -20,10 +20,10 @@ from sbip_estimator.core import (
     terrain_oscillation_frequency,
 )
 
-from sbip.config import resolve
-from sbip.plane import fit_plane, plane_normal
-from sbip.robot_model import build_robot_model
-from sbip.rotations import quaternion_to_matrix
+from sbip.analysis.rotations import quaternion_to_matrix
+from sbip.config.layers import resolve
+from sbip.model.plane import fit_plane, plane_normal
+from sbip.model.robot_model import build_robot_model
 
 DT = 1.0 / 200.0
 

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 from sbip_estimator.core import GRAVITY, EstimatorParams, TerrainEstimator
 
-from sbip.config import resolve
-from sbip.robot_model import build_robot_model
+from sbip.config.layers import resolve
+from sbip.model.robot_model import build_robot_model
 
 sys.path.insert(0, str(Path(__file__).parent))
 from estimator_reference.core import EstimatorParams as RefParams  # noqa: E402
@@ -87,7 +87,7 @@ def test_fast_estimator_step_is_bit_identical_to_the_reference(name: str) -> Non
 def test_plane_helpers_match_sbip_plane() -> None:
     from sbip_estimator.core import _fit_plane, _plane_normal
 
-    from sbip.plane import fit_plane, plane_normal
+    from sbip.model.plane import fit_plane, plane_normal
 
     rng = np.random.default_rng(7)
     sets = [rng.normal(size=(4, 3)) * rng.uniform(0.01, 10.0) + rng.normal(size=3) * 100.0]
@@ -101,7 +101,7 @@ def test_plane_helpers_match_sbip_plane() -> None:
 
 
 def test_node_finite_check_matches_the_per_field_one() -> None:
-    from sbip.node import all_finite
+    from sbip.runtime.node import all_finite
 
     base = {
         "plane": np.zeros(3),

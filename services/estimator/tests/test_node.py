@@ -1,5 +1,5 @@
 """The estimator as a real process on a real Zenoh bus, in lockstep, against the core run
-in this process on the same inputs (the due-plan rule of ``sbip.node``)."""
+in this process on the same inputs (the due-plan rule of ``sbip.runtime.node``)."""
 
 from __future__ import annotations
 
@@ -11,10 +11,10 @@ import pytest
 from sbip_estimator.core import GRAVITY
 from sbip_estimator.node import EstimatorTick
 
-from sbip.bus import Bus, BusSettings, service_endpoint
-from sbip.config import resolve
-from sbip.messages import decode, encode, make_header
-from sbip.node import NS_PER_S, due_stamp, seconds_to_ns
+from sbip.config.layers import resolve
+from sbip.runtime.bus import Bus, BusSettings, service_endpoint
+from sbip.runtime.messages import decode, encode, make_header
+from sbip.runtime.node import NS_PER_S, due_stamp, seconds_to_ns
 from sbip.testing import ByStamp, free_port_block, sbip_cmd, stop_process
 
 NS = "est_test"

@@ -16,8 +16,8 @@ from sbip_estimator.core import (
     terrain_oscillation_frequency,
 )
 
-from sbip.config import resolve
-from sbip.robot_model import build_robot_model
+from sbip.config.layers import resolve
+from sbip.model.robot_model import build_robot_model
 
 README = (Path(__file__).resolve().parents[1] / "README.md").read_text()
 TEXT = " ".join(README.split())  # line breaks folded

@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from sbip.bench_context import RunContext
+from sbip.bench.context import RunContext
 from sbip_planner.lip import GRAVITY, StepModel
 from sbip_planner.mpc import FootstepMpc, MpcSettings, orbit_velocity_ratio
 

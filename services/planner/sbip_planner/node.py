@@ -20,10 +20,10 @@ from typing import Any
 
 import numpy as np
 
-from sbip.args import config_from_args, service_args
-from sbip.messages import MessageError, decode
-from sbip.node import NS_PER_S, ServiceNode, all_finite, setup_logging
-from sbip.robot_model import build_robot_model
+from sbip.cli.args import config_from_args, service_args
+from sbip.model.robot_model import build_robot_model
+from sbip.runtime.messages import MessageError, decode
+from sbip.runtime.node import NS_PER_S, ServiceNode, all_finite, setup_logging
 from sbip_planner.command import command_profile
 from sbip_planner.planner import MotionPlanner
 

@@ -38,8 +38,8 @@ from typing import Any
 import numpy as np
 import pinocchio as pin
 
-from sbip.plane import ground_under_spheres, plane_height
-from sbip.robot_model import build_robot_model
+from sbip.model.plane import ground_under_spheres, plane_height
+from sbip.model.robot_model import build_robot_model
 from sbip_planner import kernels
 from sbip_planner.gait import TrotGait, pair_indices
 from sbip_planner.lip import GRAVITY, StepModel
@@ -212,7 +212,7 @@ class MotionPlanner:
     """SBIP (soft) or LIP (rigid) motion planner (paper Section IV).
 
     Args:
-        cfg: resolved configuration (``sbip.config.resolve``).
+        cfg: resolved configuration (``sbip.config.layers.resolve``).
         kind: ``"soft"`` or ``"rigid"``; defaults to ``cfg["planner"]["kind"]``.
         robot_model: a prebuilt ``RobotModel`` (built from ``cfg["robot"]`` if None).
     """
@@ -849,7 +849,7 @@ class MotionPlanner:
 
 
 def _plane_normal(plane: np.ndarray) -> np.ndarray:
-    """``sbip.plane.plane_normal`` without ``np.linalg.norm``'s checks (the same dot and
+    """``sbip.model.plane.plane_normal`` without ``np.linalg.norm``'s checks (the same dot and
     square root, so the same value)."""
     n = np.array([-plane[0], -plane[1], 1.0])
     return n / math.sqrt(n.dot(n))

@@ -18,8 +18,8 @@ from sbip_planner.lip import GRAVITY, StepModel, lip_matrices
 from sbip_planner.planner import MotionPlanner
 from sbip_planner.trajectory import SwingTrajectory, evaluate_swing
 
-from sbip.config import resolve
-from sbip.robot_model import build_robot_model
+from sbip.config.layers import resolve
+from sbip.model.robot_model import build_robot_model
 
 sys.path.insert(0, str(Path(__file__).parent))
 from planner_reference.gait import TrotGait as RefGait  # noqa: E402
@@ -337,7 +337,7 @@ def test_time_varying_models_match_the_reference() -> None:
 
 
 def test_node_finite_check_matches_the_per_field_one() -> None:
-    from sbip.node import all_finite
+    from sbip.runtime.node import all_finite
 
     rng = np.random.default_rng(6)
     base = {

@@ -12,10 +12,10 @@ import pytest
 from sbip_planner.command import command_profile
 from sbip_planner.node import PlannerTick
 
-from sbip.bus import Bus, BusSettings, service_endpoint
-from sbip.config import resolve
-from sbip.messages import decode, encode, make_header
-from sbip.node import due_stamp, seconds_to_ns
+from sbip.config.layers import resolve
+from sbip.runtime.bus import Bus, BusSettings, service_endpoint
+from sbip.runtime.messages import decode, encode, make_header
+from sbip.runtime.node import due_stamp, seconds_to_ns
 from sbip.testing import ByStamp, free_port_block, sbip_cmd, stop_process
 
 NS = "planner_test"

@@ -10,9 +10,9 @@ import pytest
 from sbip_planner.lip import GRAVITY, lip_matrices
 from sbip_planner.planner import MotionPlanner
 
-from sbip.config import resolve
-from sbip.messages import make_header, validate
-from sbip.robot_model import build_robot_model
+from sbip.config.layers import resolve
+from sbip.model.robot_model import build_robot_model
+from sbip.runtime.messages import make_header, validate
 
 MPC_DT = 0.01
 

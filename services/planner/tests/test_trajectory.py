@@ -17,7 +17,7 @@ from sbip_planner.trajectory import (
     step_height,
 )
 
-from sbip.plane import fit_plane, plane_normal
+from sbip.model.plane import fit_plane, plane_normal
 
 
 def test_step_height_is_piecewise_21() -> None:
@@ -137,7 +137,7 @@ def test_swing_reaches_the_foothold_horizontally_at_its_fraction_and_holds_it() 
 
 
 def test_bad_swing_horizontal_fraction_is_refused() -> None:
-    from sbip.config import ConfigError, resolve
+    from sbip.config.layers import ConfigError, resolve
 
     for bad in (0.0, 1.2):
         with pytest.raises(ConfigError, match=f"swing_horizontal_fraction.*got {bad}"):

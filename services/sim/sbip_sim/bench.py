@@ -19,8 +19,8 @@ from typing import Any
 
 import mujoco
 
-from sbip.bench_context import BenchContext, add_output_args, emit
-from sbip.config import resolve
+from sbip.bench.context import BenchContext, add_output_args, emit
+from sbip.config.layers import resolve
 from sbip_sim.emulator import Emulator
 
 CASES = (

@@ -92,7 +92,7 @@ class Emulator:
     """MuJoCo emulator of one robot on the configured terrain.
 
     Args:
-        cfg: resolved configuration (``sbip.config.resolve``).
+        cfg: resolved configuration (``sbip.config.layers.resolve``).
         sim_model: a prebuilt plant (for tests that reuse one).
     """
 

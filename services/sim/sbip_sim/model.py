@@ -1,6 +1,6 @@
 """The MuJoCo plant, built from the same Pinocchio model the controllers use.
 
-The URDF is read once, by Pinocchio (``sbip.robot_model``). Pinocchio folds fixed links
+The URDF is read once, by Pinocchio (``sbip.model.robot_model``). Pinocchio folds fixed links
 into the body of their joint, so every body it builds has a valid inertia; the raw URDF
 (ANYmal C) has fixed links whose inertias MuJoCo's compiler rejects. One MuJoCo body is
 made per Pinocchio joint, with the same placement, axis, mass, centre of mass, full
@@ -29,7 +29,7 @@ import mujoco
 import numpy as np
 import pinocchio as pin
 
-from sbip.robot_model import RobotModel, build_robot_model
+from sbip.model.robot_model import RobotModel, build_robot_model
 
 FLOOR_NAME = "floor"
 BASE_BODY_NAME = "base"

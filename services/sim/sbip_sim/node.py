@@ -40,10 +40,16 @@ from typing import Any
 
 import msgpack
 
-from sbip.args import add_common_args, config_from_args, endpoint_list
-from sbip.due import DueInput
-from sbip.messages import MessageError, decode
-from sbip.node import NS_PER_S, LockstepTimeoutError, ServiceNode, seconds_to_ns, setup_logging
+from sbip.cli.args import add_common_args, config_from_args, endpoint_list
+from sbip.runtime.due import DueInput
+from sbip.runtime.messages import MessageError, decode
+from sbip.runtime.node import (
+    NS_PER_S,
+    LockstepTimeoutError,
+    ServiceNode,
+    seconds_to_ns,
+    setup_logging,
+)
 from sbip_sim.command_guard import CommandLimits, refusal
 from sbip_sim.emulator import Emulator, SimulationDivergedError
 
@@ -421,7 +427,7 @@ class SimNode:
 def _plan_listener(render: Any):
     """A bus callback handing each valid plan to the renderer (others are ignored: the
     video only shows them)."""
-    from sbip.messages import MessageError, decode
+    from sbip.runtime.messages import MessageError, decode
 
     def on(key: str, payload: bytes, t_recv: int) -> None:
         try:

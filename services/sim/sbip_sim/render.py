@@ -101,7 +101,7 @@ class Recorder:
 
     def decorate(self, scene: Any, emulator: Any) -> None:
         """Add the surface, sinks, forces and footholds to a frame's scene (see above)."""
-        from sbip.foxglove_scene import FOOT_COLOURS
+        from sbip.foxglove.scene import FOOT_COLOURS
 
         for i in range(scene.ngeom):
             g = scene.geoms[i]

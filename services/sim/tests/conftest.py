@@ -18,7 +18,7 @@ from sbip_sim.contact import TerrainContact
 from sbip_sim.model import build_sim_model
 from sbip_sim.terrain import Terrain, TerrainParams
 
-from sbip.config import resolve
+from sbip.config.layers import resolve
 
 ROBOTS = ("anymal_c", "solo12")
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from sbip_sim.emulator import Emulator, validate_command
 
-from sbip.config import resolve
+from sbip.config.layers import resolve
 
 G = 9.81
 SOFT = {"anymal_c": "soft_anymal", "solo12": "soft_solo"}
@@ -296,7 +296,7 @@ def test_settle_time_starts_the_run_settled_at_t0():
 def test_initial_joint_perturbation_is_seeded_and_keeps_feet_on_the_terrain():
     from sbip_sim.emulator import Emulator
 
-    from sbip.config import resolve
+    from sbip.config.layers import resolve
 
     def start(seed):
         cfg = resolve(

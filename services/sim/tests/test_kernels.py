@@ -20,9 +20,9 @@ from sbip_sim.fastpath import FastContact
 from sbip_sim.node import command_fields
 from sbip_sim.terrain import Terrain, TerrainParams
 
-from sbip.config import resolve
-from sbip.mcap_io import read_messages
-from sbip.regress_config import recording_config
+from sbip.config.layers import resolve
+from sbip.recording.mcap_io import read_messages
+from sbip.regress.config import recording_config
 
 pytestmark = pytest.mark.skipif(kernels.load_error() is not None, reason=str(kernels.load_error()))
 

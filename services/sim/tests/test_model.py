@@ -165,8 +165,8 @@ def test_shank_capsule_leaves_out_what_sinks_on_the_paper_terrain(robot):
     # The per-robot fraction must leave out 1.8 to 3 times that static sink on the robot's
     # soft paper terrain: less and a walking robot's shank "touches" the ground, more and
     # a knee on the ground goes unseen.
-    from sbip.config import default_terrain, resolve
-    from sbip.robot_model import build_robot_model
+    from sbip.config.layers import default_terrain, resolve
+    from sbip.model.robot_model import build_robot_model
 
     cfg = resolve(robot, default_terrain(robot))
     model = build_robot_model(cfg["robot"])

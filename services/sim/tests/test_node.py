@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 from sbip_sim.emulator import Emulator
 
-from sbip.bus import Bus, BusSettings
-from sbip.config import resolve
-from sbip.messages import decode, encode, make_header
+from sbip.config.layers import resolve
+from sbip.runtime.bus import Bus, BusSettings
+from sbip.runtime.messages import decode, encode, make_header
 from sbip.testing import free_port_block, sbip_cmd
 
 ROBOT, TERRAIN = "solo12", "soft_solo"

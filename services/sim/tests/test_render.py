@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 from sbip_sim.emulator import Emulator
 
-from sbip.config import resolve
+from sbip.config.layers import resolve
 
 PIL = pytest.importorskip("PIL.Image")
 

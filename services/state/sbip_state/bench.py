@@ -24,9 +24,9 @@ from typing import Any
 
 import numpy as np
 
-from sbip.bench_context import BenchContext, add_output_args, emit, time_ticks
-from sbip.config import resolve
-from sbip.robot_model import build_robot_model
+from sbip.bench.context import BenchContext, add_output_args, emit, time_ticks
+from sbip.config.layers import resolve
+from sbip.model.robot_model import build_robot_model
 from sbip_state.node import StateTick
 
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from sbip.robot_model import RobotModel
+from sbip.model.robot_model import RobotModel
 from sbip_state.core import FootMeasurements
 from sbip_state.kernels import foot_measurements, matrix_to_quat
 

@@ -19,9 +19,9 @@ from typing import Any
 
 import numpy as np
 
-from sbip.args import config_from_args, service_args
-from sbip.node import NS_PER_S, ServiceNode, all_finite, setup_logging
-from sbip.robot_model import build_robot_model
+from sbip.cli.args import config_from_args, service_args
+from sbip.model.robot_model import build_robot_model
+from sbip.runtime.node import NS_PER_S, ServiceNode, all_finite, setup_logging
 from sbip_state.core import GRAVITY, ContactEKF, Estimate, StateParams
 from sbip_state.kernels import quat_to_matrix
 from sbip_state.kinematics import LegKinematics
@@ -118,7 +118,7 @@ class StateTick:
             return self._fallback()
         scheduled = self.schedule(inputs.get("planner/plan"), t_ns / NS_PER_S)
         normal, kp, kd = self.terrain(inputs.get("estimator/terrain"))
-        # The decoded state is checked at the boundary (sbip.messages): copy it into the
+        # The decoded state is checked at the boundary (sbip.runtime.messages): copy it into the
         # tick's own float64 buffers (the kernels' argument types), no second check.
         gyro, accel = self._gyro, self._accel
         joint_q, joint_v, tau = self._joint_q, self._joint_v, self._tau

@@ -18,9 +18,9 @@ import pytest
 from sbip_state.bench import scripted
 from sbip_state.node import StateTick
 
-import sbip.regress as regress
-from sbip.config import resolve
-from sbip.regress_config import load_tolerances
+import sbip.regress.offline as regress
+from sbip.config.layers import resolve
+from sbip.regress.config import load_tolerances
 
 sys.path.insert(0, str(Path(__file__).parent))
 from state_reference.node import StateTick as ReferenceTick  # noqa: E402

@@ -17,8 +17,8 @@ import pytest
 from sbip_state.core import GRAVITY, ContactEKF, FootMeasurements, StateParams
 from sbip_state.lie import so3_exp, so3_log, yaw_of
 
-from sbip.config import resolve
-from sbip.state_kpi import chi2_mean_bounds
+from sbip.analysis.state_kpi import chi2_mean_bounds
+from sbip.config.layers import resolve
 
 DT = 0.005
 T_END = 4.0

@@ -10,9 +10,9 @@ import pytest
 from sbip_state.bench import scripted
 from sbip_state.node import StateTick
 
-from sbip.config import resolve
-from sbip.launcher import controllers
-from sbip.state_source import with_estimate
+from sbip.config.layers import resolve
+from sbip.runtime.launcher import controllers
+from sbip.runtime.state_source import with_estimate
 
 
 @pytest.fixture(scope="module")

@@ -33,10 +33,10 @@ from typing import Any
 import numpy as np
 import pinocchio as pin
 
-from sbip import messages
-from sbip.bench_context import BenchContext, add_output_args, emit, quantiles_us
-from sbip.config import resolve
-from sbip.robot_model import build_robot_model
+from sbip.bench.context import BenchContext, add_output_args, emit, quantiles_us
+from sbip.config.layers import resolve
+from sbip.model.robot_model import build_robot_model
+from sbip.runtime import messages
 from sbip_wbc.node import WbcTicker
 
 GRAVITY = 9.81

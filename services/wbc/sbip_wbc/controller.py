@@ -47,7 +47,7 @@ from typing import Any
 import numpy as np
 import pinocchio as pin
 
-from sbip.robot_model import RobotModel, build_robot_model
+from sbip.model.robot_model import RobotModel, build_robot_model
 from sbip_wbc.controller_types import Reference, WbcOutput
 from sbip_wbc.hqp import HierarchicalQP
 from sbip_wbc.step_compiled import CompiledStep

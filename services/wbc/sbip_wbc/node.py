@@ -34,11 +34,11 @@ from typing import Any
 import numpy as np
 import pinocchio as pin
 
-from sbip.args import config_from_args, service_args
-from sbip.messages import MessageError, decode
-from sbip.node import ServiceNode, setup_logging
-from sbip.plane import ground_under_spheres, sphere_depth
-from sbip.robot_model import RobotModel, build_robot_model
+from sbip.cli.args import config_from_args, service_args
+from sbip.model.plane import ground_under_spheres, sphere_depth
+from sbip.model.robot_model import RobotModel, build_robot_model
+from sbip.runtime.messages import MessageError, decode
+from sbip.runtime.node import ServiceNode, setup_logging
 from sbip_wbc import plan_kernel
 from sbip_wbc.controller import WholeBodyController
 from sbip_wbc.controller_reference import step_reference
@@ -321,7 +321,7 @@ class WbcTicker:
 def warm_up() -> float:
     """Compile (or load) the WBC's numba kernels once (``sbip warmup``, at install): the
     kernels' types do not depend on the robot, so ANYmal C's controller warms them all."""
-    from sbip.config import resolve
+    from sbip.config.layers import resolve
 
     return WbcTicker(resolve("anymal_c", None, None, {})).warm_up()
 

@@ -166,7 +166,7 @@ def early_contact(
     out: np.ndarray,
 ) -> None:
     """:func:`sbip_wbc.reference.with_early_touchdowns` with the depth of
-    :func:`sbip.plane.sphere_depth` (the feet [4, 3] below the plane ``ground``), in one
+    :func:`sbip.model.plane.sphere_depth` (the feet [4, 3] below the plane ``ground``), in one
     call: ``latched`` is updated in place, the stance flags are written to ``out``."""
     a, b, c = ground[0], ground[1], ground[2]
     norm = math.sqrt(1.0 + a * a + b * b)

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from sbip.regress import RegressTarget
+from sbip.regress.offline import RegressTarget
 from sbip_wbc.node import WbcTicker
 
 

@@ -7,8 +7,8 @@ import pinocchio as pin
 import pytest
 from sbip_wbc.controller import WholeBodyController
 
-from sbip.config import resolve
-from sbip.robot_model import build_robot_model
+from sbip.config.layers import resolve
+from sbip.model.robot_model import build_robot_model
 
 ROBOTS = ["anymal_c", "solo12"]
 DT = 0.005

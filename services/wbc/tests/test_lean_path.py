@@ -17,9 +17,9 @@ from sbip_wbc.reference import (
     reference_at,
 )
 
-from sbip.config import resolve
-from sbip.messages import decode, encode, make_header
-from sbip.robot_model import build_robot_model
+from sbip.config.layers import resolve
+from sbip.model.robot_model import build_robot_model
+from sbip.runtime.messages import decode, encode, make_header
 
 
 def _trot_run(

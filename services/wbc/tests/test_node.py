@@ -12,10 +12,10 @@ import pytest
 from sbip_wbc.node import WbcTicker
 from sbip_wbc.reference import contact_flags_at, reference_at, with_early_touchdowns
 
-from sbip.bus import Bus, BusSettings, service_endpoint
-from sbip.config import resolve
-from sbip.messages import decode, encode, make_header
-from sbip.node import NS_PER_S, due_stamp, seconds_to_ns
+from sbip.config.layers import resolve
+from sbip.runtime.bus import Bus, BusSettings, service_endpoint
+from sbip.runtime.messages import decode, encode, make_header
+from sbip.runtime.node import NS_PER_S, due_stamp, seconds_to_ns
 from sbip.testing import ByStamp, free_port_block, sbip_cmd, stop_process
 
 NS = "wbc_test"

@@ -4,7 +4,7 @@ import numpy as np
 import pinocchio as pin
 from sbip_wbc.node import WbcTicker
 
-from sbip.config import resolve
+from sbip.config.layers import resolve
 
 
 def test_prediction_equals_planning_on_the_predicted_state():

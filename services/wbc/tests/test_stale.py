@@ -15,8 +15,8 @@ from sbip_wbc.stale import (
     input_mode,
 )
 
-from sbip.config import resolve
-from sbip.messages import make_header
+from sbip.config.layers import resolve
+from sbip.runtime.messages import make_header
 
 LIMITS = StaleLimits(plan_max_age=0.1, terrain_max_age=0.05, damp_after=0.5)
 MS = 1_000_000

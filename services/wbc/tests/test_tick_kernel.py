@@ -9,7 +9,7 @@ import pytest
 from sbip_wbc import tick_kernel as tk
 from sbip_wbc.controller import WholeBodyController
 
-from sbip.config import resolve
+from sbip.config.layers import resolve
 
 
 @pytest.fixture(scope="module")

@@ -10,7 +10,7 @@ directory, which ``--dir`` keeps between runs).
     .venv/bin/python services/wbc/tools/ab_rev.py 79e67f6 --chunks 10 --ticks 200
 
 ``--out FILE`` also writes the medians as JSON with the machine facts
-(``sbip.bench_context``) and the revision's full commit, for a document to quote.
+(``sbip.bench.context``) and the revision's full commit, for a document to quote.
 """
 
 from __future__ import annotations
@@ -60,7 +60,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--dir", help="where to write the revision's package (kept)")
     parser.add_argument("--out", metavar="FILE", help="also write the medians as JSON to FILE")
     args = parser.parse_args(argv)
-    from sbip.bench_context import RunContext
+    from sbip.bench.context import RunContext
 
     argv_shown = argv if argv is not None else sys.argv[1:]
     ctx = RunContext(" ".join(["python services/wbc/tools/ab_rev.py", *argv_shown]))
@@ -74,8 +74,8 @@ def main(argv: list[str] | None = None) -> int:
     import sbip_wbc.bench as new_bench
     import sbip_wbc_rev.bench as old_bench
 
-    from sbip.config import resolve
-    from sbip.robot_model import build_robot_model
+    from sbip.config.layers import resolve
+    from sbip.model.robot_model import build_robot_model
 
     # As `sbip bench wbc`: no early touchdowns (the bench's plant has no terrain).
     cfg = resolve("anymal_c", overrides={"wbc": {"early_contact_phase": 1.0}})

@@ -42,7 +42,7 @@ from typing import Any
 
 import numpy as np
 
-from sbip.plane import fit_plane, plane_normal  # the contact plane (22)
+from sbip.model.plane import fit_plane, plane_normal  # the contact plane (22)
 
 GRAVITY = 9.81  # [m/s^2] world z is up, gravity is -GRAVITY along z
 
@@ -325,7 +325,7 @@ class FootKinematics:
     """Foot sphere centres and velocities in the world frame, by Pinocchio.
 
     Args:
-        robot_model: ``sbip.robot_model.RobotModel``.
+        robot_model: ``sbip.model.robot_model.RobotModel``.
         center_offset: sphere centre in the foot frame [m]; a frame is added at it.
     """
 
@@ -406,7 +406,7 @@ class TerrainEstimator:
 
     Args:
         params: :class:`EstimatorParams`.
-        robot_model: ``sbip.robot_model.RobotModel`` (feet in config order).
+        robot_model: ``sbip.model.robot_model.RobotModel`` (feet in config order).
     """
 
     def __init__(self, params: EstimatorParams, robot_model: Any) -> None:

@@ -51,8 +51,8 @@ from planner_reference.trajectory import (
     step_height,
     yaw_of,
 )
-from sbip.plane import ground_under_spheres, plane_height, plane_normal
-from sbip.robot_model import build_robot_model
+from sbip.model.plane import ground_under_spheres, plane_height, plane_normal
+from sbip.model.robot_model import build_robot_model
 
 KINDS = ("soft", "rigid")
 _CHOICES = {
@@ -179,7 +179,7 @@ class MotionPlanner:
     """SBIP (soft) or LIP (rigid) motion planner (paper Section IV).
 
     Args:
-        cfg: resolved configuration (``sbip.config.resolve``).
+        cfg: resolved configuration (``sbip.config.layers.resolve``).
         kind: ``"soft"`` or ``"rigid"``; defaults to ``cfg["planner"]["kind"]``.
         robot_model: a prebuilt ``RobotModel`` (built from ``cfg["robot"]`` if None).
     """

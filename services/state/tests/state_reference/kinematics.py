@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from sbip.robot_model import RobotModel
+from sbip.model.robot_model import RobotModel
 from state_reference.core import FootMeasurements
 from state_reference.lie import cross, matrix_to_quat
 
