@@ -307,28 +307,15 @@ def test_ncon_view_aliases_mjdata_ncon_on_a_fresh_struct_every_time():
         assert int(view[0]) == data.ncon == 0
 
 
-def test_an_edit_of_any_kernel_module_drops_every_cached_kernel(tmp_path):
-    """numba checks a cached kernel against its own file only, and a caller's machine code
-    holds its callees': the package drops its whole cache when any of its modules changed
-    since (here on a copy: a module edited, then loaded again unchanged)."""
+def test_importing_the_package_stamps_its_cache_with_its_modules_digest():
+    """The package guards its own cache at import (``sbip.runtime.numba_cache``): the stamp
+    beside the cached kernels is the digest of every module of the package as it is now."""
     import sbip_sim.kernels as package
-    from sbip_sim.kernels import STAMP_NAME, drop_stale_cache, sources_digest
 
-    if package._CACHE_DIR is not None:  # done at import, for the package's own cache
-        here = Path(package.__file__).parent
-        assert (package._CACHE_DIR / STAMP_NAME).read_text() == sources_digest(here)
-    sources, cache = tmp_path / "kernels", tmp_path / "cache"
-    sources.mkdir()
-    cache.mkdir()
-    (sources / "callee.py").write_text("x = 1\n")
-    (sources / "caller.py").write_text("y = 2\n")
-    for name in ("caller.f-3.py311.nbi", "caller.f-3.py311.1.nbc", "callee.cpython-311.pyc"):
-        (cache / name).write_bytes(b"")
-    assert drop_stale_cache(sources, cache)  # no digest yet: dropped
-    assert sorted(p.name for p in cache.iterdir()) == ["callee.cpython-311.pyc", STAMP_NAME]
-    (cache / "caller.f-3.py311.nbi").write_bytes(b"")  # compiled again
-    assert not drop_stale_cache(sources, cache)  # unchanged sources: kept
-    assert (cache / "caller.f-3.py311.nbi").exists()
-    (sources / "callee.py").write_text("x = 3\n")  # the edit
-    assert drop_stale_cache(sources, cache)
-    assert not (cache / "caller.f-3.py311.nbi").exists()
+    from sbip.runtime.numba_cache import sources_digest
+
+    assert {p.name for p in package.kernel_sources()} >= {"implicit_solve.py", "table.py"}
+    if package._CACHE_DIR is None:
+        pytest.skip("numba's cache folder could not be located")
+    stamp = package._CACHE_DIR / package.STAMP_NAME
+    assert stamp.read_text() == sources_digest(package.kernel_sources())

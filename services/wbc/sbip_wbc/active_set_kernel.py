@@ -15,9 +15,8 @@ inner loop are compiled into it (``dense_kernel.inlined``): with the arrays comi
 arguments or from another function, LLVM cannot tell them apart and the loop ran 4-10 %
 slower (measured).
 
-numba's disk cache sees changes to the file of the function it compiles only: after
-changing this file, delete ``sbip_wbc/__pycache__/*.nb[ci]`` (the kernels that call it
-keep their cached code otherwise).
+numba's disk cache sees changes to the file of the function it compiles only; the
+package drops every cached kernel when any kernel module changed (``sbip_wbc/__init__``).
 """
 
 from __future__ import annotations

@@ -5,10 +5,10 @@ the minimum-norm least-squares solution from that QR, and a Gram-Schmidt QR of a
 columns. The sizes are small (tens of rows and columns): loops are deterministic (no BLAS
 threads, one summation order) and cost no call overhead.
 
-numba's disk cache sees changes to the file of the function it compiles only: the
+numba's disk cache sees changes to the file of the function it compiles only, and the
 kernels that call these (``active_set_kernel``, ``hqp_strategy_kernel``, ``hqp_kernel``)
-keep their cached code after an edit here, so delete ``sbip_wbc/__pycache__/*.nb[ci]``
-after changing this file.
+hold them: the package drops every cached kernel when any kernel module changed
+(``sbip_wbc/__init__``).
 """
 
 from __future__ import annotations

@@ -23,8 +23,8 @@ This module is the sweep over the levels (:func:`hqp_solve`): deferral, the rows
 down (35) and the shrinking free space (29)-(30). One level's reduction and strategies are
 in :mod:`sbip_wbc.hqp_strategy_kernel`, the QP solver in :mod:`sbip_wbc.active_set_kernel`,
 the loops of linear algebra in :mod:`sbip_wbc.dense_kernel`. numba's disk cache sees
-changes to this file only: after changing one of those, delete
-``sbip_wbc/__pycache__/*.nb[ci]``.
+changes to this file only, so the package drops every cached kernel when any kernel
+module changed (``sbip_wbc/__init__``).
 """
 
 from __future__ import annotations

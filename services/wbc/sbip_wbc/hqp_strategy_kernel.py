@@ -14,9 +14,8 @@ levels above it, and the strategies that solve it, exact shortcuts first.
 ``(status, z, iterations)`` (status of :mod:`sbip_wbc.active_set_kernel`), with the mode
 code ``M_*`` that names it in ``hqp.LevelSolution.mode``.
 
-numba's disk cache sees changes to the file of the function it compiles only: after
-changing this file, delete ``sbip_wbc/__pycache__/*.nb[ci]`` (``hqp_kernel`` keeps its
-cached code otherwise).
+numba's disk cache sees changes to the file of the function it compiles only; the
+package drops every cached kernel when any kernel module changed (``sbip_wbc/__init__``).
 """
 
 from __future__ import annotations

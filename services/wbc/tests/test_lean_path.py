@@ -214,3 +214,20 @@ def test_realtime_ticker_predicts_by_the_measured_latency_lockstep_by_none():
     assert rt.predict == pytest.approx(0.0042)
     lock = WbcTicker(resolve("anymal_c"))
     assert lock.latency is None and lock.predict == 0.0
+
+
+def test_importing_the_package_stamps_the_kernels_cache_with_their_digest():
+    """Kernels call kernels of other modules (hqp_kernel -> hqp_strategy_kernel ->
+    active_set_kernel -> dense_kernel): the package's import guards numba's cache with a
+    digest of every kernel module (``sbip.runtime.numba_cache``)."""
+    import sbip_wbc as package
+
+    from sbip.runtime.numba_cache import sources_digest
+
+    names = {p.name for p in package.kernel_sources()}
+    assert {"hqp_kernel.py", "hqp_strategy_kernel.py", "active_set_kernel.py"} <= names
+    assert "dense_kernel.py" in names and "node.py" not in names
+    if package._CACHE_DIR is None:
+        pytest.skip("numba's cache folder could not be located")
+    stamp = package._CACHE_DIR / package.STAMP_NAME
+    assert stamp.read_text() == sources_digest(package.kernel_sources())

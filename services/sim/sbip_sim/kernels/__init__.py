@@ -22,62 +22,25 @@ The functions are cached on disk (``cache=True``). numba checks a cached functio
 against a hash of its own file only, not of the files its callees live in (machine code
 of a caller holds its callees'); so importing the package drops the package's cached
 kernels whenever any of its modules changed since they were cached
-(``drop_stale_cache``), and an edit of any module recompiles them all.
+(``sbip.runtime.numba_cache``), and an edit of any module recompiles them all.
 """
 
 from __future__ import annotations
 
-import hashlib
 import time
 from pathlib import Path
+
+from sbip.runtime.numba_cache import guard_kernel_cache
 
 STAMP_NAME = "sbip_sim_kernels.sources"  # in the cache directory: the sources' digest
 
 
-def sources_digest(folder: Path) -> str:
-    """SHA-256 over the names and contents of the modules in ``folder``."""
-    digest = hashlib.sha256()
-    for path in sorted(folder.glob("*.py")):
-        digest.update(path.name.encode() + b"\0" + path.read_bytes() + b"\0")
-    return digest.hexdigest()
+def kernel_sources() -> list[Path]:
+    """The package's modules: every one holds kernels or what they call."""
+    return sorted(Path(__file__).parent.glob("*.py"))
 
 
-def drop_stale_cache(folder: Path, cache_dir: Path) -> bool:
-    """Delete numba's cache files in ``cache_dir`` unless they were made from the
-    modules of ``folder`` as they are now; True if the cache was stale.
-
-    The digest of the sources is kept in ``cache_dir``; a cache that cannot be written
-    (a read-only install, never edited) is left as it is.
-    """
-    digest = sources_digest(folder)
-    stamp = cache_dir / STAMP_NAME
-    try:
-        if stamp.read_text() == digest:
-            return False
-    except OSError:
-        pass
-    try:
-        for path in [*cache_dir.glob("*.nbi"), *cache_dir.glob("*.nbc")]:
-            path.unlink()
-        stamp.write_text(digest)
-    except OSError:
-        pass
-    return True
-
-
-def _numba_cache_dir() -> Path | None:
-    """Where numba caches this package's functions (numba's own choice), or None."""
-    try:
-        from numba.core.caching import FunctionCache
-
-        return Path(FunctionCache(sources_digest).cache_path)
-    except Exception:  # no numba (the reference runs) or another caching layout
-        return None
-
-
-_CACHE_DIR = _numba_cache_dir()
-if _CACHE_DIR is not None:
-    drop_stale_cache(Path(__file__).parent, _CACHE_DIR)
+_CACHE_DIR = guard_kernel_cache(kernel_sources, kernel_sources(), STAMP_NAME)
 
 
 def warm_up() -> float:
