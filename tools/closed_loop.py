@@ -21,7 +21,8 @@ import time
 from typing import Any, NamedTuple
 
 import numpy as np
-from sbip_estimator.core import EstimatorParams, TerrainEstimator, contact_at
+from sbip_estimator.core import TerrainEstimator, contact_at
+from sbip_estimator.params import EstimatorParams
 from sbip_planner.planner import MotionPlanner
 from sbip_sim.emulator import Emulator
 from sbip_wbc.node import WbcTicker

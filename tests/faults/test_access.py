@@ -89,6 +89,14 @@ class Rogue:
     stop: threading.Event = field(default_factory=threading.Event)
 
     def start(self) -> None:
+        # The rogues open before the stack listens. Zenoh retries a connect after 1, 2, 4 s
+        # by default, and a rogue that missed the stack's start-up by a retry then
+        # connected after the run had ended (heard nothing: the positive control failed
+        # now and then). Retrying every 50-200 ms makes each rogue join at the start.
+        self.config.insert_json5(
+            "connect/retry",
+            json.dumps({"period_init_ms": 50, "period_max_ms": 200, "period_increase_factor": 2}),
+        )
         self.session = zenoh.open(self.config)
         self.cmd = self.session.declare_publisher(f"{NS}/robot/command")
         self.fake = self.session.declare_publisher(f"{NS}/robot/state")
