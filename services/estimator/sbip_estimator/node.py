@@ -19,16 +19,10 @@ from sbip.cli.args import config_from_args, service_args
 from sbip.model.robot_model import build_robot_model
 from sbip.runtime.node import NS_PER_S, ServiceNode, all_finite, setup_logging
 from sbip.runtime.tick_result import Rejection, TickResult, apply_to_node
-from sbip.runtime.tick_result import log_rejections as _log_rejections
 from sbip_estimator.core import TerrainEstimator, contact_at
 from sbip_estimator.params import EstimatorParams
 
 log = logging.getLogger("sbip")
-
-
-def log_rejections(result: TickResult) -> dict[str, dict]:
-    """``sbip.runtime.tick_result.log_rejections`` as the estimator's (``sbip regress``)."""
-    return _log_rejections("estimator", result)
 
 
 class EstimatorTick:

@@ -11,7 +11,8 @@ from __future__ import annotations
 from typing import Any
 
 from sbip.regress.offline import RegressTarget
-from sbip_estimator.node import EstimatorTick, log_rejections
+from sbip.runtime.tick_result import log_rejections
+from sbip_estimator.node import EstimatorTick
 
 
 def regress_target(cfg: dict[str, Any]) -> RegressTarget:
@@ -20,5 +21,5 @@ def regress_target(cfg: dict[str, Any]) -> RegressTarget:
     return RegressTarget.from_manifest(
         "estimator",
         cfg,
-        lambda t_ns, state, inputs: log_rejections(tick.tick(t_ns, state, inputs)),
+        lambda t_ns, state, inputs: log_rejections("estimator", tick.tick(t_ns, state, inputs)),
     )

@@ -25,16 +25,10 @@ from sbip.model.robot_model import build_robot_model
 from sbip.runtime.messages import MessageError, decode
 from sbip.runtime.node import NS_PER_S, ServiceNode, all_finite, setup_logging
 from sbip.runtime.tick_result import Rejection, TickResult, apply_to_node
-from sbip.runtime.tick_result import log_rejections as _log_rejections
 from sbip_planner.command import command_profile
 from sbip_planner.planner import MotionPlanner
 
 log = logging.getLogger("sbip")
-
-
-def log_rejections(result: TickResult) -> dict[str, dict]:
-    """``sbip.runtime.tick_result.log_rejections`` as the planner's (``sbip regress``)."""
-    return _log_rejections("planner", result)
 
 
 class PlannerTick:
@@ -111,10 +105,9 @@ class PlannerTick:
 
     def _fallback(self, reason: str, t_s: float, state: dict, cmd: np.ndarray) -> TickResult:
         """The state is rejected; the last good plan (or a standing one) goes out."""
-        result = self._rejected("robot/state", reason, {})
         if self.last is None:
             self.last = standing_plan(self.core, t_s, state["q"], cmd)
-        return TickResult({"planner/plan": self.last}, result.rejections, result.note)
+        return self._rejected("robot/state", reason, {"planner/plan": self.last})
 
 
 def standing_plan(planner: MotionPlanner, t_s: float, q: np.ndarray, cmd: np.ndarray) -> dict:

@@ -12,7 +12,8 @@ from __future__ import annotations
 from typing import Any
 
 from sbip.regress.offline import RegressTarget
-from sbip_planner.node import PlannerTick, log_rejections
+from sbip.runtime.tick_result import log_rejections
+from sbip_planner.node import PlannerTick
 
 
 def regress_target(cfg: dict[str, Any]) -> RegressTarget:
@@ -21,7 +22,7 @@ def regress_target(cfg: dict[str, Any]) -> RegressTarget:
     return RegressTarget.from_manifest(
         "planner",
         cfg,
-        lambda t_ns, state, inputs: log_rejections(planner.tick(t_ns, state, inputs)),
-        feed=lambda key, payload: log_rejections(planner.cmd_vel(key, payload)),
+        lambda t_ns, state, inputs: log_rejections("planner", planner.tick(t_ns, state, inputs)),
+        feed=lambda key, payload: log_rejections("planner", planner.cmd_vel(key, payload)),
         async_inputs=("operator/cmd_vel",),
     )

@@ -23,7 +23,6 @@ from sbip.cli.args import config_from_args, service_args
 from sbip.model.robot_model import build_robot_model
 from sbip.runtime.node import NS_PER_S, ServiceNode, all_finite, setup_logging
 from sbip.runtime.tick_result import Rejection, TickResult, apply_to_node
-from sbip.runtime.tick_result import log_rejections as _log_rejections
 from sbip_state.core import GRAVITY, ContactEKF, Estimate, StateParams
 from sbip_state.kernels import quat_to_matrix
 from sbip_state.kinematics import LegKinematics
@@ -51,11 +50,6 @@ def estimate_fields(est: Estimate) -> dict[str, Any]:
         "normal_force": est.normal_force,
         "penetration": est.penetration,
     }
-
-
-def log_rejections(result: TickResult) -> dict[str, dict]:
-    """``sbip.runtime.tick_result.log_rejections`` as the state's (``sbip regress``)."""
-    return _log_rejections("state", result)
 
 
 class StateTick:

@@ -7,12 +7,15 @@ from __future__ import annotations
 from typing import Any
 
 from sbip.regress.offline import RegressTarget
-from sbip_state.node import StateTick, log_rejections
+from sbip.runtime.tick_result import log_rejections
+from sbip_state.node import StateTick
 
 
 def regress_target(cfg: dict[str, Any]) -> RegressTarget:
     """A fresh state estimator (as at the start of a run) for ``cfg``."""
     tick = StateTick(cfg)
     return RegressTarget.from_manifest(
-        "state", cfg, lambda t_ns, state, inputs: log_rejections(tick.tick(t_ns, state, inputs))
+        "state",
+        cfg,
+        lambda t_ns, state, inputs: log_rejections("state", tick.tick(t_ns, state, inputs)),
     )
