@@ -3,10 +3,12 @@ experiment through the CLI with real stacks."""
 
 import csv
 import math
+from pathlib import Path
 
 import pytest
 
 from sbip.experiments.definitions import plan_runs
+from sbip.experiments.runs import failure_reason
 from sbip.experiments.summary import strongest, summarise
 from sbip.experiments.tables import markdown_table, relative_text
 from sbip.recording.mcap_io import recorded_config
@@ -156,6 +158,30 @@ def test_no_relative_change_against_a_baseline_that_fell():
     assert relative_text(by["SC+SP"], by["RC+RP"], "h_rmse") == "-91 % vs RC+RP"
 
 
+def service_log_tails(logs: Path, lines: int = 15) -> str:
+    """The last lines of every service log under ``logs`` (why a run failed, in the
+    assertion message: CI keeps no temporary files)."""
+    tails = []
+    for log in sorted(logs.glob("*/*.log")):
+        tail = log.read_text(errors="replace").splitlines()[-lines:]
+        tails.append(f"\n--- {log.relative_to(logs)}\n" + "\n".join(tail))
+    return "".join(tails)
+
+
+def test_a_failed_runs_reason_is_sbip_ups_list_of_failures():
+    stderr = (
+        "sbip up: wbc died (exit 1): ValueError: boom\n"
+        "sbip up: failed: wbc (exit 1), recorder (exit 4: lockstep gap)\n"
+        "sbip up: service logs in /tmp/x/logs/run\n"
+    )
+    assert failure_reason(stderr) == (
+        "sbip up: failed: wbc (exit 1), recorder (exit 4: lockstep gap) "
+        "(service logs in /tmp/x/logs/run)"
+    )
+    assert failure_reason("Traceback\nKeyError: 'x'\n") == "KeyError: 'x'"
+    assert failure_reason("") == ""
+
+
 def test_an_ablation_experiment_runs_its_subset_with_its_config(tmp_path):
     """table3, RC+RP only, 1 s runs, with RP planning on the stance feet: four real stacks."""
     ablation = tmp_path / "rp_stance_feet.toml"
@@ -163,7 +189,7 @@ def test_an_ablation_experiment_runs_its_subset_with_its_config(tmp_path):
     out = tmp_path / "out"
     args = ("experiment", "table3", "--runs", "1", "--duration", "1", "--out", str(out))
     res = run_sbip(*args, "--combos", "RC+RP", "--config", str(ablation), "--jobs", "2")
-    assert res.returncode == 0, res.stdout + res.stderr
+    assert res.returncode == 0, res.stdout + res.stderr + service_log_tails(out / "logs")
     rows = list(csv.DictReader((out / "runs.csv").open()))
     assert len(rows) == 4 and {r["combo"] for r in rows} == {"RC+RP"}
     assert all(r["exit"] == "0" for r in rows)

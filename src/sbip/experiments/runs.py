@@ -103,7 +103,7 @@ def run_one(
     row.pop("extra")
     row.update(score(mcap))
     if proc.returncode != 0:
-        row["error"] = (row.get("error", "") + " " + proc.stderr[-500:]).strip()
+        row["error"] = (row.get("error", "") + " " + proc.stderr[-2000:]).strip()
     return row
 
 
@@ -134,15 +134,27 @@ def run_local(
             yield fut.result()
 
 
+def failure_reason(error: str) -> str:
+    """The line of a failed run's stderr that says why: ``sbip up``'s list of failures (its
+    last line only points at the logs), else the last line."""
+    lines = [ln.strip() for ln in error.strip().splitlines() if ln.strip()]
+    said = [ln for ln in lines if ln.startswith("sbip up: failed:")]
+    reason = said[-1] if said else (lines[-1] if lines else "")
+    logs = [ln for ln in lines if ln.startswith("sbip up: service logs in ")]
+    if said and logs:
+        reason += f" ({logs[-1].removeprefix('sbip up: ')})"
+    return reason[:400]
+
+
 def report_failed(rows: list[dict[str, Any]]) -> int:
     """List the runs that failed (exit, unreadable or truncated recording) on stderr; the
     exit code of the experiment: 1 if any did."""
     failed = [r for r in rows if not is_valid(r)]
     for r in failed:
-        reason = (r.get("error") or "").strip().splitlines()
+        reason = failure_reason(r.get("error") or "")
         print(
             f"sbip experiment: FAILED {r['name']} (exit {r['exit']})"
-            + (f": {reason[-1][:200]}" if reason else ""),
+            + (f": {reason}" if reason else ""),
             file=sys.stderr,
         )
     if failed:
