@@ -241,10 +241,15 @@ class WbcTicker:
 
     def _terrain_inputs(self, terrain: dict | None) -> tuple:
         """(kp, kd, normal): the estimate's with ``wbc.terrain_source = "estimate"``, else
-        the configured terrain's and the estimated (or a flat) normal."""
+        the configured terrain's (``"config"``) or the WBC's own contact model's
+        (``"fixed"``: ``wbc.contact_kp``, ``wbc.contact_kd``) and the estimated (or a flat)
+        normal."""
         if terrain is not None and self.source == "estimate":
             return terrain["kp_est"], terrain["kd_est"], terrain["normal"]
-        kp, kd = self.cfg["terrain"]["kp"], self.cfg["terrain"]["kd"]
+        if self.source == "fixed":
+            kp, kd = self.cfg["wbc"]["contact_kp"], self.cfg["wbc"]["contact_kd"]
+        else:
+            kp, kd = self.cfg["terrain"]["kp"], self.cfg["terrain"]["kd"]
         normal = terrain["normal"] if terrain is not None else np.array([0.0, 0.0, 1.0])
         return kp, kd, normal
 

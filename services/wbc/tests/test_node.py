@@ -104,6 +104,34 @@ def test_ticker_stands_before_a_plan_and_keeps_the_last_command_on_failure():
     assert np.all(np.isfinite(t0))
 
 
+def _soft_ticks(overrides: dict, n: int = 6) -> np.ndarray:
+    """The soft WBC's torques over ``n`` standing ticks of a sinking ANYmal C, stacked."""
+    cfg = resolve("anymal_c", overrides=overrides)
+    ticker = WbcTicker(cfg)
+    q, v = ticker.robot.q_standing.copy(), np.zeros(18)
+    v[2] = -0.05  # sinking: the soft task's kp, kd shape the forces
+    terrain = terrain_msg(0, 123.0, 4.0)  # an estimate neither source below may use
+    taus = []
+    for i in range(n):
+        q[2] -= 0.05 * 0.005
+        state = {"robot": "anymal_c", "q": q.copy(), "v": v}
+        taus.append(ticker.tick(i * 5_000_000, state, None, terrain)["tau"].copy())
+        assert ticker.last.found
+    return np.array(taus)
+
+
+def test_a_fixed_contact_model_replaces_the_terrains_kp_kd():
+    """terrain_source = "fixed" (the authors' public configuration: the WBC's own kp, kd)
+    gives the commands of "config" on a terrain with those kp, kd, not the terrain's."""
+    fixed = _soft_ticks(
+        {"wbc": {"terrain_source": "fixed", "contact_kp": 1500.0, "contact_kd": 300.0}}
+    )
+    same = _soft_ticks({"terrain": {"kp": 1500.0, "kd": 300.0}})
+    np.testing.assert_array_equal(fixed, same)
+    terrains = _soft_ticks({})  # [terrain] of anymal_c's default: other kp, kd
+    assert np.abs(fixed - terrains).max() > 1e-3
+
+
 def terrain_msg(stamp_ns: int, kp: float, kd: float) -> dict:
     return {
         "header": make_header("terrain_estimate", stamp_ns, stamp_ns // 5_000_000),

@@ -160,10 +160,10 @@ class Wbc(Section, kw_only=True):
 
     kind: Annotated[Literal["soft", "rigid"], doc("soft (SC) | rigid (RC)")] = "soft"
     terrain_source: Annotated[
-        Literal["config", "estimate"],
+        Literal["config", "estimate", "fixed"],
         doc(
-            "kp, kd of the soft contact task: [terrain] (config, the paper: known terrain) or "
-            "the estimator's online estimate (estimate)"
+            "kp, kd of the soft contact task: [terrain] (config, the paper: known terrain), "
+            "the estimator's online estimate (estimate) or contact_kp, contact_kd (fixed)"
         ),
     ] = "config"
     state_prediction: Annotated[
@@ -214,6 +214,10 @@ class Wbc(Section, kw_only=True):
         Pos, doc("[s] either input this old (or stamped this far ahead): joint damping")
     ] = 0.75
     # Robot-specific (every robot file sets them).
+    contact_kp: Annotated[Pos, doc("[N/m] kp of the soft contact task with terrain_source = fixed")]
+    contact_kd: Annotated[
+        NonNeg, doc("[N s/m] kd of the soft contact task with terrain_source = fixed")
+    ]
     base_linear_kp: Annotated[NonNeg, doc("[1/s^2]")]
     base_linear_kd: Annotated[NonNeg, doc("[1/s]")]
     base_angular_kp: Annotated[NonNeg, doc("[1/s^2]")]
