@@ -95,6 +95,10 @@ class WholeBodyController(NumpyStep, CompiledStep):
         # Desired-penetration history (56)-(57): delta_{d,k-1}, delta_{d,k-2} per foot.
         self.delta_prev1 = np.zeros(4)
         self.delta_prev2 = np.zeros(4)
+        # What a reset foot's history becomes (wbc.history_init: zero, or the node writes
+        # the measured depth and its rate before each step).
+        self.history_seed1 = np.zeros(4)
+        self.history_seed2 = np.zeros(4)
         self._prev_contact = np.zeros(4, dtype=bool)
         self.last_tau = np.zeros(self.nj)
         self._allocate_buffers()

@@ -97,11 +97,12 @@ def step_reference(
 
 
 def _reset_history(wbc: WholeBodyController, contact: np.ndarray) -> None:
-    """Touchdown resets the history (paper: the penetration starts from zero)."""
+    """Touchdown resets the history (paper: the penetration starts from zero; to the
+    seeds, which are zero unless ``wbc.history_init = "measured"``)."""
     touchdown = contact & ~wbc._prev_contact
     reset = touchdown | ~contact
-    wbc.delta_prev1[reset] = 0.0
-    wbc.delta_prev2[reset] = 0.0
+    wbc.delta_prev1[reset] = wbc.history_seed1[reset]
+    wbc.delta_prev2[reset] = wbc.history_seed2[reset]
     wbc._prev_contact[:] = contact
 
 

@@ -48,6 +48,7 @@ from sbip_wbc.reference import (
     PlanCursor,
     contact_flags_at,
     force_scale,
+    measured_history,
     phase_at,
     reference_at,
     with_early_touchdowns,
@@ -95,6 +96,7 @@ class WbcTicker:
         self.fade = float(cfg["wbc"]["force_fade_time"])
         self.swing = float(cfg["gait"]["swing_duration"])
         self.source = cfg["wbc"]["terrain_source"]
+        self.measured_history = cfg["wbc"]["history_init"] == "measured"
         # Early touchdowns, judged against the undeformed ground: the plane under the feet at
         # the first tick (a run starts with the feet resting on the ground, unloaded).
         self.early_phase = float(cfg["wbc"]["early_contact_phase"])
@@ -194,11 +196,26 @@ class WbcTicker:
         if self.ground is None:
             self.ground = ground_under_spheres(self.wbc.foot_positions(q), self.foot_radius)
         ref, contact, scale, terms = self._motion(q, v, plan, t, hold)
+        if self.measured_history:
+            if not terms:
+                self.wbc.model_terms(q, v)
+                terms = True
+            self._seed_history(v)
         kp, kd, normal = self._terrain_inputs(terrain)
         out = self.wbc.step(
             q, v, ref, contact, normal, kp, kd, self.dt, normal_force_scale=scale, terms_ready=terms
         )
         return self._finish(out, t)
+
+    def _seed_history(self, v: np.ndarray) -> None:
+        """The history seeds of feet touching down from the model terms of this tick's
+        (q, v) (:func:`sbip_wbc.reference.measured_history`)."""
+        w = self.wbc
+        velocities = (w._J.reshape(12, self.nv) @ v).reshape(4, 3)
+        measured_history(
+            self.ground, w._p, velocities, self.foot_radius, self.dt, w.history_seed1,
+            w.history_seed2,
+        )  # fmt: skip
 
     def _predicted(self, q: np.ndarray, v: np.ndarray, t: float) -> tuple:
         """Latency compensation: the command acts ``predict`` seconds after the state was
@@ -299,6 +316,9 @@ class WbcTicker:
                     self.early_depth,
                 )
             scale = force_scale(plan, t, contact, self.fade, self.swing)
+        if self.measured_history:
+            self.wbc.model_terms(q, v)
+            self._seed_history(v)
         kp, kd, normal = self._terrain_inputs(terrain)
         out = step_reference(
             self.wbc, q, v, ref, contact, normal, kp, kd, self.dt, normal_force_scale=scale

@@ -10,6 +10,7 @@ the sample at or before ``t`` (contact switches are instantaneous in the gait).
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -216,3 +217,26 @@ class PlanCursor:
         until = (1.0 - phase) * swing_duration
         s = min(since, until) / fade_time if self._walking else 1.0
         return np.where(contact, min(max(s, 0.0), 1.0), 0.0)
+
+
+def measured_history(
+    ground: np.ndarray,
+    feet: np.ndarray,
+    foot_velocities: np.ndarray,
+    radius: float,
+    dt: float,
+    seed1: np.ndarray,
+    seed2: np.ndarray,
+) -> None:
+    """The desired-penetration history (56)-(57) a foot touching down starts from, as
+    measured (``wbc.history_init = "measured"``), written to ``seed1`` (delta_{k-1}) and
+    ``seed2`` (delta_{k-2}) [4]: delta_{k-1} is the depth of its sphere below the undeformed
+    ground ``ground`` (a, b, c of z = a x + b y + c; 0 above it), delta_{k-2} that depth
+    one tick earlier had it sunk at its current rate -n'v. So (56) starts at the foot's
+    measured sinking rate, not at rest (the paper's zero history)."""
+    a, b, c = ground
+    norm = math.sqrt(1.0 + a * a + b * b)
+    n = np.array([-a, -b, 1.0]) / norm
+    above = (feet[:, 2] - a * feet[:, 0] - b * feet[:, 1] - c) / norm
+    np.maximum(radius - above, 0.0, out=seed1)
+    np.subtract(seed1, -dt * (foot_velocities @ n), out=seed2)

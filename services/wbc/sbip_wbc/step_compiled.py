@@ -54,6 +54,8 @@ class CompiledStep:
     hqp: HierarchicalQP
     delta_prev1: np.ndarray
     delta_prev2: np.ndarray
+    history_seed1: np.ndarray
+    history_seed2: np.ndarray
     last_tau: np.ndarray
 
     def _step_compiled(
@@ -87,7 +89,8 @@ class CompiledStep:
         R = data.oMi[1].rotation
         if not _tk.prepare(
             q, v, self._kp4, self._kd4, self._normals, contact, self._prev_contact,
-            self.delta_prev1, self.delta_prev2, R, _c64(ref.base_orientation), self._N,
+            self.delta_prev1, self.delta_prev2, self.history_seed1, self.history_seed2, R,
+            _c64(ref.base_orientation), self._N,
             self._H, self._L, self._E,
         ):  # fmt: skip
             return self._failure(nc)

@@ -36,6 +36,8 @@ class NumpyStep:
     data: Any
     delta_prev1: np.ndarray
     delta_prev2: np.ndarray
+    history_seed1: np.ndarray
+    history_seed2: np.ndarray
     last_tau: np.ndarray
 
     def _step_numpy(
@@ -66,10 +68,11 @@ class NumpyStep:
         ):
             return self._failure(nc)
 
-        # Touchdown resets the history (paper: the penetration starts from zero).
+        # Touchdown resets the history (paper: the penetration starts from zero; the
+        # seeds are zero unless wbc.history_init = "measured").
         reset = ~contact | (contact & ~self._prev_contact)
-        self.delta_prev1[reset] = 0.0
-        self.delta_prev2[reset] = 0.0
+        self.delta_prev1[reset] = self.history_seed1[reset]
+        self.delta_prev2[reset] = self.history_seed2[reset]
         self._prev_contact[:] = contact
 
         if not terms_ready:

@@ -42,6 +42,8 @@ def prepare(
     prev_contact: np.ndarray,
     d1: np.ndarray,
     d2: np.ndarray,
+    s1: np.ndarray,
+    s2: np.ndarray,
     R: np.ndarray,
     quat_des: np.ndarray,
     N: np.ndarray,
@@ -50,7 +52,7 @@ def prepare(
     E: np.ndarray,
 ) -> bool:
     """Check the inputs (False: a non-finite one, nothing else done); reset the history
-    of the swing feet and of those touching down; write the unit normal ``N``, heading
+    of the swing feet and of those touching down to the seeds ``s1``, ``s2``; write the unit normal ``N``, heading
     ``Hd`` (the base x axis projected on the plane; any tangent where it is along the
     normal) and lateral ``Ld = N x Hd`` of each foot's plane (``normals`` [4, 3]); write
     ``E = R_des R'`` with ``R_des`` the rotation of the quaternion ``quat_des`` (x y z w,
@@ -59,8 +61,8 @@ def prepare(
         return False
     for f in range(4):
         if (not contact[f]) or (not prev_contact[f]):
-            d1[f] = 0.0
-            d2[f] = 0.0
+            d1[f] = s1[f]
+            d2[f] = s2[f]
         prev_contact[f] = contact[f]
     ax, ay, az = R[0, 0], R[1, 0], R[2, 0]
     for f in range(4):

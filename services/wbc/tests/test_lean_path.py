@@ -31,17 +31,20 @@ def _trot_run(
     tight=False,
     terrain: str | None = None,
     regularization: str = "null",
+    history: str = "zero",
 ):
     """Lean and reference tickers side by side on a scripted trot of the controller's own
     model (the plant follows the lean ticker; both see the same states). ``tight``: the
     reference's piqp tolerances 1000x tighter than the defaults; ``terrain``: the preset
     whose kp, kd the WBC takes (default: the robot's); ``regularization``: sigma of (32)
-    on the null space only or on the whole reduced Hessian ("full")."""
+    on the null space only or on the whole reduced Hessian ("full"); ``history``: the
+    touchdown history (wbc.history_init)."""
     over = {
         "kind": kind,
         "early_contact_phase": early,
         "qp_backend": backend,
         "regularization": regularization,
+        "history_init": history,
     }
     cfg = resolve(robot_name, terrain, overrides={"wbc": over})
     robot = build_robot_model(cfg["robot"])
@@ -66,29 +69,43 @@ def _trot_run(
 
 
 @pytest.mark.parametrize(
-    ("robot_name", "kind", "early"),
-    [("anymal_c", "soft", 0.5), ("anymal_c", "rigid", 1.0), ("solo12", "soft", 0.5)],
+    ("robot_name", "kind", "early", "history"),
+    [
+        ("anymal_c", "soft", 0.5, "zero"),
+        ("anymal_c", "rigid", 1.0, "zero"),
+        ("solo12", "soft", 0.5, "zero"),
+        ("solo12", "soft", 0.5, "measured"),
+    ],
 )
-def test_lean_tick_equals_the_reference_bit_for_bit(robot_name, kind, early):
-    for lean, ref, a, b in _trot_run(robot_name, kind, 120, early):
+def test_lean_tick_equals_the_reference_bit_for_bit(robot_name, kind, early, history):
+    seeded = 0
+    for lean, ref, a, b in _trot_run(robot_name, kind, 120, early, history=history):
+        seeded += bool(lean.wbc.history_seed2.any())
         assert a["tau"].tobytes() == b["tau"].tobytes()
         for field in ("v_dot", "f_c", "delta_d", "level_residuals"):
             assert getattr(lean.last, field).tobytes() == getattr(ref.last, field).tobytes()
         assert [lv.mode for lv in lean.last.levels] == [lv.mode for lv in ref.last.levels]
         assert (lean.early == ref.early).all()
+    assert (seeded > 0) == (history == "measured")  # the seeds were live
 
 
 @pytest.mark.parametrize(
-    ("robot_name", "kind", "early"),
-    [("anymal_c", "soft", 0.5), ("anymal_c", "rigid", 1.0), ("solo12", "soft", 0.5)],
+    ("robot_name", "kind", "early", "history"),
+    [
+        ("anymal_c", "soft", 0.5, "zero"),
+        ("anymal_c", "rigid", 1.0, "zero"),
+        ("solo12", "soft", 0.5, "zero"),
+        ("anymal_c", "soft", 0.5, "measured"),
+    ],
 )
-def test_compiled_tick_agrees_with_the_reference(robot_name, kind, early):
+def test_compiled_tick_agrees_with_the_reference(robot_name, kind, early, history):
     """Compiled HQP against the reference with tight piqp tolerances, 120 closed-loop trot
     ticks. Levels 1-4 reach the same residuals or smaller ones (piqp stops a little short
     of each level's optimum); level 5 (energy and force norms) then moves with the last
     ~1e-9 of room the carried rows leave, and the torques agree to piqp's accuracy."""
     rel = []
-    for lean, ref, a, b in _trot_run(robot_name, kind, 120, early, "compiled", tight=True):
+    runs = _trot_run(robot_name, kind, 120, early, "compiled", tight=True, history=history)
+    for lean, ref, a, b in runs:
         assert lean.last.found and ref.last.found
         assert (lean.early == ref.early).all()
         ra, rb = lean.last.level_residuals, ref.last.level_residuals

@@ -10,9 +10,15 @@ import numpy as np
 import pinocchio as pin
 import pytest
 from sbip_wbc.node import WbcTicker
-from sbip_wbc.reference import contact_flags_at, reference_at, with_early_touchdowns
+from sbip_wbc.reference import (
+    contact_flags_at,
+    measured_history,
+    reference_at,
+    with_early_touchdowns,
+)
 
 from sbip.config.layers import resolve
+from sbip.model.plane import sphere_depth
 from sbip.runtime.bus import Bus, BusSettings, service_endpoint
 from sbip.runtime.messages import decode, encode, make_header
 from sbip.runtime.node import NS_PER_S, due_stamp, seconds_to_ns
@@ -104,16 +110,17 @@ def test_ticker_stands_before_a_plan_and_keeps_the_last_command_on_failure():
     assert np.all(np.isfinite(t0))
 
 
-def _soft_ticks(overrides: dict, n: int = 6) -> np.ndarray:
-    """The soft WBC's torques over ``n`` standing ticks of a sinking ANYmal C, stacked."""
+def _soft_ticks(overrides: dict, n: int = 6, sink: float = 0.05) -> np.ndarray:
+    """The soft WBC's torques over ``n`` standing ticks of an ANYmal C sinking at ``sink``
+    [m/s] from its first tick, stacked."""
     cfg = resolve("anymal_c", overrides=overrides)
     ticker = WbcTicker(cfg)
     q, v = ticker.robot.q_standing.copy(), np.zeros(18)
-    v[2] = -0.05  # sinking: the soft task's kp, kd shape the forces
+    v[2] = -sink  # sinking: the soft task's kp, kd shape the forces
     terrain = terrain_msg(0, 123.0, 4.0)  # an estimate neither source below may use
     taus = []
     for i in range(n):
-        q[2] -= 0.05 * 0.005
+        q[2] -= sink * 0.005
         state = {"robot": "anymal_c", "q": q.copy(), "v": v}
         taus.append(ticker.tick(i * 5_000_000, state, None, terrain)["tau"].copy())
         assert ticker.last.found
@@ -130,6 +137,30 @@ def test_a_fixed_contact_model_replaces_the_terrains_kp_kd():
     np.testing.assert_array_equal(fixed, same)
     terrains = _soft_ticks({})  # [terrain] of anymal_c's default: other kp, kd
     assert np.abs(fixed - terrains).max() > 1e-3
+
+
+def test_the_measured_history_is_a_feet_depth_and_its_rate():
+    """(56)-(57) seeded as measured: delta_{k-1} the sphere's depth below the plane (0 above
+    it), (delta_{k-1} - delta_{k-2}) / dt its sinking rate -n'v, on a tilted plane."""
+    ground = np.array([0.1, -0.05, 0.02])  # z = 0.1 x - 0.05 y + 0.02
+    feet = np.array([[0.3, 0.2, 0.0], [0.3, -0.2, 0.1], [-0.3, 0.2, 0.05], [-0.3, -0.2, 0.0]])
+    vel = np.array([[0.0, 0.0, -1.0], [0.2, 0.0, 0.3], [0.0, 0.0, 0.0], [0.5, -0.5, -0.2]])
+    s1, s2 = np.empty(4), np.empty(4)
+    measured_history(ground, feet, vel, 0.03, 0.005, s1, s2)
+    np.testing.assert_allclose(s1, np.maximum(sphere_depth(ground, feet, 0.03), 0.0))
+    assert s1[1] == 0.0 and s1[0] > 0.0  # above the plane / in it
+    n = np.array([-0.1, 0.05, 1.0]) / np.sqrt(1 + 0.01 + 0.0025)
+    np.testing.assert_allclose((s1 - s2) / 0.005, -(vel @ n), rtol=1e-12)
+
+
+def test_a_measured_history_changes_only_what_a_moving_foot_touches_down_with():
+    """At rest on the start plane the seeds are zero: the commands of the zero history; a
+    sinking stance (the robot moving down from its first tick) gets other forces."""
+    measured = {"wbc": {"history_init": "measured"}}
+    np.testing.assert_allclose(
+        _soft_ticks(measured, sink=0.0), _soft_ticks({}, sink=0.0), rtol=0, atol=1e-9
+    )
+    assert np.abs(_soft_ticks(measured) - _soft_ticks({})).max() > 1e-3
 
 
 def terrain_msg(stamp_ns: int, kp: float, kd: float) -> dict:

@@ -19,11 +19,12 @@ def wbc() -> WholeBodyController:
     return w
 
 
-def _prepare(w, q, v, normals, contact, prev, d1, d2, quat, kp=1e4, kd=1e2):
+def _prepare(w, q, v, normals, contact, prev, d1, d2, quat, kp=1e4, kd=1e2, seeds=None):
     N, H, L, E = np.zeros((4, 3)), np.zeros((4, 3)), np.zeros((4, 3)), np.zeros((3, 3))
     R = pin.Quaternion(q[3:7]).toRotationMatrix()
     kp4, kd4 = np.full(4, kp), np.full(4, kd)
-    ok = tk.prepare(q, v, kp4, kd4, normals, contact, prev, d1, d2, R, quat, N, H, L, E)
+    s1, s2 = seeds if seeds is not None else (np.zeros(4), np.zeros(4))
+    ok = tk.prepare(q, v, kp4, kd4, normals, contact, prev, d1, d2, s1, s2, R, quat, N, H, L, E)
     return ok, R, N, H, L, E
 
 
@@ -41,13 +42,16 @@ def test_prepare_equals_the_numpy_frames_reset_and_orientation_error(wbc):
             normal = R[:, 0].copy() if single else np.tile(R[:, 0], (4, 1))
         contact, prev = rng.random(4) < 0.5, rng.random(4) < 0.5
         d1, d2 = rng.random(4), rng.random(4)
+        # the reset's seeds: zero (the paper) or measured (wbc.history_init)
+        s1, s2 = (np.zeros(4), np.zeros(4)) if trial % 3 else (rng.random(4), -rng.random(4))
         quat = rng.normal(size=4)
         quat /= np.linalg.norm(quat)
         normals = np.zeros((4, 3))
         normals[:] = normal
         ok, R, N, H, L, E = _prepare(
-            wbc, q, v, normals, contact, prev.copy(), d1c := d1.copy(), d2c := d2.copy(), quat
-        )
+            wbc, q, v, normals, contact, prev.copy(), d1c := d1.copy(), d2c := d2.copy(), quat,
+            seeds=(s1, s2),
+        )  # fmt: skip
         assert ok
         No, Ho, Lo = (a.copy() for a in wbc._terrain_frames(normal, R[:, 0], single))
         np.testing.assert_allclose(N, No, rtol=0, atol=1e-15)
@@ -56,8 +60,8 @@ def test_prepare_equals_the_numpy_frames_reset_and_orientation_error(wbc):
         Rd = pin.Quaternion(quat).toRotationMatrix()
         np.testing.assert_allclose(E, Rd @ R.T, rtol=0, atol=1e-14)  # a few ulp
         reset = ~contact | (contact & ~prev)
-        np.testing.assert_array_equal(d1c, np.where(reset, 0.0, d1))
-        np.testing.assert_array_equal(d2c, np.where(reset, 0.0, d2))
+        np.testing.assert_array_equal(d1c, np.where(reset, s1, d1))
+        np.testing.assert_array_equal(d2c, np.where(reset, s2, d2))
 
 
 def test_prepare_rejects_non_finite_inputs_and_changes_nothing(wbc):

@@ -214,6 +214,14 @@ class Wbc(Section, kw_only=True):
         Pos, doc("[s] either input this old (or stamped this far ahead): joint damping")
     ] = 0.75
     # Robot-specific (every robot file sets them).
+    history_init: Annotated[
+        Literal["zero", "measured"],
+        doc(
+            "desired-penetration history (56)-(57) of a foot touching down: zero (the paper: "
+            "from rest at the surface) | measured (its depth below the undeformed ground and "
+            "its rate, as if it had sunk at that rate)"
+        ),
+    ] = "zero"
     contact_kp: Annotated[Pos, doc("[N/m] kp of the soft contact task with terrain_source = fixed")]
     contact_kd: Annotated[
         NonNeg, doc("[N s/m] kd of the soft contact task with terrain_source = fixed")
