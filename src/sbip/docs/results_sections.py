@@ -27,6 +27,11 @@ ABLATIONS = {
         "sigma of (32) on the whole reduced Hessian, as printed (`wbc.regularization = "
         '"full"`), instead of on the task null space only',
     ),
+    "ablation_wbc_400hz": (
+        "config/ablations/wbc_400hz.toml",
+        "every combination's WBC (and the soft contact task's dt, 0.0025 s) at 400 Hz, the "
+        "authors' rate, instead of 200 Hz",
+    ),
 }
 AGAINST_STAR = (
     "against RC+RP*, the stronger of the two baselines on each KPI (RC+RP plans on the "
