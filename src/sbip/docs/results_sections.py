@@ -32,6 +32,17 @@ ABLATIONS = {
         "every combination's WBC (and the soft contact task's dt, 0.0025 s) at 400 Hz, the "
         "authors' rate, instead of 200 Hz",
     ),
+    "ablation_wbc_contact_fixed": (
+        "config/ablations/wbc_contact_fixed.toml",
+        "the soft WBC's contact model at the kp, kd of the authors' public controller "
+        'configuration (`wbc.terrain_source = "fixed"`: ANYmal C 5000 N/m, 100 N s/m; '
+        "SOLO12 1000, 1000) instead of the terrain's",
+    ),
+    "ablation_wbc_history_measured": (
+        "config/ablations/wbc_history_measured.toml",
+        "a touching-down foot's soft-contact history (56)-(57) from its measured depth and "
+        'sinking rate (`wbc.history_init = "measured"`) instead of zero',
+    ),
 }
 AGAINST_STAR = (
     "against RC+RP*, the stronger of the two baselines on each KPI (RC+RP plans on the "
