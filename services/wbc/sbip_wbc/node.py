@@ -96,7 +96,8 @@ class WbcTicker:
         self.fade = float(cfg["wbc"]["force_fade_time"])
         self.swing = float(cfg["gait"]["swing_duration"])
         self.source = cfg["wbc"]["terrain_source"]
-        self.measured_history = cfg["wbc"]["history_init"] == "measured"
+        self.measured_history = cfg["wbc"]["history_init"] != "zero"
+        self.history_depth = cfg["wbc"]["history_init"] == "measured"
         # Early touchdowns, judged against the undeformed ground: the plane under the feet at
         # the first tick (a run starts with the feet resting on the ground, unloaded).
         self.early_phase = float(cfg["wbc"]["early_contact_phase"])
@@ -214,7 +215,7 @@ class WbcTicker:
         velocities = (w._J.reshape(12, self.nv) @ v).reshape(4, 3)
         measured_history(
             self.ground, w._p, velocities, self.foot_radius, self.dt, w.history_seed1,
-            w.history_seed2,
+            w.history_seed2, self.history_depth,
         )  # fmt: skip
 
     def _predicted(self, q: np.ndarray, v: np.ndarray, t: float) -> tuple:

@@ -227,16 +227,21 @@ def measured_history(
     dt: float,
     seed1: np.ndarray,
     seed2: np.ndarray,
+    depth: bool = True,
 ) -> None:
     """The desired-penetration history (56)-(57) a foot touching down starts from, as
     measured (``wbc.history_init = "measured"``), written to ``seed1`` (delta_{k-1}) and
     ``seed2`` (delta_{k-2}) [4]: delta_{k-1} is the depth of its sphere below the undeformed
     ground ``ground`` (a, b, c of z = a x + b y + c; 0 above it), delta_{k-2} that depth
     one tick earlier had it sunk at its current rate -n'v. So (56) starts at the foot's
-    measured sinking rate, not at rest (the paper's zero history)."""
+    measured sinking rate, not at rest (the paper's zero history). ``depth=False``
+    (``"rate"``): delta_{k-1} = 0, the rate alone (a depth below a plane fitted to the
+    start pose is off by its fit's millimetres, kp times that on stiff ground)."""
     a, b, c = ground
     norm = math.sqrt(1.0 + a * a + b * b)
     n = np.array([-a, -b, 1.0]) / norm
     above = (feet[:, 2] - a * feet[:, 0] - b * feet[:, 1] - c) / norm
     np.maximum(radius - above, 0.0, out=seed1)
+    if not depth:
+        seed1[:] = 0.0
     np.subtract(seed1, -dt * (foot_velocities @ n), out=seed2)

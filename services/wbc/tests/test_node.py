@@ -151,6 +151,10 @@ def test_the_measured_history_is_a_feet_depth_and_its_rate():
     assert s1[1] == 0.0 and s1[0] > 0.0  # above the plane / in it
     n = np.array([-0.1, 0.05, 1.0]) / np.sqrt(1 + 0.01 + 0.0025)
     np.testing.assert_allclose((s1 - s2) / 0.005, -(vel @ n), rtol=1e-12)
+    r1, r2 = np.empty(4), np.empty(4)
+    measured_history(ground, feet, vel, 0.03, 0.005, r1, r2, depth=False)  # "rate"
+    np.testing.assert_array_equal(r1, 0.0)
+    np.testing.assert_allclose(r2, s2 - s1, rtol=1e-12, atol=1e-15)
 
 
 def test_a_measured_history_changes_only_what_a_moving_foot_touches_down_with():

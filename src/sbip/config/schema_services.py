@@ -215,11 +215,11 @@ class Wbc(Section, kw_only=True):
     ] = 0.75
     # Robot-specific (every robot file sets them).
     history_init: Annotated[
-        Literal["zero", "measured"],
+        Literal["zero", "measured", "rate"],
         doc(
             "desired-penetration history (56)-(57) of a foot touching down: zero (the paper: "
             "from rest at the surface) | measured (its depth below the undeformed ground and "
-            "its rate, as if it had sunk at that rate)"
+            "its rate, as if it had sunk at that rate) | rate (its rate from zero depth)"
         ),
     ] = "zero"
     contact_kp: Annotated[Pos, doc("[N/m] kp of the soft contact task with terrain_source = fixed")]
