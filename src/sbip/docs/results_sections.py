@@ -43,6 +43,11 @@ ABLATIONS = {
         "a touching-down foot's soft-contact history (56)-(57) from its measured depth and "
         'sinking rate (`wbc.history_init = "measured"`) instead of zero',
     ),
+    "ablation_wbc_history_rate": (
+        "config/ablations/wbc_history_rate.toml",
+        "a touching-down foot's soft-contact history (56)-(57) from its measured sinking rate "
+        'at zero depth (`wbc.history_init = "rate"`) instead of zero',
+    ),
 }
 AGAINST_STAR = (
     "against RC+RP*, the stronger of the two baselines on each KPI (RC+RP plans on the "
