@@ -96,7 +96,7 @@ class WbcTicker:
         self.fade = float(cfg["wbc"]["force_fade_time"])
         self.swing = float(cfg["gait"]["swing_duration"])
         self.source = cfg["wbc"]["terrain_source"]
-        self.measured_history = cfg["wbc"]["history_init"] != "zero"
+        self.seeds_history = cfg["wbc"]["history_init"] != "zero"
         self.history_depth = cfg["wbc"]["history_init"] == "measured"
         # Early touchdowns, judged against the undeformed ground: the plane under the feet at
         # the first tick (a run starts with the feet resting on the ground, unloaded).
@@ -197,26 +197,31 @@ class WbcTicker:
         if self.ground is None:
             self.ground = ground_under_spheres(self.wbc.foot_positions(q), self.foot_radius)
         ref, contact, scale, terms = self._motion(q, v, plan, t, hold)
-        if self.measured_history:
-            if not terms:
-                self.wbc.model_terms(q, v)
-                terms = True
-            self._seed_history(v)
+        if self.seeds_history and not terms:
+            self.wbc.model_terms(q, v)
+            terms = True
         kp, kd, normal = self._terrain_inputs(terrain)
+        if self.seeds_history:
+            self._seed_history(v, kp, kd)
         out = self.wbc.step(
             q, v, ref, contact, normal, kp, kd, self.dt, normal_force_scale=scale, terms_ready=terms
         )
         return self._finish(out, t)
 
-    def _seed_history(self, v: np.ndarray) -> None:
+    def _seed_history(self, v: np.ndarray, kp: Any, kd: Any) -> None:
         """The history seeds of feet touching down from the model terms of this tick's
-        (q, v) (:func:`sbip_wbc.reference.measured_history`)."""
+        (q, v) (:func:`sbip_wbc.reference.measured_history`), where the terrain's relaxation
+        time kd / kp is at least a control period: on stiffer ground a landing foot stops
+        within a tick, an impact no torque shapes, and the zero history stays."""
         w = self.wbc
         velocities = (w._J.reshape(12, self.nv) @ v).reshape(4, 3)
         measured_history(
             self.ground, w._p, velocities, self.foot_radius, self.dt, w.history_seed1,
             w.history_seed2, self.history_depth,
         )  # fmt: skip
+        impact = np.asarray(kd, dtype=float) < np.asarray(kp, dtype=float) * self.dt
+        w.history_seed1[impact] = 0.0  # (a scalar kp, kd: all feet or none)
+        w.history_seed2[impact] = 0.0
 
     def _predicted(self, q: np.ndarray, v: np.ndarray, t: float) -> tuple:
         """Latency compensation: the command acts ``predict`` seconds after the state was
@@ -317,10 +322,10 @@ class WbcTicker:
                     self.early_depth,
                 )
             scale = force_scale(plan, t, contact, self.fade, self.swing)
-        if self.measured_history:
-            self.wbc.model_terms(q, v)
-            self._seed_history(v)
         kp, kd, normal = self._terrain_inputs(terrain)
+        if self.seeds_history:
+            self.wbc.model_terms(q, v)
+            self._seed_history(v, kp, kd)
         out = step_reference(
             self.wbc, q, v, ref, contact, normal, kp, kd, self.dt, normal_force_scale=scale
         )

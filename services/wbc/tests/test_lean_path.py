@@ -21,6 +21,8 @@ from sbip.config.layers import resolve
 from sbip.model.robot_model import build_robot_model
 from sbip.runtime.messages import decode, encode, make_header
 
+SOFT = {"anymal_c": "soft_anymal", "solo12": "soft_solo"}  # terrains where seeds apply
+
 
 def _trot_run(
     robot_name: str,
@@ -79,7 +81,10 @@ def _trot_run(
 )
 def test_lean_tick_equals_the_reference_bit_for_bit(robot_name, kind, early, history):
     seeded = 0
-    for lean, ref, a, b in _trot_run(robot_name, kind, 120, early, history=history):
+    terrain = SOFT[robot_name] if history != "zero" else None  # (rigid: no seeds)
+    for lean, ref, a, b in _trot_run(
+        robot_name, kind, 120, early, history=history, terrain=terrain
+    ):
         seeded += bool(lean.wbc.history_seed2.any())
         assert a["tau"].tobytes() == b["tau"].tobytes()
         for field in ("v_dot", "f_c", "delta_d", "level_residuals"):
@@ -104,7 +109,10 @@ def test_compiled_tick_agrees_with_the_reference(robot_name, kind, early, histor
     of each level's optimum); level 5 (energy and force norms) then moves with the last
     ~1e-9 of room the carried rows leave, and the torques agree to piqp's accuracy."""
     rel = []
-    runs = _trot_run(robot_name, kind, 120, early, "compiled", tight=True, history=history)
+    terrain = SOFT[robot_name] if history != "zero" else None
+    runs = _trot_run(
+        robot_name, kind, 120, early, "compiled", tight=True, history=history, terrain=terrain
+    )
     for lean, ref, a, b in runs:
         assert lean.last.found and ref.last.found
         assert (lean.early == ref.early).all()

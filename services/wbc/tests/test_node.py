@@ -110,10 +110,12 @@ def test_ticker_stands_before_a_plan_and_keeps_the_last_command_on_failure():
     assert np.all(np.isfinite(t0))
 
 
-def _soft_ticks(overrides: dict, n: int = 6, sink: float = 0.05) -> np.ndarray:
+def _soft_ticks(
+    overrides: dict, n: int = 6, sink: float = 0.05, terrain: str | None = None
+) -> np.ndarray:
     """The soft WBC's torques over ``n`` standing ticks of an ANYmal C sinking at ``sink``
-    [m/s] from its first tick, stacked."""
-    cfg = resolve("anymal_c", overrides=overrides)
+    [m/s] from its first tick on ``terrain`` (a preset; default the robot's), stacked."""
+    cfg = resolve("anymal_c", terrain, overrides=overrides)
     ticker = WbcTicker(cfg)
     q, v = ticker.robot.q_standing.copy(), np.zeros(18)
     v[2] = -sink  # sinking: the soft task's kp, kd shape the forces
@@ -157,14 +159,25 @@ def test_the_measured_history_is_a_feet_depth_and_its_rate():
     np.testing.assert_allclose(r2, s2 - s1, rtol=1e-12, atol=1e-15)
 
 
-def test_a_measured_history_changes_only_what_a_moving_foot_touches_down_with():
+@pytest.mark.parametrize("history", ["measured", "rate"])
+def test_a_measured_history_changes_only_what_a_moving_foot_touches_down_with(history):
     """At rest on the start plane the seeds are zero: the commands of the zero history; a
-    sinking stance (the robot moving down from its first tick) gets other forces."""
-    measured = {"wbc": {"history_init": "measured"}}
+    sinking stance (the robot moving down from its first tick) gets other forces on soft
+    ground, and none on rigid ground (kd / kp = 1e-4 s, below a control period: a landing
+    there is an impact, the zero history stays)."""
+    seeded = {"wbc": {"history_init": history}}
+    soft = "soft_anymal"
     np.testing.assert_allclose(
-        _soft_ticks(measured, sink=0.0), _soft_ticks({}, sink=0.0), rtol=0, atol=1e-9
+        _soft_ticks(seeded, sink=0.0, terrain=soft),
+        _soft_ticks({}, sink=0.0, terrain=soft),
+        rtol=0,
+        atol=1e-9,
     )
-    assert np.abs(_soft_ticks(measured) - _soft_ticks({})).max() > 1e-3
+    assert np.abs(_soft_ticks(seeded, terrain=soft) - _soft_ticks({}, terrain=soft)).max() > 1e-3
+    rigid = "rigid"
+    np.testing.assert_array_equal(
+        _soft_ticks(seeded, terrain=rigid), _soft_ticks({}, terrain=rigid)
+    )
 
 
 def terrain_msg(stamp_ns: int, kp: float, kd: float) -> dict:
