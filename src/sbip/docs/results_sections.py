@@ -48,6 +48,11 @@ ABLATIONS = {
         "a touching-down foot's soft-contact history (56)-(57) from its measured sinking rate "
         'at zero depth (`wbc.history_init = "rate"`) instead of zero',
     ),
+    "ablation_wbc_history_rate_fade": (
+        "config/ablations/wbc_history_rate_fade.toml",
+        "that rate-seeded history and the force modulation (50) ramped over 40 ms after "
+        "touchdown and before lift-off, F_max too",
+    ),
 }
 AGAINST_STAR = (
     "against RC+RP*, the stronger of the two baselines on each KPI (RC+RP plans on the "
