@@ -38,6 +38,7 @@ import time
 from typing import Any
 
 from sbip.cli.args import add_common_args, config_from_args, endpoint_list
+from sbip.config.layers import startup_timeout
 from sbip.runtime.due import DueInput
 from sbip.runtime.node import (
     NS_PER_S,
@@ -385,7 +386,7 @@ def main(argv: list[str] | None = None) -> int:
             node.bus.subscribe("planner/plan", _plan_listener(render))
         node.start()
         wait_for = endpoint_list(args.wait_for) or []
-        wait_s = cfg["timeouts"]["startup"] if args.wait_timeout is None else args.wait_timeout
+        wait_s = startup_timeout(cfg) if args.wait_timeout is None else args.wait_timeout
         if wait_for and not node.bus.wait_for_peers(wait_for, wait_s):
             missing = sorted(set(wait_for) - set(node.bus.alive_services()))
             log.error("sim: services not up after %.0f s: %s", wait_s, missing)

@@ -257,3 +257,23 @@ def test_lockstep_without_commands_exits_with_timeout(base_port, tmp_path):
     out, _ = sim.communicate(timeout=60)
     assert sim.returncode == 3, out
     assert "no robot/command" in out
+
+
+@pytest.mark.parametrize(
+    ("mode", "waits"),
+    [("lockstep", "startup_lockstep = 1.5\nstartup = 600.0"), ("realtime", "startup = 1.5")],
+)
+def test_the_robot_waits_for_the_services_as_long_as_its_mode_allows(
+    base_port, tmp_path, mode, waits
+):
+    """The liveliness wait is timeouts.startup_lockstep in lockstep (room for a cold numba
+    build: nothing moves meanwhile) and timeouts.startup in realtime; then exit 3."""
+    user = tmp_path / "waits.toml"
+    user.write_text(f"[timeouts]\n{waits}\n")
+    sim = start_sim(
+        f"simtest_wait_{mode}", base_port, "--mode", mode, "--wait-for", "ghost",
+        "--config", str(user),
+    )  # fmt: skip
+    out, _ = sim.communicate(timeout=60)
+    assert sim.returncode == 3, out
+    assert "services not up after 2 s: ['ghost']" in out  # 1.5 s, printed %.0f

@@ -57,6 +57,12 @@ def default_terrain(robot: str) -> str:
     return {"anymal_c": "soft_anymal", "solo12": "soft_solo"}.get(robot, "rigid")
 
 
+def startup_timeout(cfg: dict[str, Any]) -> float:
+    """[s wall] how long the robot waits for the services' liveliness in ``cfg``'s mode."""
+    key = "startup_lockstep" if cfg["mode"] == "lockstep" else "startup"
+    return float(cfg["timeouts"][key])
+
+
 def deep_merge(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]:
     """Return ``base`` updated recursively by ``override`` (neither is modified)."""
     out = copy.deepcopy(base)

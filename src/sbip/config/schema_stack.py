@@ -35,6 +35,9 @@ class Timeouts(Section, kw_only=True):
     startup: Annotated[
         Pos, doc("[s wall] longest wait of the robot for the services' liveliness (--wait-for)")
     ]
+    startup_lockstep: Annotated[
+        Pos, doc("[s wall] the same in lockstep, where nothing moves meanwhile")
+    ]
 
 
 ZenohIo = Literal["one", "default"]

@@ -27,7 +27,7 @@ from importlib.metadata import entry_points
 from pathlib import Path
 from typing import Any
 
-from sbip.config.layers import ConfigError
+from sbip.config.layers import ConfigError, startup_timeout
 from sbip.runtime.manifest import services_with_role
 
 FOXGLOVE = "foxglove"  # the optional live-view bridge: not on the control path
@@ -156,7 +156,7 @@ def stack_commands(
     # viewer adds to its wait for the services' liveliness.
     wait_flags = ["--wait-for", ",".join(wait)]
     if wait_viewer > 0:
-        wait_flags += ["--wait-timeout", f"{cfg['timeouts']['startup'] + wait_viewer:g}"]
+        wait_flags += ["--wait-timeout", f"{startup_timeout(cfg) + wait_viewer:g}"]
     cmds["sim"] = service_command("robot", [*flags, *(sim_flags or []), *wait_flags])
     return cmds
 
