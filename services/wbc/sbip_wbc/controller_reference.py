@@ -98,7 +98,7 @@ def step_reference(
 
 def _reset_history(wbc: WholeBodyController, contact: np.ndarray) -> None:
     """Touchdown resets the history (paper: the penetration starts from zero; to the
-    seeds, which are zero unless ``wbc.history_init = "measured"``)."""
+    seeds, which are zero unless ``wbc.history_init`` is not "zero")."""
     touchdown = contact & ~wbc._prev_contact
     reset = touchdown | ~contact
     wbc.delta_prev1[reset] = wbc.history_seed1[reset]

@@ -69,7 +69,7 @@ class NumpyStep:
             return self._failure(nc)
 
         # Touchdown resets the history (paper: the penetration starts from zero; the
-        # seeds are zero unless wbc.history_init = "measured").
+        # seeds are zero unless wbc.history_init is not "zero").
         reset = ~contact | (contact & ~self._prev_contact)
         self.delta_prev1[reset] = self.history_seed1[reset]
         self.delta_prev2[reset] = self.history_seed2[reset]
