@@ -264,7 +264,7 @@ def test_realtime_recording_names_the_messages_it_missed(tmp_path, base_port):
     """A publisher's final status counts more messages than reached the recorder: in
     realtime the recorder still exits 0, and the file's count check (what ``sbip up``
     prints after a realtime run) names the key, recorded vs counted."""
-    from sbip.runtime.launcher import missed_messages
+    from sbip.recording.segments import missed_messages
 
     flags = ("--mode", "realtime", "--expect", "wbc")
     with recording(tmp_path, base_port, *flags) as (proc, path, bus):

@@ -5,7 +5,7 @@ and the machine's load drifts over minutes; alternating the two sides run by run
 both the same drift. Each side is a name and an optional TOML merged over the defaults
 (``--config``); the bench arguments after ``--`` are the same for both.
 
-Writes per run: load at its start, per service the ticks done and periods missed in %
+Writes per run: load at its start, start-up, per service the ticks done and periods missed in %
 and the CPU seconds, the backend's state->command p99, whether the robot fell; and per
 side the medians and worst values.
 
@@ -61,6 +61,7 @@ def run_once(config: str | None, bench_args: list[str]) -> dict:
         "fell": report["fell"],
         "state_to_command_p99_ms": report["state_to_command_us"]["p99"] / 1e3,
         "real_time_factor": report["real_time_factor"],
+        "startup_s": report["startup_s"],
         **{
             f"{s}_{what}": services[s][key]
             for s in SERVICES
@@ -79,7 +80,7 @@ def summary(runs: list[dict]) -> dict:
             continue
         values = [r[key] for r in runs]
         out[f"{key}_median"] = statistics.median(values)
-        if key.endswith("missed_pct") or key.endswith("p99_ms"):
+        if key.endswith("missed_pct") or key.endswith("p99_ms") or key == "startup_s":
             out[f"{key}_max"] = max(values)
         if key.endswith("ticked_pct"):
             out[f"{key}_min"] = min(values)

@@ -15,7 +15,7 @@ import time
 from mcap.reader import make_reader
 
 from sbip.recording.mcap_io import read_messages
-from sbip.runtime.launcher import segment_path
+from sbip.recording.segments import segment_path
 from sbip.testing import (
     decoded_messages,
     kill_matching,

@@ -63,9 +63,19 @@ class Realtime(Section, kw_only=True):
     ]
 
 
+StartMethod = Literal["forkserver", "spawn"]
+
+
 class Supervision(Section, kw_only=True):
     recorder_restarts: Annotated[
         NonNegInt, doc("a dead recorder is restarted into the next segment this many times")
+    ]
+    start: Annotated[
+        StartMethod,
+        doc(
+            "how sbip up starts its services: forkserver (forks of one interpreter that "
+            "loaded every service's imports and kernels once) | spawn (a fresh interpreter each)"
+        ),
     ]
 
 

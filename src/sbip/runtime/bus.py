@@ -152,6 +152,9 @@ def zenoh_config(settings: BusSettings, identity: Identity | None = None) -> zen
     cfg.insert_json5("connect/exit_on_failure", "false")
     cfg.insert_json5("scouting/multicast/enabled", "false")
     cfg.insert_json5("scouting/gossip/enabled", "true")
+    # open() returns at once instead of waiting scouting/delay (500 ms) for the peers it
+    # connects to: every service waits for its peers by liveliness or by its inputs anyway.
+    cfg.insert_json5("scouting/delay", "0")
     # Zenoh drops, before reassembly, any message larger than the largest one a schema
     # allows (plus framing): a 50 MB payload never reaches a callback or the recorder.
     cfg.insert_json5("transport/link/rx/max_message_size", str(max_message_bytes()))
@@ -290,13 +293,30 @@ class Bus:
         return sorted(names)
 
     def wait_for_peers(self, names: list[str], timeout: float) -> bool:
-        """Block until the liveliness tokens of ``names`` are visible, or ``timeout`` [s]."""
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if set(names) <= set(self.alive_services()):
-                return True
-            time.sleep(0.05)
-        return False
+        """Block until the liveliness tokens of ``names`` are visible, or ``timeout`` [s].
+
+        A liveliness subscriber (with the tokens already up) wakes the wait on the token
+        that completes the set, instead of polling with queries."""
+        wanted, alive = set(names), set()
+        changed = threading.Condition()
+
+        def on_token(sample: zenoh.Sample) -> None:
+            name = str(sample.key_expr).rsplit("/", 1)[-1]
+            with changed:
+                if sample.kind == zenoh.SampleKind.PUT:
+                    alive.add(name)
+                else:
+                    alive.discard(name)
+                changed.notify_all()
+
+        sub = self.session.liveliness().declare_subscriber(
+            self.key("alive/*"), on_token, history=True
+        )
+        try:
+            with changed:
+                return changed.wait_for(lambda: wanted <= alive, timeout)
+        finally:
+            sub.undeclare()
 
     def close(self) -> None:
         """Undeclare everything and close the session (idempotent)."""

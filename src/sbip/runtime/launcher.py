@@ -6,6 +6,10 @@ when the backend reaches ``--duration`` (or on Ctrl-C); then the controllers get
 (each publishes a last status), and the recorder stops last, after a drain delay. If any
 service dies first, everything is stopped and the exit code is non-zero, naming it.
 
+Each service is a fork of one server that loaded the run's imports and kernels once
+(``sbip.runtime.forkserver``), or with ``[supervision] start = "spawn"`` (and always under
+a ``wrap``) a fresh interpreter; both run the same ``sbip service`` command line.
+
 The backend is ``sbip service robot``: config ``backend.entry`` names an entry point of
 the ``sbip.backends`` group (``mujoco`` is the emulator, a hardware adapter is another),
 and ``backend.service`` is the name it announces (see docs/hardware.md).
@@ -15,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import json
 import os
 import signal
 import subprocess
@@ -28,6 +31,14 @@ from pathlib import Path
 from typing import Any
 
 from sbip.config.layers import ConfigError, startup_timeout
+from sbip.recording.segments import missed_messages, recording_gaps, segment_path
+from sbip.runtime.forkserver import (
+    ForkedProcess,
+    fork_available,
+    fork_service,
+    sbip_argv,
+    start_server,
+)
 from sbip.runtime.manifest import services_with_role
 
 FOXGLOVE = "foxglove"  # the optional live-view bridge: not on the control path
@@ -82,7 +93,7 @@ def run_backend(argv: list[str]) -> int:
 @dataclass
 class Proc:
     name: str
-    popen: subprocess.Popen
+    popen: subprocess.Popen | ForkedProcess
 
 
 def forwarded_flags(
@@ -161,6 +172,27 @@ def stack_commands(
     return cmds
 
 
+def uses_forkserver(cfg: dict[str, Any]) -> bool:
+    """Whether this run's services start as forks of the preloaded server."""
+    return cfg["supervision"]["start"] == "forkserver" and fork_available()
+
+
+def preload_modules(cfg: dict[str, Any], cmds: dict[str, list[str]]) -> list[str]:
+    """The modules of the run's ``sbip service`` commands (the backend's for ``robot``):
+    what the fork server imports before :mod:`sbip.runtime.preload`."""
+    from sbip.cli.main import service_targets
+
+    targets = service_targets()
+    modules = []
+    for cmd in cmds.values():
+        argv = sbip_argv(cmd) or []
+        if argv[:1] == ["service"] and len(argv) > 1:
+            target = backend_target(cfg) if argv[1] == "robot" else targets.get(argv[1], "")
+            if target:
+                modules.append(target.partition(":")[0])
+    return modules
+
+
 def _stop(procs: list[Proc], sig: int, timeout: float) -> None:
     for p in procs:
         if p.popen.poll() is None:
@@ -175,53 +207,12 @@ def _stop(procs: list[Proc], sig: int, timeout: float) -> None:
             p.popen.wait()
 
 
-def segment_path(record: str | Path, index: int) -> Path:
-    """The file of recording segment ``index``: run.mcap, run.1.mcap, run.2.mcap, ..."""
-    record = Path(record)
-    return record if index == 0 else record.with_name(f"{record.stem}.{index}{record.suffix}")
-
-
 def _last_line(log_dir: Path | None, name: str) -> str:
     """The last line a service wrote to its log (its one-line reason, if it gave one)."""
     if log_dir is None or not (log_dir / f"{name}.log").is_file():
         return ""
     lines = [ln for ln in (log_dir / f"{name}.log").read_text().splitlines() if ln.strip()]
     return lines[-1].strip()[:300] if lines else ""
-
-
-def missed_messages(path: Path) -> list[str]:
-    """The recorder's count check (metadata ``recording.gaps``): per key, recorded vs what
-    its publishers counted; empty when nothing is missing or the file has no summary."""
-    from sbip.recording.mcap_io import read_metadata
-
-    if not path.is_file():
-        return []
-    raw = read_metadata(path).get("recording", {}).get("gaps")
-    return list(json.loads(raw)) if raw else []
-
-
-def recording_gaps(segments: list[Path]) -> list[str]:
-    """Mend cut segments in place (``sbip recover``) and describe the gap between each
-    segment and the next (wall time between their last and first recorded messages)."""
-    from sbip.recording.mcap_io import read_messages
-    from sbip.recording.mcap_recover import recover
-
-    spans = []
-    for path in segments:
-        times = [m.log_time for m in read_messages(path)] if path.is_file() else []
-        spans.append((min(times), max(times)) if times else None)
-        if path.is_file() and path != segments[-1]:
-            mended = path.with_name(path.name + ".recovering")
-            recover(path, mended)
-            os.replace(mended, path)
-    gaps = []
-    for i in range(len(segments) - 1):
-        prev, nxt, a, b = spans[i], spans[i + 1], segments[i], segments[i + 1]
-        if prev is not None and nxt is not None:
-            gaps.append(f"{(nxt[0] - prev[1]) / 1e6:.0f} ms between {a.name} and {b.name}")
-        else:
-            gaps.append(f"between {a.name} and {b.name} (a segment is empty)")
-    return gaps
 
 
 @dataclass
@@ -247,22 +238,37 @@ class _StackRun:
     run_controllers: tuple[str, ...] = field(init=False)
     realtime: bool = field(init=False)
     max_restarts: int = field(init=False)
+    forks: bool = field(init=False)  # services start as forks of the preloaded server
 
     def __post_init__(self) -> None:
         self.run_controllers = controllers(self.cfg)
         self.realtime = self.cfg["mode"] == "realtime"
         self.max_restarts = int(self.cfg["supervision"]["recorder_restarts"])
+        self.forks = uses_forkserver(self.cfg)
 
     def on_sigint(self, signum: int, frame: Any) -> None:
         """Ctrl-C: end the supervision at its next look; the stop steps still run."""
         self.interrupted = True
 
     def spawn(self, name: str, cmd: list[str], log_name: str, stdin: Any = None) -> Proc:
-        out = None
+        out = log_path = None
         if self.log_dir is not None:
             self.log_dir.mkdir(parents=True, exist_ok=True)
-            out = (self.log_dir / f"{log_name}.log").open("w")
+            log_path = self.log_dir / f"{log_name}.log"
+            out = log_path.open("w")
             self.logs.append(out)
+        argv = sbip_argv(cmd)
+        if self.forks and self.wrap is None and argv is not None:
+            try:
+                piped = stdin == subprocess.PIPE
+                return Proc(name, fork_service(argv, self.env, log_path, name, piped))
+            except (OSError, EOFError) as exc:  # no fork server here: spawn from now on
+                self.forks = False
+                print(
+                    f"sbip up: the fork server did not start ({exc}); spawning the services",
+                    file=sys.stderr,
+                    flush=True,
+                )
         return Proc(
             name,
             subprocess.Popen(
@@ -465,6 +471,9 @@ def run_stack(
     (``sbip.runtime.progress``); None shows it on a terminal only.
     """
     cmds = stack_commands(cfg, flags, record, sim_flags, foxglove_port, wait_viewer)
+    if uses_forkserver(cfg) and wrap is None:
+        # First: the server preloads on its own core while this run makes its credentials.
+        start_server(preload_modules(cfg, cmds))
     from sbip.runtime.bus import zenoh_io_environment
     from sbip.runtime.security import stack_environment
 

@@ -22,10 +22,13 @@ WARM_UPS = (
 )
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Warm every installed service's kernels; exit 1 if one fails."""
-    failed = 0
-    for target in WARM_UPS:
+def warm_all(
+    targets: tuple[str, ...] | list[str] = WARM_UPS,
+) -> list[tuple[str, float | Exception]]:
+    """Warm the kernels of ``targets`` (every installed service's): (target, seconds or
+    the error) each, in order; a service that is not installed is left out."""
+    done: list[tuple[str, float | Exception]] = []
+    for target in targets:
         module, _, func = target.partition(":")
         t0 = time.perf_counter()
         try:
@@ -34,9 +37,20 @@ def main(argv: list[str] | None = None) -> int:
             continue  # that service is not installed here
         try:
             getattr(mod, func)()
-        except Exception as exc:  # report every kernel that does not build, then fail
-            print(f"sbip warmup: {target} failed: {exc}", file=sys.stderr)
-            failed += 1
+        except Exception as exc:  # every kernel that does not build is reported
+            done.append((target, exc))
             continue
-        print(f"sbip warmup: {module} ready in {time.perf_counter() - t0:.1f} s")
+        done.append((target, time.perf_counter() - t0))
+    return done
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Warm every installed service's kernels; exit 1 if one fails."""
+    failed = 0
+    for target, result in warm_all():
+        if isinstance(result, Exception):
+            print(f"sbip warmup: {target} failed: {result}", file=sys.stderr)
+            failed += 1
+        else:
+            print(f"sbip warmup: {target.partition(':')[0]} ready in {result:.1f} s")
     return 1 if failed else 0
