@@ -123,6 +123,7 @@ class MotionPlanner:
         self._t_prev: float | None = None
         self._yaw_cmd = 0.0
         self._rigid_plane: np.ndarray | None = None
+        self._stepped = False  # the gait has made its first step (rigid_ground stand_plane)
         self._interval: int | None = None
         self.acceleration.reset()
         self.step_models.reset()
@@ -184,6 +185,8 @@ class MotionPlanner:
         if self._t_prev is None:
             self._first_tick(rot, feet)
         moving, yaw_rate = self._gait_and_yaw(t, cmd)
+        if p.rigid_ground == "stand_plane" and not self._stepped:
+            self._follow_stand(t, feet)
         belief = terrain_belief(p, terrain, base_pos, self.feet.stance, self._rigid_plane)
         self.acceleration.update(t, rot, base_vel, imu_acc)
         acc = self.acceleration.value
@@ -233,6 +236,13 @@ class MotionPlanner:
         self._yaw_cmd = yaw_of(rot)
         self._rigid_plane = rigid_plane(self.p, feet)
         self.feet.stance[:] = feet
+
+    def _follow_stand(self, t: float, feet: np.ndarray) -> None:
+        """Before the first step, the rigid ground is the plane under the feet as they
+        settled, not as they were dropped (the first tick's feet differ by 0-15 mm)."""
+        self._stepped = self.gait.stepping_at(t)
+        if not self._stepped:
+            self._rigid_plane = rigid_plane(self.p, feet)
 
     def _gait_and_yaw(self, t: float, cmd: np.ndarray) -> tuple[bool, float]:
         """Advance the gait's start/stop and integrate the yaw command; returns (moving,

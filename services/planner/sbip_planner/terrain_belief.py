@@ -40,8 +40,9 @@ class TerrainBelief:
 
 def rigid_plane(p: PlannerParams, feet: np.ndarray) -> np.ndarray:
     """RP's undeformed ground, latched at the first tick from the feet there [n_feet, 3]:
-    the plane under them (``rigid_ground = "initial_plane"``) or ``z = 0``."""
-    if p.rigid_ground == "initial_plane":
+    the plane under them (``rigid_ground = "initial_plane"``; ``"stand_plane"`` starts from
+    it and follows the feet until the first step) or ``z = 0``."""
+    if p.rigid_ground in ("initial_plane", "stand_plane"):
         return ground_under_spheres(feet, p.foot_radius)
     return np.zeros(3)
 

@@ -450,6 +450,32 @@ def test_rigid_planner_stance_feet_ground_sinks_with_the_latched_feet(anymal) ->
     assert out["base_position"][0, 2] == pytest.approx(last[0] * x + last[1] * y + last[2] + h)
 
 
+def test_rigid_planner_stand_plane_follows_the_standing_feet_until_the_first_step(anymal) -> None:
+    """Ablation ground of RP: the plane under the feet at the last tick before the first
+    step (the settled stand), frozen from then on."""
+    _, robot = anymal
+    cfg = resolve("anymal_c", overrides={"planner": {"rigid_ground": "stand_plane"}})
+    planner = MotionPlanner(cfg, "rigid", robot)
+    acc, cmd = np.array([0.0, 0.0, GRAVITY]), np.array([0.15, 0.0, 0.0])
+    q = robot.q_standing.copy()
+    planner.step(0.0, q, np.zeros(18), acc, None, np.zeros(3))  # standing: no command yet
+    first = planner.info.plane.copy()
+    settled = q.copy()
+    settled[2] -= 0.004  # the feet settle 4 mm while the robot stands
+    planner.step(0.1, settled, np.zeros(18), acc, None, np.zeros(3))
+    np.testing.assert_allclose(planner.info.plane, first - [0.0, 0.0, 0.004], atol=1e-9)
+    t = 0.1
+    while not planner.gait.stepping_at(t):  # walk: the gait's first step comes
+        t = round(t + 0.01, 2)
+        planner.step(t, settled, np.zeros(18), acc, None, cmd)
+    stand = planner.info.plane.copy()
+    np.testing.assert_allclose(stand, first - [0.0, 0.0, 0.004], atol=1e-9)
+    lower = settled.copy()
+    lower[2] -= 0.05  # after the first step the plane no longer follows the feet
+    planner.step(t + 0.01, lower, np.zeros(18), acc, None, cmd)
+    np.testing.assert_allclose(planner.info.plane, stand, atol=1e-12)
+
+
 def test_stance_feet_zmp_source_is_the_support_midpoint(anymal) -> None:
     cfg, robot = anymal
     cfg = resolve("anymal_c", overrides={"planner": {"zmp0_source": "stance_feet"}})

@@ -118,10 +118,11 @@ class Planner(Section, kw_only=True):
         doc("fading-memory filter on the IMU world acceleration, per MPC tick"),
     ] = 0.5
     rigid_ground: Annotated[
-        Literal["initial_plane", "zero", "stance_feet"],
+        Literal["initial_plane", "zero", "stance_feet", "stand_plane"],
         doc(
             "RP ground: initial_plane (feet at the first tick) | zero | stance_feet "
-            "(ablation: plane under the last stance feet)"
+            "(ablation: plane under the last stance feet) | stand_plane (ablation: feet at "
+            "the last tick before the first step)"
         ),
     ] = "initial_plane"
     orient_to_terrain: Annotated[bool, doc("SP: base roll/pitch aligned to the plane")] = False
