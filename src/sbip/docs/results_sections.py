@@ -22,6 +22,11 @@ ABLATIONS = {
         "with the feet, without the estimator's filter or any penetration term) instead "
         "of the undeformed initial plane",
     ),
+    "ablation_rp_stand_plane": (
+        "config/ablations/rp_stand_plane.toml",
+        "RP planning on the plane under the feet at the last tick before the first step "
+        "(the settled stand) instead of at the first tick, where the feet were dropped",
+    ),
     "ablation_wbc_full_regularization": (
         "config/ablations/wbc_full_regularization.toml",
         "sigma of (32) on the whole reduced Hessian, as printed (`wbc.regularization = "
