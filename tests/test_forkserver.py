@@ -11,7 +11,7 @@ import time
 import pytest
 
 from sbip.recording.mcap_io import read_messages
-from sbip.runtime.forkserver import fork_service
+from sbip.runtime.forkserver import fork_service, start_server
 from sbip.testing import run_sbip
 
 
@@ -29,6 +29,14 @@ def test_a_forked_service_exits_with_its_code_and_logs_to_its_file(tmp_path):
     assert proc.wait(timeout=60) == 2
     assert proc.poll() == 2 and proc.returncode == 2
     assert "unknown service 'no-such-service'" in log.read_text()
+
+
+def test_a_forked_command_runs_in_the_callers_working_directory(tmp_path, monkeypatch):
+    start_server([])  # the server runs (started here or by an earlier test) in another folder
+    monkeypatch.chdir(tmp_path)
+    proc = fork_service(["certs", "creds", "--quiet"], dict(os.environ), tmp_path / "c.log", "c")
+    assert proc.wait(timeout=120) == 0, (tmp_path / "c.log").read_text()
+    assert (tmp_path / "creds" / "ca.pem").is_file()
 
 
 def test_a_forked_service_reads_its_stdin_pipe_shows_its_command_and_dies_by_signal(tmp_path):

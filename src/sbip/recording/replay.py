@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from sbip.cli.args import endpoint_list
-from sbip.config.layers import resolve
+from sbip.config.layers import resolve, startup_timeout
 from sbip.recording.mcap_io import (
     Recorded,
     RecordingError,
@@ -242,7 +242,8 @@ def _play_session(
                 print("sbip replay: the Foxglove bridge did not come up", file=sys.stderr)
                 return 1
         wait = endpoint_list(args.wait_for)
-        if wait and not bus.wait_for_peers(wait, cfg["timeouts"]["startup"]):
+        # The services' own wait (a lockstep service may build its kernels cold first).
+        if wait and not bus.wait_for_peers(wait, startup_timeout(cfg)):
             print(f"sbip replay: {wait} not up", file=sys.stderr)
             return 1
         time.sleep(0.3)

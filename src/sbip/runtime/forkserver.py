@@ -14,7 +14,10 @@ A forked service runs the same ``sbip`` command line a spawned one runs (``sbip 
 NAME FLAGS``), in its own session (Ctrl-C at the terminal reaches ``sbip up`` only, which
 stops the services in order), with the stack's environment, its log on stdout and stderr,
 its command line as ``ps`` and ``pgrep -f`` show it, and ``sbip-NAME`` as its process
-name (``ps -o comm``, ``top``).
+name (``ps -o comm``, ``top``). multiprocessing gives each fork the caller's working
+folder and ``sys.path``, and imports the caller's main script in it as ``__mp_main__``
+(``sbip`` and ``python -m sbip`` are safe): a script of yours that calls ``run_stack`` keeps
+its work under ``if __name__ == "__main__":``, multiprocessing's rule.
 """
 
 from __future__ import annotations

@@ -473,7 +473,10 @@ def run_stack(
     cmds = stack_commands(cfg, flags, record, sim_flags, foxglove_port, wait_viewer)
     if uses_forkserver(cfg) and wrap is None:
         # First: the server preloads on its own core while this run makes its credentials.
-        start_server(preload_modules(cfg, cmds))
+        try:
+            start_server(preload_modules(cfg, cmds))
+        except OSError:
+            pass  # the first fork fails the same way and spawns instead, saying why
     from sbip.runtime.bus import zenoh_io_environment
     from sbip.runtime.security import stack_environment
 
