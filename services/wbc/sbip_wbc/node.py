@@ -197,23 +197,25 @@ class WbcTicker:
         if self.ground is None:
             self.ground = ground_under_spheres(self.wbc.foot_positions(q), self.foot_radius)
         ref, contact, scale, terms = self._motion(q, v, plan, t, hold)
-        if self.seeds_history and not terms:
-            self.wbc.model_terms(q, v)
-            terms = True
         kp, kd, normal = self._terrain_inputs(terrain)
         if self.seeds_history:
-            self._seed_history(v, kp, kd)
+            terms = self._seed_history(q, v, kp, kd, terms)
         out = self.wbc.step(
             q, v, ref, contact, normal, kp, kd, self.dt, normal_force_scale=scale, terms_ready=terms
         )
         return self._finish(out, t)
 
-    def _seed_history(self, v: np.ndarray, kp: Any, kd: Any) -> None:
+    def _seed_history(
+        self, q: np.ndarray, v: np.ndarray, kp: Any, kd: Any, terms_ready: bool
+    ) -> bool:
         """The history seeds of feet touching down from the model terms of this tick's
-        (q, v) (:func:`sbip_wbc.reference.measured_history`), where the terrain's relaxation
-        time kd / kp is at least a control period: on stiffer ground a landing foot stops
-        within a tick, an impact no torque shapes, and the zero history stays."""
+        (q, v) (:func:`sbip_wbc.reference.measured_history`; computed here unless
+        ``terms_ready``), where the terrain's relaxation time kd / kp is at least a control
+        period: on stiffer ground a landing foot stops within a tick, an impact no torque
+        shapes, and the zero history stays. Returns True: the terms are ready."""
         w = self.wbc
+        if not terms_ready:
+            w.model_terms(q, v)
         velocities = (w._J.reshape(12, self.nv) @ v).reshape(4, 3)
         measured_history(
             self.ground, w._p, velocities, self.foot_radius, self.dt, w.history_seed1,
@@ -222,6 +224,7 @@ class WbcTicker:
         impact = np.asarray(kd, dtype=float) < np.asarray(kp, dtype=float) * self.dt
         w.history_seed1[impact] = 0.0  # (a scalar kp, kd: all feet or none)
         w.history_seed2[impact] = 0.0
+        return True
 
     def _predicted(self, q: np.ndarray, v: np.ndarray, t: float) -> tuple:
         """Latency compensation: the command acts ``predict`` seconds after the state was
@@ -324,8 +327,7 @@ class WbcTicker:
             scale = force_scale(plan, t, contact, self.fade, self.swing)
         kp, kd, normal = self._terrain_inputs(terrain)
         if self.seeds_history:
-            self.wbc.model_terms(q, v)
-            self._seed_history(v, kp, kd)
+            self._seed_history(q, v, kp, kd, terms_ready=False)
         out = step_reference(
             self.wbc, q, v, ref, contact, normal, kp, kd, self.dt, normal_force_scale=scale
         )

@@ -70,14 +70,18 @@ def _trot_run(
             q = pin.integrate(robot.model, q, v * dt)
 
 
+# (robot, kind, early_contact_phase, history_init): the paper's zero history on both
+# robots and both WBCs; each test adds one seeded case.
+ZERO_HISTORY_CASES = [
+    ("anymal_c", "soft", 0.5, "zero"),
+    ("anymal_c", "rigid", 1.0, "zero"),
+    ("solo12", "soft", 0.5, "zero"),
+]
+
+
 @pytest.mark.parametrize(
     ("robot_name", "kind", "early", "history"),
-    [
-        ("anymal_c", "soft", 0.5, "zero"),
-        ("anymal_c", "rigid", 1.0, "zero"),
-        ("solo12", "soft", 0.5, "zero"),
-        ("solo12", "soft", 0.5, "measured"),
-    ],
+    [*ZERO_HISTORY_CASES, ("solo12", "soft", 0.5, "measured")],
 )
 def test_lean_tick_equals_the_reference_bit_for_bit(robot_name, kind, early, history):
     seeded = 0
@@ -96,12 +100,7 @@ def test_lean_tick_equals_the_reference_bit_for_bit(robot_name, kind, early, his
 
 @pytest.mark.parametrize(
     ("robot_name", "kind", "early", "history"),
-    [
-        ("anymal_c", "soft", 0.5, "zero"),
-        ("anymal_c", "rigid", 1.0, "zero"),
-        ("solo12", "soft", 0.5, "zero"),
-        ("anymal_c", "soft", 0.5, "measured"),
-    ],
+    [*ZERO_HISTORY_CASES, ("anymal_c", "soft", 0.5, "measured")],
 )
 def test_compiled_tick_agrees_with_the_reference(robot_name, kind, early, history):
     """Compiled HQP against the reference with tight piqp tolerances, 120 closed-loop trot
