@@ -113,6 +113,69 @@ def test_truncated_array_bytes_rejected():
         decode("robot_state", msgpack.packb(packed, use_bin_type=True))
 
 
+def _dims_payload(nq, nv, nj):
+    return raw(state(q=np.zeros(nq), v=np.zeros(nv), tau_measured=np.zeros(nj)))
+
+
+def test_a_cached_layout_still_checks_every_message():
+    good = encode("robot_state", state(q=np.arange(19.0)))
+    decode("robot_state", good)  # the layout of these shapes is now cached
+    typed = _typed_decoder("robot_state")
+    assert typed.layout[0] is not None and typed.layout[0].lengths[0] == 19 * 8
+    # Same shapes as the cached layout: bytes, finiteness and the caller's dims still count.
+    packed = msgpack.unpackb(good, raw=False)
+    packed["tau_measured"]["data"] = packed["tau_measured"]["data"][:-8]
+    with pytest.raises(MessageError, match="do not fill shape"):
+        decode("robot_state", msgpack.packb(packed, use_bin_type=True))
+    with pytest.raises(MessageError, match="NaN"):
+        decode("robot_state", raw(state(imu_orientation=np.array([0, 0, np.inf, 1.0]))))
+    with pytest.raises(MessageError, match="nq"):
+        decode("robot_state", good, dims={"nq": 20})
+    assert decode("robot_state", good, dims={"nq": 19})["q"][18] == 18.0
+    # Other sizes of the named dimensions make their own layout; a wrong fixed size does not.
+    small = decode("robot_state", _dims_payload(7, 6, 3))
+    assert small["q"].shape == (7,) and small["tau_measured"].shape == (3,)
+    with pytest.raises(MessageError, match="axis 0 has size 3"):
+        decode("robot_state", raw(state(imu_orientation=np.ones(3))))
+    out = decode("robot_state", good)
+    np.testing.assert_array_equal(out["q"], np.arange(19.0))
+    assert out["imu_orientation"].tolist() == [0.0, 0.0, 0.0, 1.0]
+
+
+def test_arrays_of_a_decode_are_views_of_one_buffer_in_field_order():
+    out = decode("robot_state", encode("robot_state", state(q=np.arange(19.0), v=np.ones(18))))
+    assert out["q"].base is out["v"].base is not None
+    assert out["v"].tolist() == [1.0] * 18 and out["tau_measured"].tolist() == [0.0] * 12
+
+
+def test_encoder_gives_msgpacks_bytes_for_numpy_scalars_and_strided_arrays():
+    def default(o):
+        if isinstance(o, np.ndarray):
+            o = np.ascontiguousarray(o)
+            return {"dtype": o.dtype.str, "shape": list(o.shape), "data": o.tobytes()}
+        if isinstance(o, np.generic):
+            return o.item()
+        raise TypeError
+
+    header = {**make_header("robot_state", 7, 2), "stamp": np.int64(7)}
+    msg = state(
+        header=header,
+        q=np.arange(38.0)[::2],  # strided
+        v=np.asfortranarray(np.arange(18.0)),
+        imu_angular_velocity=np.array([np.float64(1.5), 2, 3]),
+    )
+    reference = msgpack.packb(msg, default=default, use_bin_type=True)
+    assert encode("robot_state", msg, trusted=True) == reference
+    checked = {**msg, "header": make_header("robot_state", 7, 2)}  # validation wants ints
+    assert encode("robot_state", checked) == msgpack.packb(
+        checked, default=default, use_bin_type=True
+    )
+    cmd = {"header": make_header("cmd_vel", 0, 0), "vx": 1, "vy": np.float64(0.5), "yaw_rate": 0}
+    packed = encode("cmd_vel", cmd, trusted=True)
+    assert msgpack.unpackb(packed) == {**cmd, "vx": 1.0, "vy": 0.5, "yaw_rate": 0.0}
+    assert type(msgpack.unpackb(packed)["vx"]) is float  # the schema's number, not an int
+
+
 def test_encode_refuses_nan_so_nothing_bad_is_sent():
     with pytest.raises(MessageError, match="NaN"):
         encode(

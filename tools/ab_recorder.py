@@ -38,11 +38,10 @@ def _extract(rev: str, into: Path) -> Path:
     return into / "src"
 
 
-def _run(src: Path, n: int) -> dict:
+def _run(src: Path, code: str) -> dict:
+    """The JSON that ``code`` prints last, run in a fresh interpreter on ``src``."""
     env = dict(os.environ, PYTHONPATH=str(src))
-    out = subprocess.run(
-        [sys.executable, "-c", FIGURES.format(n=n)], env=env, capture_output=True, text=True
-    )
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
     if out.returncode != 0:
         raise RuntimeError(out.stderr.strip().splitlines()[-1] if out.stderr else "failed")
     return json.loads(out.stdout.strip().splitlines()[-1])
@@ -65,7 +64,7 @@ def main(argv: list[str] | None = None) -> int:
         for r in range(args.rounds):
             order = ("before", "after") if r % 2 == 0 else ("after", "before")
             for side in order:
-                runs[side].append(_run(trees[side], args.n))
+                runs[side].append(_run(trees[side], FIGURES.format(n=args.n)))
                 print(side, runs[side][-1], file=sys.stderr, flush=True)
     cases = {
         side: {

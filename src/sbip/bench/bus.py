@@ -1,7 +1,8 @@
 """``sbip bench bus``: codec cost, one-hop latency between two processes, recorder rate.
 
 - encode / decode: time per message of ``robot_state``, ``robot_command`` and a full
-  ``plan`` (validation included), in this process.
+  ``plan`` in this process: encode validated (a node's first message of a key, and any
+  message it did not build itself) and trusted (the rest), decode always validated.
 - one hop: a child process echoes ``bench/ping`` back on ``bench/pong`` over real Zenoh
   (loopback TCP); one hop = round trip / 2. ``--secure``: the same hop open and secured
   (mutual TLS and access rules, as ``sbip up`` runs by default), interleaved A B A B.
@@ -77,12 +78,16 @@ def codec_figures(n: int) -> dict[str, dict[str, float]]:
             payload = encode(name, msg)
         t1 = time.perf_counter()
         for _ in range(n):
-            decode(name, payload)
+            encode(name, msg, trusted=True)
         t2 = time.perf_counter()
+        for _ in range(n):
+            decode(name, payload)
+        t3 = time.perf_counter()
         out[name] = {
             "bytes": len(payload),
             "encode_us": (t1 - t0) / n * 1e6,
-            "decode_us": (t2 - t1) / n * 1e6,
+            "encode_trusted_us": (t2 - t1) / n * 1e6,
+            "decode_us": (t3 - t2) / n * 1e6,
         }
     return out
 
@@ -292,8 +297,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     for name, f in figures["codec"].items():
         print(
-            f"codec {name:<14} {f['bytes']:6d} B  encode {f['encode_us']:6.1f} us  "
-            f"decode {f['decode_us']:6.1f} us"
+            f"codec {name:<14} {f['bytes']:6d} B  encode {f['encode_us']:6.1f} us "
+            f"(trusted {f['encode_trusted_us']:5.1f})  decode {f['decode_us']:6.1f} us"
         )
     lat = figures["latency"]
     print(

@@ -13,7 +13,7 @@ path can only be stricter than the reference, never looser (the fuzz test in
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import cache
 from typing import Annotated, Any, Literal
 
@@ -47,12 +47,17 @@ class ArrayField:
 
 @dataclass(frozen=True)
 class TypedDecoder:
-    """A msgspec decoder for one message type and what is left to check after it."""
+    """A msgspec decoder for one message type and what is left to check after it.
+
+    ``layout`` holds the ``sbip.runtime.message_layouts.Layout`` of the last accepted
+    message (one slot, replaced whole: safe to share between threads).
+    """
 
     decoder: msgspec.msgpack.Decoder
     fields: tuple[str, ...]
     arrays: tuple[ArrayField, ...]
     numbers: tuple[str, ...]
+    layout: list[Any] = field(default_factory=lambda: [None], compare=False)
 
 
 @cache

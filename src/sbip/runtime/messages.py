@@ -28,7 +28,8 @@ import msgpack
 import msgspec
 import numpy as np
 
-from sbip.runtime.message_checks import decode_reference, validate, zero_dot
+from sbip.runtime.message_checks import decode_reference, validate
+from sbip.runtime.message_layouts import fill_arrays
 from sbip.runtime.message_schemas import (
     DTYPES,
     KEY_TYPES,
@@ -57,8 +58,6 @@ __all__ = [
     "validate",
 ]
 
-_F8 = DTYPES["float64"]
-
 
 def _pack_default(obj: Any) -> Any:
     if isinstance(obj, np.ndarray):
@@ -69,57 +68,54 @@ def _pack_default(obj: Any) -> Any:
     raise TypeError(f"cannot encode {type(obj).__name__}")
 
 
-# Encoding: msgpack is a stream format, so a map is its header followed by its packed keys
-# and values. The framing of a field (its packed name, and for an array the packed
-# {dtype, shape, data} map up to the raw bytes) depends only on the name, dtype and shape,
-# so it is packed once by msgpack and cached; a message is then one join of cached framing
-# and array bytes. The output is byte for byte what ``msgpack.packb`` gives
-# (tests/test_messages.py checks it on every recorded golden message).
-_KEY_BYTES: dict[str, bytes] = {}
-_ARRAY_PREFIX: dict[tuple[str, tuple[int, ...]], bytes] = {}
+# Encoding: msgspec packs the message map in compiled code. An array's wire map
+# ({dtype, shape, data}) depends only on its dtype and shape up to the raw bytes, so its
+# framing is packed once by msgpack and cached, and each array travels as ``msgspec.Raw``
+# (framing + bytes) that msgspec copies into place. Anything else numpy (scalars, arrays in
+# free-form maps) goes through ``_pack_default``. The output is byte for byte what
+# ``msgpack.packb`` gives (tests/test_messages.py checks it on every recorded golden
+# message and on numpy scalars).
+_ARRAY_PREFIX: dict[tuple[np.dtype, tuple[int, ...]], bytes] = {}
 _SCALAR_KIND = {"number": float, "integer": int, "boolean": bool}
+_ENCODER = msgspec.msgpack.Encoder(enc_hook=_pack_default)
+_NDARRAY = np.ndarray
+_RAW = msgspec.Raw
 
 
-def _key_bytes(name: str) -> bytes:
-    packed = _KEY_BYTES.get(name)
-    if packed is None:
-        packed = _KEY_BYTES[name] = msgpack.packb(name, use_bin_type=True)
-    return packed
-
-
-def _array_prefix(dtype: str, shape: tuple[int, ...], nbytes: int) -> bytes:
-    key = (dtype, shape)
+def _array_prefix(value: np.ndarray) -> bytes:
+    key = (value.dtype, value.shape)
     prefix = _ARRAY_PREFIX.get(key)
     if prefix is None:
+        nbytes = value.nbytes
         whole = msgpack.packb(
-            {"dtype": dtype, "shape": list(shape), "data": bytes(nbytes)}, use_bin_type=True
+            {"dtype": value.dtype.str, "shape": list(value.shape), "data": bytes(nbytes)},
+            use_bin_type=True,
         )
         prefix = _ARRAY_PREFIX[key] = whole[: len(whole) - nbytes]
     return prefix
 
 
-def _map_header(n: int) -> bytes:
-    # msgpack spec: fixmap up to 15 entries, else map16.
-    return bytes((0x80 | n,)) if n < 16 else b"\xde" + n.to_bytes(2, "big")
+@cache
+def _scalar_casts(msg_type: str) -> dict[str, type]:
+    """Top-level scalar fields and the Python type each travels as (an int given for a
+    number is packed as a float, as the schema says)."""
+    properties = load_schema(msg_type).properties
+    kinds = {name: _SCALAR_KIND.get(spec.get("type")) for name, spec in properties.items()}
+    return {name: kind for name, kind in kinds.items() if kind is not None}
 
 
-def _pack(schema: Schema, msg: dict[str, Any]) -> bytes:
-    parts = [_map_header(len(msg))]
-    properties = schema.properties
+def _pack(msg_type: str, msg: dict[str, Any]) -> bytes:
+    casts = _scalar_casts(msg_type)
+    wire: dict[str, Any] = {}
     for name, value in msg.items():
-        parts.append(_key_bytes(name))
-        if isinstance(value, np.ndarray):
-            if not value.flags.c_contiguous:
-                value = np.ascontiguousarray(value)
-            parts.append(_array_prefix(value.dtype.str, value.shape, value.nbytes))
-            parts.append(value.tobytes())
-            continue
-        spec = properties.get(name)
-        cast = _SCALAR_KIND.get(spec.get("type")) if spec is not None else None
-        if cast is not None and value is not None:
-            value = cast(value)
-        parts.append(msgpack.packb(value, default=_pack_default, use_bin_type=True))
-    return b"".join(parts)
+        if type(value) is _NDARRAY:
+            prefix = _ARRAY_PREFIX.get((value.dtype, value.shape)) or _array_prefix(value)
+            wire[name] = _RAW(prefix + value.tobytes())
+        elif value is not None and name in casts:
+            wire[name] = casts[name](value)
+        else:
+            wire[name] = value
+    return _ENCODER.encode(wire)
 
 
 def encode(
@@ -135,10 +131,9 @@ def encode(
             has already checked (``ServiceNode.publish`` validates the first message of
             every key and trusts the rest); consumers validate every message anyway.
     """
-    schema = load_schema(msg_type)
     if not trusted:
         msg = validate(msg_type, msg, dims)
-    return _pack(schema, msg)
+    return _pack(msg_type, msg)
 
 
 def decode(msg_type: str, payload: bytes, dims: dict[str, int] | None = None) -> dict[str, Any]:
@@ -188,48 +183,8 @@ def _from_struct(typed: TypedDecoder, obj: Any, dims: dict[str, int] | None) -> 
         value = getattr(obj, name)
         if value is not msgspec.UNSET:
             msg[name] = value
-    seen: dict[str, int] = dict(dims or {})
-    # float64 arrays become views of one buffer holding all their bytes: one frombuffer
-    # and one finiteness check per message instead of one of each per array.
-    f8_fields: list[tuple[str, Any, int]] = []
-    f8_data: list[bytes] = []
-    for field_ in typed.arrays:
-        raw = msg.get(field_.name)
-        if raw is None:
-            continue
-        shape = raw.shape
-        if field_.fixed is not None:
-            if shape != field_.fixed:
-                return None
-        else:
-            if len(shape) != len(field_.shape):
-                return None
-            for size, dim in zip(shape, field_.shape, strict=True):
-                if size != (dim if isinstance(dim, int) else seen.setdefault(dim, size)):
-                    return None
-        dtype = field_.numpy_dtype
-        count = math.prod(shape)
-        if len(raw.data) != dtype.itemsize * count:
-            return None
-        if dtype is _F8:
-            f8_fields.append((field_.name, shape, count))
-            f8_data.append(raw.data)
-            continue
-        array = np.frombuffer(raw.data, dtype=dtype)
-        if len(shape) != 1:
-            array = array.reshape(shape)
-        if field_.is_float and array.size and math.isnan(zero_dot(array)):
-            return None
-        msg[field_.name] = array
-    if f8_fields:
-        values = np.frombuffer(b"".join(f8_data), dtype=_F8)
-        if values.size and math.isnan(zero_dot(values)):
-            return None
-        offset = 0
-        for name, shape, count in f8_fields:
-            view = values[offset : offset + count]
-            msg[name] = view if len(shape) == 1 else view.reshape(shape)
-            offset += count
+    if typed.arrays and not fill_arrays(typed, obj, msg, dims):
+        return None
     for name in typed.numbers:
         value = msg.get(name)
         if value is not None and not math.isfinite(value):
