@@ -96,8 +96,9 @@ class WbcTicker:
         self.fade = float(cfg["wbc"]["force_fade_time"])
         self.swing = float(cfg["gait"]["swing_duration"])
         self.source = cfg["wbc"]["terrain_source"]
-        self.seeds_history = cfg["wbc"]["history_init"] != "zero"
-        self.history_depth = cfg["wbc"]["history_init"] == "measured"
+        self.history_measured = cfg["wbc"]["history_source"] == "measured"
+        self.seeds_history = cfg["wbc"]["history_init"] != "zero" or self.history_measured
+        self.history_depth = cfg["wbc"]["history_init"] == "measured" or self.history_measured
         # Early touchdowns, judged against the undeformed ground: the plane under the feet at
         # the first tick (a run starts with the feet resting on the ground, unloaded).
         self.early_phase = float(cfg["wbc"]["early_contact_phase"])
@@ -222,6 +223,11 @@ class WbcTicker:
             w.history_seed2, self.history_depth,
         )  # fmt: skip
         impact = np.asarray(kd, dtype=float) < np.asarray(kp, dtype=float) * self.dt
+        if self.history_measured:  # every foot's history is its measured one (the step
+            # shifts in its solution after the solve; this tick overwrites it again)
+            sunk = ~impact if np.ndim(impact) else np.full(4, not impact)
+            w.delta_prev1[sunk] = w.history_seed1[sunk]
+            w.delta_prev2[sunk] = w.history_seed2[sunk]
         w.history_seed1[impact] = 0.0  # (a scalar kp, kd: all feet or none)
         w.history_seed2[impact] = 0.0
         return True

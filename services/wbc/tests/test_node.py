@@ -180,6 +180,43 @@ def test_a_measured_history_changes_only_what_a_moving_foot_touches_down_with(hi
     )
 
 
+def test_a_measured_history_source_gives_every_stance_tick_its_measured_history():
+    """wbc.history_source = "measured": every tick's (56)-(57) history is the feet's measured
+    depth and rate (the touchdown seeds of history_init = "measured", at every tick), not
+    the task's own last solutions; rigid ground keeps the solutions (an impact there)."""
+    every = {"wbc": {"history_source": "measured"}}
+    touchdown = {"wbc": {"history_init": "measured"}}
+    soft = "soft_anymal"
+    a, b = _soft_ticks(every, terrain=soft), _soft_ticks(touchdown, terrain=soft)
+    np.testing.assert_array_equal(a[0], b[0])  # the first tick is a touchdown of all four
+    assert np.abs(a[1:] - b[1:]).max() > 1e-3
+    np.testing.assert_array_equal(
+        _soft_ticks(every, terrain="rigid"), _soft_ticks({}, terrain="rigid")
+    )
+    cfg = resolve("anymal_c", soft, overrides=every)
+    ticker = WbcTicker(cfg)
+    seen = []
+    step = ticker.wbc.step
+
+    def recording_step(*args, **kwargs):
+        seen.append((ticker.wbc.delta_prev1.copy(), ticker.wbc.delta_prev2.copy()))
+        return step(*args, **kwargs)
+
+    ticker.wbc.step = recording_step
+    q, v = ticker.robot.q_standing.copy(), np.zeros(18)
+    v[2] = -0.05
+    for i in range(4):
+        q[2] -= 0.05 * 0.005
+        ticker.tick(i * 5_000_000, {"robot": "anymal_c", "q": q.copy(), "v": v}, None, None)
+        feet = ticker.wbc.foot_positions(q)
+        s1, s2 = np.empty(4), np.empty(4)
+        velocities = np.tile([0.0, 0.0, -0.05], (4, 1))
+        measured_history(ticker.ground, feet, velocities, 0.03, 0.005, s1, s2)
+        if i:  # from the second tick the solution's shift would differ from these
+            np.testing.assert_allclose(seen[-1][0], s1, atol=1e-12)
+            np.testing.assert_allclose(seen[-1][1], s2, atol=1e-9)
+
+
 def terrain_msg(stamp_ns: int, kp: float, kd: float) -> dict:
     return {
         "header": make_header("terrain_estimate", stamp_ns, stamp_ns // 5_000_000),

@@ -223,6 +223,14 @@ class Wbc(Section, kw_only=True):
             "its rate, as if it had sunk at that rate) | rate (its rate from zero depth)"
         ),
     ] = "zero"
+    history_source: Annotated[
+        Literal["solution", "measured"],
+        doc(
+            "history (56)-(57) of a foot in stance: solution (the paper: the task's own last "
+            "two desired penetrations) | measured (every tick its measured depth and rate, "
+            "as history_init = measured, where kd / kp >= a control period)"
+        ),
+    ] = "solution"
     contact_kp: Annotated[Pos, doc("[N/m] kp of the soft contact task with terrain_source = fixed")]
     contact_kd: Annotated[
         NonNeg, doc("[N s/m] kd of the soft contact task with terrain_source = fixed")

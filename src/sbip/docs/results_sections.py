@@ -48,6 +48,12 @@ ABLATIONS = {
         "a touching-down foot's soft-contact history (56)-(57) from its measured depth and "
         'sinking rate (`wbc.history_init = "measured"`) instead of zero',
     ),
+    "ablation_wbc_history_every_tick": (
+        "config/ablations/wbc_history_every_tick.toml",
+        "every stance foot's soft-contact history (56)-(57) from its measured depth and "
+        'sinking rate at every tick (`wbc.history_source = "measured"`) instead of the '
+        "task's own last two solutions",
+    ),
     "ablation_wbc_history_rate": (
         "config/ablations/wbc_history_rate.toml",
         "a touching-down foot's soft-contact history (56)-(57) from its measured sinking rate "
