@@ -15,10 +15,8 @@ import argparse
 import json
 import statistics
 import sys
-import tempfile
-from pathlib import Path
 
-from ab_recorder import ROOT, _extract, _run
+from ab_recorder import ROOT, alternate
 
 FIGURES = """
 import json, statistics, time
@@ -56,14 +54,9 @@ def main(argv: list[str] | None = None) -> int:
     sys.path.insert(0, str(ROOT / "src"))
     from sbip.bench.context import BenchContext
 
-    ctx = BenchContext("codec_ab", sys.argv[1:] if argv is None else argv)
-    runs: dict[str, list[dict]] = {"before": [], "after": []}
-    with tempfile.TemporaryDirectory(prefix="sbip-ab-") as tmp:
-        trees = {"before": _extract(args.rev, Path(tmp)), "after": ROOT / "src"}
-        for r in range(args.rounds):
-            for side in ("before", "after") if r % 2 == 0 else ("after", "before"):
-                runs[side].append(_run(trees[side], FIGURES.format(n=args.n)))
-                print(side, runs[side][-1]["robot_state"], file=sys.stderr, flush=True)
+    ctx_argv = sys.argv[1:] if argv is None else argv
+    ctx = BenchContext("codec_ab", ctx_argv)
+    runs = alternate(args.rev, args.rounds, FIGURES.format(n=args.n))
     cases = {}
     for side, rounds in runs.items():
         cases[side] = {}
@@ -73,14 +66,9 @@ def main(argv: list[str] | None = None) -> int:
             }
             figures["trusted_round_trip_us"] = figures["encode_trusted_us"] + figures["decode_us"]
             cases[side][msg_type] = figures
-    report = ctx.report({"rev": args.rev, "rounds": args.rounds, "n": args.n, "cases": cases})
-    report["context"]["command"] = " ".join(
-        [".venv/bin/python tools/ab_codec.py", *(sys.argv[1:] if argv is None else argv)]
-    )
-    text = json.dumps(report, indent=2)
-    if args.out:
-        Path(args.out).write_text(text + "\n")
-    print(text)
+    figures = {"rev": args.rev, "rounds": args.rounds, "n": args.n, "cases": cases}
+    report = ctx.tool_report(figures, "tools/ab_codec.py", ctx_argv, args.out)
+    print(json.dumps(report, indent=2))
     return 0
 
 

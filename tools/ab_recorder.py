@@ -47,6 +47,19 @@ def _run(src: Path, code: str) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+def alternate(rev: str, rounds: int, code: str) -> dict[str, list[dict]]:
+    """Run ``code`` on REV's src ("before") and this tree's ("after"), alternately, one of
+    each per round: the JSON each run printed, per side in round order."""
+    runs: dict[str, list[dict]] = {"before": [], "after": []}
+    with tempfile.TemporaryDirectory(prefix="sbip-ab-") as tmp:
+        trees = {"before": _extract(rev, Path(tmp)), "after": ROOT / "src"}
+        for r in range(rounds):
+            for side in ("before", "after") if r % 2 == 0 else ("after", "before"):
+                runs[side].append(_run(trees[side], code))
+                print(side, json.dumps(runs[side][-1])[:200], file=sys.stderr, flush=True)
+    return runs
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("rev", help="the commit whose recorder is 'before'")
@@ -57,15 +70,9 @@ def main(argv: list[str] | None = None) -> int:
     sys.path.insert(0, str(ROOT / "src"))
     from sbip.bench.context import BenchContext
 
-    ctx = BenchContext("recorder_ab", sys.argv[1:] if argv is None else argv)
-    runs: dict[str, list[dict]] = {"before": [], "after": []}
-    with tempfile.TemporaryDirectory(prefix="sbip-ab-") as tmp:
-        trees = {"before": _extract(args.rev, Path(tmp)), "after": ROOT / "src"}
-        for r in range(args.rounds):
-            order = ("before", "after") if r % 2 == 0 else ("after", "before")
-            for side in order:
-                runs[side].append(_run(trees[side], FIGURES.format(n=args.n)))
-                print(side, runs[side][-1], file=sys.stderr, flush=True)
+    ctx_argv = sys.argv[1:] if argv is None else argv
+    ctx = BenchContext("recorder_ab", ctx_argv)
+    runs = alternate(args.rev, args.rounds, FIGURES.format(n=args.n))
     cases = {
         side: {
             "cpu_per_message_us": statistics.median(r["cpu_per_message_us"] for r in rs),
@@ -75,14 +82,9 @@ def main(argv: list[str] | None = None) -> int:
         }
         for side, rs in runs.items()
     }
-    report = ctx.report({"rev": args.rev, "rounds": args.rounds, "cases": cases})
-    report["context"]["command"] = " ".join(
-        [".venv/bin/python tools/ab_recorder.py", *(sys.argv[1:] if argv is None else argv)]
-    )
-    text = json.dumps(report, indent=2)
-    if args.out:
-        Path(args.out).write_text(text + "\n")
-    print(text)
+    figures = {"rev": args.rev, "rounds": args.rounds, "cases": cases}
+    report = ctx.tool_report(figures, "tools/ab_recorder.py", ctx_argv, args.out)
+    print(json.dumps(report, indent=2))
     return 0
 
 

@@ -78,11 +78,8 @@ def main(argv: list[str] | None = None) -> int:
     for i in range(args.tries):
         tries.append(_try(bench_args))
         print(i, json.dumps(tries[-1]), file=sys.stderr, flush=True)
-    report = ctx.report({"bench_args": bench_args, "summary": summarise(tries), "runs": tries})
-    report["context"]["command"] = " ".join([".venv/bin/python tools/rt_tries.py", *argv])
-    text = json.dumps(report, indent=2)
-    if args.out:
-        Path(args.out).write_text(text + "\n")
+    figures = {"bench_args": bench_args, "summary": summarise(tries), "runs": tries}
+    report = ctx.tool_report(figures, "tools/rt_tries.py", argv, args.out)
     print(json.dumps(report["summary"]))
     return 0
 

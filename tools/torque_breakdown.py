@@ -93,21 +93,17 @@ def main(argv: list[str] | None = None) -> int:
     sys.path.insert(0, str(ROOT / "src"))
     from sbip.bench.context import BenchContext
 
-    ctx = BenchContext("torque_breakdown", sys.argv[1:] if argv is None else argv)
+    ctx_argv = sys.argv[1:] if argv is None else argv
+    ctx = BenchContext("torque_breakdown", ctx_argv)
     cases: dict[str, dict[str, float]] = {}
     for spec in args.folders:
         folder, _, suffix = spec.partition("=")
         if not (Path(folder) / "runs.csv").is_file():
             parser.error(f"{folder}: no runs.csv (not an sbip experiment output)")
         cases.update(folder_figures(Path(folder), suffix))
-    report = ctx.report({"cases": dict(sorted(cases.items()))})
-    report["context"]["command"] = " ".join(
-        [".venv/bin/python tools/torque_breakdown.py", *(sys.argv[1:] if argv is None else argv)]
-    )
-    text = json.dumps(report, indent=2)
-    if args.out:
-        Path(args.out).write_text(text + "\n")
-    print(text)
+    figures = {"cases": dict(sorted(cases.items()))}
+    report = ctx.tool_report(figures, "tools/torque_breakdown.py", ctx_argv, args.out)
+    print(json.dumps(report, indent=2))
     return 0
 
 

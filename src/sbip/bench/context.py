@@ -118,6 +118,17 @@ class BenchContext(RunContext):
         """``{"bench", "context", **figures}``: the figures' keys are unchanged."""
         return {"bench": self.bench, "context": self.context(), **figures}
 
+    def tool_report(
+        self, figures: dict[str, Any], tool: str, argv: list[str], out: str | None
+    ) -> dict[str, Any]:
+        """:meth:`report` of a ``tools/`` script: the command is ``tool`` run with ``argv``;
+        written as JSON to ``out`` when given."""
+        report = self.report(figures)
+        report["context"]["command"] = " ".join([f".venv/bin/python {tool}", *argv])
+        if out:
+            Path(out).write_text(json.dumps(report, indent=2) + "\n")
+        return report
+
 
 def quantiles_us(seconds: Any) -> dict[str, float]:
     """p50, p99 and max of durations in seconds, in microseconds: every benchmark's figures."""
