@@ -319,3 +319,21 @@ def test_importing_the_package_stamps_its_cache_with_its_modules_digest():
         pytest.skip("numba's cache folder could not be located")
     stamp = package._CACHE_DIR / package.STAMP_NAME
     assert stamp.read_text() == sources_digest(package.kernel_sources())
+
+
+def test_warm_up_loads_the_kernels_a_run_calls_after_start_up():
+    """A forked service inherits what the fork server's warm-up loaded; a kernel it leaves
+    out is loaded from the cache at its first call, inside a control period (the command
+    check's, at the first command). Checked in a fresh interpreter."""
+    import subprocess
+    import sys
+
+    code = (
+        "from sbip_sim.kernels import warm_up; warm_up()\n"
+        "from sbip_sim.kernels.period_checks import command_finite\n"
+        "from sbip_sim.kernels.terrain_force import terrain_step\n"
+        "print(len(command_finite.signatures), len(terrain_step.signatures))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    counts = [int(x) for x in out.stdout.split()]
+    assert counts[0] >= 1 and counts[1] >= 1, out.stdout

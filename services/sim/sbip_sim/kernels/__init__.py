@@ -30,6 +30,8 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
+import numpy as np
+
 from sbip.runtime.numba_cache import guard_kernel_cache
 
 STAMP_NAME = "sbip_sim_kernels.sources"  # in the cache directory: the sources' digest
@@ -55,6 +57,10 @@ def warm_up() -> float:
         return 0.0
     t0 = time.perf_counter()
     from sbip_sim.fastpath import warm_up_block
+    from sbip_sim.kernels.period_checks import command_finite
 
     warm_up_block()
+    # The command check's one signature (a C-ordered 5 x nj float64 buffer): otherwise its
+    # machine code is loaded at the run's first command, inside a control period.
+    command_finite(np.zeros((5, 12)))
     return time.perf_counter() - t0
