@@ -238,13 +238,12 @@ class _StackRun:
     run_controllers: tuple[str, ...] = field(init=False)
     realtime: bool = field(init=False)
     max_restarts: int = field(init=False)
-    forks: bool = field(init=False)  # services start as forks of the preloaded server
+    forks: bool = False  # services start as forks of the preloaded server
 
     def __post_init__(self) -> None:
         self.run_controllers = controllers(self.cfg)
         self.realtime = self.cfg["mode"] == "realtime"
         self.max_restarts = int(self.cfg["supervision"]["recorder_restarts"])
-        self.forks = uses_forkserver(self.cfg)
 
     def on_sigint(self, signum: int, frame: Any) -> None:
         """Ctrl-C: end the supervision at its next look; the stop steps still run."""
@@ -258,7 +257,7 @@ class _StackRun:
             out = log_path.open("w")
             self.logs.append(out)
         argv = sbip_argv(cmd)
-        if self.forks and self.wrap is None and argv is not None:
+        if self.forks and argv is not None:
             try:
                 piped = stdin == subprocess.PIPE
                 return Proc(name, fork_service(argv, self.env, log_path, name, piped))
@@ -471,7 +470,8 @@ def run_stack(
     (``sbip.runtime.progress``); None shows it on a terminal only.
     """
     cmds = stack_commands(cfg, flags, record, sim_flags, foxglove_port, wait_viewer)
-    if uses_forkserver(cfg) and wrap is None:
+    forks = uses_forkserver(cfg) and wrap is None  # a wrapped command is always spawned
+    if forks:
         # First: the server preloads on its own core while this run makes its credentials.
         try:
             start_server(preload_modules(cfg, cmds))
@@ -483,7 +483,7 @@ def run_stack(
     # [security] enabled: this run's credentials (SBIP_CREDENTIALS) for every process.
     env = stack_environment(cfg, dict(os.environ, PYTHONUNBUFFERED="1"), log_dir, quiet)
     env = zenoh_io_environment(cfg["realtime"], cfg["mode"], env)
-    run = _StackRun(cfg, flags, record, log_dir, wrap, env)
+    run = _StackRun(cfg, flags, record, log_dir, wrap, env, forks=forks)
     old = signal.signal(signal.SIGINT, run.on_sigint)
     try:
         run.start(cmds, progress)
