@@ -94,3 +94,28 @@ def test_a_lockstep_run_records_the_same_bytes_forked_or_spawned(tmp_path):
     assert forked.keys() == spawned.keys()
     for key in forked:
         assert forked[key] == spawned[key], key
+
+
+def test_the_wbcs_lapack_survives_the_emulators_kernels_in_one_process(tmp_path):
+    """The fork server holds every service's kernels in one process. The emulator's bind
+    numpy's OpenBLAS by symbol; made global, its symbols once took over LAPACK helpers of
+    scipy's OpenBLAS (numba's np.linalg): the WBC's SVD path (sigma on the whole Hessian)
+    then aborted the process. Checked in a fresh interpreter, then as a forked stack."""
+    import sys
+
+    code = (
+        "import sbip_sim.node\n"  # the emulator's native kernels, as the fork server has them
+        "from sbip.config.layers import resolve\n"
+        "from sbip_wbc.node import WbcTicker\n"
+        "cfg = resolve('anymal_c', overrides={'wbc': {'regularization': 'full'}})\n"
+        "print(WbcTicker(cfg).warm_up() >= 0)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 0 and out.stdout.strip() == "True", out.stderr[-600:]
+    path = tmp_path / "full.mcap"
+    res = run_sbip(
+        "up", "--duration", "1", "--record", str(path), "--no-kpi", "--quiet",
+        "--config", "config/ablations/wbc_full_regularization.toml",
+    )  # fmt: skip
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert len(_payloads(path)["robot/command"]) >= 190  # the WBC commanded the whole run

@@ -1,7 +1,14 @@
 """The native routines the kernels call: numpy's OpenBLAS/LAPACK and libmujoco, by symbol.
 
-Libraries are bound by symbol name (``llvmlite.load_library_permanently``), so the
-compiled functions hold no addresses and can be cached on disk (``cache=True``).
+The compiled functions call these routines by symbol name, so they hold no addresses and
+can be cached on disk (``cache=True``); each name is registered with LLVM at import
+(``llvmlite.binding.add_symbol``). Only those names: loading the whole library for LLVM
+(``load_library_permanently``) makes every symbol of numpy's OpenBLAS global, and scipy's
+own OpenBLAS (the LAPACK of numba's ``np.linalg``, the WBC's SVDs) then bound LAPACK's
+helpers of the other integer width: its workspace queries returned garbage and the WBC
+aborted ("Insufficient memory for buffer allocation required by LAPACK") in any process
+that had imported the emulator's kernels first, a service forked from ``sbip up``'s
+preloaded server among them.
 ``load_error()`` says why the compiled path is unavailable (another BLAS under numpy, a
 MuJoCo without the symbols, no numba); the emulator then falls back to the reference.
 Without the libraries the names below are placeholders and ``njit`` leaves functions
@@ -53,10 +60,9 @@ try:
         ),
         (_MJ_PATH, ["mj_step1", "mj_step2", "mj_jacSite", "mj_solveM"]),
     ):
-        _lib = ctypes.CDLL(_path)
-        for _name in _names:
-            getattr(_lib, _name)  # AttributeError if absent
-        _llvm.load_library_permanently(_path)
+        _lib = ctypes.CDLL(_path)  # RTLD_LOCAL: the library's other symbols stay private
+        for _name in _names:  # AttributeError if absent
+            _llvm.add_symbol(_name, ctypes.cast(getattr(_lib, _name), ctypes.c_void_p).value)
 except Exception as exc:  # any reason: the reference path runs instead
     _LOAD_ERROR = f"{type(exc).__name__}: {exc}"
 
