@@ -37,6 +37,11 @@ ABLATIONS = {
         "every combination's WBC (and the soft contact task's dt, 0.0025 s) at 400 Hz, the "
         "authors' rate, instead of 200 Hz",
     ),
+    "ablation_wbc_1khz": (
+        "config/ablations/wbc_1khz.toml",
+        "every combination's WBC (and the soft contact task's dt, 0.001 s) at 1 kHz instead "
+        "of 200 Hz",
+    ),
     "ablation_wbc_contact_fixed": (
         "config/ablations/wbc_contact_fixed.toml",
         "the soft WBC's contact model at the kp, kd of the authors' public controller "
