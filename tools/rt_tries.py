@@ -13,35 +13,28 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
 import sys
-from pathlib import Path
 from typing import Any
 
-ROOT = Path(__file__).resolve().parent.parent
+from ab_stack import SERVICES, run_once
 
 
 def _try(args: list[str]) -> dict[str, Any]:
-    out = subprocess.run(
-        [sys.executable, "-m", "sbip", "bench", "stack", *args, "--json"],
-        capture_output=True,
-        text=True,
-    )
-    if out.returncode != 0:
-        tail = out.stderr.strip().splitlines()[-1:] or ["no output"]
-        return {"failed": tail[0]}
-    report = json.loads(out.stdout)
-    services = report["services"]
-    missed = {k: v["missed_pct"] for k, v in services.items() if "missed_pct" in v}
+    """One try: ``ab_stack.run_once``'s figures, in this report's terms (or why it failed)."""
+    try:
+        run = run_once(None, args)
+    except SystemExit as exc:  # run_once's one-line reason
+        return {"failed": str(exc)}
+    missed = {s: run[f"{s}_missed_pct"] for s in SERVICES if f"{s}_missed_pct" in run}
     return {
-        "fell": bool(report["fell"]),
-        "load_1min": report["context"]["load_start"][0],
-        "startup_s": report["startup_s"],
+        "fell": bool(run["fell"]),
+        "load_1min": run["load"],
+        "startup_s": run["startup_s"],
         "missed_pct": missed,
         "worst_missed_pct": max(missed.values()),
-        "sim_ticked_pct": services["sim"]["ticked_pct"],
-        "wbc_ticked_pct": services["wbc"]["ticked_pct"],
-        "state_to_command_p99_ms": report["state_to_command_us"]["p99"] / 1e3,
+        "sim_ticked_pct": run["sim_ticked_pct"],
+        "wbc_ticked_pct": run["wbc_ticked_pct"],
+        "state_to_command_p99_ms": run["state_to_command_p99_ms"],
     }
 
 
@@ -70,8 +63,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", default=None, help="write the JSON report here")
     args = parser.parse_args(argv[:split])
     bench_args = argv[split + 1 :]
-    sys.path.insert(0, str(ROOT / "src"))
-    from sbip.bench.context import BenchContext
+    from sbip.bench.context import BenchContext  # on sys.path through ab_stack
 
     ctx = BenchContext("rt_tries", argv)
     tries = []
