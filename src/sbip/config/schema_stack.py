@@ -107,6 +107,9 @@ class Bus(Section, kw_only=True):
         Annotated[int, Meta(ge=1, le=65535)],
         doc("each service listens on base_port + its index (services/*/manifest.toml order)"),
     ]
+    shared_memory: Annotated[
+        bool, doc("Zenoh's shared-memory transport (large payloads between local peers)")
+    ]
 
 
 class Security(Section, kw_only=True):

@@ -87,6 +87,7 @@ class BusSettings:
     listen: tuple[str, ...]
     connect: tuple[str, ...]
     mode: str = "peer"
+    shared_memory: bool = False  # Zenoh's shared-memory transport ([bus] shared_memory)
 
 
 def bus_settings(
@@ -123,7 +124,7 @@ def bus_settings(
         raise ValueError("bus mode 'client' needs a router: set [bus] router or SBIP_CONNECT")
     if not ns or ns.startswith("/") or ns.endswith("/") or any(c in ns for c in "*$?#"):
         raise ValueError(f"bad namespace {ns!r}: use a plain key prefix such as 'sbip/robot1'")
-    return BusSettings(ns, tuple(listen), tuple(connect), mode)
+    return BusSettings(ns, tuple(listen), tuple(connect), mode, bool(bus_cfg["shared_memory"]))
 
 
 def max_message_bytes() -> int:
@@ -158,6 +159,11 @@ def zenoh_config(settings: BusSettings, identity: Identity | None = None) -> zen
     # Zenoh drops, before reassembly, any message larger than the largest one a schema
     # allows (plus framing): a 50 MB payload never reaches a callback or the recorder.
     cfg.insert_json5("transport/link/rx/max_message_size", str(max_message_bytes()))
+    # Off by default: Zenoh would hand every payload over 3 kB (the plan) to local peers
+    # through a 16 MiB pool in /dev/shm, outside the TLS link, mapped on the first such put
+    # (a 10 ms stall, a whole planner period) and left in /dev/shm by every run
+    # (docs/decisions.md, "No Zenoh shared memory").
+    cfg.insert_json5("transport/shared_memory/enabled", json.dumps(settings.shared_memory))
     if identity is not None:
         cfg.insert_json5("transport/link/tls", json.dumps(identity.tls()))
         cfg.insert_json5("access_control", json.dumps(identity.access))
