@@ -107,6 +107,20 @@ def test_status_states_every_fall_and_walk_of_table3():
             assert f"{who} on {e['terrain']}" in falls and f"{n} of {e['runs']} runs" in falls
 
 
+def test_status_quotes_every_realtime_tries_file():
+    """Each tools/rt_tries.py file is a line of the status with its walks and misses."""
+    status = " ".join(readme_status().split())  # wrapping undone
+    files = sorted((ROOT / "results" / "bench").glob("rt_tries_*.json"))
+    assert files
+    for path in files:
+        t = json.loads(path.read_text())["summary"]
+        line = status.split(f"`{path.stem}`:", 1)[1].split(" - ", 1)[0]
+        assert f"walked {t['walked']} of {t['tries']}" in line, line
+        n = t["all_services_within_0_5_pct"]
+        assert f"in {n} of {t['tries']} (worst {t['worst_missed_pct']:.2f} %)" in line, line
+        assert f"p99 {t['p99_ms_min']:.2f}-{t['p99_ms_max']:.2f} ms" in line, line
+
+
 def test_figure_references_resolve_to_the_summary_values():
     t3 = {
         (e["robot"], e["terrain"], e["combo"]): e

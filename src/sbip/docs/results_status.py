@@ -114,6 +114,36 @@ def _realtime_lines(reports: dict[str, dict]) -> list[str]:
     ]
 
 
+def _flag(args: list[str], name: str, default: str) -> str:
+    return args[args.index(name) + 1] if name in args[:-1] else default
+
+
+def _tries_lines(reports: dict[str, dict]) -> list[str]:
+    """``tools/rt_tries.py`` files: N realtime runs each, against issue 12's targets."""
+    lines = []
+    for stem, r in reports.items():
+        if r.get("bench") != "rt_tries":
+            continue
+        args, t = r["bench_args"], r["summary"]
+        robot = _flag(args, "--robot", "anymal_c")
+        lines.append(
+            f"  - `{stem}`: {ROBOTS.get(robot, robot)}, WBC {_flag(args, '--control-hz', '200')}"
+            f" Hz{' --rt' if '--rt' in args else ''}: walked {t['walked']} of {t['tries']}; "
+            f"every service missed <= 0.5 % of its periods in {t['all_services_within_0_5_pct']}"
+            f" of {t['tries']} (worst {t['worst_missed_pct']:.2f} %); ticked at least "
+            f"{t['sim_ticked_pct_min']:.2f} % (emulator), {t['wbc_ticked_pct_min']:.2f} % (WBC);"
+            f" state->command p99 {t['p99_ms_min']:.2f}-{t['p99_ms_max']:.2f} ms "
+            f"({machine(r['context'])}, load {t['load_min']:.1f}-{t['load_max']:.1f} at the tries)"
+        )
+    if not lines:
+        return []
+    return [
+        "- **Realtime tries** (`tools/rt_tries.py`: N runs of `sbip bench stack --mode "
+        "realtime`, SC+SP on the robot's soft ground, 10 s each):",
+        *lines,
+    ]
+
+
 def _component_line(reports: dict[str, dict]) -> list[str]:
     parts = []
     for stem, r in reports.items():
@@ -173,6 +203,7 @@ def readme_status() -> str:
         _tracking_line(),
         _speed_line(),
         *_realtime_lines(reports),
+        *_tries_lines(reports),
         *_component_line(reports),
         STATUS_END,
     ]
