@@ -342,9 +342,10 @@ def test_router_without_credentials_refuses_a_network_endpoint(monkeypatch):
 
 
 def test_client_mode_connects_to_the_router_only():
+    from sbip.config.layers import resolve
     from sbip.runtime.bus import bus_settings
 
-    cfg = {"namespace": "sbip", "host": "127.0.0.1", "base_port": 7450, "mode": "client"}
+    cfg = {**resolve("anymal_c")["bus"], "mode": "client"}  # namespace sbip, base port 7450
     with pytest.raises(ValueError, match="needs a router"):
         bus_settings({**cfg, "router": []}, "wbc")
     s = bus_settings({**cfg, "router": ["tcp/10.0.0.1:7447"]}, "wbc")
