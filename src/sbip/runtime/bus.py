@@ -136,6 +136,9 @@ def max_message_bytes() -> int:
     return max(load_schema(t).max_bytes for t in types) + 64 * 1024
 
 
+BLOCKED_LINK_CLOSE_US = 200_000  # [us] see zenoh_config
+
+
 def zenoh_config(settings: BusSettings, identity: Identity | None = None) -> zenoh.Config:
     """Zenoh config of ``settings.mode`` with explicit endpoints, no multicast scouting.
 
@@ -164,6 +167,15 @@ def zenoh_config(settings: BusSettings, identity: Identity | None = None) -> zen
     # (a 10 ms stall, a whole planner period) and left in /dev/shm by every run
     # (docs/decisions.md, "No Zenoh shared memory").
     cfg.insert_json5("transport/shared_memory/enabled", json.dumps(settings.shared_memory))
+    # A link whose send queue stays full this long is closed (its peer reconnects when it
+    # can) instead of blocking the publisher, or a router's forwarding to everyone, for
+    # Zenoh's default 5 s: one dead link must not stall the robot's state or the others'
+    # traffic (tests/test_multihost.py, the link cut; docs/decisions.md, "A dead link is
+    # closed after 0.2 s").
+    cfg.insert_json5(
+        "transport/link/tx/queue/congestion_control/block/wait_before_close",
+        str(BLOCKED_LINK_CLOSE_US),
+    )
     if identity is not None:
         cfg.insert_json5("transport/link/tls", json.dumps(identity.tls()))
         cfg.insert_json5("access_control", json.dumps(identity.access))
