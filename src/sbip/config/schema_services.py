@@ -150,7 +150,9 @@ class Planner(Section, kw_only=True):
     step_height: Annotated[Pos, doc("h_step bar [m]")]
     step_height_gain: Annotated[NonNeg, doc("h_step = h_bar + gain * delta_avg (paper: 1.0)")]
     step_height_max_increase: Annotated[NonNeg, doc("delta h_max [m]")]
-    touchdown_depth: Annotated[NonNeg, doc("[m] target below the estimated plane")]
+    touchdown_depth: Annotated[
+        float, doc("[m] target below the estimated plane (negative: above it)")
+    ]
     base_height_max: Annotated[Pos, doc("h_CoM,max [m] (18)")]
     base_thickness: Annotated[Pos, doc("h_base [m] (19)")]
     clearance_min: Annotated[Pos, doc("h_cl [m] (19)")]

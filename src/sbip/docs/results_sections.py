@@ -27,6 +27,11 @@ ABLATIONS = {
         "RP planning on the plane under the feet at the last tick before the first step "
         "(the settled stand) instead of at the first tick, where the feet were dropped",
     ),
+    "ablation_touchdown_above": (
+        "config/ablations/touchdown_above.toml",
+        "swing feet aiming 2.5 cm above the estimated plane (`planner.touchdown_depth = "
+        "-0.025`), as the authors' public code does, instead of 2.5 cm below it",
+    ),
     "ablation_wbc_full_regularization": (
         "config/ablations/wbc_full_regularization.toml",
         "sigma of (32) on the whole reduced Hessian, as printed (`wbc.regularization = "
