@@ -1,4 +1,4 @@
-"""Zenoh's shared-memory transport stays off unless [bus] shared_memory asks for it: two real
+"""Zenoh's shared-memory transport is used exactly when [bus] shared_memory asks for it: two real
 processes exchange plan-sized payloads over real sessions, and each reports whether it
 mapped a Zenoh segment of /dev/shm (the pool that payloads over 3 kB would go through)."""
 
@@ -67,9 +67,3 @@ def test_plan_sized_payloads_use_shared_memory_only_when_configured(shm):
     assert pub["mapped"] is shm
     if not shm:
         assert sub["mapped"] is False
-
-
-def test_the_stack_config_keeps_shared_memory_off():
-    from sbip.config.layers import resolve
-
-    assert resolve("anymal_c")["bus"]["shared_memory"] is False

@@ -87,7 +87,7 @@ class BusSettings:
     listen: tuple[str, ...]
     connect: tuple[str, ...]
     mode: str = "peer"
-    shared_memory: bool = False  # Zenoh's shared-memory transport ([bus] shared_memory)
+    shared_memory: bool = True  # Zenoh's shared-memory transport ([bus] shared_memory)
 
 
 def bus_settings(
@@ -136,9 +136,6 @@ def max_message_bytes() -> int:
     return max(load_schema(t).max_bytes for t in types) + 64 * 1024
 
 
-BLOCKED_LINK_CLOSE_US = 200_000  # [us] see zenoh_config
-
-
 def zenoh_config(settings: BusSettings, identity: Identity | None = None) -> zenoh.Config:
     """Zenoh config of ``settings.mode`` with explicit endpoints, no multicast scouting.
 
@@ -162,20 +159,11 @@ def zenoh_config(settings: BusSettings, identity: Identity | None = None) -> zen
     # Zenoh drops, before reassembly, any message larger than the largest one a schema
     # allows (plus framing): a 50 MB payload never reaches a callback or the recorder.
     cfg.insert_json5("transport/link/rx/max_message_size", str(max_message_bytes()))
-    # Off by default: Zenoh would hand every payload over 3 kB (the plan) to local peers
-    # through a 16 MiB pool in /dev/shm, outside the TLS link, mapped on the first such put
-    # (a 10 ms stall, a whole planner period) and left in /dev/shm by every run
-    # (docs/decisions.md, "No Zenoh shared memory").
+    # On, Zenoh hands every payload over 3 kB (the plan) to local peers through a 16 MiB
+    # pool in /dev/shm, outside the TLS link, mapped on the first such put (a 10 ms stall)
+    # and left in /dev/shm by every run; off, a router's queue to a dead link fills with
+    # plans and stalls everyone's traffic (docs/decisions.md, "Zenoh shared memory").
     cfg.insert_json5("transport/shared_memory/enabled", json.dumps(settings.shared_memory))
-    # A link whose send queue stays full this long is closed (its peer reconnects when it
-    # can) instead of blocking the publisher, or a router's forwarding to everyone, for
-    # Zenoh's default 5 s: one dead link must not stall the robot's state or the others'
-    # traffic (tests/test_multihost.py, the link cut; docs/decisions.md, "A dead link is
-    # closed after 0.2 s").
-    cfg.insert_json5(
-        "transport/link/tx/queue/congestion_control/block/wait_before_close",
-        str(BLOCKED_LINK_CLOSE_US),
-    )
     if identity is not None:
         cfg.insert_json5("transport/link/tls", json.dumps(identity.tls()))
         cfg.insert_json5("access_control", json.dumps(identity.access))
